@@ -1,0 +1,38 @@
+# knee_contact default configuration: the one source of defaults.
+# SI units unless a key's name says mm or deg. A user file passed with --config
+# (or a node's config_file parameter) is merged over this one and needs only the
+# keys it changes; `contact.regions` in a user file replaces the regions as a whole.
+
+geometry:
+  femoral_mesh: null        # STL path (femoral component); null = built-in parametric implant
+  tibial_mesh: null         # STL path (tibial insert); set both or neither
+  mesh_units: mm            # mm or m, for the STL files
+  implant:                  # the built-in parametric CR implant (DESIGN.md section 3)
+    distal_radius_mm: 42.0            # sagittal J-curve, distal arc
+    posterior_radius_mm: 20.0         # sagittal J-curve, posterior arc (its centre is the femoral origin)
+    transition_flexion_deg: 15.0      # flexion at which contact passes from the distal to the posterior arc
+    anterior_limit_deg: -40.0         # anterior end of the distal arc (as a flexion angle)
+    posterior_limit_deg: 150.0        # posterior end of the posterior arc
+    frontal_radius_mm: 22.0           # condyle radius in the frontal plane
+    condyle_width_mm: 26.0            # medio-lateral width of each condyle's articular surface
+    condyle_spacing_mm: 42.0          # distance between condyle (and dish) centres
+    insert_sagittal_radius_mm: 70.0   # dish radius, sagittal
+    insert_frontal_radius_mm: 27.0    # dish radius, frontal
+    insert_ap_mm: 54.0                # insert size, anterior-posterior
+    insert_ml_mm: 80.0                # insert size, medio-lateral
+    insert_thickness_mm: 10.0         # below the dish bottoms (exported mesh only)
+    mesh_step_mm: 0.5                 # triangle size of the exported meshes
+
+contact:
+  law: linear               # linear | nonlinear (DESIGN.md section 4)
+  elastic_modulus_pa: 463.0e6   # UHMWPE (OpenSim JAM TKA model)
+  poisson_ratio: 0.46
+  layer_thickness_mm: 6.0
+  regions:                  # regular grids in the insert frame, projected onto the insert surface
+    medial:  {x_mm: [-26.0, 26.0], z_mm: [-34.0, -8.0], cells: [100, 100]}
+    lateral: {x_mm: [-26.0, 26.0], z_mm: [8.0, 34.0], cells: [100, 100]}
+  angular_step_deg: 0.05    # resolution of the femoral radial-profile table
+  pose_limits:              # poses outside are refused
+    x_mm: [-50.0, 50.0]
+    y_mm: [-50.0, 100.0]
+    flexion_deg: [-30.0, 150.0]

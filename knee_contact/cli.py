@@ -1,0 +1,220 @@
+"""``knee-contact``: the command-line tool.
+
+Every subcommand takes ``--config FILE`` (merged over config/default.yaml) and
+``--json`` (one JSON object on stdout, SI units). Bad input ends with one line on
+stderr, ``knee-contact: error: ...``, and exit status 2.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import math
+import sys
+import time
+from pathlib import Path
+from typing import Any
+
+from .errors import KneeContactError
+
+EPILOG = """\
+examples:
+  knee-contact loads --backend ef --x-mm 0 --y-mm 19.9 --flexion-deg 30
+  knee-contact static --x-mm 0 --flexion-deg 30 --load-n 2000 --json
+  knee-contact export-geometry --out implant/
+  knee-contact config                      # the effective configuration, as YAML
+
+Poses: x_t (AP, +anterior) and y_t (SI, +superior) of the femoral origin in the
+insert frame, and flexion z_r (rotation about the lateral z axis, + = flexion).
+The built-in implant's femoral origin is the centre of its posterior condylar arcs;
+the insert's dish bottoms lie at y = 0, so contact starts near y_t = 20 mm.
+"""
+
+
+def _common(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--config", metavar="FILE", help="YAML file merged over config/default.yaml")
+    p.add_argument("--json", action="store_true", help="print one JSON object (SI units) on stdout")
+
+
+def build_parser() -> argparse.ArgumentParser:
+    parser = argparse.ArgumentParser(
+        prog="knee-contact",
+        description="Deformable contact of a total knee replacement: an elastic-foundation "
+                    "model and cheap surrogates of it, for dynamic simulation.",
+        epilog=EPILOG, formatter_class=argparse.RawDescriptionHelpFormatter)
+    sub = parser.add_subparsers(dest="command", metavar="COMMAND", required=True)
+
+    p = sub.add_parser("loads", help="contact loads at one pose",
+                       description="Contact loads that the insert applies to the femoral "
+                                   "component at one pose.")
+    p.add_argument("--backend", choices=["ef"], default="ef", help="contact model (default: ef)")
+    p.add_argument("--x-mm", type=float, required=True, help="AP translation x_t in mm")
+    p.add_argument("--y-mm", type=float, required=True, help="SI translation y_t in mm")
+    p.add_argument("--flexion-deg", type=float, required=True, help="flexion z_r in degrees")
+    _common(p)
+    p.set_defaults(func=cmd_loads)
+
+    p = sub.add_parser("static", help="static analysis: y_t that carries an axial load",
+                       description="Find the y_t at which the EF axial force F_y equals the "
+                                   "applied load, for fixed x_t and flexion.")
+    p.add_argument("--x-mm", type=float, required=True, help="AP translation x_t in mm")
+    p.add_argument("--flexion-deg", type=float, required=True, help="flexion z_r in degrees")
+    p.add_argument("--load-n", type=float, required=True, help="applied axial load in N (> 0)")
+    _common(p)
+    p.set_defaults(func=cmd_static)
+
+    p = sub.add_parser("export-geometry", help="write the implant meshes as STL",
+                       description="Write the femoral component and tibial insert meshes "
+                                   "(STL, in mm) so that they can be viewed.")
+    p.add_argument("--out", required=True, metavar="DIR", help="output directory")
+    _common(p)
+    p.set_defaults(func=cmd_export)
+
+    p = sub.add_parser("demo", help="the main job on the built-in implant (run by `make demo`)",
+                       description="Static analyses of the default implant over flexion at a "
+                                   "stance-phase axial load, with the EF loads at each.")
+    p.add_argument("--load-n", type=float, default=2000.0, help="axial load in N (default 2000)")
+    _common(p)
+    p.set_defaults(func=cmd_demo)
+
+    p = sub.add_parser("config", help="print the effective configuration",
+                       description="Print the configuration after merging --config over "
+                                   "the defaults (YAML, or JSON with --json).")
+    _common(p)
+    p.set_defaults(func=cmd_config)
+    return parser
+
+
+def _finite(name: str, v: float) -> float:
+    if not math.isfinite(v):
+        raise KneeContactError(f"{name} = {v}: expected a finite number")
+    return v
+
+
+def _load(args: argparse.Namespace):
+    from .config import load_config
+
+    return load_config(args.config)
+
+
+def _emit(args: argparse.Namespace, obj: dict[str, Any], text: str) -> None:
+    if args.json:
+        print(json.dumps(obj, indent=2, sort_keys=False))
+    else:
+        print(text)
+
+
+def cmd_loads(args: argparse.Namespace) -> None:
+    from .ef import ef_model_from_config
+
+    x = _finite("--x-mm", args.x_mm) * 1e-3
+    y = _finite("--y-mm", args.y_mm) * 1e-3
+    zr = math.radians(_finite("--flexion-deg", args.flexion_deg))
+    cfg = _load(args)
+    model = ef_model_from_config(cfg)
+    model.check_pose(x, y, zr)
+    t0 = time.perf_counter()
+    out = model.loads(x, y, zr, jacobian=True)
+    wall = time.perf_counter() - t0
+    obj = {"backend": args.backend, "pose": {"x_t": x, "y_t": y, "z_r": zr}, **out.to_dict(),
+           "elements": model.n_elements, "eval_wall_s": wall}
+    lines = [f"EF loads at x_t = {args.x_mm:g} mm, y_t = {args.y_mm:g} mm, flexion = {args.flexion_deg:g} deg",
+             f"  F_x = {out.fx:10.3f} N   F_y = {out.fy:10.3f} N   M_z = {out.mz:9.4f} N*m",
+             f"  contact area {out.contact_area * 1e6:.2f} mm^2, peak pressure {out.peak_pressure / 1e6:.2f} MPa, "
+             f"max penetration {out.max_penetration * 1e3:.4f} mm, {out.elements_in_contact} of "
+             f"{model.n_elements} elements in contact"]
+    for name, r in out.regions.items():
+        lines.append(f"  {name:>8}: F_y = {r.fy:9.3f} N, area {r.contact_area * 1e6:7.2f} mm^2, "
+                     f"peak {r.peak_pressure / 1e6:6.2f} MPa")
+    _emit(args, obj, "\n".join(lines))
+
+
+def cmd_static(args: argparse.Namespace) -> None:
+    from .ef import ef_model_from_config
+    from .static import static_analysis
+
+    x = _finite("--x-mm", args.x_mm) * 1e-3
+    zr = math.radians(_finite("--flexion-deg", args.flexion_deg))
+    load = _finite("--load-n", args.load_n)
+    cfg = _load(args)
+    model = ef_model_from_config(cfg)
+    t0 = time.perf_counter()
+    (res,) = static_analysis(model, x, zr, [load])
+    wall = time.perf_counter() - t0
+    obj = {**res.to_dict(), "wall_s": wall}
+    text = (f"static analysis at x_t = {args.x_mm:g} mm, flexion = {args.flexion_deg:g} deg, load {load:g} N\n"
+            f"  y_t = {res.y * 1e3:.6f} mm   F_x = {res.fx:.3f} N   F_y = {res.fy:.6f} N   "
+            f"M_z = {res.mz:.4f} N*m\n  {res.evaluations} EF evaluations, {wall * 1e3:.1f} ms")
+    _emit(args, obj, text)
+
+
+def cmd_export(args: argparse.Namespace) -> None:
+    from .geometry import export_meshes, load_implant
+
+    cfg = _load(args)
+    implant = load_implant(cfg.geometry, Path(cfg.source).parent if cfg.source else None)
+    out = Path(args.out)
+    try:
+        paths = export_meshes(implant, out)
+    except OSError as e:
+        raise KneeContactError(f"cannot write to '{out}': {e.strerror or e}") from None
+    obj = {"implant": implant.name, "files": [str(p) for p in paths]}
+    _emit(args, obj, "\n".join(f"wrote {p}" for p in paths))
+
+
+def cmd_demo(args: argparse.Namespace) -> None:
+    from .ef import ef_model_from_config
+    from .static import static_analysis
+
+    load = _finite("--load-n", args.load_n)
+    cfg = _load(args)
+    t0 = time.perf_counter()
+    model = ef_model_from_config(cfg)
+    build = time.perf_counter() - t0
+    rows = []
+    for flex in (0.0, 10.0, 20.0, 30.0, 45.0, 60.0):
+        zr = math.radians(flex)
+        t1 = time.perf_counter()
+        (res,) = static_analysis(model, 0.0, zr, [load])
+        wall = time.perf_counter() - t1
+        out = model.loads(0.0, res.y, zr)
+        rows.append({"flexion_deg": flex, "static": res.to_dict(), "static_wall_s": wall,
+                     "loads": out.to_dict()})
+    obj = {"implant": cfg.geometry.femoral_mesh or "parametric", "elements": model.n_elements,
+           "law": cfg.contact.law, "load_n": load, "model_build_s": build, "rows": rows}
+    lines = [f"EF model: {model.n_elements} elements ({cfg.contact.law} law), built in {build:.2f} s",
+             f"static analyses at x_t = 0, axial load {load:g} N:",
+             "  flexion   y_t [mm]     F_x [N]   area [mm^2]  peak [MPa]  medial/lateral F_y [N]  evals  ms"]
+    for r in rows:
+        st, ld = r["static"], r["loads"]
+        reg = "/".join(f"{v['fy']:.0f}" for v in ld["regions"].values())
+        lines.append(f"  {r['flexion_deg']:5.0f}   {st['y'] * 1e3:9.5f}  {st['fx']:9.2f}  "
+                     f"{ld['contact_area'] * 1e6:10.2f}  {ld['peak_pressure'] / 1e6:9.2f}  {reg:>22}  "
+                     f"{st['evaluations']:5d}  {r['static_wall_s'] * 1e3:4.1f}")
+    _emit(args, obj, "\n".join(lines))
+
+
+def cmd_config(args: argparse.Namespace) -> None:
+    import yaml
+
+    cfg = _load(args)
+    d = cfg.to_dict()
+    _emit(args, {"config": d, "hash": cfg.hash()}, yaml.safe_dump(d, sort_keys=False).rstrip())
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = build_parser()
+    args = parser.parse_args(argv)
+    try:
+        args.func(args)
+    except KneeContactError as e:
+        print(f"knee-contact: error: {e}", file=sys.stderr)
+        return 2
+    except KeyboardInterrupt:
+        print("knee-contact: interrupted", file=sys.stderr)
+        return 130
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,367 @@
+"""Typed, validated configuration loaded from YAML.
+
+``config/default.yaml`` is the one source of defaults. A user file given with
+``--config`` (or a node's ``config_file`` parameter) is merged over it key by key, so it
+needs to hold only what it changes. Unknown keys, wrong types and out-of-range values
+are refused with a :class:`~knee_contact.errors.ConfigError` that names the key.
+
+Keys are SI unless their name says otherwise (``_mm``, ``_deg``); the properties of the
+config classes give the SI values the numerical core uses.
+"""
+
+from __future__ import annotations
+
+import copy
+import dataclasses
+import hashlib
+import json
+import math
+import os
+import re
+import sys
+import types
+import typing
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any, Literal, get_args, get_origin
+
+import yaml
+
+from .errors import ConfigError
+
+PACKAGE = "knee_contact"
+
+
+# ----------------------------------------------------------------------------- classes
+@dataclass(frozen=True)
+class ImplantConfig:
+    """The built-in parametric cruciate-retaining implant (DESIGN.md section 3)."""
+
+    distal_radius_mm: float = 42.0
+    posterior_radius_mm: float = 20.0
+    transition_flexion_deg: float = 15.0
+    anterior_limit_deg: float = -40.0
+    posterior_limit_deg: float = 150.0
+    frontal_radius_mm: float = 22.0
+    condyle_width_mm: float = 26.0
+    condyle_spacing_mm: float = 42.0
+    insert_sagittal_radius_mm: float = 70.0
+    insert_frontal_radius_mm: float = 27.0
+    insert_ap_mm: float = 54.0
+    insert_ml_mm: float = 80.0
+    insert_thickness_mm: float = 10.0
+    mesh_step_mm: float = 0.5
+
+    def validate(self, path: str) -> None:
+        for f in dataclasses.fields(self):
+            v = getattr(self, f.name)
+            if f.name.endswith("_deg"):
+                continue
+            _require(v > 0, f"{path}.{f.name}", v, "a positive length")
+        _require(
+            self.distal_radius_mm > self.posterior_radius_mm,
+            f"{path}.distal_radius_mm",
+            self.distal_radius_mm,
+            f"larger than posterior_radius_mm ({self.posterior_radius_mm}) for a J-curve",
+        )
+        _require(
+            self.anterior_limit_deg < self.transition_flexion_deg < self.posterior_limit_deg,
+            f"{path}.transition_flexion_deg",
+            self.transition_flexion_deg,
+            "between anterior_limit_deg and posterior_limit_deg",
+        )
+        _require(
+            self.condyle_width_mm < 2 * self.frontal_radius_mm,
+            f"{path}.condyle_width_mm",
+            self.condyle_width_mm,
+            f"less than twice frontal_radius_mm ({2 * self.frontal_radius_mm})",
+        )
+        _require(
+            self.condyle_spacing_mm > self.condyle_width_mm,
+            f"{path}.condyle_spacing_mm",
+            self.condyle_spacing_mm,
+            f"more than condyle_width_mm ({self.condyle_width_mm}) so condyles do not overlap",
+        )
+        _require(
+            self.insert_sagittal_radius_mm > self.posterior_radius_mm
+            and self.insert_frontal_radius_mm > self.frontal_radius_mm,
+            f"{path}.insert_frontal_radius_mm",
+            self.insert_frontal_radius_mm,
+            "insert radii larger than the femoral ones (a less conforming insert)",
+        )
+        _require(
+            2 * self.insert_sagittal_radius_mm > self.insert_ap_mm,
+            f"{path}.insert_ap_mm",
+            self.insert_ap_mm,
+            "less than twice insert_sagittal_radius_mm",
+        )
+
+
+@dataclass(frozen=True)
+class GeometryConfig:
+    femoral_mesh: str | None = None
+    tibial_mesh: str | None = None
+    mesh_units: Literal["mm", "m"] = "mm"
+    implant: ImplantConfig = field(default_factory=ImplantConfig)
+
+    def validate(self, path: str) -> None:
+        _require(
+            (self.femoral_mesh is None) == (self.tibial_mesh is None),
+            f"{path}.tibial_mesh" if self.tibial_mesh is None else f"{path}.femoral_mesh",
+            None,
+            "both femoral_mesh and tibial_mesh set, or both null for the built-in implant",
+        )
+
+    @property
+    def mesh_scale(self) -> float:
+        """Factor from the STL files' units to metres."""
+        return 1e-3 if self.mesh_units == "mm" else 1.0
+
+
+@dataclass(frozen=True)
+class RegionConfig:
+    """A regular grid over the insert, projected onto its articular surface."""
+
+    x_mm: tuple[float, float]
+    z_mm: tuple[float, float]
+    cells: tuple[int, int] = (100, 100)
+
+    def validate(self, path: str) -> None:
+        for key in ("x_mm", "z_mm"):
+            lo, hi = getattr(self, key)
+            _require(lo < hi, f"{path}.{key}", [lo, hi], "[lo, hi] with lo < hi")
+        for n in self.cells:
+            _require(1 <= n <= 2000, f"{path}.cells", list(self.cells), "two integers in 1..2000")
+
+
+@dataclass(frozen=True)
+class PoseLimitsConfig:
+    """Poses outside these limits are refused rather than evaluated."""
+
+    x_mm: tuple[float, float] = (-50.0, 50.0)
+    y_mm: tuple[float, float] = (-50.0, 100.0)
+    flexion_deg: tuple[float, float] = (-30.0, 150.0)
+
+    def validate(self, path: str) -> None:
+        for key in ("x_mm", "y_mm", "flexion_deg"):
+            lo, hi = getattr(self, key)
+            _require(lo < hi, f"{path}.{key}", [lo, hi], "[lo, hi] with lo < hi")
+
+
+def _default_regions() -> dict[str, RegionConfig]:
+    return {
+        "medial": RegionConfig(x_mm=(-26.0, 26.0), z_mm=(-34.0, -8.0)),
+        "lateral": RegionConfig(x_mm=(-26.0, 26.0), z_mm=(8.0, 34.0)),
+    }
+
+
+@dataclass(frozen=True)
+class ContactConfig:
+    law: Literal["linear", "nonlinear"] = "linear"
+    elastic_modulus_pa: float = 463.0e6
+    poisson_ratio: float = 0.46
+    layer_thickness_mm: float = 6.0
+    regions: dict[str, RegionConfig] = field(default_factory=_default_regions)
+    angular_step_deg: float = 0.05
+    pose_limits: PoseLimitsConfig = field(default_factory=PoseLimitsConfig)
+
+    def validate(self, path: str) -> None:
+        _require(self.elastic_modulus_pa > 0, f"{path}.elastic_modulus_pa",
+                 self.elastic_modulus_pa, "a positive modulus in Pa")
+        _require(0 <= self.poisson_ratio < 0.5, f"{path}.poisson_ratio",
+                 self.poisson_ratio, "a value in [0, 0.5)")
+        _require(self.layer_thickness_mm > 0, f"{path}.layer_thickness_mm",
+                 self.layer_thickness_mm, "a positive thickness in mm")
+        _require(len(self.regions) >= 1, f"{path}.regions", {}, "at least one region")
+        _require(0.001 <= self.angular_step_deg <= 1.0, f"{path}.angular_step_deg",
+                 self.angular_step_deg, "a step in 0.001..1 degrees")
+
+    @property
+    def layer_thickness(self) -> float:
+        """Layer thickness h in m."""
+        return self.layer_thickness_mm * 1e-3
+
+    @property
+    def aggregate_modulus(self) -> float:
+        """K = (1 - nu) E / ((1 + nu)(1 - 2 nu)) in Pa (Bei & Fregly 2004)."""
+        nu, e = self.poisson_ratio, self.elastic_modulus_pa
+        return (1.0 - nu) * e / ((1.0 + nu) * (1.0 - 2.0 * nu))
+
+
+@dataclass(frozen=True)
+class Config:
+    geometry: GeometryConfig = field(default_factory=GeometryConfig)
+    contact: ContactConfig = field(default_factory=ContactConfig)
+    source: str = field(default="", compare=False)
+
+    def to_dict(self) -> dict[str, Any]:
+        """Plain dict, as it would appear in YAML (without ``source``)."""
+        d = _to_plain(self)
+        d.pop("source", None)
+        return d
+
+    def hash(self, sections: tuple[str, ...] | None = None) -> str:
+        """SHA-256 of the canonical JSON of the given sections (all by default)."""
+        d = self.to_dict()
+        if sections is not None:
+            d = {k: d[k] for k in sections}
+        return hashlib.sha256(json.dumps(d, sort_keys=True).encode()).hexdigest()
+
+    def resolve_path(self, p: str) -> Path:
+        """A path from the config, relative to the user file that gave it."""
+        path = Path(os.path.expanduser(p))
+        if not path.is_absolute() and self.source:
+            path = Path(self.source).parent / path
+        return path
+
+
+# ----------------------------------------------------------------------------- loading
+class _Loader(yaml.SafeLoader):
+    """SafeLoader that reads YAML 1.2 floats such as ``463.0e6`` (YAML 1.1 needs ``e+6``)."""
+
+
+_Loader.add_implicit_resolver(
+    "tag:yaml.org,2002:float",
+    re.compile(r"^[-+]?(?:\d[\d_]*\.?[\d_]*|\.\d[\d_]*)(?:[eE][-+]?\d+)?$|^[-+]?\.(?:inf|Inf|INF)$"
+               r"|^\.(?:nan|NaN|NAN)$"),
+    list("-+0123456789."),
+)
+
+
+def default_config_path() -> Path:
+    """config/default.yaml from a source checkout, an install prefix or the ament index."""
+    here = Path(__file__).resolve().parent
+    candidates = [here.parent / "config" / "default.yaml"]
+    prefixes = [sys.prefix, *os.environ.get("AMENT_PREFIX_PATH", "").split(os.pathsep)]
+    candidates += [Path(p) / "share" / PACKAGE / "config" / "default.yaml" for p in prefixes if p]
+    for c in candidates:
+        if c.is_file():
+            return c
+    raise ConfigError(f"config/default.yaml not found (looked in {', '.join(map(str, candidates))})")
+
+
+def load_config(path: str | os.PathLike[str] | None = None,
+                overrides: dict[str, Any] | None = None) -> Config:
+    """Load the defaults, merge the YAML file ``path`` and then ``overrides`` over them."""
+    data = _read_yaml(default_config_path())
+    source = ""
+    if path is not None:
+        user = _read_yaml(Path(path))
+        _merge(data, user, "")
+        source = str(Path(path).resolve())
+    if overrides:
+        _merge(data, copy.deepcopy(overrides), "")
+    cfg = _build(Config, data, "")
+    return dataclasses.replace(cfg, source=source)
+
+
+def _read_yaml(path: Path) -> dict[str, Any]:
+    try:
+        text = path.read_text()
+    except OSError as e:
+        raise ConfigError(f"cannot read config file {path}: {e.strerror or e}") from None
+    try:
+        data = yaml.load(text, Loader=_Loader)
+    except yaml.YAMLError as e:
+        mark = getattr(e, "problem_mark", None)
+        where = f" at line {mark.line + 1}" if mark is not None else ""
+        raise ConfigError(f"config file {path} is not valid YAML{where}") from None
+    if data is None:
+        return {}
+    if not isinstance(data, dict):
+        raise ConfigError(f"config file {path} must hold a mapping of sections, got {type(data).__name__}")
+    return data
+
+
+def _merge(base: dict[str, Any], over: dict[str, Any], path: str) -> None:
+    for k, v in over.items():
+        key = f"{path}.{k}" if path else str(k)
+        if k == "regions" and path == "contact":
+            # A user's regions replace the default ones as a whole: merging would
+            # keep a default 'lateral' region beside a user's single 'all' region.
+            base[k] = v
+        elif isinstance(v, dict) and isinstance(base.get(k), dict):
+            _merge(base[k], v, key)
+        else:
+            base[k] = v
+
+
+def _require(ok: bool, key: str, value: Any, expected: str) -> None:
+    if not ok:
+        raise ConfigError(f"config key '{key.lstrip('.')}' = {value!r}: expected {expected}")
+
+
+def _build(cls: type, data: Any, path: str) -> Any:
+    if not isinstance(data, dict):
+        raise ConfigError(f"config key '{path or '<root>'}' must be a mapping, got {data!r}")
+    hints = typing.get_type_hints(cls)
+    names = {f.name for f in dataclasses.fields(cls) if f.name != "source"}
+    unknown = sorted(set(map(str, data)) - names)
+    if unknown:
+        where = f"{path}.{unknown[0]}".lstrip(".")
+        raise ConfigError(f"unknown config key '{where}' (expected one of: {', '.join(sorted(names))})")
+    kwargs = {}
+    for f in dataclasses.fields(cls):
+        if f.name not in data:
+            if f.default is dataclasses.MISSING and f.default_factory is dataclasses.MISSING:
+                raise ConfigError(f"config key '{path}.{f.name}' is missing".replace("'.", "'"))
+            continue
+        kwargs[f.name] = _convert(hints[f.name], data[f.name], f"{path}.{f.name}".lstrip("."))
+    obj = cls(**kwargs)
+    if hasattr(obj, "validate"):
+        obj.validate(path)
+    return obj
+
+
+def _convert(tp: Any, v: Any, path: str) -> Any:
+    origin = get_origin(tp)
+    if dataclasses.is_dataclass(tp):
+        return _build(tp, v, path)
+    if origin in (typing.Union, types.UnionType):
+        args = get_args(tp)
+        if v is None and type(None) in args:
+            return None
+        (inner,) = [a for a in args if a is not type(None)]
+        return _convert(inner, v, path)
+    if origin is Literal:
+        if v not in get_args(tp):
+            choices = " | ".join(map(str, get_args(tp)))
+            raise ConfigError(f"config key '{path}' = {v!r}: expected one of {choices}")
+        return v
+    if origin is tuple:
+        args = get_args(tp)
+        if not isinstance(v, (list, tuple)) or len(v) != len(args):
+            raise ConfigError(f"config key '{path}' = {v!r}: expected a list of {len(args)} numbers")
+        return tuple(_convert(a, x, path) for a, x in zip(args, v, strict=True))
+    if origin is dict:
+        _, vt = get_args(tp)
+        if not isinstance(v, dict):
+            raise ConfigError(f"config key '{path}' = {v!r}: expected a mapping")
+        return {str(k): _convert(vt, x, f"{path}.{k}") for k, x in v.items()}
+    if tp is float:
+        if isinstance(v, bool) or not isinstance(v, (int, float)) or not math.isfinite(v):
+            raise ConfigError(f"config key '{path}' = {v!r}: expected a finite number")
+        return float(v)
+    if tp is int:
+        if isinstance(v, bool) or not isinstance(v, int):
+            raise ConfigError(f"config key '{path}' = {v!r}: expected an integer")
+        return v
+    if tp is bool:
+        if not isinstance(v, bool):
+            raise ConfigError(f"config key '{path}' = {v!r}: expected true or false")
+        return v
+    if tp is str:
+        if not isinstance(v, str):
+            raise ConfigError(f"config key '{path}' = {v!r}: expected a string")
+        return v
+    raise TypeError(f"unsupported config type {tp} at {path}")  # a bug, not user input
+
+
+def _to_plain(obj: Any) -> Any:
+    if dataclasses.is_dataclass(obj):
+        return {f.name: _to_plain(getattr(obj, f.name)) for f in dataclasses.fields(obj)}
+    if isinstance(obj, dict):
+        return {k: _to_plain(v) for k, v in obj.items()}
+    if isinstance(obj, tuple):
+        return [_to_plain(v) for v in obj]
+    return obj

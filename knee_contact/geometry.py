@@ -1,0 +1,436 @@
+"""Articular surfaces of the femoral component and the tibial insert.
+
+Frames (DESIGN.md section 2): the insert frame is fixed to ground, x anterior,
+y superior, z lateral for a right knee. A femoral surface is described in its own
+frame; the pose (x_t, y_t, z_r) maps a femoral point ``p_f`` to the insert frame as
+``R_z(z_r) @ p_f + (x_t, y_t, 0)``. Positive z_r is flexion: it turns the femur's
+anterior (+x) towards superior, so its posterior condyles roll down onto the insert.
+
+The elastic-foundation model needs two queries, which every surface here answers:
+
+* a femoral surface gives its **radial profile**: in each sagittal slice z = const of
+  its own frame, the distance ``rho`` from the z axis to the articular surface along
+  the direction at polar angle ``phi`` (and the slope ``d rho / d z``). A slice must
+  be star-shaped around the axis, which holds for a condylar J-curve around its
+  flexion axis. ``rho = 0`` marks directions with no surface.
+* an insert surface gives, at points (x, z), the height y of its articular surface
+  and the outward unit normal there (NaN where it misses).
+
+Analytic surfaces (the built-in parametric implant, and the sphere, cylinder and flat
+layer used for the closed-form tests) answer exactly. Triangle meshes (a user's STL
+pair) answer by ray casting with trimesh, once, when the contact model is built.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Protocol
+
+import numpy as np
+import trimesh
+
+from .config import GeometryConfig, ImplantConfig
+from .errors import GeometryError
+
+MM = 1e-3
+
+
+class FemoralSurface(Protocol):
+    def radial_profile(self, phi: np.ndarray, z: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """Radial profile on the grid ``z`` (m,) x ``phi`` (k,), both arrays (m, k) in m.
+
+        Returns ``rho`` (distance from the z axis, 0 where there is no surface) and
+        ``rho_z`` (its derivative along z at fixed phi).
+        """
+        ...
+
+
+class InsertSurface(Protocol):
+    def project(self, x: np.ndarray, z: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """Surface height ``y`` (n,) in m and outward unit normal (n, 3) at points (x, z).
+
+        NaN where the vertical line through (x, z) misses the surface.
+        """
+        ...
+
+
+# ---------------------------------------------------------------- analytic primitives
+@dataclass(frozen=True)
+class SphereFemur:
+    """A rigid sphere of radius ``radius`` (m) centred on the femoral origin."""
+
+    radius: float
+
+    def radial_profile(self, phi: np.ndarray, z: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        zz = np.broadcast_to(np.asarray(z, float)[:, None], (len(z), len(phi)))
+        inside = np.abs(zz) < self.radius
+        s = np.sqrt(np.where(inside, self.radius**2 - zz**2, 1.0))
+        rho = np.where(inside, s, 0.0)
+        rho_z = np.where(inside, -zz / s, 0.0)
+        return rho, rho_z
+
+
+@dataclass(frozen=True)
+class CylinderFemur:
+    """A rigid cylinder of radius ``radius`` and length ``length`` (m) along the z axis."""
+
+    radius: float
+    length: float
+
+    def radial_profile(self, phi: np.ndarray, z: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        zz = np.broadcast_to(np.asarray(z, float)[:, None], (len(z), len(phi)))
+        rho = np.where(np.abs(zz) <= self.length / 2, self.radius, 0.0)
+        return rho, np.zeros_like(rho)
+
+
+@dataclass(frozen=True)
+class FlatInsert:
+    """A flat layer whose surface is the plane y = ``height`` (m), normal +y."""
+
+    height: float = 0.0
+
+    def project(self, x: np.ndarray, z: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        x = np.asarray(x, float)
+        n = np.zeros((x.size, 3))
+        n[:, 1] = 1.0
+        return np.full(x.size, self.height), n
+
+
+# ------------------------------------------------------------- parametric CR implant
+def _psi_of_phi(phi: np.ndarray) -> np.ndarray:
+    """Flexion-like angle psi of a femoral direction: u(psi) = (-sin psi, -cos psi).
+
+    psi = 0 points straight down (distal), psi = 90 deg posterior; the femoral point at
+    angle psi is the one that touches a flat insert below at flexion z_r = psi.
+    """
+    return np.angle(np.exp(1j * (-np.pi / 2 - phi)))
+
+
+def _u(psi: np.ndarray | float) -> np.ndarray:
+    psi = np.asarray(psi, float)
+    return np.stack([-np.sin(psi), -np.cos(psi)], axis=-1)
+
+
+@dataclass(frozen=True)
+class ParametricFemur:
+    """Femoral component of the built-in implant: two toroidal condyles on a J-curve.
+
+    Sagittal J-curve: a posterior arc of radius R_p centred on the femoral origin (the
+    flexion axis) for psi in [transition, posterior_limit], and a distal arc of radius
+    R_d > R_p, tangent to it at psi = transition, for psi in [anterior_limit,
+    transition]. Each arc is swept by a frontal circle of radius R_f (a torus patch).
+    The condyles are centred at z = +-spacing/2 and span +-width/2 about their centres.
+    """
+
+    implant: ImplantConfig
+
+    @property
+    def condyle_centres(self) -> tuple[float, float]:
+        c = self.implant.condyle_spacing_mm * MM / 2
+        return (-c, c)
+
+    @property
+    def distal_centre(self) -> np.ndarray:
+        """Centre of the distal arc in the sagittal plane, (2,) m."""
+        imp = self.implant
+        return -(imp.distal_radius_mm - imp.posterior_radius_mm) * MM * _u(
+            math.radians(imp.transition_flexion_deg))
+
+    def _slice_offset(self, z: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """Per slice: inside a condyle, R_f(1 - cos beta) reduction, and its z-slope."""
+        imp = self.implant
+        rf, half = imp.frontal_radius_mm * MM, imp.condyle_width_mm * MM / 2
+        zc = np.where(z < 0, self.condyle_centres[0], self.condyle_centres[1])
+        dz = z - zc
+        inside = np.abs(dz) <= half
+        s = np.sqrt(np.where(inside, rf**2 - dz**2, rf**2))
+        return inside, rf - s, np.where(inside, dz / s, 0.0)
+
+    def radial_profile(self, phi: np.ndarray, z: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        imp = self.implant
+        z = np.asarray(z, float)[:, None]
+        phi = np.asarray(phi, float)[None, :]
+        inside, drop, drop_z = self._slice_offset(z)
+        psi = _psi_of_phi(phi)
+        psi_t = math.radians(imp.transition_flexion_deg)
+        psi_min, psi_max = math.radians(imp.anterior_limit_deg), math.radians(imp.posterior_limit_deg)
+        rho_p = imp.posterior_radius_mm * MM - drop
+        rho_d = imp.distal_radius_mm * MM - drop
+        # Distal arc: ray from the origin along e(phi) meets the circle about C_d.
+        cd = self.distal_centre
+        b = np.cos(phi) * cd[0] + np.sin(phi) * cd[1]
+        root = np.sqrt(np.maximum(b**2 - cd @ cd + rho_d**2, 0.0))
+        s_d = b + root
+        hit = np.stack([s_d * np.cos(phi) - cd[0], s_d * np.sin(phi) - cd[1]], axis=-1)
+        psi_hit = np.arctan2(-hit[..., 0], -hit[..., 1])
+        distal = (psi < psi_t) & (psi_hit >= psi_min)
+        posterior = (psi >= psi_t) & (psi <= psi_max)
+        rho = np.where(posterior, rho_p, np.where(distal, s_d, 0.0))
+        # d rho / dz = (d rho / d rho_arc) * (d rho_arc / dz), d rho_arc / dz = -drop_z
+        ds_drho = rho_d / np.where(root > 0, root, 1.0)
+        rho_z = np.where(posterior, -drop_z, np.where(distal, -drop_z * ds_drho, 0.0))
+        keep = inside & (rho > 0)
+        return np.where(keep, rho, 0.0), np.where(keep, rho_z, 0.0)
+
+    def to_mesh(self, step: float | None = None) -> trimesh.Trimesh:
+        """Triangle mesh of both condyles' articular surfaces (open shells), in m."""
+        imp = self.implant
+        step = (step or imp.mesh_step_mm * MM)
+        rf, half = imp.frontal_radius_mm * MM, imp.condyle_width_mm * MM / 2
+        rp, rd = imp.posterior_radius_mm * MM, imp.distal_radius_mm * MM
+        psi_t = math.radians(imp.transition_flexion_deg)
+        psi_d = np.linspace(math.radians(imp.anterior_limit_deg), psi_t,
+                            max(2, math.ceil((psi_t - math.radians(imp.anterior_limit_deg)) * rd / step)))
+        psi_p = np.linspace(psi_t, math.radians(imp.posterior_limit_deg),
+                            max(2, math.ceil((math.radians(imp.posterior_limit_deg) - psi_t) * rp / step)))
+        beta_max = math.asin(half / rf)
+        beta = np.linspace(-beta_max, beta_max, max(2, math.ceil(2 * beta_max * rf / step)) + 1)
+        parts = []
+        for zc in self.condyle_centres:
+            rows = []
+            for psis, centre, radius in ((psi_d[:-1], self.distal_centre, rd), (psi_p, np.zeros(2), rp)):
+                u = _u(psis)  # (a, 2)
+                rr = radius - rf + rf * np.cos(beta)  # (b,)
+                xy = centre[None, None, :] + rr[None, :, None] * u[:, None, :]
+                zz = np.broadcast_to(zc + rf * np.sin(beta)[None, :], xy.shape[:2])
+                rows.append(np.concatenate([xy, zz[..., None]], axis=-1))
+            grid = np.concatenate(rows, axis=0)  # (a, b, 3)
+            a, b, _ = grid.shape
+            parts.append(trimesh.Trimesh(grid.reshape(-1, 3), _grid_faces(a, b), process=False))
+        mesh = trimesh.util.concatenate(parts)
+        # Orient faces outward: away from the z axis (the flexion axis).
+        c = mesh.triangles_center
+        radial = np.concatenate([c[:, :2], np.zeros((len(c), 1))], axis=1)
+        flip = np.einsum("ij,ij->i", mesh.face_normals, radial) < 0
+        faces = mesh.faces.copy()
+        faces[flip] = faces[flip][:, ::-1]
+        return trimesh.Trimesh(mesh.vertices, faces, process=False)
+
+
+@dataclass(frozen=True)
+class ParametricInsert:
+    """Tibial insert of the built-in implant: two dishes, lowest points at y = 0.
+
+    Each dish is ``y = R_s - sqrt(R_s^2 - x^2) + R_f - sqrt(R_f^2 - (z - z_c)^2)`` about
+    its centre z_c = +-spacing/2 (principal radii R_s sagittal, R_f frontal at the
+    bottom); the surface is the lower of the two dishes, which leaves a ridge between.
+    """
+
+    implant: ImplantConfig
+
+    def _height(self, x: np.ndarray, z: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        imp = self.implant
+        rs, rf = imp.insert_sagittal_radius_mm * MM, imp.insert_frontal_radius_mm * MM
+        zc = np.where(z < 0, -1.0, 1.0) * imp.condyle_spacing_mm * MM / 2
+        dz = z - zc
+        ok = (np.abs(x) < rs) & (np.abs(dz) < rf)
+        sx = np.sqrt(np.where(ok, rs**2 - x**2, 1.0))
+        sz = np.sqrt(np.where(ok, rf**2 - dz**2, 1.0))
+        y = np.where(ok, rs - sx + rf - sz, np.nan)
+        return y, np.where(ok, x / sx, np.nan), np.where(ok, dz / sz, np.nan)
+
+    def project(self, x: np.ndarray, z: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        imp = self.implant
+        x, z = np.asarray(x, float).ravel(), np.asarray(z, float).ravel()
+        y, yx, yz = self._height(x, z)
+        outside = (np.abs(x) > imp.insert_ap_mm * MM / 2) | (np.abs(z) > imp.insert_ml_mm * MM / 2)
+        y[outside] = np.nan
+        n = np.stack([-yx, np.ones_like(yx), -yz], axis=1)
+        n /= np.linalg.norm(n, axis=1, keepdims=True)
+        n[outside] = np.nan
+        return y, n
+
+    def to_mesh(self, step: float | None = None) -> trimesh.Trimesh:
+        """Closed triangle mesh of the insert (dished top, flat bottom), in m."""
+        imp = self.implant
+        step = step or imp.mesh_step_mm * MM
+        ax, az = imp.insert_ap_mm * MM / 2, imp.insert_ml_mm * MM / 2
+        xs = np.linspace(-ax, ax, math.ceil(2 * ax / step) + 1)
+        zs = np.linspace(-az, az, math.ceil(2 * az / step) + 1)
+        xx, zz = np.meshgrid(xs, zs, indexing="ij")
+        yy, _, _ = self._height(xx, zz)
+        top = np.stack([xx, yy, zz], axis=-1)
+        bottom = top.copy()
+        bottom[..., 1] = -imp.insert_thickness_mm * MM
+        return _slab_mesh(top, bottom)
+
+
+# --------------------------------------------------------------------- mesh surfaces
+class MeshFemur:
+    """Femoral surface from a triangle mesh, sampled by ray casting from the z axis."""
+
+    def __init__(self, mesh: trimesh.Trimesh):
+        self.mesh = mesh
+
+    def radial_profile(self, phi: np.ndarray, z: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        phi, z = np.asarray(phi, float), np.asarray(z, float)
+        rho = np.zeros((len(z), len(phi)))
+        rho_z = np.zeros_like(rho)
+        # Cast only towards directions the mesh occupies, to save rays.
+        v = self.mesh.vertices
+        ang = np.arctan2(v[:, 1], v[:, 0])
+        occupied = np.zeros(len(phi), bool)
+        dphi = phi[1] - phi[0] if len(phi) > 1 else 1.0
+        bins = np.clip(np.round((ang - phi[0]) / dphi).astype(int), 0, len(phi) - 1)
+        occupied[bins] = True
+        occupied = np.convolve(occupied, np.ones(41), mode="same") > 0
+        cols = np.nonzero(occupied)[0]
+        zmin, zmax = v[:, 2].min(), v[:, 2].max()
+        rows = np.nonzero((z >= zmin) & (z <= zmax))[0]
+        if len(cols) == 0 or len(rows) == 0:
+            return rho, rho_z
+        zz, pp = np.meshgrid(z[rows], phi[cols], indexing="ij")
+        origins = np.stack([np.zeros(zz.size), np.zeros(zz.size), zz.ravel()], axis=1)
+        dirs = np.stack([np.cos(pp.ravel()), np.sin(pp.ravel()), np.zeros(zz.size)], axis=1)
+        loc, iray, itri = self.mesh.ray.intersects_location(origins, dirs, multiple_hits=True)
+        if len(iray):
+            dist = np.hypot(loc[:, 0], loc[:, 1])
+            # The outermost hit is the articular surface (inner hits: bone-side cuts).
+            order = np.lexsort((dist, iray))
+            last = np.r_[iray[order][1:] != iray[order][:-1], True]
+            sel = order[last]
+            flat_rho = np.zeros(zz.size)
+            flat_rz = np.zeros(zz.size)
+            flat_rho[iray[sel]] = dist[sel]
+            nrm = self.mesh.face_normals[itri[sel]]
+            er = dirs[iray[sel]]
+            nr = np.einsum("ij,ij->i", nrm, er)
+            # Surface r = rho(phi, z): normal ~ e_r - rho_z e_z, so rho_z = -n_z / n_r.
+            flat_rz[iray[sel]] = np.where(np.abs(nr) > 1e-3, -nrm[:, 2] / np.where(nr == 0, 1, nr), 0.0)
+            rho[np.ix_(rows, cols)] = flat_rho.reshape(zz.shape)
+            rho_z[np.ix_(rows, cols)] = flat_rz.reshape(zz.shape)
+        return rho, rho_z
+
+
+class MeshInsert:
+    """Insert surface from a triangle mesh: the top-most hit of a vertical ray."""
+
+    def __init__(self, mesh: trimesh.Trimesh):
+        self.mesh = mesh
+
+    def project(self, x: np.ndarray, z: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        x, z = np.asarray(x, float).ravel(), np.asarray(z, float).ravel()
+        top = self.mesh.bounds[1, 1] + 0.01
+        origins = np.stack([x, np.full(x.size, top), z], axis=1)
+        dirs = np.tile([0.0, -1.0, 0.0], (x.size, 1))
+        loc, iray, itri = self.mesh.ray.intersects_location(origins, dirs, multiple_hits=False)
+        y = np.full(x.size, np.nan)
+        n = np.full((x.size, 3), np.nan)
+        y[iray] = loc[:, 1]
+        nrm = self.mesh.face_normals[itri]
+        nrm = np.where(nrm[:, 1:2] < 0, -nrm, nrm)  # outward = upward, whatever the winding
+        n[iray] = nrm
+        return y, n
+
+
+# --------------------------------------------------------------------- loading, export
+@dataclass
+class Implant:
+    """The femoral and insert surfaces that a contact model uses, plus their meshes."""
+
+    femur: FemoralSurface
+    insert: InsertSurface
+    name: str
+
+    def meshes(self) -> tuple[trimesh.Trimesh, trimesh.Trimesh]:
+        if isinstance(self.femur, MeshFemur) and isinstance(self.insert, MeshInsert):
+            return self.femur.mesh, self.insert.mesh
+        if isinstance(self.femur, ParametricFemur) and isinstance(self.insert, ParametricInsert):
+            return self.femur.to_mesh(), self.insert.to_mesh()
+        raise GeometryError(f"implant '{self.name}' has no meshes to export")
+
+
+def load_implant(cfg: GeometryConfig, base: Path | None = None) -> Implant:
+    """The built-in parametric implant, or the user's STL pair named in ``cfg``."""
+    if cfg.femoral_mesh is None:
+        return Implant(ParametricFemur(cfg.implant), ParametricInsert(cfg.implant), "parametric")
+    paths = []
+    for p in (cfg.femoral_mesh, cfg.tibial_mesh):
+        path = Path(p).expanduser()
+        if base is not None and not path.is_absolute():
+            path = base / path
+        paths.append(path)
+    fem = load_mesh(paths[0], cfg.mesh_scale, "femoral")
+    tib = load_mesh(paths[1], cfg.mesh_scale, "tibial")
+    return Implant(MeshFemur(fem), MeshInsert(tib), f"{paths[0].name}+{paths[1].name}")
+
+
+# A knee component is some centimetres across; an extent outside this range means the
+# file is in other units than geometry.mesh_units says (or is not a knee at all).
+EXTENT_RANGE_M = (0.01, 0.5)
+
+
+def load_mesh(path: Path, scale: float, role: str) -> trimesh.Trimesh:
+    """Read and validate one STL (or other trimesh-readable) mesh, scaled to metres."""
+    if not path.is_file():
+        raise GeometryError(f"{role} mesh '{path}' does not exist")
+    try:
+        loaded = trimesh.load(str(path), force="mesh", process=False)
+    except Exception as e:  # trimesh raises many kinds on a broken file
+        raise GeometryError(f"{role} mesh '{path}' cannot be read as a triangle mesh: {e}") from None
+    if not isinstance(loaded, trimesh.Trimesh) or len(loaded.faces) == 0:
+        raise GeometryError(f"{role} mesh '{path}' holds no triangles")
+    v = np.asarray(loaded.vertices, float)
+    if not np.all(np.isfinite(v)):
+        raise GeometryError(f"{role} mesh '{path}' has non-finite vertex coordinates")
+    mesh = trimesh.Trimesh(v * scale, loaded.faces, process=True)
+    mesh.remove_unreferenced_vertices()
+    if len(mesh.faces) == 0 or mesh.area <= 0:
+        raise GeometryError(f"{role} mesh '{path}' has only degenerate triangles")
+    extent = float(np.max(mesh.extents))
+    lo, hi = EXTENT_RANGE_M
+    if not lo <= extent <= hi:
+        unit = "mm" if scale == 1e-3 else "m"
+        hint = "m" if extent * 1000 > hi and unit == "mm" else "mm"
+        raise GeometryError(
+            f"{role} mesh '{path}' is {extent:.4g} m across when read in {unit}, expected "
+            f"{lo}-{hi} m: are its units {hint}? (set geometry.mesh_units)")
+    return mesh
+
+
+def export_meshes(implant: Implant, out: Path) -> list[Path]:
+    """Write the femoral and insert meshes as binary STL (in mm) to ``out``."""
+    out.mkdir(parents=True, exist_ok=True)
+    written = []
+    for mesh, name in zip(implant.meshes(), ("femoral_component.stl", "tibial_insert.stl"), strict=True):
+        m = mesh.copy()
+        m.apply_scale(1000.0)
+        path = out / name
+        m.export(str(path), file_type="stl")
+        written.append(path)
+    return written
+
+
+# --------------------------------------------------------------------- mesh helpers
+def _grid_faces(a: int, b: int, offset: int = 0) -> np.ndarray:
+    i, j = np.meshgrid(np.arange(a - 1), np.arange(b - 1), indexing="ij")
+    v00 = offset + i * b + j
+    v01, v10, v11 = v00 + 1, v00 + b, v00 + b + 1
+    f = np.concatenate([np.stack([v00, v10, v11], -1), np.stack([v00, v11, v01], -1)])
+    return f.reshape(-1, 3)
+
+
+def _slab_mesh(top: np.ndarray, bottom: np.ndarray) -> trimesh.Trimesh:
+    """Closed mesh between a top and a bottom grid of the same (a, b) shape."""
+    a, b, _ = top.shape
+    n = a * b
+    verts = np.concatenate([top.reshape(-1, 3), bottom.reshape(-1, 3)])
+    idx = np.arange(n).reshape(a, b)
+    ring = np.concatenate([idx[0, :], idx[1:, -1], idx[-1, -2::-1], idx[-2:0:-1, 0]])
+    r0, r1 = ring, np.roll(ring, -1)
+    top_f, bot_f = _grid_faces(a, b), _grid_faces(a, b, n)
+    side_f = np.concatenate([np.stack([r0, r1, r1 + n], -1), np.stack([r0, r1 + n, r0 + n], -1)])
+    tri = verts[side_f]
+    side_out = np.concatenate([tri.mean(axis=1)[:, [0]], np.zeros((len(tri), 1)), tri.mean(axis=1)[:, [2]]], 1)
+    wanted = [np.array([0.0, 1.0, 0.0]), np.array([0.0, -1.0, 0.0]), side_out]
+    oriented = []
+    for f, w in zip((top_f, bot_f, side_f), wanted, strict=True):
+        t = verts[f]
+        nrm = np.cross(t[:, 1] - t[:, 0], t[:, 2] - t[:, 0])
+        flip = np.einsum("ij,ij->i", nrm, np.broadcast_to(w, nrm.shape)) < 0
+        f = f.copy()
+        f[flip] = f[flip][:, ::-1]
+        oriented.append(f)
+    return trimesh.Trimesh(verts, np.concatenate(oriented), process=True)
