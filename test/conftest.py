@@ -1,0 +1,50 @@
+"""Shared fixtures: the default EF model (built once) and a CLI runner."""
+
+from __future__ import annotations
+
+import json
+import os
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+
+from knee_contact.config import load_config
+from knee_contact.ef import EFModel, ef_model_from_config
+
+BIN = Path(sys.executable).parent
+
+
+@pytest.fixture(scope="session")
+def default_config():
+    return load_config()
+
+
+@pytest.fixture(scope="session")
+def default_model(default_config) -> EFModel:
+    return ef_model_from_config(default_config)
+
+
+class CliResult:
+    def __init__(self, proc: subprocess.CompletedProcess[str]):
+        self.code = proc.returncode
+        self.out = proc.stdout
+        self.err = proc.stderr
+
+    def json(self):
+        return json.loads(self.out)
+
+
+@pytest.fixture
+def cli(tmp_path):
+    """Run the installed ``knee-contact`` console script in a subprocess."""
+
+    def run(*args: str, timeout: float = 120) -> CliResult:
+        exe = BIN / "knee-contact"
+        cmd = [str(exe), *args] if exe.exists() else [sys.executable, "-m", "knee_contact.cli", *args]
+        env = {**os.environ, "PYTHONWARNINGS": "ignore"}
+        proc = subprocess.run(cmd, capture_output=True, text=True, timeout=timeout, cwd=tmp_path, env=env)
+        return CliResult(proc)
+
+    return run

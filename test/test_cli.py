@@ -1,0 +1,103 @@
+"""The knee-contact command line, run as a user runs it (a subprocess)."""
+
+from __future__ import annotations
+
+import math
+
+import pytest
+
+
+def test_help_lists_the_subcommands(cli):
+    r = cli("--help")
+    assert r.code == 0
+    for cmd in ("loads", "static", "export-geometry", "demo", "config"):
+        assert cmd in r.out
+
+
+def test_loads_json_in_si(cli):
+    r = cli("loads", "--backend", "ef", "--x-mm", "0", "--y-mm", "19.9", "--flexion-deg", "30", "--json")
+    assert r.code == 0, r.err
+    d = r.json()
+    assert d["pose"] == {"x_t": 0.0, "y_t": pytest.approx(0.0199), "z_r": pytest.approx(math.radians(30))}
+    assert d["fy"] > 100 and abs(d["fx"]) < 1.0
+    assert set(d["regions"]) == {"medial", "lateral"}
+    assert d["regions"]["medial"]["fy"] + d["regions"]["lateral"]["fy"] == pytest.approx(d["fy"])
+    assert 0 < d["contact_area"] < 1e-3 and d["peak_pressure"] > 1e6
+    assert "mz" in d
+
+
+def test_static_json_agrees_with_loads(cli):
+    r = cli("static", "--x-mm", "1", "--flexion-deg", "25", "--load-n", "2000", "--json")
+    assert r.code == 0, r.err
+    s = r.json()
+    assert s["fy"] == pytest.approx(2000.0, rel=1e-7) and s["evaluations"] > 0
+    r2 = cli("loads", "--x-mm", "1", "--y-mm", repr(s["y"] * 1e3), "--flexion-deg", "25", "--json")
+    assert r2.json()["fy"] == pytest.approx(2000.0, rel=1e-6)
+    assert r2.json()["fx"] == pytest.approx(s["fx"], rel=1e-6, abs=1e-9)
+
+
+def test_text_output_and_export(cli, tmp_path):
+    r = cli("static", "--x-mm", "0", "--flexion-deg", "30", "--load-n", "1000")
+    assert r.code == 0 and "y_t =" in r.out and "EF evaluations" in r.out
+    r = cli("export-geometry", "--out", str(tmp_path / "geo"))
+    assert r.code == 0, r.err
+    assert (tmp_path / "geo" / "femoral_component.stl").stat().st_size > 1000
+
+
+def _one_line_error(r, *needles: str) -> None:
+    assert r.code != 0
+    lines = r.err.strip().splitlines()
+    assert len(lines) == 1, r.err
+    assert lines[0].startswith("knee-contact: error: ")
+    assert "Traceback" not in r.err
+    for n in needles:
+        assert n in lines[0], lines[0]
+
+
+def test_nan_pose(cli):
+    _one_line_error(cli("loads", "--x-mm", "nan", "--y-mm", "20", "--flexion-deg", "0"), "--x-mm = nan")
+
+
+def test_out_of_range_pose(cli):
+    _one_line_error(cli("loads", "--x-mm", "0", "--y-mm", "20", "--flexion-deg", "200"),
+                    "z_r = 3.49066 rad is outside contact.pose_limits")
+
+
+def test_missing_stl(cli, tmp_path):
+    cfg = tmp_path / "c.yaml"
+    cfg.write_text("geometry: {femoral_mesh: none.stl, tibial_mesh: none2.stl}\n")
+    _one_line_error(cli("loads", "--config", str(cfg), "--x-mm", "0", "--y-mm", "20", "--flexion-deg", "0"),
+                    "femoral mesh", "none.stl", "does not exist")
+
+
+def test_broken_stl(cli, tmp_path):
+    (tmp_path / "f.stl").write_bytes(b"\x00" * 90)
+    (tmp_path / "t.stl").write_bytes(b"\x00" * 90)
+    cfg = tmp_path / "c.yaml"
+    cfg.write_text("geometry: {femoral_mesh: f.stl, tibial_mesh: t.stl}\n")
+    _one_line_error(cli("static", "--config", str(cfg), "--x-mm", "0", "--flexion-deg", "0", "--load-n", "10"),
+                    "femoral mesh", "f.stl")
+
+
+def test_unknown_config_key(cli, tmp_path):
+    cfg = tmp_path / "c.yaml"
+    cfg.write_text("contact:\n  modulus: 1.0\n")
+    _one_line_error(cli("static", "--config", str(cfg), "--x-mm", "0", "--flexion-deg", "0", "--load-n", "10"),
+                    "unknown config key 'contact.modulus'")
+
+
+def test_negative_modulus(cli, tmp_path):
+    cfg = tmp_path / "c.yaml"
+    cfg.write_text("contact:\n  elastic_modulus_pa: -463.0e6\n")
+    _one_line_error(cli("loads", "--config", str(cfg), "--x-mm", "0", "--y-mm", "20", "--flexion-deg", "0"),
+                    "contact.elastic_modulus_pa", "-463000000.0", "positive")
+
+
+def test_load_too_large(cli):
+    _one_line_error(cli("static", "--x-mm", "0", "--flexion-deg", "30", "--load-n", "1e8"),
+                    "cannot be carried", "layer thickness")
+
+
+def test_argparse_errors_are_one_usage_line_and_nonzero(cli):
+    r = cli("loads", "--x-mm", "abc", "--y-mm", "1", "--flexion-deg", "0")
+    assert r.code == 2 and "invalid float value: 'abc'" in r.err and "Traceback" not in r.err

@@ -1,0 +1,56 @@
+"""Configuration: defaults, merging, validation with errors that name the key."""
+
+from __future__ import annotations
+
+import pytest
+
+from knee_contact.config import load_config
+from knee_contact.errors import ConfigError
+
+
+def test_defaults_are_the_documented_ones(default_config):
+    c = default_config.contact
+    assert (c.law, c.elastic_modulus_pa, c.poisson_ratio, c.layer_thickness_mm) == ("linear", 463e6, 0.46, 6.0)
+    assert set(c.regions) == {"medial", "lateral"}
+    assert all(r.cells == (100, 100) for r in c.regions.values())
+    assert default_config.geometry.femoral_mesh is None
+    # K = (1 - nu) E / ((1 + nu)(1 - 2 nu))
+    assert c.aggregate_modulus == pytest.approx(0.54 * 463e6 / (1.46 * 0.08))
+
+
+def test_user_file_merges_over_defaults(tmp_path):
+    f = tmp_path / "c.yaml"
+    f.write_text("contact:\n  law: nonlinear\n  elastic_modulus_pa: 5.0e8\n"
+                 "  regions:\n    all: {x_mm: [-20, 20], z_mm: [-30, 30], cells: [50, 60]}\n")
+    cfg = load_config(f)
+    assert cfg.contact.law == "nonlinear" and cfg.contact.elastic_modulus_pa == 5e8
+    assert cfg.contact.poisson_ratio == 0.46  # kept from the defaults
+    assert list(cfg.contact.regions) == ["all"]  # regions are replaced as a whole
+    assert cfg.contact.regions["all"].cells == (50, 60)
+    assert cfg.hash() != load_config().hash()
+
+
+@pytest.mark.parametrize("text,match", [
+    ("contact:\n  lawz: linear\n", "unknown config key 'contact.lawz'"),
+    ("contact:\n  elastic_modulus_pa: -1.0\n", "'contact.elastic_modulus_pa' = -1.0: expected a positive"),
+    ("contact:\n  poisson_ratio: 0.5\n", "'contact.poisson_ratio' = 0.5"),
+    ("contact:\n  law: elastic\n", "'contact.law' = 'elastic': expected one of linear | nonlinear"),
+    ("contact:\n  layer_thickness_mm: six\n", "'contact.layer_thickness_mm' = 'six': expected a finite number"),
+    ("contact:\n  elastic_modulus_pa: .nan\n", "expected a finite number"),
+    ("contact:\n  regions:\n    a: {x_mm: [5, 1], z_mm: [0, 1]}\n", "'contact.regions.a.x_mm'"),
+    ("contact:\n  regions:\n    a: {x_mm: [0, 1], z_mm: [0, 1], cells: [10]}\n", "expected a list of 2"),
+    ("geometry:\n  femoral_mesh: a.stl\n", "both femoral_mesh and tibial_mesh"),
+    ("geometry:\n  mesh_units: inch\n", "expected one of mm | m"),
+    ("- a\n- b\n", "must hold a mapping"),
+    ("contact: [1, 2\n", "not valid YAML"),
+])
+def test_bad_config_is_refused_with_the_key(tmp_path, text, match):
+    f = tmp_path / "bad.yaml"
+    f.write_text(text)
+    with pytest.raises(ConfigError, match=match):
+        load_config(f)
+
+
+def test_missing_config_file(tmp_path):
+    with pytest.raises(ConfigError, match="cannot read config file"):
+        load_config(tmp_path / "none.yaml")

@@ -1,0 +1,117 @@
+"""Implant geometry: the parametric implant, STL export and reload, mesh validation."""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+
+import numpy as np
+import pytest
+import trimesh
+
+from knee_contact.config import load_config
+from knee_contact.ef import EFModel, ef_model_from_config
+from knee_contact.errors import GeometryError
+from knee_contact.geometry import (
+    ParametricFemur,
+    ParametricInsert,
+    export_meshes,
+    load_implant,
+    load_mesh,
+)
+from knee_contact.static import static_analysis
+
+
+def test_parametric_femur_profile_is_the_j_curve(default_config):
+    imp = default_config.geometry.implant
+    fem = ParametricFemur(imp)
+    zc = imp.condyle_spacing_mm * 1e-3 / 2
+    # psi = flexion-like angle; phi = -90 deg - psi.
+    psi = np.radians([30.0, 60.0, 90.0, 140.0])
+    rho, rho_z = fem.radial_profile(-np.pi / 2 - psi, np.array([zc]))
+    assert rho[0] == pytest.approx(imp.posterior_radius_mm * 1e-3)  # posterior arc about the origin
+    assert np.all(rho_z == 0.0)  # the condyle's frontal apex
+    # The distal arc (larger radius about another centre) is reached below the transition.
+    rho_d, _ = fem.radial_profile(np.array([-np.pi / 2]), np.array([zc]))
+    cd = fem.distal_centre
+    assert np.hypot(cd[0], cd[1] + rho_d[0, 0]) == pytest.approx(imp.distal_radius_mm * 1e-3)
+    # Outside the condyles there is no surface.
+    rho0, _ = fem.radial_profile(np.array([-np.pi / 2]), np.array([0.0]))
+    assert rho0[0, 0] == 0.0
+
+
+def test_insert_dish_bottom_and_normals(default_config):
+    imp = default_config.geometry.implant
+    ins = ParametricInsert(imp)
+    zc = imp.condyle_spacing_mm * 1e-3 / 2
+    y, n = ins.project(np.array([0.0, 0.0, 0.01]), np.array([zc, -zc, zc]))
+    assert y[:2] == pytest.approx([0.0, 0.0], abs=1e-15)
+    assert n[0] == pytest.approx([0, 1, 0])
+    assert np.linalg.norm(n, axis=1) == pytest.approx(1.0)
+    assert n[2, 0] < 0  # anterior of the bottom, the dish rises: normal leans back
+    # Curvature at the bottom equals the configured sagittal radius.
+    dx = 1e-3
+    yy, _ = ins.project(np.array([dx]), np.array([zc]))
+    assert dx**2 / (2 * yy[0]) == pytest.approx(imp.insert_sagittal_radius_mm * 1e-3, rel=1e-3)
+
+
+def test_exported_meshes_reload_and_give_the_same_loads(tmp_path, default_config, default_model):
+    files = export_meshes(load_implant(default_config.geometry), tmp_path)
+    assert [f.name for f in files] == ["femoral_component.stl", "tibial_insert.stl"]
+    tib = trimesh.load(str(files[1]))
+    assert tib.is_watertight and tib.volume > 0
+    geo = dataclasses.replace(default_config.geometry, femoral_mesh=str(files[0]), tibial_mesh=str(files[1]))
+    implant = load_implant(geo)
+    mesh_model = EFModel(implant.femur, implant.insert, default_config.contact)
+    for flex in (5.0, 35.0):
+        zr = math.radians(flex)
+        (res,) = static_analysis(default_model, 0.0, zr, [2000.0])
+        # Triangles of 0.5 mm sag up to about 1.6 um inside the analytic surface:
+        # against a ~120 um penetration the mesh model carries slightly less.
+        fy = mesh_model.loads(0.0, res.y, zr).fy
+        assert fy == pytest.approx(2000.0, rel=0.02)
+
+
+def test_user_stl_pair_from_a_config_file(tmp_path, default_config):
+    export_meshes(load_implant(default_config.geometry), tmp_path / "geo")
+    cfg_file = tmp_path / "user.yaml"
+    cfg_file.write_text("geometry:\n  femoral_mesh: geo/femoral_component.stl\n"
+                        "  tibial_mesh: geo/tibial_insert.stl\n")
+    model = ef_model_from_config(load_config(cfg_file))  # relative to the config file
+    assert model.n_elements == 20000
+
+
+def test_missing_and_broken_meshes_are_refused(tmp_path):
+    with pytest.raises(GeometryError, match="does not exist"):
+        load_mesh(tmp_path / "nope.stl", 1e-3, "femoral")
+    (tmp_path / "x.stl").write_bytes(b"solid x\nnonsense")
+    with pytest.raises(GeometryError, match=r"femoral mesh .* (cannot be read|holds no triangles)"):
+        load_mesh(tmp_path / "x.stl", 1e-3, "femoral")
+    (tmp_path / "e.stl").write_bytes(b"")
+    with pytest.raises(GeometryError, match=r"tibial mesh .* (cannot be read|holds no triangles)"):
+        load_mesh(tmp_path / "e.stl", 1e-3, "tibial")
+
+
+def test_wrong_units_are_detected(tmp_path):
+    box = trimesh.creation.box(extents=[0.06, 0.02, 0.08])  # a 60 x 20 x 80 mm insert, written in m
+    box.export(str(tmp_path / "m.stl"))
+    with pytest.raises(GeometryError, match="units m"):
+        load_mesh(tmp_path / "m.stl", 1e-3, "tibial")
+    assert load_mesh(tmp_path / "m.stl", 1.0, "tibial").extents[2] == pytest.approx(0.08)
+
+
+def test_nan_vertices_are_refused(tmp_path):
+    box = trimesh.creation.box(extents=[60, 20, 80])
+    v = box.vertices.copy()
+    v[0, 0] = np.nan
+    trimesh.Trimesh(v, box.faces, process=False).export(str(tmp_path / "n.stl"))
+    with pytest.raises(GeometryError, match="non-finite"):
+        load_mesh(tmp_path / "n.stl", 1e-3, "tibial")
+
+
+def test_region_that_misses_the_insert_is_refused(default_config):
+    imp = default_config.geometry.implant
+    regions = {"far": dataclasses.replace(default_config.contact.regions["medial"], x_mm=(20.0, 40.0))}
+    cc = dataclasses.replace(default_config.contact, regions=regions)
+    with pytest.raises(GeometryError, match=r"region 'far': .* miss the tibial insert"):
+        EFModel(ParametricFemur(imp), ParametricInsert(imp), cc)
