@@ -36,3 +36,27 @@ contact:
     x_mm: [-50.0, 50.0]
     y_mm: [-50.0, 100.0]
     flexion_deg: [-30.0, 150.0]
+
+surrogate:
+  # Design of experiments (DESIGN.md section 1): a Latin hypercube of `points` poses
+  # (x_t, flexion), a static EF analysis at each of `loads_n`. The ranges cover the
+  # default gait's motion (flexion 0-58 deg, AP -8..+6 mm) with a margin.
+  x_range_mm: [-12.0, 12.0]
+  flexion_range_deg: [-5.0, 65.0]
+  loads_n: [10.0, 510.0, 1010.0, 1510.0, 2010.0, 2510.0, 3010.0]
+  points: 150
+  seed: 2005
+  workers: 0                # processes for the static analyses; 0 = all cores
+  holdout_poses: 200        # random poses not in the design, to validate the fits
+  holdout_seed: 7
+  kriging:                  # quartic trend + Gaussian correlation, MLE length scales
+    trend_degree: 4
+    theta0: 1.0
+    theta_bounds: [1.0e-3, 1.0e3]
+    nugget: 1.0e-10         # relative to the process variance; ~0 interpolates
+    starts: 4
+  polyfourier:              # cubic polynomial + one Fourier harmonic per input
+    poly_degree: 3
+    harmonics: 1
+    period: 2.0             # in scaled inputs: one period over the sampled range
+    ridge: 1.0e-12

@@ -189,9 +189,73 @@ class ContactConfig:
 
 
 @dataclass(frozen=True)
+class KrigingConfig:
+    """Universal Kriging of each surrogate field (inputs scaled to [-1, 1])."""
+
+    trend_degree: int = 4
+    theta0: float = 1.0
+    theta_bounds: tuple[float, float] = (1e-3, 1e3)
+    nugget: float = 1e-10
+    starts: int = 4
+
+    def validate(self, path: str = "surrogate.kriging") -> None:
+        _require(0 <= self.trend_degree <= 6, f"{path}.trend_degree", self.trend_degree, "an integer in 0..6")
+        lo, hi = self.theta_bounds
+        _require(0 < lo < hi, f"{path}.theta_bounds", [lo, hi], "[lo, hi] with 0 < lo < hi")
+        _require(lo <= self.theta0 <= hi, f"{path}.theta0", self.theta0, "a value inside theta_bounds")
+        _require(0 <= self.nugget < 1, f"{path}.nugget", self.nugget, "a value in [0, 1)")
+        _require(1 <= self.starts <= 50, f"{path}.starts", self.starts, "an integer in 1..50")
+
+
+@dataclass(frozen=True)
+class PolyFourierConfig:
+    """Poly-Fourier model of each surrogate field (inputs scaled to [-1, 1])."""
+
+    poly_degree: int = 3
+    harmonics: int = 1
+    period: float = 2.0
+    ridge: float = 1e-12
+
+    def validate(self, path: str = "surrogate.polyfourier") -> None:
+        _require(0 <= self.poly_degree <= 8, f"{path}.poly_degree", self.poly_degree, "an integer in 0..8")
+        _require(0 <= self.harmonics <= 8, f"{path}.harmonics", self.harmonics, "an integer in 0..8")
+        _require(self.period > 0, f"{path}.period", self.period, "a positive period")
+        _require(0 <= self.ridge < 1, f"{path}.ridge", self.ridge, "a value in [0, 1)")
+
+
+@dataclass(frozen=True)
+class SurrogateConfig:
+    """Design of experiments and fits of the Hertzian-form surrogate (DESIGN.md section 1)."""
+
+    x_range_mm: tuple[float, float] = (-12.0, 12.0)
+    flexion_range_deg: tuple[float, float] = (-5.0, 65.0)
+    loads_n: tuple[float, ...] = (10.0, 510.0, 1010.0, 1510.0, 2010.0, 2510.0, 3010.0)
+    points: int = 150
+    seed: int = 2005
+    workers: int = 0
+    holdout_poses: int = 200
+    holdout_seed: int = 7
+    kriging: KrigingConfig = field(default_factory=KrigingConfig)
+    polyfourier: PolyFourierConfig = field(default_factory=PolyFourierConfig)
+
+    def validate(self, path: str) -> None:
+        for key in ("x_range_mm", "flexion_range_deg"):
+            lo, hi = getattr(self, key)
+            _require(lo < hi, f"{path}.{key}", [lo, hi], "[lo, hi] with lo < hi")
+        _require(len(self.loads_n) >= 3 and all(v > 0 for v in self.loads_n)
+                 and list(self.loads_n) == sorted(set(self.loads_n)),
+                 f"{path}.loads_n", list(self.loads_n), "at least 3 increasing loads > 0 N")
+        _require(10 <= self.points <= 5000, f"{path}.points", self.points, "an integer in 10..5000")
+        _require(0 <= self.workers <= 256, f"{path}.workers", self.workers, "0 (all cores) or a count")
+        _require(0 <= self.holdout_poses <= 100000, f"{path}.holdout_poses", self.holdout_poses,
+                 "an integer in 0..100000")
+
+
+@dataclass(frozen=True)
 class Config:
     geometry: GeometryConfig = field(default_factory=GeometryConfig)
     contact: ContactConfig = field(default_factory=ContactConfig)
+    surrogate: SurrogateConfig = field(default_factory=SurrogateConfig)
     source: str = field(default="", compare=False)
 
     def to_dict(self) -> dict[str, Any]:
@@ -328,6 +392,10 @@ def _convert(tp: Any, v: Any, path: str) -> Any:
             choices = " | ".join(map(str, get_args(tp)))
             raise ConfigError(f"config key '{path}' = {v!r}: expected one of {choices}")
         return v
+    if origin is tuple and len(get_args(tp)) == 2 and get_args(tp)[1] is Ellipsis:
+        if not isinstance(v, (list, tuple)):
+            raise ConfigError(f"config key '{path}' = {v!r}: expected a list of numbers")
+        return tuple(_convert(get_args(tp)[0], x, path) for x in v)
     if origin is tuple:
         args = get_args(tp)
         if not isinstance(v, (list, tuple)) or len(v) != len(args):

@@ -1,0 +1,86 @@
+"""Per-point fit of the Hertzian form F_y = k (y_max - y)^n (DESIGN.md eq. [1]).
+
+At one design point (x_t, z_r) the static analyses give pairs (y_i, F_i). Nonlinear
+least squares (scipy.optimize.least_squares, trust-region reflective with bounds)
+finds y_max, k and n; the residuals are absolute, in N, as the surrogate is judged on
+absolute force errors, scaled by the largest load for conditioning.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import numpy as np
+from scipy import optimize
+
+# Bounds of the exponent: 1 is a flat punch's linear rise, 3 is far past the 2 of an
+# elastic-foundation paraboloid and the 1.5 of a cylinder.
+N_BOUNDS = (0.8, 3.5)
+# y_max above the lightest load's y: at most 2 mm (contact onset lies micrometres above).
+YMAX_SPAN = 2e-3
+
+
+@dataclass(frozen=True)
+class HertzFit:
+    y_max: float
+    k: float
+    n: float
+    rms_residual: float  # N
+    rel_rms_residual: float  # RMS residual / RMS load
+    ok: bool
+    message: str
+
+    def predict(self, y: np.ndarray) -> np.ndarray:
+        d = np.maximum(self.y_max - np.asarray(y, float), 0.0)
+        return self.k * d**self.n
+
+
+def fit_hertz(y: np.ndarray, f: np.ndarray, max_rel_rms: float = 0.05) -> HertzFit:
+    """Fit (y_max, k, n) to pairs y (m) and F_y (N); ``ok`` False with a reason if not."""
+    y, f = np.asarray(y, float), np.asarray(f, float)
+    if y.shape != f.shape or y.size < 3 or not (np.all(np.isfinite(y)) and np.all(np.isfinite(f))):
+        return HertzFit(math.nan, math.nan, math.nan, math.nan, math.nan, False,
+                        "needs at least 3 finite (y, F_y) pairs")
+    order = np.argsort(f)
+    y, f = y[order], f[order]
+    if np.any(f <= 0) or np.any(np.diff(y) >= 0):
+        return HertzFit(math.nan, math.nan, math.nan, math.nan, math.nan, False,
+                        "F_y must be positive and y must fall as the load grows")
+    y_top = y[0]
+    # Start: exponent 2 through the two lightest points gives the onset.
+    q = math.sqrt(f[0] / f[1])
+    d0 = max((y[0] - y[1]) * q / (1 - q), 1e-7)
+    scale_f = float(f.max())
+    s_um = 1e6  # y_max offset in micrometres
+
+    def unpack(p: np.ndarray) -> tuple[float, float, float]:
+        return y_top + p[0] / s_um, math.exp(p[1]), p[2]
+
+    def resid(p: np.ndarray) -> np.ndarray:
+        ym, k, n = unpack(p)
+        return (k * (ym - y) ** n - f) / scale_f
+
+    n0 = 2.0
+    k0 = f[-1] / (d0 + y_top - y[-1]) ** n0
+    p0 = np.array([d0 * s_um, math.log(k0), n0])
+    lb = np.array([1e-6, -50.0, N_BOUNDS[0]])
+    ub = np.array([YMAX_SPAN * s_um, 200.0, N_BOUNDS[1]])
+    p0 = np.clip(p0, lb + 1e-9, ub - 1e-9)
+    try:
+        res = optimize.least_squares(resid, p0, bounds=(lb, ub), method="trf", x_scale="jac",
+                                     xtol=1e-14, ftol=1e-14, gtol=1e-14, max_nfev=2000)
+    except (ValueError, FloatingPointError) as e:
+        return HertzFit(math.nan, math.nan, math.nan, math.nan, math.nan, False, f"least squares failed: {e}")
+    ym, k, n = unpack(res.x)
+    r = res.fun * scale_f
+    rms = float(np.sqrt(np.mean(r**2)))
+    rel = rms / float(np.sqrt(np.mean(f**2)))
+    problems = []
+    if not res.success:
+        problems.append(f"optimizer: {res.message}")
+    if np.any(res.active_mask != 0):
+        problems.append("a parameter is at its bound")
+    if rel > max_rel_rms:
+        problems.append(f"relative RMS residual {rel:.3g} > {max_rel_rms}")
+    return HertzFit(ym, k, n, rms, rel, not problems, "; ".join(problems) or "ok")
