@@ -16,7 +16,7 @@ geometry:
     frontal_radius_mm: 22.0           # condyle radius in the frontal plane
     condyle_width_mm: 26.0            # medio-lateral width of each condyle's articular surface
     condyle_spacing_mm: 42.0          # distance between condyle (and dish) centres
-    insert_sagittal_radius_mm: 70.0   # dish radius, sagittal
+    insert_sagittal_radius_mm: 80.0   # dish radius, sagittal
     insert_frontal_radius_mm: 27.0    # dish radius, frontal
     insert_ap_mm: 54.0                # insert size, anterior-posterior
     insert_ml_mm: 80.0                # insert size, medio-lateral
@@ -32,6 +32,8 @@ contact:
     medial:  {x_mm: [-26.0, 26.0], z_mm: [-34.0, -8.0], cells: [100, 100]}
     lateral: {x_mm: [-26.0, 26.0], z_mm: [8.0, 34.0], cells: [100, 100]}
   angular_step_deg: 0.05    # resolution of the femoral radial-profile table
+  quadrature: cell_x        # cell_x: pressure averaged over each cell along x (penetration
+                            # linear across it); centroid: pressure at the centroid (classic)
   pose_limits:              # poses outside are refused
     x_mm: [-50.0, 50.0]
     y_mm: [-50.0, 100.0]
@@ -41,8 +43,8 @@ surrogate:
   # Design of experiments (DESIGN.md section 1): a Latin hypercube of `points` poses
   # (x_t, flexion), a static EF analysis at each of `loads_n`. The ranges cover the
   # default gait's motion (flexion 0-58 deg, AP -8..+6 mm) with a margin.
-  x_range_mm: [-12.0, 12.0]
-  flexion_range_deg: [-5.0, 65.0]
+  x_range_mm: [-6.0, 3.0]
+  flexion_range_deg: [-2.0, 62.0]
   loads_n: [10.0, 510.0, 1010.0, 1510.0, 2010.0, 2510.0, 3010.0]
   points: 150
   seed: 2005
@@ -58,5 +60,25 @@ surrogate:
   polyfourier:              # cubic polynomial + one Fourier harmonic per input
     poly_degree: 3
     harmonics: 1
-    period: 2.0             # in scaled inputs: one period over the sampled range
+    period: 2.0             # in scaled inputs (one period over the range), if not fitted
+    fit_frequency: true     # choose each field's harmonic frequencies by leave-one-out error
     ridge: 1.0e-12
+
+dynamics:
+  # One gait cycle of the femoral component on the fixed insert (DESIGN.md section 5):
+  #   m x'' = F_x,contact + F_x,applied(t) - k_ap (x - x_neutral) - c_x x'
+  #   m y'' = F_y,contact - F_axial(t) - c_y y'
+  # with z_r(t) prescribed. Identical for every contact backend.
+  gait_file: null               # CSV (time_s or percent, flexion_deg, axial_n, ap_n); null = built-in
+  cycle_s: 1.0                  # cycle length for the built-in gait or a percent-based CSV
+  mass_kg: 5.0                  # effective mass moving with the femoral component
+  ap_stiffness_n_per_mm: 30.0   # soft-tissue restraint in AP, as knee wear simulators use
+  ap_neutral_mm: 0.0            # x_t at which the restraint is relaxed
+  damping_x_ns_per_m: 1000.0    # viscous damping on x_t (about 0.7 of critical in stance)
+  damping_y_ns_per_m: 10000.0   # viscous damping on y_t (about 0.7 of critical at peak load)
+  method: BDF                   # BDF | Radau (scipy solve_ivp, implicit, stiff)
+  rtol: 1.0e-6
+  atol_m: 1.0e-9                # absolute tolerance on x_t, y_t
+  atol_m_per_s: 1.0e-6          # absolute tolerance on their velocities
+  max_step_s: 0.01
+  output_step_s: 0.001          # fixed output grid of the recorded trajectory

@@ -45,7 +45,7 @@ class ImplantConfig:
     frontal_radius_mm: float = 22.0
     condyle_width_mm: float = 26.0
     condyle_spacing_mm: float = 42.0
-    insert_sagittal_radius_mm: float = 70.0
+    insert_sagittal_radius_mm: float = 80.0
     insert_frontal_radius_mm: float = 27.0
     insert_ap_mm: float = 54.0
     insert_ml_mm: float = 80.0
@@ -163,6 +163,7 @@ class ContactConfig:
     layer_thickness_mm: float = 6.0
     regions: dict[str, RegionConfig] = field(default_factory=_default_regions)
     angular_step_deg: float = 0.05
+    quadrature: Literal["cell_x", "centroid"] = "cell_x"
     pose_limits: PoseLimitsConfig = field(default_factory=PoseLimitsConfig)
 
     def validate(self, path: str) -> None:
@@ -214,6 +215,7 @@ class PolyFourierConfig:
     poly_degree: int = 3
     harmonics: int = 1
     period: float = 2.0
+    fit_frequency: bool = True
     ridge: float = 1e-12
 
     def validate(self, path: str = "surrogate.polyfourier") -> None:
@@ -227,8 +229,8 @@ class PolyFourierConfig:
 class SurrogateConfig:
     """Design of experiments and fits of the Hertzian-form surrogate (DESIGN.md section 1)."""
 
-    x_range_mm: tuple[float, float] = (-12.0, 12.0)
-    flexion_range_deg: tuple[float, float] = (-5.0, 65.0)
+    x_range_mm: tuple[float, float] = (-6.0, 3.0)
+    flexion_range_deg: tuple[float, float] = (-2.0, 62.0)
     loads_n: tuple[float, ...] = (10.0, 510.0, 1010.0, 1510.0, 2010.0, 2510.0, 3010.0)
     points: int = 150
     seed: int = 2005
@@ -252,10 +254,39 @@ class SurrogateConfig:
 
 
 @dataclass(frozen=True)
+class DynamicsConfig:
+    """Planar gait dynamics of the femoral component (DESIGN.md section 5)."""
+
+    gait_file: str | None = None
+    cycle_s: float = 1.0
+    mass_kg: float = 5.0
+    ap_stiffness_n_per_mm: float = 30.0
+    ap_neutral_mm: float = 0.0
+    damping_x_ns_per_m: float = 1000.0
+    damping_y_ns_per_m: float = 10000.0
+    method: Literal["BDF", "Radau"] = "BDF"
+    rtol: float = 1e-6
+    atol_m: float = 1e-9
+    atol_m_per_s: float = 1e-6
+    max_step_s: float = 0.01
+    output_step_s: float = 0.001
+
+    def validate(self, path: str) -> None:
+        for key in ("cycle_s", "mass_kg", "output_step_s", "max_step_s", "rtol", "atol_m", "atol_m_per_s"):
+            _require(getattr(self, key) > 0, f"{path}.{key}", getattr(self, key), "a positive value")
+        for key in ("ap_stiffness_n_per_mm", "damping_x_ns_per_m", "damping_y_ns_per_m"):
+            _require(getattr(self, key) >= 0, f"{path}.{key}", getattr(self, key), "a value >= 0")
+        _require(self.output_step_s <= self.cycle_s / 10, f"{path}.output_step_s", self.output_step_s,
+                 "at most a tenth of cycle_s")
+        _require(self.rtol < 0.1, f"{path}.rtol", self.rtol, "a tolerance below 0.1")
+
+
+@dataclass(frozen=True)
 class Config:
     geometry: GeometryConfig = field(default_factory=GeometryConfig)
     contact: ContactConfig = field(default_factory=ContactConfig)
     surrogate: SurrogateConfig = field(default_factory=SurrogateConfig)
+    dynamics: DynamicsConfig = field(default_factory=DynamicsConfig)
     source: str = field(default="", compare=False)
 
     def to_dict(self) -> dict[str, Any]:

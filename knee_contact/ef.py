@@ -91,13 +91,14 @@ class Grid:
     column: np.ndarray  # (n,) index into column_z
     column_z: np.ndarray  # (c,) slice z of each grid column, m
     names: tuple[str, ...]
+    cell_dx: np.ndarray  # (n,) projected cell width along x, m
 
 
 def build_grid(insert: InsertSurface, contact: ContactConfig) -> Grid:
     """Project each region's regular (x, z) grid onto the insert surface."""
     from .errors import GeometryError
 
-    cents, norms, areas, regs, cols, colz = [], [], [], [], [], []
+    cents, norms, areas, regs, cols, colz, cdx = [], [], [], [], [], [], []
     for r_i, (name, reg) in enumerate(contact.regions.items()):
         (x0, x1), (z0, z1), (nx, nz) = reg.x_mm, reg.z_mm, reg.cells
         dx, dz = (x1 - x0) * MM / nx, (z1 - z0) * MM / nz
@@ -118,12 +119,13 @@ def build_grid(insert: InsertSurface, contact: ContactConfig) -> Grid:
         norms.append(n)
         areas.append(np.full(y.size, dx * dz) / n[:, 1])
         regs.append(np.full(y.size, r_i))
+        cdx.append(np.full(y.size, dx))
         base = sum(len(c) for c in colz)
         cols.append(base + np.tile(np.arange(nz), nx))
         colz.append(zs)
     return Grid(np.concatenate(cents), np.concatenate(norms), np.concatenate(areas),
                 np.concatenate(regs), np.concatenate(cols), np.concatenate(colz),
-                tuple(contact.regions))
+                tuple(contact.regions), np.concatenate(cdx))
 
 
 class EFModel:
@@ -164,6 +166,12 @@ class EFModel:
         self._px = np.ascontiguousarray(g.centroids[:, 0])
         self._py = np.ascontiguousarray(g.centroids[:, 1])
         self._nphi = nphi
+        self.cell_x = contact.quadrature == "cell_x"
+        self._slope = -g.normals[:, 0] / g.normals[:, 1]  # dy/dx of the insert surface
+        self._half_dx = 0.5 * g.cell_dx
+        # Candidates: radial penetration above -margin; |d delta / d s| <= |m| sqrt(1 + slope^2).
+        bound = 1.2 * np.sqrt(1.0 + self._slope**2).max()
+        self._margin = -float(self._half_dx.max() * bound) if self.cell_x else 0.0
 
     @property
     def n_elements(self) -> int:
@@ -196,14 +204,29 @@ class EFModel:
         return delta, (c, s, dx, dy, qx, qy, r, r0, r1, i0)
 
     def max_radial_penetration(self, x: float, y: float, zr: float) -> tuple[float, float]:
-        """Largest radial penetration (m, negative = gap) and its d/dy_t there."""
+        """Largest radial penetration (m, negative = gap) and its d/dy_t there.
+
+        With the cell_x quadrature a cell touches as soon as its edge does, so the
+        penetration is taken at the cell edge (centroid value + half-width x slope).
+        """
         delta, (c, s, _, _, qx, qy, r, r0, r1, _) = self._radial(x, y, zr)
-        j = int(np.argmax(delta))
-        rho_phi = (r1[j] - r0[j]) * self._inv_dphi
-        erx, ery = qx[j] / r[j], qy[j] / r[j]
-        mfx = erx + rho_phi / r[j] * ery
-        mfy = ery - rho_phi / r[j] * erx
-        return float(delta[j]), s * mfx + c * mfy
+        if self.cell_x:
+            j0 = int(np.argmax(delta))
+            cand = np.flatnonzero(delta > delta[j0] + 2 * self._margin)
+        else:
+            cand = np.array([int(np.argmax(delta))])
+        rr = r[cand]
+        rho_phi_r = (r1[cand] - r0[cand]) * (self._inv_dphi / rr)
+        erx, ery = qx[cand] / rr, qy[cand] / rr
+        mfx = erx + rho_phi_r * ery
+        mfy = ery - rho_phi_r * erx
+        mx = c * mfx - s * mfy
+        my = s * mfx + c * mfy
+        edge = delta[cand]
+        if self.cell_x:
+            edge = edge + np.abs(mx + my * self._slope[cand]) * self._half_dx[cand]
+        j = int(np.argmax(edge))
+        return float(edge[j]), float(my[j])
 
     # ------------------------------------------------------------------ loads
     def loads(self, x: float, y: float, zr: float, jacobian: bool = False,
@@ -211,7 +234,7 @@ class EFModel:
         """EF loads at the pose (x_t m, y_t m, z_r rad)."""
         self.check_pose(x, y, zr)
         delta, (c, s, dx, dy, qx, qy, r, r0, r1, i0) = self._radial(x, y, zr)
-        idx = np.flatnonzero(delta > 0)
+        idx = np.flatnonzero(delta > self._margin)
         if idx.size == 0:
             return self._empty(jacobian)
         dl, rr = delta[idx], r[idx]
@@ -230,25 +253,34 @@ class EFModel:
         # tangent-plane distance is meaningless there, so it is bounded.
         denom = np.maximum(denom, 0.2)
         d = dl / denom
-        dmax = float(d.max())
         h = self.h
+        if self.cell_x:
+            # Penetration linear across the cell along x: d0 +- hw at the cell's edges.
+            hw = np.abs(mx + my * self._slope[idx]) / denom * self._half_dx[idx]
+            d_hi = d + hw
+            keep = np.flatnonzero(d_hi > 0)
+            if keep.size == 0:
+                return self._empty(jacobian)
+            idx, d, hw, d_hi = idx[keep], d[keep], hw[keep], d_hi[keep]
+            mx, my, nx, ny, denom = mx[keep], my[keep], nx[keep], ny[keep], denom[keep]
+        dmax = float((d_hi if self.cell_x else d).max())
         if dmax >= h:
             raise LayerExhaustedError(
                 f"penetration {dmax * 1e3:.3f} mm reaches the layer thickness "
                 f"{h * 1e3:.3f} mm at pose x_t={x:.6g} m, y_t={y:.6g} m, z_r={zr:.6g} rad")
-        if self.linear:
-            p = (self.k_agg / h) * d
+        if self.cell_x:
+            p, dp, frac = self._cell_average(d, hw, d_hi)
         else:
-            p = -self.k_agg * np.log1p(-d / h)
+            p, dp, frac = self._pressure(d), self._dpressure(d), 1.0
         a = self.grid.areas[idx]
         f = p * a
+        a = a * frac
         fxs, fys = f * nx, f * ny
         fx, fy = float(fxs.sum()), float(fys.sum())
         mzz = float(np.dot(f, dx[idx] * ny - dy[idx] * nx))
         jac = {}
         if jacobian:
-            dp = (self.k_agg / h) if self.linear else self.k_agg / (h - d)
-            g = dp * a / denom  # dF_i / d delta_i
+            g = dp * self.grid.areas[idx] / denom  # dF_i / d delta_i
             # d delta / d t = m (insert frame), from delta = rho(phi(Q)) - |Q|.
             jac = dict(dfx_dx=float(np.dot(g * nx, mx)), dfx_dy=float(np.dot(g * nx, my)),
                        dfy_dx=float(np.dot(g * ny, mx)), dfy_dy=float(np.dot(g * ny, my)))
@@ -266,6 +298,40 @@ class EFModel:
         return ContactLoads(fx=fx, fy=fy, mz=mzz, contact_area=float(a.sum()),
                             peak_pressure=float(p.max()), max_penetration=dmax,
                             elements_in_contact=int(idx.size), regions=regions, **jac)
+
+    def _pressure(self, d: np.ndarray) -> np.ndarray:
+        if self.linear:
+            return (self.k_agg / self.h) * d
+        return -self.k_agg * np.log1p(-d / self.h)
+
+    def _dpressure(self, d: np.ndarray) -> np.ndarray:
+        if self.linear:
+            return np.full_like(d, self.k_agg / self.h)
+        return self.k_agg / (self.h - d)
+
+    def _antiderivative(self, d: np.ndarray) -> np.ndarray:
+        """Integral of p from 0 to d."""
+        if self.linear:
+            return (0.5 * self.k_agg / self.h) * d * d
+        return self.k_agg * ((self.h - d) * np.log1p(-d / self.h) + d)
+
+    def _cell_average(self, d: np.ndarray, hw: np.ndarray, d_hi: np.ndarray):
+        """Mean pressure over a cell where d runs linearly from d - hw to d + hw.
+
+        Returns the mean pressure, its derivative with respect to a shift of d, and the
+        fraction of the cell in contact. Exact for a penetration linear in x, it removes
+        the aliasing of the centroid rule as the patch slides over the grid.
+        """
+        d_lo = np.maximum(d - hw, 0.0)
+        width = 2.0 * hw
+        thin = width < 1e-9 * self.h
+        w = np.where(thin, 1.0, width)
+        p_mean = np.where(thin, self._pressure(np.maximum(d, 0.0)),
+                          (self._antiderivative(d_hi) - self._antiderivative(d_lo)) / w)
+        dp = np.where(thin, self._dpressure(np.maximum(d, 0.0)) * (d > 0),
+                      (self._pressure(d_hi) - self._pressure(d_lo)) / w)
+        frac = np.where(thin, (d > 0).astype(float), (d_hi - d_lo) / w)
+        return p_mean, dp, frac
 
     def _empty(self, jacobian: bool) -> ContactLoads:
         zero = RegionLoads(0.0, 0.0, 0.0, 0.0)

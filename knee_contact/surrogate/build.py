@@ -30,7 +30,7 @@ from ..ef import EFModel, ef_model_from_config
 from ..errors import KneeContactError
 from .fields import Kriging, PolyFourier, SurrogateError
 from .hertz import fit_hertz
-from .model import FAMILIES, FIELDS, Domain, SurrogateContact, read_metadata, save_model
+from .model import D_REF, FAMILIES, FIELDS, Domain, SurrogateContact, read_metadata, save_model
 
 CONFIG_SECTIONS = ("geometry", "contact", "surrogate")
 
@@ -153,7 +153,8 @@ def build_surrogate(cfg: Config, out: Path, *, rebuild: bool = False, progress: 
                     z_r=(math.radians(s.flexion_range_deg[0]), math.radians(s.flexion_range_deg[1])))
     px = np.array([p[1] for p in point_fits])
     pz = np.array([p[2] for p in point_fits])
-    values = {"log_k": np.log([p[3].k for p in point_fits]), "n": np.array([p[3].n for p in point_fits]),
+    values = {"log_f": np.array([math.log(p[3].k) + p[3].n * math.log(D_REF) for p in point_fits]),
+              "n": np.array([p[3].n for p in point_fits]),
               "y_max": np.array([p[3].y_max for p in point_fits]),
               "ratio": np.array([p[4] for p in point_fits]), "arm": np.array([p[5] for p in point_fits])}
     u = domain.scale(px, pz)

@@ -202,11 +202,16 @@ class PolyFourier:
             + sum_{h=1..H} [b_h cos(h w u) + c_h sin(h w u) + d_h cos(h w v) + e_h sin(h w v)
                             + cos/sin(h w u) x cos/sin(h w v)]
 
-    with ``w = 2 pi / period``. With the defaults (cubic, one harmonic, one period over
-    the scaled domain) that is 10 + 4 + 4 = 18 terms: the cubic carries the broad trend,
-    the harmonic a smooth rise-and-fall over each input that a cubic cannot bend into
-    (here, the change of femoral radius at the J-curve's transition), and the products
-    let that shape differ along the other input.
+    with a base frequency ``w`` per input (``w_u``, ``w_v``). With the defaults (cubic,
+    one harmonic) that is 10 + 4 + 4 = 18 terms: the cubic carries the broad trend, the
+    harmonic a smooth rise-and-fall over each input that a cubic cannot bend into (here,
+    the change of femoral radius at the J-curve's transition), and the products let that
+    shape differ along the other input.
+
+    With ``fit_frequency`` the two frequencies are chosen per field by minimising the
+    exact leave-one-out error (PRESS) of the linear least-squares fit (a grid search over
+    w in [0.5, 10] per input, refined by Nelder-Mead): the coefficients stay linear, the
+    frequencies are the only nonlinear parameters. Without it, ``w = 2 pi / period``.
     """
 
     kind = "polyfourier"
@@ -216,28 +221,31 @@ class PolyFourier:
         _validate(self.options)
         self.exps = monomial_exponents(self.options.poly_degree)
 
-    def basis(self, x: np.ndarray) -> np.ndarray:
+        w = 2 * math.pi / self.options.period
+        self.omega = np.array([w, w])
+
+    def basis(self, x: np.ndarray, omega: np.ndarray | None = None) -> np.ndarray:
         """Basis matrix (n, p) at scaled inputs x (n, 2)."""
         cols = [_monomials(x, self.exps)]
-        w = 2 * math.pi / self.options.period
+        wu, wv = self.omega if omega is None else omega
         for h in range(1, self.options.harmonics + 1):
-            cu, su = np.cos(h * w * x[:, 0]), np.sin(h * w * x[:, 0])
-            cv, sv = np.cos(h * w * x[:, 1]), np.sin(h * w * x[:, 1])
+            cu, su = np.cos(h * wu * x[:, 0]), np.sin(h * wu * x[:, 0])
+            cv, sv = np.cos(h * wv * x[:, 1]), np.sin(h * wv * x[:, 1])
             cols.append(np.stack([cu, su, cv, sv, cu * cv, cu * sv, su * cv, su * sv], axis=1))
         return np.concatenate(cols, axis=1)
 
     def basis_gradient(self, x: np.ndarray, axis: int) -> np.ndarray:
         cols = [_monomials_grad(x, self.exps, axis)]
-        w = 2 * math.pi / self.options.period
+        wu, wv = self.omega
         for h in range(1, self.options.harmonics + 1):
-            hw = h * w
-            cu, su = np.cos(hw * x[:, 0]), np.sin(hw * x[:, 0])
-            cv, sv = np.cos(hw * x[:, 1]), np.sin(hw * x[:, 1])
+            hu, hv = h * wu, h * wv
+            cu, su = np.cos(hu * x[:, 0]), np.sin(hu * x[:, 0])
+            cv, sv = np.cos(hv * x[:, 1]), np.sin(hv * x[:, 1])
             z = np.zeros_like(cu)
             if axis == 0:
-                dcu, dsu, dcv, dsv = -hw * su, hw * cu, z, z
+                dcu, dsu, dcv, dsv = -hu * su, hu * cu, z, z
             else:
-                dcu, dsu, dcv, dsv = z, z, -hw * sv, hw * cv
+                dcu, dsu, dcv, dsv = z, z, -hv * sv, hv * cv
             cols.append(np.stack([dcu, dsu, dcv, dsv, dcu * cv + cu * dcv, dcu * sv + cu * dsv,
                                   dsu * cv + su * dcv, dsu * sv + su * dsv], axis=1))
         return np.concatenate(cols, axis=1)
@@ -247,16 +255,42 @@ class PolyFourier:
         y = np.asarray(y, float)
         if x.ndim != 2 or y.shape != (len(x),) or not (np.all(np.isfinite(x)) and np.all(np.isfinite(y))):
             raise SurrogateError("polyfourier fit needs finite x (m, 2) and y (m,)")
-        a = self.basis(x)
-        if len(x) <= a.shape[1]:
-            raise SurrogateError(f"polyfourier with {a.shape[1]} terms needs more points, got {len(x)}")
+        n_terms = self.basis(x[:1]).shape[1]
+        if len(x) <= n_terms:
+            raise SurrogateError(f"polyfourier with {n_terms} terms needs more points, got {len(x)}")
         self.mean, self.std = float(y.mean()), float(y.std()) or 1.0
         yn = (y - self.mean) / self.std
-        lam = self.options.ridge * np.trace(a.T @ a) / a.shape[1]
-        self.coef = linalg.solve(a.T @ a + lam * np.eye(a.shape[1]), a.T @ yn, assume_a="pos")
-        self._hat_diag = np.einsum("ij,ji->i", a, linalg.solve(a.T @ a + lam * np.eye(a.shape[1]), a.T))
-        self._resid = (a @ self.coef - yn) * self.std
+        if self.options.fit_frequency and self.options.harmonics > 0:
+            self.omega = self._best_frequency(x, yn)
+        self.coef, self._hat_diag, r = self._solve(self.basis(x), yn)
+        self._resid = r * self.std
         return self
+
+    def _solve(self, a: np.ndarray, yn: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """Ridge-regularised least squares: coefficients, hat-matrix diagonal, residuals."""
+        ata = a.T @ a
+        lam = self.options.ridge * np.trace(ata) / a.shape[1]
+        m = ata + lam * np.eye(a.shape[1])
+        coef = linalg.solve(m, a.T @ yn, assume_a="pos")
+        hat = np.einsum("ij,ji->i", a, linalg.solve(m, a.T, assume_a="pos"))
+        return coef, hat, a @ coef - yn
+
+    def _press(self, x: np.ndarray, yn: np.ndarray, omega: np.ndarray) -> float:
+        if np.any(omega < 0.5) or np.any(omega > 10.0):
+            return math.inf
+        try:
+            _, hat, r = self._solve(self.basis(x, omega), yn)
+        except (linalg.LinAlgError, ValueError):
+            return math.inf
+        return float(np.mean((r / np.maximum(1.0 - hat, 1e-9)) ** 2))
+
+    def _best_frequency(self, x: np.ndarray, yn: np.ndarray) -> np.ndarray:
+        grid = np.linspace(0.5, 10.0, 20)
+        scores = [(self._press(x, yn, np.array([wu, wv])), wu, wv) for wu in grid for wv in grid]
+        _, wu, wv = min(scores)
+        res = optimize.minimize(lambda w: self._press(x, yn, w), np.array([wu, wv]), method="Nelder-Mead",
+                                options={"xatol": 1e-4, "fatol": 1e-12, "maxiter": 400})
+        return np.asarray(res.x if res.fun <= self._press(x, yn, np.array([wu, wv])) else [wu, wv], float)
 
     def predict(self, x: np.ndarray) -> np.ndarray:
         x = np.atleast_2d(np.asarray(x, float))
@@ -271,12 +305,15 @@ class PolyFourier:
         return self._resid / (1.0 - self._hat_diag)
 
     def to_arrays(self, prefix: str) -> dict[str, np.ndarray]:
-        return {f"{prefix}coef": self.coef, f"{prefix}scale": np.array([self.mean, self.std])}
+        return {f"{prefix}coef": self.coef, f"{prefix}scale": np.array([self.mean, self.std]),
+                f"{prefix}omega": self.omega}
 
     @classmethod
     def from_arrays(cls, arrays: dict[str, np.ndarray], prefix: str, options: PolyFourierOptions) -> PolyFourier:
         p = cls(options)
         p.coef = arrays[prefix + "coef"]
+        p.omega = arrays[prefix + "omega"]
+        _check_shape(p.omega, (2,), prefix + "omega")
         n_terms = p.basis(np.zeros((1, 2))).shape[1]
         _check_shape(p.coef, (n_terms,), prefix + "coef")
         p.mean, p.std = (float(v) for v in arrays[prefix + "scale"])

@@ -5,7 +5,7 @@ Fields over the pose (x_t, z_r), each fitted by one family (Kriging or poly-Four
 ==========  ==========================================  ===================
 field       meaning                                     transform fitted
 ==========  ==========================================  ===================
-``log_k``   stiffness k of F_y = k (y_max - y)^n        log k (k > 0, wide range)
+``log_f``   F_y at the reference penetration d_ref      log(k d_ref^n) (see below)
 ``n``       exponent n                                  n
 ``y_max``   contact onset y_max (m)                     y_max
 ``ratio``   F_x / F_y (eq. [2])                         ratio
@@ -13,6 +13,12 @@ field       meaning                                     transform fitted
 ==========  ==========================================  ===================
 
 ``arm`` goes beyond the paper (which has no M_z), in the same spirit as ``ratio``.
+
+Why ``log_f`` rather than log k: across design points the fitted k and n are strongly
+correlated (a slightly larger n with a smaller k describes the same seven points), so
+fitting log k and n as independent fields adds their scatter. ``log_f = log k + n log d_ref``
+with d_ref = 100 um (mid-range penetration) is the force the point fit pins down best, and
+k = exp(log_f) / d_ref^n is recovered exactly: the Hertzian form is unchanged.
 
 Loads at poses (x, y, z_r), vectorised: ``F_y = k d^n`` with ``d = y_max - y`` (0 when
 d <= 0), ``F_x = ratio F_y``, ``M_z = arm F_y``, with the analytic partial derivatives
@@ -40,7 +46,8 @@ from .fields import Kriging, PolyFourier, SurrogateError
 
 FORMAT = "knee_contact.surrogate"
 VERSION = 1
-FIELDS = ("log_k", "n", "y_max", "ratio", "arm")
+FIELDS = ("log_f", "n", "y_max", "ratio", "arm")
+D_REF = 1e-4  # m, reference penetration of the log_f field
 FAMILIES = ("kriging", "polyfourier")
 
 
@@ -81,6 +88,30 @@ class BatchLoads:
     in_domain: np.ndarray
 
 
+def _powers(col: np.ndarray, degree: int) -> np.ndarray:
+    """Columns 1, c, c^2, ..., c^degree of a column vector c (n, 1): (n, degree + 1)."""
+    out = np.empty((len(col), degree + 1))
+    out[:, 0] = 1.0
+    if degree:
+        out[:, 1:] = col
+        np.cumprod(out[:, 1:], axis=1, out=out[:, 1:])
+    return out
+
+
+def _trend(uv: np.ndarray, eu: np.ndarray, ev: np.ndarray, deg: int) -> tuple[np.ndarray, np.ndarray]:
+    """Monomials u^i v^j (n, p) and their d/du (n, p), from power tables."""
+    pu = _powers(uv[:, 0:1], deg)
+    pv = _powers(uv[:, 1:2], deg)
+    mono = pu[:, eu] * pv[:, ev]
+    dmono = (eu * pu[:, np.maximum(eu - 1, 0)]) * pv[:, ev]
+    return mono, dmono
+
+
+# Batches are evaluated in chunks small enough for the (fields x chunk x points)
+# intermediates to stay in cache; larger chunks only add memory traffic.
+_CHUNK = 256
+
+
 class _KrigingStack:
     """All fields' Kriging predictors evaluated together (they share the design)."""
 
@@ -90,41 +121,127 @@ class _KrigingStack:
             if k.x.shape != self.xt.shape or not np.array_equal(k.x, self.xt):
                 raise SurrogateError("kriging fields must share their training points")
         self.theta = np.stack([k.theta for k in models])  # (f, 2)
-        self.gamma = np.stack([k.gamma for k in models])  # (f, m)
-        self.gamma_u = self.gamma * self.xt[None, :, 0]
+        gamma = np.stack([k.gamma for k in models])  # (f, m)
+        self.g2 = np.ascontiguousarray(np.stack([gamma, gamma * self.xt[None, :, 0]], axis=2))  # (f, m, 2)
         self.beta = np.stack([k.beta for k in models], axis=1)  # (p, f)
         self.exps = models[0].exps
         self.mean = np.array([k.mean for k in models])
         self.std = np.array([k.std for k in models])
-        e = self.exps.copy()
-        self.dcoef = e[:, 0].astype(float)
-        e[:, 0] = np.maximum(e[:, 0] - 1, 0)
-        self.dexps = e
+        e = self.exps
+        self.eu, self.ev = e[:, 0], e[:, 1]
+        self.ux, self.vx = np.ascontiguousarray(self.xt[:, 0]), np.ascontiguousarray(self.xt[:, 1])
+        self.deg = int(e.sum(axis=1).max()) if len(e) else 0
+        self.neg_theta = -self.theta
+        self.two_theta_u = 2.0 * self.theta[:, 0]
+        self._x2 = np.empty((2, len(self.xt)))
 
     def __call__(self, u: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """Field values (n, f) and d/du (n, f) at scaled inputs u (n, 2)."""
-        dx2 = (u[:, 0:1] - self.xt[None, :, 0]) ** 2  # (n, m)
-        dz2 = (u[:, 1:2] - self.xt[None, :, 1]) ** 2
-        r = np.exp(-(self.theta[:, 0, None, None] * dx2[None] + self.theta[:, 1, None, None] * dz2[None]))
-        rg = np.einsum("fnm,fm->nf", r, self.gamma)
-        rgu = np.einsum("fnm,fm->nf", r, self.gamma_u)
-        mono = np.prod(u[:, None, :] ** self.exps[None], axis=2)
-        dmono = self.dcoef * np.prod(u[:, None, :] ** self.dexps[None], axis=2)
-        val = mono @ self.beta + rg
-        dval = dmono @ self.beta - 2.0 * self.theta[:, 0] * (u[:, 0:1] * rg - rgu)
+        n = len(u)
+        val = np.empty((n, len(self.mean)))
+        dval = np.empty_like(val)
+        nf, m = self.theta.shape[0], len(self.ux)
+        cmax = min(n, _CHUNK)
+        sq = np.empty((2, cmax * m))
+        arg = np.empty((nf, cmax * m))
+        for a in range(0, n, _CHUNK):
+            uc = u[a:a + _CHUNK]
+            c = len(uc)
+            x2 = sq[:, : c * m].reshape(2, c, m)
+            # Squared distances to the training points, then theta-weighted sums for all
+            # fields in one matrix product: arg[f] = -theta_fu du^2 - theta_fv dv^2.
+            np.subtract(uc[:, 0:1], self.ux, out=x2[0])
+            np.subtract(uc[:, 1:2], self.vx, out=x2[1])
+            np.multiply(x2, x2, out=x2)
+            r = arg[:, : c * m]
+            np.matmul(self.neg_theta, sq[:, : c * m], out=r)
+            # exp(-60) ~ 1e-26 of a weight: negligible, and it keeps exp off the slow
+            # underflow path of far-away training points.
+            np.maximum(r, -60.0, out=r)
+            np.exp(r, out=r)
+            rg = np.matmul(r.reshape(nf, c, m), self.g2)  # (f, c, 2)
+            mono, dmono = _trend(uc, self.eu, self.ev, self.deg)
+            val[a:a + c] = mono @ self.beta + rg[:, :, 0].T
+            dval[a:a + c] = dmono @ self.beta - self.two_theta_u * (uc[:, 0:1] * rg[:, :, 0].T - rg[:, :, 1].T)
+        return self.mean + self.std * val, self.std * dval
+
+    def single(self, u: float, v: float) -> tuple[np.ndarray, np.ndarray]:
+        """Field values (f,) and d/du (f,) at one scaled input (the dynamics' hot path)."""
+        x2 = self._x2
+        np.subtract(u, self.ux, out=x2[0])
+        np.subtract(v, self.vx, out=x2[1])
+        np.multiply(x2, x2, out=x2)
+        r = self.neg_theta @ x2  # (f, m)
+        np.exp(r, out=r)
+        rg = np.matmul(r[:, None, :], self.g2)[:, 0, :]  # (f, 2)
+        mono, dmono = _scalar_trend(u, v, self.eu, self.ev, self.deg)
+        val = mono @ self.beta + rg[:, 0]
+        dval = dmono @ self.beta - self.two_theta_u * (u * rg[:, 0] - rg[:, 1])
         return self.mean + self.std * val, self.std * dval
 
 
+def _scalar_trend(u: float, v: float, eu: np.ndarray, ev: np.ndarray, deg: int) -> tuple[np.ndarray, np.ndarray]:
+    pu = [1.0]
+    pv = [1.0]
+    for _ in range(deg):
+        pu.append(pu[-1] * u)
+        pv.append(pv[-1] * v)
+    pu_a, pv_a = np.array(pu), np.array(pv)
+    pvs = pv_a[ev]
+    mono = pu_a[eu] * pvs
+    dmono = eu * pu_a[np.maximum(eu - 1, 0)] * pvs
+    return mono, dmono
+
+
 class _PolyFourierStack:
+    """All fields' poly-Fourier models evaluated together (each has its own frequencies)."""
+
     def __init__(self, models: list[PolyFourier]):
-        self.m0 = models[0]
+        self.models = models
+        p0 = models[0]
+        self.np_poly = len(p0.exps)
+        self.exps = p0.exps
+        self.harmonics = p0.options.harmonics
         self.coef = np.stack([m.coef for m in models], axis=1)  # (p, f)
+        self.poly = np.ascontiguousarray(self.coef[: self.np_poly])
+        self.omega = np.stack([m.omega for m in models])  # (f, 2)
         self.mean = np.array([m.mean for m in models])
         self.std = np.array([m.std for m in models])
+        e = self.exps
+        self.eu, self.ev = e[:, 0], e[:, 1]
+        self.deg = int(e.sum(axis=1).max()) if len(e) else 0
+        # Harmonic coefficients per field: (H, 8, f).
+        self.harm = self.coef[self.np_poly:].reshape(self.harmonics, 8, -1) if self.harmonics else None
 
     def __call__(self, u: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        val = self.m0.basis(u) @ self.coef
-        dval = self.m0.basis_gradient(u, 0) @ self.coef
+        uu, vv = u[:, 0:1], u[:, 1:2]
+        mono, dmono = _trend(u, self.eu, self.ev, self.deg)
+        val = mono @ self.poly
+        dval = dmono @ self.poly
+        for h in range(1, self.harmonics + 1):
+            wu, wv = h * self.omega[:, 0], h * self.omega[:, 1]  # (f,)
+            au, av = uu * wu, vv * wv  # (n, f)
+            cu, su, cv, sv = np.cos(au), np.sin(au), np.cos(av), np.sin(av)
+            c = self.harm[h - 1]  # (8, f)
+            val = val + (cu * c[0] + su * c[1] + cv * c[2] + sv * c[3]
+                         + cu * cv * c[4] + cu * sv * c[5] + su * cv * c[6] + su * sv * c[7])
+            dval = dval + wu * (-su * c[0] + cu * c[1] - su * cv * c[4] - su * sv * c[5]
+                                + cu * cv * c[6] + cu * sv * c[7])
+        return self.mean + self.std * val, self.std * dval
+
+    def single(self, u: float, v: float) -> tuple[np.ndarray, np.ndarray]:
+        mono, dmono = _scalar_trend(u, v, self.eu, self.ev, self.deg)
+        val = mono @ self.poly
+        dval = dmono @ self.poly
+        for h in range(1, self.harmonics + 1):
+            wu = h * self.omega[:, 0]
+            au, av = u * wu, v * (h * self.omega[:, 1])
+            cu, su, cv, sv = np.cos(au), np.sin(au), np.cos(av), np.sin(av)
+            c = self.harm[h - 1]  # (8, f)
+            basis = np.array([cu, su, cv, sv, cu * cv, cu * sv, su * cv, su * sv])
+            dbasis = np.array([-su, cu, 0.0 * su, 0.0 * su, -su * cv, -su * sv, cu * cv, cu * sv])
+            val = val + (basis * c).sum(axis=0)
+            dval = dval + wu * (dbasis * c).sum(axis=0)
         return self.mean + self.std * val, self.std * dval
 
 
@@ -142,12 +259,15 @@ class SurrogateContact:
         models = [fields[f] for f in FIELDS]
         self._stack = _KrigingStack(models) if family == "kriging" else _PolyFourierStack(models)  # type: ignore[arg-type]
         self._dudx = domain.dudx
+        self._cx = 0.5 * (domain.x[0] + domain.x[1])
+        self._cz = 0.5 * (domain.z_r[0] + domain.z_r[1])
+        self._dvdz = 2.0 / (domain.z_r[1] - domain.z_r[0])
 
     def field_values(self, x: np.ndarray, zr: np.ndarray) -> dict[str, np.ndarray]:
         """The fields at (x_t, z_r), with k (not log k) added."""
         vals, _ = self._stack(self.domain.scale(np.atleast_1d(x), np.atleast_1d(zr)))
         out = {f: vals[:, i] for i, f in enumerate(FIELDS)}
-        out["k"] = np.exp(out["log_k"])
+        out["k"] = np.exp(out["log_f"] - out["n"] * math.log(D_REF))
         return out
 
     def evaluate(self, x: np.ndarray, y: np.ndarray, zr: np.ndarray) -> BatchLoads:
@@ -159,20 +279,37 @@ class SurrogateContact:
             raise SurrogateError(f"poses need equal 1-D arrays, got shapes {x.shape}, {y.shape}, {zr.shape}")
         vals, dvals = self._stack(self.domain.scale(x, zr))
         dvals = dvals * self._dudx
-        logk, n, ymax, ratio, arm = vals.T
-        dlogk, dn, dymax, dratio, darm = dvals.T
+        logf, n, ymax, ratio, arm = vals.T
+        dlogf, dn, dymax, dratio, darm = dvals.T
         d = ymax - y
         touch = d > 0
-        dd = np.where(touch, d, 1.0)
-        pw = np.exp(n * np.log(dd) + logk)  # k d^n
+        lr = np.log(np.where(touch, d, 1.0) / D_REF)
+        pw = np.exp(logf + n * lr)  # k d^n = F_ref (d / d_ref)^n
         fy = np.where(touch, pw, 0.0)
-        dfy_dd = np.where(touch, n * pw / dd, 0.0)
+        dfy_dd = np.where(touch, n * pw / np.where(touch, d, 1.0), 0.0)
         dfy_dy = -dfy_dd
-        dfy_dx = np.where(touch, fy * (dlogk + np.log(dd) * dn), 0.0) + dfy_dd * dymax
+        dfy_dx = np.where(touch, fy * (dlogf + lr * dn), 0.0) + dfy_dd * dymax
         return BatchLoads(fx=ratio * fy, fy=fy, mz=arm * fy,
                           dfx_dx=dratio * fy + ratio * dfy_dx, dfx_dy=ratio * dfy_dy,
                           dfy_dx=dfy_dx, dfy_dy=dfy_dy,
                           in_domain=self.domain.contains(x, zr))
+
+    def force(self, x: float, y: float, zr: float) -> tuple[float, float, float, float, float, float, float]:
+        """(F_x, F_y, M_z, dF_x/dx, dF_x/dy, dF_y/dx, dF_y/dy) at one pose (the dynamics' hot path).
+
+        The same formulas as :meth:`evaluate`, in scalar arithmetic.
+        """
+        vals, dvals = self._stack.single((x - self._cx) * self._dudx, (zr - self._cz) * self._dvdz)
+        logf, n, ymax, ratio, arm = vals.tolist()
+        dlogf, dn, dymax, dratio, _ = (dvals * self._dudx).tolist()
+        d = ymax - y
+        if d <= 0.0:
+            return 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0
+        lr = math.log(d / D_REF)
+        fy = math.exp(logf + n * lr)
+        dfy_dd = n * fy / d
+        dfy_dx = fy * (dlogf + lr * dn) + dfy_dd * dymax
+        return (ratio * fy, fy, arm * fy, dratio * fy + ratio * dfy_dx, -ratio * dfy_dd, dfy_dx, -dfy_dd)
 
     def loads(self, x: float, y: float, zr: float, jacobian: bool = False, detail: bool = True) -> ContactLoads:
         """Single-pose loads with the same interface as the EF model's."""
@@ -278,7 +415,8 @@ def load_surrogate(model_dir: str | Path, family: str) -> SurrogateContact:
             else:
                 p = sur["polyfourier"]
                 opts2 = PolyFourierConfig(poly_degree=int(p["poly_degree"]), harmonics=int(p["harmonics"]),
-                                          period=float(p["period"]), ridge=float(p["ridge"]))
+                                          period=float(p["period"]), ridge=float(p["ridge"]),
+                                          fit_frequency=bool(p["fit_frequency"]))
                 fields[name] = PolyFourier.from_arrays(arrays, f"{name}.", opts2)
     except SurrogateError:
         raise

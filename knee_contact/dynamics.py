@@ -1,0 +1,214 @@
+"""Planar gait dynamics of the femoral component on the fixed insert.
+
+State ``s = (x_t, y_t, x_t', y_t')``; flexion z_r(t) is prescribed by the gait. With
+contact loads (F_x, F_y) from any backend (EF or a surrogate)::
+
+    m x'' = F_x(x, y, z_r(t)) + F_ap(t) - k_ap (x - x_0) - c_x x'
+    m y'' = F_y(x, y, z_r(t)) - F_axial(t)              - c_y y'
+
+The system is stiff (contact stiffness ~4e7 N/m against a 5 kg mass), so it is
+integrated with scipy's implicit BDF or Radau method, with the Jacobian from the
+backend's partial derivatives. The run starts from static equilibrium at t = 0.
+"""
+
+from __future__ import annotations
+
+import time
+from dataclasses import dataclass, field
+from typing import Any, Protocol
+
+import numpy as np
+from scipy import optimize
+from scipy.integrate import solve_ivp
+
+from .config import DynamicsConfig
+from .errors import KneeContactError
+from .gait import Gait
+
+
+class DynamicsError(KneeContactError):
+    """The integration failed or could not start."""
+
+
+class ForceBackend(Protocol):
+    """What the dynamics needs of a contact model."""
+
+    name: str
+
+    def force(self, x: float, y: float, zr: float) -> tuple[float, float, float, float, float, float, float]:
+        """(F_x, F_y, M_z, dF_x/dx, dF_x/dy, dF_y/dx, dF_y/dy) at a pose, SI units."""
+        ...
+
+
+class EFBackend:
+    """The EF model as a dynamics backend (analytic Jacobian)."""
+
+    name = "ef"
+
+    def __init__(self, model):
+        self.model = model
+        self.model_hash = ""
+
+    def force(self, x: float, y: float, zr: float):
+        o = self.model.loads(x, y, zr, jacobian=True, detail=False)
+        return o.fx, o.fy, o.mz, o.dfx_dx, o.dfx_dy, o.dfy_dx, o.dfy_dy
+
+    def in_domain(self, x: np.ndarray, zr: np.ndarray) -> np.ndarray:
+        return np.ones(np.shape(x), bool)
+
+
+class SurrogateBackend:
+    """A fitted surrogate as a dynamics backend."""
+
+    def __init__(self, surrogate):
+        self.s = surrogate
+        self.name = surrogate.family
+        self.model_hash = surrogate.model_hash
+
+    def force(self, x: float, y: float, zr: float):
+        return self.s.force(x, y, zr)
+
+    def in_domain(self, x: np.ndarray, zr: np.ndarray) -> np.ndarray:
+        return self.s.domain.contains(np.asarray(x), np.asarray(zr))
+
+
+@dataclass
+class Trajectory:
+    """A simulated cycle on the output grid; arrays (n,) in SI units."""
+
+    t: np.ndarray
+    x: np.ndarray
+    y: np.ndarray
+    z_r: np.ndarray
+    vx: np.ndarray
+    vy: np.ndarray
+    vz: np.ndarray
+    fx: np.ndarray
+    fy: np.ndarray
+    mz: np.ndarray
+    applied_fx: np.ndarray
+    applied_fy: np.ndarray
+    info: dict[str, Any] = field(default_factory=dict)
+
+
+class GaitSimulation:
+    """One gait cycle driven by a contact backend."""
+
+    def __init__(self, backend: ForceBackend, gait: Gait, dyn: DynamicsConfig):
+        self.backend = backend
+        self.gait = gait
+        self.dyn = dyn
+        self.m = dyn.mass_kg
+        self.k_ap = dyn.ap_stiffness_n_per_mm * 1e3
+        self.x0 = dyn.ap_neutral_mm * 1e-3
+        self.cx = dyn.damping_x_ns_per_m
+        self.cy = dyn.damping_y_ns_per_m
+        self.evaluations = 0
+        self._cache_key: tuple[float, float, float] | None = None
+        self._cache: tuple[float, ...] = ()
+
+    def _force(self, x: float, y: float, zr: float) -> tuple[float, ...]:
+        key = (x, y, zr)
+        if key != self._cache_key:
+            self._cache = self.backend.force(x, y, zr)
+            self._cache_key = key
+            self.evaluations += 1
+        return self._cache
+
+    def _inputs(self, t: float) -> tuple[float, float, float]:
+        g = self.gait
+        tt = t % g.period
+        return float(g.flexion(tt)), float(g.ap(tt)), -float(g.axial(tt))
+
+    def rhs(self, t: float, s: np.ndarray) -> np.ndarray:
+        zr, fax, fay = self._inputs(t)
+        x, y, vx, vy = s
+        f = self._force(float(x), float(y), zr)
+        m = self.m
+        return np.array([vx, vy, (f[0] + fax - self.k_ap * (x - self.x0) - self.cx * vx) / m,
+                         (f[1] + fay - self.cy * vy) / m])
+
+    def jac(self, t: float, s: np.ndarray) -> np.ndarray:
+        zr, _, _ = self._inputs(t)
+        f = self._force(float(s[0]), float(s[1]), zr)
+        m = self.m
+        return np.array([[0.0, 0.0, 1.0, 0.0],
+                         [0.0, 0.0, 0.0, 1.0],
+                         [(f[3] - self.k_ap) / m, f[4] / m, -self.cx / m, 0.0],
+                         [f[5] / m, f[6] / m, 0.0, -self.cy / m]])
+
+    def equilibrium(self, t: float = 0.0, guess: tuple[float, float] | None = None) -> tuple[float, float]:
+        """(x_t, y_t) in static equilibrium at time t, zero velocity."""
+        zr, fax, fay = self._inputs(t)
+
+        def res(p: np.ndarray) -> np.ndarray:
+            f = self._force(float(p[0]), float(p[1]), zr)
+            return np.array([f[0] + fax - self.k_ap * (p[0] - self.x0), f[1] + fay])
+
+        def jac(p: np.ndarray) -> np.ndarray:
+            f = self._force(float(p[0]), float(p[1]), zr)
+            return np.array([[f[3] - self.k_ap, f[4]], [f[5], f[6]]])
+
+        p0 = np.array(guess if guess is not None else self._guess(zr, -fay))
+        sol = optimize.root(res, p0, jac=jac, method="hybr", options={"xtol": 1e-13})
+        r = res(sol.x)
+        if not sol.success or abs(r[1]) > 1e-6 * max(1.0, -fay) + 1e-6 or abs(r[0]) > 1e-3:
+            raise DynamicsError(f"no static equilibrium at t = {t:g} s: {sol.message} (residual {r.tolist()} N)")
+        return float(sol.x[0]), float(sol.x[1])
+
+    def _guess(self, zr: float, axial: float) -> tuple[float, float]:
+        """Start for the equilibrium: the onset at x_0, pressed by a small penetration."""
+        model = getattr(self.backend, "model", None)
+        if model is not None:
+            from .static import static_analysis
+
+            (r,) = static_analysis(model, self.x0, zr, [max(axial, 1.0)])
+            return self.x0, r.y
+        f = self.backend.s.field_values(np.array([self.x0]), np.array([zr]))  # type: ignore[attr-defined]
+        d = (max(axial, 1.0) / f["k"][0]) ** (1.0 / f["n"][0])
+        return self.x0, float(f["y_max"][0] - d)
+
+    def run(self) -> Trajectory:
+        dyn, g = self.dyn, self.gait
+        cpu0, wall0 = time.process_time(), time.perf_counter()
+        x0, y0 = self.equilibrium(0.0)
+        n_out = int(round(g.period / dyn.output_step_s)) + 1
+        t_eval = np.linspace(0.0, g.period, n_out)
+        atol = np.array([dyn.atol_m, dyn.atol_m, dyn.atol_m_per_s, dyn.atol_m_per_s])
+        try:
+            sol = solve_ivp(self.rhs, (0.0, g.period), np.array([x0, y0, 0.0, 0.0]), method=dyn.method,
+                            t_eval=t_eval, jac=self.jac, rtol=dyn.rtol, atol=atol, max_step=dyn.max_step_s)
+        except KneeContactError as e:
+            raise DynamicsError(f"integration stopped: {e}") from None
+        if sol.status != 0:
+            raise DynamicsError(f"solver {dyn.method} failed at t = {sol.t[-1]:.6g} s: {sol.message}")
+        integ_evals = self.evaluations
+        x, y, vx, vy = sol.y
+        zr = np.asarray(g.z_r(sol.t))
+        vz = np.asarray(g.z_r(sol.t, 1))
+        forces = np.array([self._force(float(a), float(b), float(c)) for a, b, c in zip(x, y, zr, strict=True)])
+        afx, afy = g.applied(sol.t)
+        cpu, wall = time.process_time() - cpu0, time.perf_counter() - wall0
+        inside = self.backend.in_domain(x, zr)
+        info = {
+            "backend": self.backend.name,
+            "model_hash": getattr(self.backend, "model_hash", ""),
+            "cpu_s": cpu, "wall_s": wall,
+            "force_evaluations": self.evaluations,
+            "integration_evaluations": integ_evals,
+            "rhs_calls": int(sol.nfev), "jacobian_calls": int(sol.njev), "lu_decompositions": int(sol.nlu),
+            "solver": dyn.method, "solver_status": int(sol.status), "solver_message": str(sol.message),
+            "samples": len(sol.t),
+            "in_domain": bool(np.all(inside)), "in_domain_fraction": float(np.mean(inside)),
+            "initial_state": {"x_t": x0, "y_t": y0},
+            "gait": g.source,
+        }
+        return Trajectory(sol.t, x, y, zr, vx, vy, vz, forces[:, 0], forces[:, 1], forces[:, 2],
+                          np.asarray(afx, float), np.asarray(afy, float), info)
+
+
+def simulate(backend: ForceBackend, gait: Gait, dyn: DynamicsConfig) -> Trajectory:
+    """Integrate one cycle; raises DynamicsError with the solver's message on failure."""
+    return GaitSimulation(backend, gait, dyn).run()
+
+

@@ -1,0 +1,155 @@
+"""Gait input: flexion angle, axial force and AP force over one cycle.
+
+The default cycle approximates the waveforms of the knee wear-simulator standard
+ISO 14243-1 (force control): axial force with two stance peaks near 2.6 kN and about
+170 N in swing, flexion 0-58 deg, AP force about -265 to +110 N, a 1 s cycle. The
+standard's tabulated curves are not reproduced: the default is a periodic cubic spline
+through control points read off their shape, smooth (C2) and periodic, documented in
+the README as an approximation.
+
+A user's cycle comes from a CSV file with a header row and the columns
+
+    time_s | percent   flexion_deg   axial_n   ap_n
+
+(time in s, or percent of the cycle; the cycle is then ``dynamics.cycle_s`` long).
+Signs: the axial force presses the femur onto the insert (applied F_y = -axial_n);
+ap_n acts on the femur along +x (anterior).
+"""
+
+from __future__ import annotations
+
+import csv
+import math
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+from scipy.interpolate import CubicSpline
+
+from .errors import KneeContactError
+
+
+class GaitError(KneeContactError):
+    """A gait file is missing, malformed or physically impossible."""
+
+
+# (percent of cycle, value) control points of the default cycle.
+_FLEXION_DEG = [(0, 0.0), (6, 9.0), (14, 17.0), (24, 11.0), (36, 4.0), (45, 3.0), (55, 16.0),
+                (64, 42.0), (72, 57.4), (80, 52.0), (88, 30.0), (95, 8.0)]
+_AXIAL_N = [(0, 170.0), (2, 340.0), (4, 800.0), (9, 2300.0), (13, 2600.0), (20, 1700.0), (30, 1150.0),
+            (40, 1800.0), (47, 2600.0), (53, 1800.0), (57, 900.0), (60, 420.0), (63, 215.0),
+            (66, 175.0), (70, 168.0), (78, 168.0), (86, 168.0), (94, 168.0), (98, 166.0)]
+_AP_N = [(0, 0.0), (5, -120.0), (11, -265.0), (18, -200.0), (28, -60.0), (38, 60.0), (46, 110.0),
+         (54, 70.0), (60, 10.0), (70, -25.0), (82, -10.0), (92, 0.0)]
+
+
+@dataclass(frozen=True)
+class Gait:
+    """Periodic gait input: flexion (rad), applied axial and AP force (N) over time (s)."""
+
+    period: float
+    flexion: CubicSpline
+    axial: CubicSpline
+    ap: CubicSpline
+    source: str
+
+    def z_r(self, t: float | np.ndarray, nu: int = 0) -> float | np.ndarray:
+        """Prescribed flexion z_r (rad), or its ``nu``-th time derivative."""
+        return self.flexion(np.mod(t, self.period), nu)
+
+    def applied(self, t: float | np.ndarray) -> tuple[float | np.ndarray, float | np.ndarray]:
+        """Applied loads on the femur (F_x, F_y) in N: AP force, and minus the axial force."""
+        tt = np.mod(t, self.period)
+        return self.ap(tt), -self.axial(tt)
+
+    def sample(self, n: int = 201) -> dict[str, np.ndarray]:
+        t = np.linspace(0.0, self.period, n)
+        return {"t": t, "flexion_deg": np.degrees(self.z_r(t)), "axial_n": self.axial(t), "ap_n": self.ap(t)}
+
+
+def _periodic(points: list[tuple[float, float]], period: float) -> CubicSpline:
+    pc = np.array([p for p, _ in points], float)
+    v = np.array([val for _, val in points], float)
+    t = np.append(pc, 100.0) * period / 100.0
+    return CubicSpline(t, np.append(v, v[0]), bc_type="periodic")
+
+
+def default_gait(period: float = 1.0) -> Gait:
+    """The built-in ISO 14243-1-like cycle of length ``period`` s."""
+    flex = _periodic([(p, math.radians(v)) for p, v in _FLEXION_DEG], period)
+    return Gait(period, flex, _periodic(_AXIAL_N, period), _periodic(_AP_N, period), "default (ISO 14243-1-like)")
+
+
+TIME_COLUMNS = ("time_s", "percent")
+VALUE_COLUMNS = ("flexion_deg", "axial_n", "ap_n")
+
+
+def load_gait(path: str | Path, period: float = 1.0) -> Gait:
+    """Read a user's cycle from CSV; refuses malformed input naming the row and column."""
+    path = Path(path)
+    try:
+        text = path.read_text()
+    except (OSError, UnicodeDecodeError) as e:
+        raise GaitError(f"cannot read gait file '{path}': {getattr(e, 'strerror', None) or e}") from None
+    rows = list(csv.reader(text.splitlines()))
+    rows = [r for r in rows if r and any(c.strip() for c in r)]
+    if not rows:
+        raise GaitError(f"gait file '{path}' is empty")
+    header = [c.strip().lower() for c in rows[0]]
+    tcol = [c for c in TIME_COLUMNS if c in header]
+    if len(tcol) != 1:
+        raise GaitError(f"gait file '{path}': header {header} needs exactly one time column "
+                        f"({' or '.join(TIME_COLUMNS)})")
+    missing = [c for c in VALUE_COLUMNS if c not in header]
+    if missing:
+        raise GaitError(f"gait file '{path}': missing column '{missing[0]}' (header has {', '.join(header)})")
+    cols = [tcol[0], *VALUE_COLUMNS]
+    idx = [header.index(c) for c in cols]
+    data = np.empty((len(rows) - 1, 4))
+    for r, row in enumerate(rows[1:], start=2):
+        for j, (c, i) in enumerate(zip(cols, idx, strict=True)):
+            cell = row[i].strip() if i < len(row) else ""
+            try:
+                v = float(cell)
+            except ValueError:
+                raise GaitError(f"gait file '{path}' row {r}, column '{c}': {cell!r} is not a number") from None
+            if not math.isfinite(v):
+                raise GaitError(f"gait file '{path}' row {r}, column '{c}': {cell!r} is not finite")
+            data[r - 2, j] = v
+    if len(data) < 4:
+        raise GaitError(f"gait file '{path}' has {len(data)} data rows, expected at least 4")
+    t = data[:, 0]
+    bad = np.flatnonzero(np.diff(t) <= 0)
+    if bad.size:
+        r = int(bad[0]) + 3
+        raise GaitError(f"gait file '{path}' row {r}, column '{cols[0]}': time {t[bad[0] + 1]:g} does not "
+                        f"increase (previous {t[bad[0]]:g})")
+    t = t - t[0] if tcol[0] == "time_s" else t
+    if tcol[0] == "percent":
+        if t[0] < 0 or t[-1] > 100:
+            raise GaitError(f"gait file '{path}' column 'percent' must lie in 0..100")
+        t = t / 100.0 * period
+        end = period
+    else:
+        # The cycle ends one sample step after the last row, unless that row repeats the first.
+        end = float(t[-1]) if _closes(data) else float(t[-1] + np.median(np.diff(t)))
+        period = end
+    if math.isclose(t[-1], end, rel_tol=1e-9):
+        if not _closes(data):
+            raise GaitError(f"gait file '{path}' row {len(data) + 1}: the row at the cycle's end must "
+                            "repeat the first row (the cycle is periodic)")
+        t, data = t[:-1], data[:-1]
+    tt = np.append(t, period)
+    splines = []
+    for j, scale in ((1, math.pi / 180.0), (2, 1.0), (3, 1.0)):
+        v = np.append(data[:, j], data[0, j]) * scale
+        splines.append(CubicSpline(tt, v, bc_type="periodic"))
+    if np.any(data[:, 2] < 0):
+        r = int(np.flatnonzero(data[:, 2] < 0)[0]) + 2
+        raise GaitError(f"gait file '{path}' row {r}, column 'axial_n': a negative axial force pulls the "
+                        "femur off the insert")
+    return Gait(period, splines[0], splines[1], splines[2], str(path))
+
+
+def _closes(data: np.ndarray) -> bool:
+    return bool(np.allclose(data[0, 1:], data[-1, 1:]))
