@@ -57,6 +57,8 @@ surrogate:
     theta_bounds: [1.0e-3, 1.0e3]
     nugget: 1.0e-10         # relative to the process variance; ~0 interpolates
     starts: 4
+    shared_length_scales:   # fields fitted with one theta (joint likelihood); they then
+      - [ratio, arm]        # share the correlation exponentials when evaluated
   polyfourier:              # cubic polynomial + one Fourier harmonic per input
     poly_degree: 3
     harmonics: 1

@@ -20,6 +20,8 @@ from .errors import KneeContactError
 EPILOG = """\
 examples:
   knee-contact loads --backend ef --x-mm 0 --y-mm 19.9 --flexion-deg 30
+  knee-contact build-surrogate --out model/ --json
+  knee-contact loads --backend kriging --model model/ --x-mm 0 --y-mm 19.9 --flexion-deg 30
   knee-contact static --x-mm 0 --flexion-deg 30 --load-n 2000 --json
   knee-contact export-geometry --out implant/
   knee-contact config                      # the effective configuration, as YAML
@@ -47,7 +49,9 @@ def build_parser() -> argparse.ArgumentParser:
     p = sub.add_parser("loads", help="contact loads at one pose",
                        description="Contact loads that the insert applies to the femoral "
                                    "component at one pose.")
-    p.add_argument("--backend", choices=["ef"], default="ef", help="contact model (default: ef)")
+    p.add_argument("--backend", choices=["ef", "kriging", "polyfourier"], default="ef",
+                   help="contact model (default: ef); a surrogate needs --model")
+    p.add_argument("--model", metavar="DIR", help="surrogate model directory (from build-surrogate)")
     p.add_argument("--x-mm", type=float, required=True, help="AP translation x_t in mm")
     p.add_argument("--y-mm", type=float, required=True, help="SI translation y_t in mm")
     p.add_argument("--flexion-deg", type=float, required=True, help="flexion z_r in degrees")
@@ -62,6 +66,18 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--load-n", type=float, required=True, help="applied axial load in N (> 0)")
     _common(p)
     p.set_defaults(func=cmd_static)
+
+    p = sub.add_parser("build-surrogate", help="fit the Kriging and poly-Fourier surrogates to the EF model",
+                       description="Design of experiments (Latin hypercube), static EF analyses at "
+                                   "every load, Hertzian fits per point, Kriging and poly-Fourier fields, "
+                                   "and a hold-out validation. Reuses DIR when its config hash matches.")
+    p.add_argument("--out", required=True, metavar="DIR", help="model directory to write (or reuse)")
+    p.add_argument("--rebuild", action="store_true", help="rebuild even if DIR matches the config")
+    p.add_argument("--workers", type=int, help="processes for the static analyses (default: "
+                                                 "surrogate.workers, 0 = all cores)")
+    p.add_argument("--no-progress", action="store_true", help="no progress bar on stderr")
+    _common(p)
+    p.set_defaults(func=cmd_build_surrogate)
 
     p = sub.add_parser("export-geometry", help="write the implant meshes as STL",
                        description="Write the femoral component and tibial insert meshes "
@@ -105,28 +121,88 @@ def _emit(args: argparse.Namespace, obj: dict[str, Any], text: str) -> None:
 
 
 def cmd_loads(args: argparse.Namespace) -> None:
-    from .ef import ef_model_from_config
-
     x = _finite("--x-mm", args.x_mm) * 1e-3
     y = _finite("--y-mm", args.y_mm) * 1e-3
     zr = math.radians(_finite("--flexion-deg", args.flexion_deg))
-    cfg = _load(args)
-    model = ef_model_from_config(cfg)
+    if args.backend == "ef":
+        obj, lines = _ef_loads(args, x, y, zr)
+    else:
+        obj, lines = _surrogate_loads(args, x, y, zr)
+    _emit(args, obj, "\n".join(lines))
+
+
+def _ef_loads(args: argparse.Namespace, x: float, y: float, zr: float) -> tuple[dict[str, Any], list[str]]:
+    from .ef import ef_model_from_config
+
+    model = ef_model_from_config(_load(args))
     model.check_pose(x, y, zr)
     t0 = time.perf_counter()
     out = model.loads(x, y, zr, jacobian=True)
     wall = time.perf_counter() - t0
-    obj = {"backend": args.backend, "pose": {"x_t": x, "y_t": y, "z_r": zr}, **out.to_dict(),
+    obj = {"backend": "ef", "pose": {"x_t": x, "y_t": y, "z_r": zr}, **out.to_dict(),
            "elements": model.n_elements, "eval_wall_s": wall}
-    lines = [f"EF loads at x_t = {args.x_mm:g} mm, y_t = {args.y_mm:g} mm, flexion = {args.flexion_deg:g} deg",
+    lines = [_pose_line("EF", args),
              f"  F_x = {out.fx:10.3f} N   F_y = {out.fy:10.3f} N   M_z = {out.mz:9.4f} N*m",
-             f"  contact area {out.contact_area * 1e6:.2f} mm^2, peak pressure {out.peak_pressure / 1e6:.2f} MPa, "
-             f"max penetration {out.max_penetration * 1e3:.4f} mm, {out.elements_in_contact} of "
-             f"{model.n_elements} elements in contact"]
+             f"  contact area {out.contact_area * 1e6:.2f} mm^2, peak pressure "
+             f"{out.peak_pressure / 1e6:.2f} MPa, max penetration {out.max_penetration * 1e3:.4f} mm, "
+             f"{out.elements_in_contact} of {model.n_elements} elements in contact"]
     for name, r in out.regions.items():
         lines.append(f"  {name:>8}: F_y = {r.fy:9.3f} N, area {r.contact_area * 1e6:7.2f} mm^2, "
                      f"peak {r.peak_pressure / 1e6:6.2f} MPa")
-    _emit(args, obj, "\n".join(lines))
+    return obj, lines
+
+
+def _surrogate_loads(args: argparse.Namespace, x: float, y: float, zr: float) -> tuple[dict[str, Any], list[str]]:
+    import numpy as np
+
+    from .surrogate import load_surrogate
+
+    if not args.model:
+        raise KneeContactError(f"--backend {args.backend} needs --model DIR (make one with build-surrogate)")
+    sur = load_surrogate(args.model, args.backend)
+    t0 = time.perf_counter()
+    b = sur.evaluate(np.array([x]), np.array([y]), np.array([zr]))
+    wall = time.perf_counter() - t0
+    fields = {k: float(v[0]) for k, v in sur.field_values(np.array([x]), np.array([zr])).items()}
+    keys = ("fx", "fy", "mz", "dfx_dx", "dfx_dy", "dfy_dx", "dfy_dy")
+    obj = {"backend": args.backend, "model": str(args.model), "pose": {"x_t": x, "y_t": y, "z_r": zr},
+           **{k: float(getattr(b, k)[0]) for k in keys}, "in_domain": bool(b.in_domain[0]),
+           "fields": fields, "eval_wall_s": wall}
+    lines = [_pose_line(args.backend, args),
+             f"  F_x = {obj['fx']:10.3f} N   F_y = {obj['fy']:10.3f} N   M_z = {obj['mz']:9.4f} N*m",
+             f"  k = {fields['k']:.4g} N/m^n, n = {fields['n']:.4f}, y_max = {fields['y_max'] * 1e3:.5f} mm, "
+             f"ratio = {fields['ratio']:.5f}" + ("" if obj["in_domain"] else "   (OUTSIDE the sampled domain)")]
+    return obj, lines
+
+
+def _pose_line(name: str, args: argparse.Namespace) -> str:
+    return (f"{name} loads at x_t = {args.x_mm:g} mm, y_t = {args.y_mm:g} mm, "
+            f"flexion = {args.flexion_deg:g} deg")
+
+
+def cmd_build_surrogate(args: argparse.Namespace) -> None:
+    import dataclasses
+
+    from .surrogate.build import build_surrogate
+
+    cfg = _load(args)
+    if args.workers is not None:
+        if args.workers < 0:
+            raise KneeContactError(f"--workers {args.workers}: expected 0 (all cores) or a positive count")
+        cfg = dataclasses.replace(cfg, surrogate=dataclasses.replace(cfg.surrogate, workers=args.workers))
+    log = (lambda m: None) if args.json else (lambda m: print(m, file=sys.stderr))
+    rep = build_surrogate(cfg, Path(args.out), rebuild=args.rebuild,
+                          progress=not args.no_progress and sys.stderr.isatty(), log=log)
+    lines = [f"surrogate model in {rep['model_dir']}" + (" (reused: config unchanged)" if rep["reused"] else "")]
+    if rep.get("static_analyses"):
+        lines.append(f"  {rep['static_analyses']} static analyses, {len(rep['failed_fits'])} failed fits, "
+                     f"built in {rep['wall_s']:.1f} s")
+        for fam in ("kriging", "polyfourier"):
+            h = rep.get("holdout", {}).get(fam)
+            if h:
+                lines.append(f"  hold-out {fam:>11}: F_y rel RMS {h['fy_rel_rms'] * 100:.2f} %, "
+                             f"F_x rel RMS {h['fx_rel_rms'] * 100:.2f} %")
+    _emit(args, rep, "\n".join(lines))
 
 
 def cmd_static(args: argparse.Namespace) -> None:

@@ -198,8 +198,16 @@ class KrigingConfig:
     theta_bounds: tuple[float, float] = (1e-3, 1e3)
     nugget: float = 1e-10
     starts: int = 4
+    shared_length_scales: tuple[tuple[str, ...], ...] = (("ratio", "arm"),)
 
     def validate(self, path: str = "surrogate.kriging") -> None:
+        fields = ("log_f", "n", "y_max", "ratio", "arm")
+        seen: set[str] = set()
+        for group in self.shared_length_scales:
+            for name in group:
+                _require(name in fields and name not in seen, f"{path}.shared_length_scales", name,
+                         f"field names from {', '.join(fields)}, each in one group at most")
+                seen.add(name)
         _require(0 <= self.trend_degree <= 6, f"{path}.trend_degree", self.trend_degree, "an integer in 0..6")
         lo, hi = self.theta_bounds
         _require(0 < lo < hi, f"{path}.theta_bounds", [lo, hi], "[lo, hi] with 0 < lo < hi")

@@ -172,7 +172,7 @@ class GaitSimulation:
         dyn, g = self.dyn, self.gait
         cpu0, wall0 = time.process_time(), time.perf_counter()
         x0, y0 = self.equilibrium(0.0)
-        n_out = int(round(g.period / dyn.output_step_s)) + 1
+        n_out = round(g.period / dyn.output_step_s) + 1
         t_eval = np.linspace(0.0, g.period, n_out)
         atol = np.array([dyn.atol_m, dyn.atol_m, dyn.atol_m_per_s, dyn.atol_m_per_s])
         try:

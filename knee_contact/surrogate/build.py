@@ -97,10 +97,15 @@ def _run_parallel(cfg: Config, tasks: list, workers: int, desc: str, progress: b
 def fit_fields(u: np.ndarray, values: dict[str, np.ndarray], cfg: Config) -> dict[str, dict[str, Any]]:
     """Fit every field with both families at scaled inputs u (m, 2)."""
     fams: dict[str, dict[str, Any]] = {f: {} for f in FAMILIES}
+    kopt = cfg.surrogate.kriging
+    for group in kopt.shared_length_scales:
+        for name, model in zip(group, Kriging.fit_shared(u, [values[g] for g in group], kopt), strict=True):
+            fams["kriging"][name] = model
     for name in FIELDS:
-        fams["kriging"][name] = Kriging(cfg.surrogate.kriging).fit(u, values[name])
+        if name not in fams["kriging"]:
+            fams["kriging"][name] = Kriging(kopt).fit(u, values[name])
         fams["polyfourier"][name] = PolyFourier(cfg.surrogate.polyfourier).fit(u, values[name])
-    return fams
+    return {fam: {name: fams[fam][name] for name in FIELDS} for fam in FAMILIES}
 
 
 def build_surrogate(cfg: Config, out: Path, *, rebuild: bool = False, progress: bool = True,
@@ -181,8 +186,8 @@ def build_surrogate(cfg: Config, out: Path, *, rebuild: bool = False, progress: 
     residuals = np.array([p[3].rel_rms_residual for p in point_fits])
     fy_s = samples[:, 5]
     report: dict[str, Any] = {
-        "static_analyses": int(len(samples)),
-        "design_points": int(len(pts)),
+        "static_analyses": len(samples),
+        "design_points": len(pts),
         "fitted_points": n_ok,
         "failed_fits": failed,
         "ef_evaluations": int(samples[:, 7].sum()),

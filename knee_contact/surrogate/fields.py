@@ -92,7 +92,7 @@ class Kriging:
         logdet = 2.0 * np.sum(np.log(np.diag(c))) / len(c)
         return math.log(max(sigma2, 1e-300)) + logdet  # log of sigma^2 det(R)^(1/m)
 
-    def fit(self, x: np.ndarray, y: np.ndarray) -> Kriging:
+    def _prepare(self, x: np.ndarray, y: np.ndarray) -> None:
         x = np.asarray(x, float)
         y = np.asarray(y, float)
         if x.ndim != 2 or y.shape != (len(x),) or not (np.all(np.isfinite(x)) and np.all(np.isfinite(y))):
@@ -105,27 +105,48 @@ class Kriging:
         self.x = x
         self._d2 = (x[:, None, :] - x[None, :, :]) ** 2
         self._f = _monomials(x, self.exps)
-        dim = x.shape[1]
+
+    def _finish(self, log_theta: np.ndarray, objective: float) -> None:
+        fac = self._factor(log_theta)
+        if fac is None:
+            raise SurrogateError("kriging correlation matrix is not positive definite at the optimum")
+        c, beta, rho, sigma2 = fac
+        self.theta = np.exp(log_theta)
+        self.beta = beta
+        self.gamma = linalg.solve_triangular(c.T, rho)  # R^-1 (y - F beta)
+        self.sigma2 = sigma2
+        self.likelihood_objective = float(objective)
+        del self._d2
+
+    def _maximise_likelihood(self, objective, dim: int) -> optimize.OptimizeResult:
         lo, hi = np.log(self.options.theta_bounds)
         rng = np.random.default_rng(12345)
         starts = [np.full(dim, math.log(self.options.theta0))]
         starts += [rng.uniform(lo, hi, dim) for _ in range(self.options.starts - 1)]
         best = None
         for s in starts:
-            res = optimize.minimize(self._objective, s, method="L-BFGS-B", bounds=[(lo, hi)] * dim)
+            res = optimize.minimize(objective, s, method="L-BFGS-B", bounds=[(lo, hi)] * dim)
             if best is None or res.fun < best.fun:
                 best = res
-        fac = self._factor(best.x)
-        if fac is None:
-            raise SurrogateError("kriging correlation matrix is not positive definite at the optimum")
-        c, beta, rho, sigma2 = fac
-        self.theta = np.exp(best.x)
-        self.beta = beta
-        self.gamma = linalg.solve_triangular(c.T, rho)  # R^-1 (y - F beta)
-        self.sigma2 = sigma2
-        self.likelihood_objective = float(best.fun)
-        del self._d2
+        return best
+
+    def fit(self, x: np.ndarray, y: np.ndarray) -> Kriging:
+        self._prepare(x, y)
+        best = self._maximise_likelihood(self._objective, self.x.shape[1])
+        self._finish(best.x, best.fun)
         return self
+
+    @classmethod
+    def fit_shared(cls, x: np.ndarray, ys: list[np.ndarray], options: KrigingOptions | None = None) -> list[Kriging]:
+        """Fit several outputs at the same points with one theta, maximising the sum of
+        their concentrated log-likelihoods (each keeps its own trend and variance)."""
+        models = [cls(options) for _ in ys]
+        for m, y in zip(models, ys, strict=True):
+            m._prepare(x, y)
+        best = models[0]._maximise_likelihood(lambda lt: sum(m._objective(lt) for m in models), x.shape[1])
+        for m in models:
+            m._finish(best.x, m._objective(best.x))
+        return models
 
     # -- prediction
     def _corr(self, x: np.ndarray) -> np.ndarray:

@@ -122,7 +122,28 @@ class _KrigingStack:
                 raise SurrogateError("kriging fields must share their training points")
         self.theta = np.stack([k.theta for k in models])  # (f, 2)
         gamma = np.stack([k.gamma for k in models])  # (f, m)
-        self.g2 = np.ascontiguousarray(np.stack([gamma, gamma * self.xt[None, :, 0]], axis=2))  # (f, m, 2)
+        # Fields fitted with a shared theta share their correlation exponentials: group
+        # them, and give each group a (m, 2 * slots) block of [gamma, gamma * u] columns.
+        groups: list[list[int]] = []
+        for f, th in enumerate(self.theta):
+            for g in groups:
+                if np.array_equal(self.theta[g[0]], th):
+                    g.append(f)
+                    break
+            else:
+                groups.append([f])
+        slots = max(len(g) for g in groups)
+        m = len(self.xt)
+        g2 = np.zeros((len(groups), m, 2 * slots))
+        self.f_group = np.empty(len(models), np.intp)
+        self.f_col = np.empty(len(models), np.intp)
+        for gi, g in enumerate(groups):
+            for sj, f in enumerate(g):
+                g2[gi, :, 2 * sj] = gamma[f]
+                g2[gi, :, 2 * sj + 1] = gamma[f] * self.xt[:, 0]
+                self.f_group[f], self.f_col[f] = gi, 2 * sj
+        self.g2 = g2
+        self.neg_theta = -np.stack([self.theta[g[0]] for g in groups])  # (groups, 2)
         self.beta = np.stack([k.beta for k in models], axis=1)  # (p, f)
         self.exps = models[0].exps
         self.mean = np.array([k.mean for k in models])
@@ -131,66 +152,80 @@ class _KrigingStack:
         self.eu, self.ev = e[:, 0], e[:, 1]
         self.ux, self.vx = np.ascontiguousarray(self.xt[:, 0]), np.ascontiguousarray(self.xt[:, 1])
         self.deg = int(e.sum(axis=1).max()) if len(e) else 0
-        self.neg_theta = -self.theta
         self.two_theta_u = 2.0 * self.theta[:, 0]
-        self._x2 = np.empty((2, len(self.xt)))
+        self._x2 = np.empty((2, m))
+        self.exps_list = [(int(i), int(j)) for i, j in e]
+        nf = len(models)
+        w1 = np.zeros((len(groups) * m, 3 * nf))
+        for f in range(nf):
+            rows = slice(self.f_group[f] * m, (self.f_group[f] + 1) * m)
+            w1[rows, f] = gamma[f]
+            w1[rows, nf + f] = -2.0 * self.theta[f, 0] * gamma[f]
+            w1[rows, 2 * nf + f] = 2.0 * self.theta[f, 0] * gamma[f] * self.xt[:, 0]
+        self.w1 = w1
 
     def __call__(self, u: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """Field values (n, f) and d/du (n, f) at scaled inputs u (n, 2)."""
         n = len(u)
         val = np.empty((n, len(self.mean)))
         dval = np.empty_like(val)
-        nf, m = self.theta.shape[0], len(self.ux)
+        ng, m = self.neg_theta.shape[0], len(self.ux)
         cmax = min(n, _CHUNK)
         sq = np.empty((2, cmax * m))
-        arg = np.empty((nf, cmax * m))
+        arg = np.empty((ng, cmax * m))
+        fg, fc = self.f_group, self.f_col
         for a in range(0, n, _CHUNK):
             uc = u[a:a + _CHUNK]
             c = len(uc)
             x2 = sq[:, : c * m].reshape(2, c, m)
             # Squared distances to the training points, then theta-weighted sums for all
-            # fields in one matrix product: arg[f] = -theta_fu du^2 - theta_fv dv^2.
+            # groups in one matrix product: arg[g] = -theta_gu du^2 - theta_gv dv^2.
             np.subtract(uc[:, 0:1], self.ux, out=x2[0])
             np.subtract(uc[:, 1:2], self.vx, out=x2[1])
             np.multiply(x2, x2, out=x2)
             r = arg[:, : c * m]
             np.matmul(self.neg_theta, sq[:, : c * m], out=r)
-            # exp(-60) ~ 1e-26 of a weight: negligible, and it keeps exp off the slow
-            # underflow path of far-away training points.
+            # exp(-60) ~ 1e-26 of a weight: negligible, and it keeps exp off its slow
+            # path for the large arguments of far-away training points.
             np.maximum(r, -60.0, out=r)
             np.exp(r, out=r)
-            rg = np.matmul(r.reshape(nf, c, m), self.g2)  # (f, c, 2)
+            rg = np.matmul(r.reshape(ng, c, m), self.g2)  # (groups, c, 2 * slots)
+            rv, ru = rg[fg, :, fc].T, rg[fg, :, fc + 1].T  # (c, f)
             mono, dmono = _trend(uc, self.eu, self.ev, self.deg)
-            val[a:a + c] = mono @ self.beta + rg[:, :, 0].T
-            dval[a:a + c] = dmono @ self.beta - self.two_theta_u * (uc[:, 0:1] * rg[:, :, 0].T - rg[:, :, 1].T)
+            val[a:a + c] = mono @ self.beta + rv
+            dval[a:a + c] = dmono @ self.beta - self.two_theta_u * (uc[:, 0:1] * rv - ru)
         return self.mean + self.std * val, self.std * dval
 
     def single(self, u: float, v: float) -> tuple[np.ndarray, np.ndarray]:
-        """Field values (f,) and d/du (f,) at one scaled input (the dynamics' hot path)."""
+        """Field values (f,) and d/du (f,) at one scaled input (the dynamics' hot path).
+
+        The Kriging sums are one product with the stacked weights ``w1``:
+        value = sum r gamma, d/du = u sum r (-2 theta_u gamma) + sum r (2 theta_u gamma U).
+        """
         x2 = self._x2
         np.subtract(u, self.ux, out=x2[0])
         np.subtract(v, self.vx, out=x2[1])
         np.multiply(x2, x2, out=x2)
-        r = self.neg_theta @ x2  # (f, m)
+        r = self.neg_theta @ x2  # (groups, m)
+        np.maximum(r, -60.0, out=r)
         np.exp(r, out=r)
-        rg = np.matmul(r[:, None, :], self.g2)[:, 0, :]  # (f, 2)
-        mono, dmono = _scalar_trend(u, v, self.eu, self.ev, self.deg)
-        val = mono @ self.beta + rg[:, 0]
-        dval = dmono @ self.beta - self.two_theta_u * (u * rg[:, 0] - rg[:, 1])
+        t = r.ravel() @ self.w1  # (3 f,)
+        tr = _scalar_trend(u, v, self.exps_list, self.deg) @ self.beta  # (2, f)
+        nf = len(self.mean)
+        val = tr[0] + t[:nf]
+        dval = tr[1] + u * t[nf:2 * nf] + t[2 * nf:]
         return self.mean + self.std * val, self.std * dval
 
 
-def _scalar_trend(u: float, v: float, eu: np.ndarray, ev: np.ndarray, deg: int) -> tuple[np.ndarray, np.ndarray]:
+def _scalar_trend(u: float, v: float, exps: list[tuple[int, int]], deg: int) -> np.ndarray:
+    """Monomials u^i v^j and their d/du at one point, (2, p)."""
     pu = [1.0]
     pv = [1.0]
     for _ in range(deg):
         pu.append(pu[-1] * u)
         pv.append(pv[-1] * v)
-    pu_a, pv_a = np.array(pu), np.array(pv)
-    pvs = pv_a[ev]
-    mono = pu_a[eu] * pvs
-    dmono = eu * pu_a[np.maximum(eu - 1, 0)] * pvs
-    return mono, dmono
+    return np.array([[pu[i] * pv[j] for i, j in exps],
+                     [i * pu[i - 1] * pv[j] if i else 0.0 for i, j in exps]])
 
 
 class _PolyFourierStack:
@@ -210,8 +245,11 @@ class _PolyFourierStack:
         e = self.exps
         self.eu, self.ev = e[:, 0], e[:, 1]
         self.deg = int(e.sum(axis=1).max()) if len(e) else 0
-        # Harmonic coefficients per field: (H, 8, f).
+        self.exps_list = [(int(i), int(j)) for i, j in e]
+        # Harmonic coefficients per field: (H, 8, f), and per field as scalars for single().
         self.harm = self.coef[self.np_poly:].reshape(self.harmonics, 8, -1) if self.harmonics else None
+        self.harm_list = [[(h * self.omega[f, 0], h * self.omega[f, 1], *self.harm[h - 1][:, f].tolist())
+                           for h in range(1, self.harmonics + 1)] for f in range(len(models))]
 
     def __call__(self, u: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         uu, vv = u[:, 0:1], u[:, 1:2]
@@ -230,19 +268,18 @@ class _PolyFourierStack:
         return self.mean + self.std * val, self.std * dval
 
     def single(self, u: float, v: float) -> tuple[np.ndarray, np.ndarray]:
-        mono, dmono = _scalar_trend(u, v, self.eu, self.ev, self.deg)
-        val = mono @ self.poly
-        dval = dmono @ self.poly
-        for h in range(1, self.harmonics + 1):
-            wu = h * self.omega[:, 0]
-            au, av = u * wu, v * (h * self.omega[:, 1])
-            cu, su, cv, sv = np.cos(au), np.sin(au), np.cos(av), np.sin(av)
-            c = self.harm[h - 1]  # (8, f)
-            basis = np.array([cu, su, cv, sv, cu * cv, cu * sv, su * cv, su * sv])
-            dbasis = np.array([-su, cu, 0.0 * su, 0.0 * su, -su * cv, -su * sv, cu * cv, cu * sv])
-            val = val + (basis * c).sum(axis=0)
-            dval = dval + wu * (dbasis * c).sum(axis=0)
-        return self.mean + self.std * val, self.std * dval
+        """One scaled input: the trend as one product, the harmonics in scalar arithmetic."""
+        tr = _scalar_trend(u, v, self.exps_list, self.deg) @ self.poly
+        val, dval = tr[0].tolist(), tr[1].tolist()
+        cos, sin = math.cos, math.sin
+        for f, terms in enumerate(self.harm_list):
+            for wu, wv, c0, c1, c2, c3, c4, c5, c6, c7 in terms:
+                cu, su, cv, sv = cos(wu * u), sin(wu * u), cos(wv * v), sin(wv * v)
+                p = c0 + c4 * cv + c5 * sv
+                q = c1 + c6 * cv + c7 * sv
+                val[f] += cu * p + su * q + c2 * cv + c3 * sv
+                dval[f] += wu * (cu * q - su * p)
+        return self.mean + self.std * np.array(val), self.std * np.array(dval)
 
 
 class SurrogateContact:
@@ -267,7 +304,8 @@ class SurrogateContact:
         """The fields at (x_t, z_r), with k (not log k) added."""
         vals, _ = self._stack(self.domain.scale(np.atleast_1d(x), np.atleast_1d(zr)))
         out = {f: vals[:, i] for i, f in enumerate(FIELDS)}
-        out["k"] = np.exp(out["log_f"] - out["n"] * math.log(D_REF))
+        with np.errstate(over="ignore"):  # far outside the domain the extrapolation may overflow
+            out["k"] = np.exp(out["log_f"] - out["n"] * math.log(D_REF))
         return out
 
     def evaluate(self, x: np.ndarray, y: np.ndarray, zr: np.ndarray) -> BatchLoads:
@@ -280,11 +318,12 @@ class SurrogateContact:
         vals, dvals = self._stack(self.domain.scale(x, zr))
         dvals = dvals * self._dudx
         logf, n, ymax, ratio, arm = vals.T
-        dlogf, dn, dymax, dratio, darm = dvals.T
+        dlogf, dn, dymax, dratio, _darm = dvals.T
         d = ymax - y
         touch = d > 0
         lr = np.log(np.where(touch, d, 1.0) / D_REF)
-        pw = np.exp(logf + n * lr)  # k d^n = F_ref (d / d_ref)^n
+        with np.errstate(over="ignore"):  # only far outside the domain (flagged by in_domain)
+            pw = np.exp(logf + n * lr)  # k d^n = F_ref (d / d_ref)^n
         fy = np.where(touch, pw, 0.0)
         dfy_dd = np.where(touch, n * pw / np.where(touch, d, 1.0), 0.0)
         dfy_dy = -dfy_dd
@@ -409,7 +448,8 @@ def load_surrogate(model_dir: str | Path, family: str) -> SurrogateContact:
                 k = sur["kriging"]
                 opts = KrigingConfig(trend_degree=int(k["trend_degree"]), theta0=float(k["theta0"]),
                                      theta_bounds=tuple(k["theta_bounds"]), nugget=float(k["nugget"]),
-                                     starts=int(k["starts"]))
+                                     starts=int(k["starts"]),
+                                     shared_length_scales=tuple(tuple(g) for g in k["shared_length_scales"]))
                 arrays[f"{name}.exps"] = arrays[f"{name}.exps"].astype(np.int64)
                 fields[name] = Kriging.from_arrays(arrays, f"{name}.", opts)
             else:

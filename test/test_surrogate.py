@@ -1,0 +1,327 @@
+"""Surrogates: Hertz point fits, Kriging, poly-Fourier, the backend and its model files."""
+
+from __future__ import annotations
+
+import json
+import math
+import zipfile
+
+import numpy as np
+import pytest
+from scipy.stats import qmc
+
+from knee_contact.config import KrigingConfig, PolyFourierConfig, load_config
+from knee_contact.surrogate import FIELDS, Kriging, PolyFourier, SurrogateError, load_surrogate
+from knee_contact.surrogate.build import build_surrogate
+from knee_contact.surrogate.hertz import fit_hertz
+
+SMALL = {
+    "contact": {"regions": {
+        "medial": {"x_mm": [-26.0, 26.0], "z_mm": [-34.0, -8.0], "cells": [50, 40]},
+        "lateral": {"x_mm": [-26.0, 26.0], "z_mm": [8.0, 34.0], "cells": [50, 40]}}},
+    "surrogate": {"points": 40, "loads_n": [10.0, 1010.0, 2010.0, 3010.0], "holdout_poses": 30,
+                  "workers": 2, "kriging": {"starts": 2}},
+}
+
+
+def _lhs(n: int, seed: int = 3) -> np.ndarray:
+    return qmc.LatinHypercube(d=2, rng=np.random.default_rng(seed)).random(n) * 2 - 1
+
+
+# ----------------------------------------------------------------------- Hertz fit
+@pytest.mark.parametrize("k,n,y_max", [(6.5e10, 2.0, 0.0200), (3.0e8, 1.5, 0.0213), (1e12, 2.3, 0.0199)])
+def test_hertz_fit_recovers_exact_parameters(k, n, y_max):
+    loads = np.array([10.0, 510.0, 1010.0, 1510.0, 2010.0, 2510.0, 3010.0])
+    y = y_max - (loads / k) ** (1.0 / n)
+    fit = fit_hertz(y, loads)
+    assert fit.ok, fit.message
+    assert fit.n == pytest.approx(n, rel=1e-6)
+    assert fit.k == pytest.approx(k, rel=1e-5)
+    assert fit.y_max == pytest.approx(y_max, abs=1e-10)
+    assert fit.rel_rms_residual < 1e-8
+
+
+def test_hertz_fit_reports_bad_data():
+    assert not fit_hertz(np.array([0.02, 0.019]), np.array([10.0, 20.0])).ok
+    bad = fit_hertz(np.array([0.02, 0.0199, 0.0198]), np.array([10.0, -5.0, 30.0]))
+    assert not bad.ok and "positive" in bad.message
+    # Force that rises linearly then saturates is no Hertzian curve.
+    y = np.linspace(0.0200, 0.0194, 7)
+    f = np.array([10.0, 1500, 2900, 3000, 3005, 3008, 3010])
+    res = fit_hertz(y, f, max_rel_rms=0.01)
+    assert not res.ok and res.message != "ok"
+
+
+# ----------------------------------------------------------------------- Kriging
+def test_kriging_interpolates_its_training_points():
+    x = _lhs(60)
+    rough = np.sin(6 * x[:, 0]) * np.cos(5 * x[:, 1])
+    exact = Kriging(KrigingConfig(nugget=0.0)).fit(x, rough)
+    assert np.max(np.abs(exact.predict(x) - rough)) < 1e-8 * np.ptp(rough)
+    # With a nugget lambda (plus 10 eps m for conditioning), (R + lambda I) gamma = y - F beta:
+    # the prediction at a training point misses it by exactly lambda * gamma_i
+    # (standardised units), which is what "interpolates" means in floating point.
+    y = np.sin(2 * x[:, 0]) + np.cos(3 * x[:, 1]) * x[:, 0]
+    k = Kriging(KrigingConfig(nugget=1e-6)).fit(x, y)
+    lam = 1e-6 + 10 * np.finfo(float).eps * len(x)
+    assert k.predict(x) - y == pytest.approx(-lam * k.gamma * k.std, rel=1e-6, abs=1e-13)
+
+
+def test_kriging_recovers_a_smooth_function():
+    def f(p):
+        return np.exp(-p[:, 0] ** 2) * np.sin(2.5 * p[:, 1]) + 0.3 * p[:, 0] * p[:, 1]
+
+    x = _lhs(120)
+    k = Kriging(KrigingConfig()).fit(x, f(x))
+    test = np.random.default_rng(9).uniform(-0.95, 0.95, (400, 2))
+    err = k.predict(test) - f(test)
+    assert np.sqrt(np.mean(err**2)) < 2e-3 * np.ptp(f(test))
+    assert np.all(k.theta > 0)
+
+
+def test_kriging_quartic_trend_absorbs_a_quartic():
+    x = _lhs(40)
+    y = 1 + x[:, 0] - 2 * x[:, 1] ** 2 + x[:, 0] ** 3 * x[:, 1] + 0.5 * x[:, 1] ** 4
+    k = Kriging(KrigingConfig(trend_degree=4)).fit(x, y)
+    test = np.random.default_rng(2).uniform(-1, 1, (100, 2))
+    yt = 1 + test[:, 0] - 2 * test[:, 1] ** 2 + test[:, 0] ** 3 * test[:, 1] + 0.5 * test[:, 1] ** 4
+    assert np.max(np.abs(k.predict(test) - yt)) < 1e-6
+
+
+def test_kriging_needs_more_points_than_trend_terms():
+    with pytest.raises(SurrogateError, match="needs more than 15 points"):
+        Kriging(KrigingConfig()).fit(_lhs(10), np.zeros(10))
+
+
+# ----------------------------------------------------------------------- poly-Fourier
+def test_polyfourier_is_exact_on_its_basis():
+    x = _lhs(50)
+    opts = PolyFourierConfig(fit_frequency=False, period=2.0)
+    pf = PolyFourier(opts)
+    coef = np.random.default_rng(4).normal(size=pf.basis(x[:1]).shape[1])
+    y = pf.basis(x) @ coef
+    pf.fit(x, y)
+    test = np.random.default_rng(5).uniform(-1, 1, (100, 2))
+    assert np.max(np.abs(pf.predict(test) - PolyFourier(opts).basis(test) @ coef)) < 1e-8 * np.ptp(y)
+    assert np.max(np.abs(pf.leave_one_out())) < 1e-8 * np.ptp(y)
+
+
+def test_polyfourier_fitted_frequency_finds_the_harmonic():
+    x = _lhs(80)
+    y = 0.2 * x[:, 0] + np.sin(3.0 * x[:, 1])  # in the basis for w_v = 3
+    pf = PolyFourier(PolyFourierConfig(fit_frequency=True)).fit(x, y)
+    assert pf.omega[1] == pytest.approx(3.0, rel=1e-3)
+    assert np.sqrt(np.mean(pf.leave_one_out() ** 2)) < 1e-6
+
+
+@pytest.mark.parametrize("model", ["kriging", "polyfourier"])
+def test_field_gradients_match_finite_differences(model):
+    x = _lhs(60)
+    y = np.sin(2 * x[:, 0]) * np.cos(x[:, 1])
+    m = Kriging(KrigingConfig()).fit(x, y) if model == "kriging" else PolyFourier().fit(x, y)
+    p = np.random.default_rng(1).uniform(-0.9, 0.9, (20, 2))
+    g = m.predict_gradient(p)
+    for a in range(2):
+        e = np.zeros(2)
+        e[a] = 1e-4  # central differences: O(h^2) truncation, well above round-off
+        fd = (m.predict(p + e) - m.predict(p - e)) / 2e-4
+        assert np.allclose(g[:, a], fd, rtol=1e-5, atol=1e-6)
+
+
+# ----------------------------------------------------------------------- build + backend
+@pytest.fixture(scope="module")
+def small_model(tmp_path_factory):
+    cfg = load_config(overrides=SMALL)
+    out = tmp_path_factory.mktemp("model")
+    rep = build_surrogate(cfg, out, progress=False)
+    return cfg, out, rep
+
+
+def test_build_reports_analyses_fits_and_holdout(small_model):
+    cfg, out, rep = small_model
+    assert rep["static_analyses"] == 40 * 4
+    assert rep["failed_fits"] == []
+    assert rep["fitted_points"] == 40
+    for fam in ("kriging", "polyfourier"):
+        h = rep["holdout"][fam]
+        assert 0 <= h["fy_rel_rms"] < 1 and 0 <= h["fx_rel_rms"]
+        assert set(rep["loo"][fam]) == set(FIELDS)
+    samples = np.load(out / "samples.npz", allow_pickle=False)
+    assert samples["fy"] == pytest.approx(samples["load"], rel=1e-6)
+    meta = json.loads((out / "model.json").read_text())
+    assert meta["config_hash"] and meta["versions"]["numpy"] == np.__version__
+
+
+def test_build_reuses_a_matching_directory_and_rebuilds_on_change(small_model, tmp_path):
+    cfg, out, rep = small_model
+    again = build_surrogate(cfg, out, progress=False)
+    assert again["reused"] and again["static_analyses"] == rep["static_analyses"]
+    changed = load_config(overrides={**SMALL, "surrogate": {**SMALL["surrogate"], "points": 30}})
+    new = build_surrogate(changed, tmp_path / "m2", progress=False)
+    assert not new["reused"] and new["static_analyses"] == 30 * 4
+
+
+@pytest.mark.parametrize("family", ["kriging", "polyfourier"])
+def test_backend_jacobian_matches_finite_differences(small_model, family):
+    _, out, _ = small_model
+    s = load_surrogate(out, family)
+    rng = np.random.default_rng(11)
+    x = rng.uniform(-5e-3, 2e-3, 30)
+    zr = np.radians(rng.uniform(0, 60, 30))
+    y = s.field_values(x, zr)["y_max"] - rng.uniform(2e-5, 2e-4, 30)
+    b = s.evaluate(x, y, zr)
+    h = 1e-8
+    px, mx = s.evaluate(x + h, y, zr), s.evaluate(x - h, y, zr)
+    py, my = s.evaluate(x, y + h, zr), s.evaluate(x, y - h, zr)
+    for ana, num in ((b.dfy_dx, (px.fy - mx.fy) / (2 * h)), (b.dfx_dx, (px.fx - mx.fx) / (2 * h)),
+                     (b.dfy_dy, (py.fy - my.fy) / (2 * h)), (b.dfx_dy, (py.fx - my.fx) / (2 * h))):
+        assert np.allclose(ana, num, rtol=1e-4, atol=1e-3 * np.abs(b.dfy_dy).max() * 1e-3)
+    # The scalar hot path gives the batch's numbers.
+    one = np.array([s.force(a, c, d) for a, c, d in zip(x, y, zr, strict=True)])
+    ref = np.stack([b.fx, b.fy, b.mz, b.dfx_dx, b.dfx_dy, b.dfy_dx, b.dfy_dy], axis=1)
+    assert np.allclose(one, ref, rtol=1e-9, atol=1e-9)
+
+
+def test_backend_zero_out_of_contact_and_domain_flag(small_model):
+    _, out, _ = small_model
+    s = load_surrogate(out, "kriging")
+    x, zr = np.array([0.0, 0.0, 0.05]), np.radians([30.0, 30.0, 30.0])
+    ymax = s.field_values(x, zr)["y_max"]
+    b = s.evaluate(x, ymax + np.array([1e-4, -1e-4, -1e-4]), zr)
+    assert b.fy[0] == 0 and b.fx[0] == 0 and b.dfy_dy[0] == 0
+    assert b.fy[1] > 0 and b.dfy_dy[1] < 0
+    assert b.in_domain.tolist() == [True, True, False]
+
+
+def test_surrogate_agrees_with_ef_at_a_static_pose(small_model):
+    from knee_contact.ef import ef_model_from_config
+    from knee_contact.static import static_analysis
+
+    cfg, out, _ = small_model
+    (res,) = static_analysis(ef_model_from_config(cfg), -0.001, math.radians(35), [1500.0])
+    fy = load_surrogate(out, "kriging").loads(res.x, res.y, res.z_r).fy
+    assert fy == pytest.approx(1500.0, rel=0.05)
+
+
+# ----------------------------------------------------------------------- model files
+@pytest.mark.parametrize("family", ["kriging", "polyfourier"])
+def test_model_round_trip_gives_identical_predictions(small_model, family, tmp_path):
+    import shutil
+
+    _, out, _ = small_model
+    copy = tmp_path / "copy"
+    shutil.copytree(out, copy)
+    a, b = load_surrogate(out, family), load_surrogate(copy, family)
+    x = np.linspace(-5e-3, 2e-3, 17)
+    zr = np.linspace(0.0, 1.0, 17)
+    y = a.field_values(x, zr)["y_max"] - 1e-4
+    ra, rb = a.evaluate(x, y, zr), b.evaluate(x, y, zr)
+    assert np.array_equal(ra.fy, rb.fy) and np.array_equal(ra.fx, rb.fx)
+
+
+def _copy(out, tmp_path):
+    import shutil
+
+    dst = tmp_path / "m"
+    shutil.copytree(out, dst)
+    return dst
+
+
+def test_tampered_array_is_refused(small_model, tmp_path):
+    _, out, _ = small_model
+    m = _copy(out, tmp_path)
+    arrays = dict(np.load(m / "kriging.npz"))
+    arrays["y_max.beta"] = arrays["y_max.beta"] * 1.01
+    np.savez(m / "kriging.npz", **arrays)
+    with pytest.raises(SurrogateError, match="SHA-256"):
+        load_surrogate(m, "kriging")
+
+
+def test_truncated_file_is_refused(small_model, tmp_path):
+    _, out, _ = small_model
+    m = _copy(out, tmp_path)
+    data = (m / "polyfourier.npz").read_bytes()
+    (m / "polyfourier.npz").write_bytes(data[: len(data) // 2])
+    with pytest.raises(SurrogateError, match="SHA-256"):
+        load_surrogate(m, "polyfourier")
+
+
+def test_pickle_inside_npz_is_refused_even_with_a_matching_hash(small_model, tmp_path):
+    import hashlib
+
+    _, out, _ = small_model
+    m = _copy(out, tmp_path)
+    arrays = dict(np.load(m / "kriging.npz"))
+    arrays["evil"] = np.array([{"a": 1}], dtype=object)
+    np.savez(m / "kriging.npz", **arrays)
+    meta = json.loads((m / "model.json").read_text())
+    meta["files"]["kriging"]["sha256"] = hashlib.sha256((m / "kriging.npz").read_bytes()).hexdigest()
+    (m / "model.json").write_text(json.dumps(meta))
+    with pytest.raises(SurrogateError, match="cannot be read as plain arrays"):
+        load_surrogate(m, "kriging")
+
+
+@pytest.mark.parametrize("edit,match", [
+    (lambda d: d.update(version=99), "format version 99"),
+    (lambda d: d.update(format="other"), "is not a knee_contact.surrogate file"),
+    (lambda d: d.pop("domain"), "lacks 'domain'"),
+    (lambda d: d["domain"].update(x=[0.01, -0.01]), "malformed"),
+])
+def test_bad_metadata_is_refused(small_model, tmp_path, edit, match):
+    _, out, _ = small_model
+    m = _copy(out, tmp_path)
+    meta = json.loads((m / "model.json").read_text())
+    edit(meta)
+    (m / "model.json").write_text(json.dumps(meta))
+    with pytest.raises(SurrogateError, match=match):
+        load_surrogate(m, "kriging")
+
+
+def test_wrong_shape_with_a_matching_hash_is_refused(small_model, tmp_path):
+    import hashlib
+
+    _, out, _ = small_model
+    m = _copy(out, tmp_path)
+    arrays = dict(np.load(m / "kriging.npz"))
+    arrays["n.gamma"] = arrays["n.gamma"][:-1]
+    np.savez(m / "kriging.npz", **arrays)
+    meta = json.loads((m / "model.json").read_text())
+    meta["files"]["kriging"]["sha256"] = hashlib.sha256((m / "kriging.npz").read_bytes()).hexdigest()
+    (m / "model.json").write_text(json.dumps(meta))
+    with pytest.raises(SurrogateError, match="shape"):
+        load_surrogate(m, "kriging")
+
+
+def test_missing_directory_and_files(small_model, tmp_path):
+    _, out, _ = small_model
+    with pytest.raises(SurrogateError, match="no model.json"):
+        load_surrogate(tmp_path, "kriging")
+    m = _copy(out, tmp_path)
+    (m / "kriging.npz").unlink()
+    with pytest.raises(SurrogateError, match="missing"):
+        load_surrogate(m, "kriging")
+    (m / "model.json").write_text("{not json")
+    with pytest.raises(SurrogateError, match="not valid JSON"):
+        load_surrogate(m, "kriging")
+    assert zipfile.is_zipfile(out / "kriging.npz")
+
+
+def test_cli_build_and_surrogate_loads(cli, tmp_path):
+    cfg = tmp_path / "small.yaml"
+    import yaml
+
+    cfg.write_text(yaml.safe_dump(SMALL))
+    r = cli("build-surrogate", "--config", str(cfg), "--out", str(tmp_path / "m"), "--json")
+    assert r.code == 0, r.err
+    rep = r.json()
+    assert rep["static_analyses"] == 160 and "kriging" in rep["holdout"] and rep["wall_s"] > 0
+    r = cli("loads", "--backend", "kriging", "--model", str(tmp_path / "m"), "--x-mm", "0", "--y-mm", "19.9",
+            "--flexion-deg", "30", "--json")
+    assert r.code == 0, r.err
+    d = r.json()
+    assert {"fx", "fy", "mz", "dfy_dy", "in_domain"} <= set(d) and d["fy"] > 0 and d["in_domain"]
+    r = cli("loads", "--backend", "polyfourier", "--x-mm", "0", "--y-mm", "19.9", "--flexion-deg", "30")
+    assert r.code == 2 and "needs --model" in r.err
+    r = cli("loads", "--backend", "kriging", "--model", str(tmp_path), "--x-mm", "0", "--y-mm", "19.9",
+            "--flexion-deg", "30")
+    assert r.code == 2 and "no model.json" in r.err and "Traceback" not in r.err
