@@ -138,7 +138,7 @@ def small_model(tmp_path_factory):
 
 
 def test_build_reports_analyses_fits_and_holdout(small_model):
-    cfg, out, rep = small_model
+    _, out, rep = small_model
     assert rep["static_analyses"] == 40 * 4
     assert rep["failed_fits"] == []
     assert rep["fitted_points"] == 40
@@ -294,7 +294,7 @@ def test_wrong_shape_with_a_matching_hash_is_refused(small_model, tmp_path):
 
 def test_missing_directory_and_files(small_model, tmp_path):
     _, out, _ = small_model
-    with pytest.raises(SurrogateError, match="no model.json"):
+    with pytest.raises(SurrogateError, match=r"no model\.json"):
         load_surrogate(tmp_path, "kriging")
     m = _copy(out, tmp_path)
     (m / "kriging.npz").unlink()
