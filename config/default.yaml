@@ -57,8 +57,10 @@ surrogate:
     theta_bounds: [1.0e-3, 1.0e3]
     nugget: 1.0e-10         # relative to the process variance; ~0 interpolates
     starts: 4
-    shared_length_scales:   # fields fitted with one theta (joint likelihood); they then
-      - [ratio, arm]        # share the correlation exponentials when evaluated
+    # Fields fitted with one theta by their joint likelihood, as DACE fits a multi-column
+    # response; they then share the correlation exponentials when evaluated.
+    shared_length_scales:
+      - [log_f, n, y_max, ratio, arm]
   polyfourier:              # cubic polynomial + one Fourier harmonic per input
     poly_degree: 3
     harmonics: 1
@@ -78,7 +80,7 @@ dynamics:
   ap_neutral_mm: 0.0            # x_t at which the restraint is relaxed
   damping_x_ns_per_m: 1000.0    # viscous damping on x_t (about 0.7 of critical in stance)
   damping_y_ns_per_m: 10000.0   # viscous damping on y_t (about 0.7 of critical at peak load)
-  method: BDF                   # BDF | Radau (scipy solve_ivp, implicit, stiff)
+  method: LSODA                 # LSODA (odeint: BDF when stiff, Adams otherwise) | BDF | Radau (solve_ivp)
   rtol: 1.0e-6
   atol_m: 1.0e-9                # absolute tolerance on x_t, y_t
   atol_m_per_s: 1.0e-6          # absolute tolerance on their velocities

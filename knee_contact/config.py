@@ -198,7 +198,7 @@ class KrigingConfig:
     theta_bounds: tuple[float, float] = (1e-3, 1e3)
     nugget: float = 1e-10
     starts: int = 4
-    shared_length_scales: tuple[tuple[str, ...], ...] = (("ratio", "arm"),)
+    shared_length_scales: tuple[tuple[str, ...], ...] = (("log_f", "n", "y_max", "ratio", "arm"),)
 
     def validate(self, path: str = "surrogate.kriging") -> None:
         fields = ("log_f", "n", "y_max", "ratio", "arm")
@@ -272,7 +272,7 @@ class DynamicsConfig:
     ap_neutral_mm: float = 0.0
     damping_x_ns_per_m: float = 1000.0
     damping_y_ns_per_m: float = 10000.0
-    method: Literal["BDF", "Radau"] = "BDF"
+    method: Literal["LSODA", "BDF", "Radau"] = "LSODA"
     rtol: float = 1e-6
     atol_m: float = 1e-9
     atol_m_per_s: float = 1e-6

@@ -13,13 +13,14 @@ backend's partial derivatives. The run starts from static equilibrium at t = 0.
 
 from __future__ import annotations
 
+import math
 import time
 from dataclasses import dataclass, field
 from typing import Any, Protocol
 
 import numpy as np
 from scipy import optimize
-from scipy.integrate import solve_ivp
+from scipy.integrate import odeint, solve_ivp
 
 from .config import DynamicsConfig
 from .errors import KneeContactError
@@ -68,6 +69,10 @@ class SurrogateBackend:
     def force(self, x: float, y: float, zr: float):
         return self.s.force(x, y, zr)
 
+    def force_batch(self, x: np.ndarray, y: np.ndarray, zr: np.ndarray) -> np.ndarray:
+        b = self.s.evaluate(x, y, zr)
+        return np.stack([b.fx, b.fy, b.mz], axis=1)
+
     def in_domain(self, x: np.ndarray, zr: np.ndarray) -> np.ndarray:
         return self.s.domain.contains(np.asarray(x), np.asarray(zr))
 
@@ -104,38 +109,40 @@ class GaitSimulation:
         self.cx = dyn.damping_x_ns_per_m
         self.cy = dyn.damping_y_ns_per_m
         self.evaluations = 0
-        self._cache_key: tuple[float, float, float] | None = None
+        self._cx_ = self._cy_ = self._cz_ = math.nan
         self._cache: tuple[float, ...] = ()
+        self._backend_force = backend.force
+        self._sampler = gait.sampler()
 
     def _force(self, x: float, y: float, zr: float) -> tuple[float, ...]:
-        key = (x, y, zr)
-        if key != self._cache_key:
-            self._cache = self.backend.force(x, y, zr)
-            self._cache_key = key
+        # The integrator asks for the Jacobian at the point of its last right-hand side.
+        if x != self._cx_ or y != self._cy_ or zr != self._cz_:
+            self._cache = self._backend_force(x, y, zr)
+            self._cx_, self._cy_, self._cz_ = x, y, zr
             self.evaluations += 1
         return self._cache
 
     def _inputs(self, t: float) -> tuple[float, float, float]:
-        g = self.gait
-        tt = t % g.period
-        return float(g.flexion(tt)), float(g.ap(tt)), -float(g.axial(tt))
+        zr, _, fax, fay = self._sampler(t)
+        return zr, fax, fay
 
-    def rhs(self, t: float, s: np.ndarray) -> np.ndarray:
-        zr, fax, fay = self._inputs(t)
-        x, y, vx, vy = s
-        f = self._force(float(x), float(y), zr)
+    def rhs(self, t: float, s) -> list[float]:
+        zr, _, fax, fay = self._sampler(t)
+        x, y, vx, vy = s.tolist()
+        f = self._force(x, y, zr)
         m = self.m
-        return np.array([vx, vy, (f[0] + fax - self.k_ap * (x - self.x0) - self.cx * vx) / m,
-                         (f[1] + fay - self.cy * vy) / m])
+        return [vx, vy, (f[0] + fax - self.k_ap * (x - self.x0) - self.cx * vx) / m,
+                (f[1] + fay - self.cy * vy) / m]
 
-    def jac(self, t: float, s: np.ndarray) -> np.ndarray:
-        zr, _, _ = self._inputs(t)
-        f = self._force(float(s[0]), float(s[1]), zr)
+    def jac(self, t: float, s) -> list[list[float]]:
+        zr = self._sampler(t)[0]
+        x, y = s[:2].tolist()
+        f = self._force(x, y, zr)
         m = self.m
-        return np.array([[0.0, 0.0, 1.0, 0.0],
-                         [0.0, 0.0, 0.0, 1.0],
-                         [(f[3] - self.k_ap) / m, f[4] / m, -self.cx / m, 0.0],
-                         [f[5] / m, f[6] / m, 0.0, -self.cy / m]])
+        return [[0.0, 0.0, 1.0, 0.0],
+                [0.0, 0.0, 0.0, 1.0],
+                [(f[3] - self.k_ap) / m, f[4] / m, -self.cx / m, 0.0],
+                [f[5] / m, f[6] / m, 0.0, -self.cy / m]]
 
     def equilibrium(self, t: float = 0.0, guess: tuple[float, float] | None = None) -> tuple[float, float]:
         """(x_t, y_t) in static equilibrium at time t, zero velocity."""
@@ -152,7 +159,9 @@ class GaitSimulation:
         p0 = np.array(guess if guess is not None else self._guess(zr, -fay))
         sol = optimize.root(res, p0, jac=jac, method="hybr", options={"xtol": 1e-13})
         r = res(sol.x)
-        if not sol.success or abs(r[1]) > 1e-6 * max(1.0, -fay) + 1e-6 or abs(r[0]) > 1e-3:
+        # Judged by the residual: hybr may stop with "not making good progress" at a
+        # root that is already exact to round-off.
+        if abs(r[1]) > 1e-6 * max(1.0, -fay) + 1e-6 or abs(r[0]) > 1e-6 * max(1.0, -fay) + 1e-6:
             raise DynamicsError(f"no static equilibrium at t = {t:g} s: {sol.message} (residual {r.tolist()} N)")
         return float(sol.x[0]), float(sol.x[1])
 
@@ -175,19 +184,17 @@ class GaitSimulation:
         n_out = round(g.period / dyn.output_step_s) + 1
         t_eval = np.linspace(0.0, g.period, n_out)
         atol = np.array([dyn.atol_m, dyn.atol_m, dyn.atol_m_per_s, dyn.atol_m_per_s])
+        s0 = np.array([x0, y0, 0.0, 0.0])
         try:
-            sol = solve_ivp(self.rhs, (0.0, g.period), np.array([x0, y0, 0.0, 0.0]), method=dyn.method,
-                            t_eval=t_eval, jac=self.jac, rtol=dyn.rtol, atol=atol, max_step=dyn.max_step_s)
+            t_out, states, stats = _INTEGRATORS[dyn.method](self, s0, t_eval, atol)
         except KneeContactError as e:
             raise DynamicsError(f"integration stopped: {e}") from None
-        if sol.status != 0:
-            raise DynamicsError(f"solver {dyn.method} failed at t = {sol.t[-1]:.6g} s: {sol.message}")
         integ_evals = self.evaluations
-        x, y, vx, vy = sol.y
-        zr = np.asarray(g.z_r(sol.t))
-        vz = np.asarray(g.z_r(sol.t, 1))
-        forces = np.array([self._force(float(a), float(b), float(c)) for a, b, c in zip(x, y, zr, strict=True)])
-        afx, afy = g.applied(sol.t)
+        x, y, vx, vy = states
+        zr = np.asarray(g.z_r(t_out))
+        vz = np.asarray(g.z_r(t_out, 1))
+        forces = self._output_forces(x, y, zr)
+        afx, afy = g.applied(t_out)
         cpu, wall = time.process_time() - cpu0, time.perf_counter() - wall0
         inside = self.backend.in_domain(x, zr)
         info = {
@@ -196,15 +203,56 @@ class GaitSimulation:
             "cpu_s": cpu, "wall_s": wall,
             "force_evaluations": self.evaluations,
             "integration_evaluations": integ_evals,
-            "rhs_calls": int(sol.nfev), "jacobian_calls": int(sol.njev), "lu_decompositions": int(sol.nlu),
-            "solver": dyn.method, "solver_status": int(sol.status), "solver_message": str(sol.message),
-            "samples": len(sol.t),
+            **stats,
+            "solver": dyn.method,
+            "samples": len(t_out),
             "in_domain": bool(np.all(inside)), "in_domain_fraction": float(np.mean(inside)),
             "initial_state": {"x_t": x0, "y_t": y0},
             "gait": g.source,
         }
-        return Trajectory(sol.t, x, y, zr, vx, vy, vz, forces[:, 0], forces[:, 1], forces[:, 2],
+        return Trajectory(t_out, x, y, zr, vx, vy, vz, forces[:, 0], forces[:, 1], forces[:, 2],
                           np.asarray(afx, float), np.asarray(afy, float), info)
+
+
+    def _output_forces(self, x: np.ndarray, y: np.ndarray, zr: np.ndarray) -> np.ndarray:
+        """(n, 3) contact F_x, F_y, M_z on the output grid, batched where the backend can."""
+        batch = getattr(self.backend, "force_batch", None)
+        if batch is not None:
+            self.evaluations += len(x)
+            return batch(x, y, zr)
+        return np.array([self._force(float(a), float(b), float(c))[:3] for a, b, c in zip(x, y, zr, strict=True)])
+
+
+def _solve_ivp(sim: GaitSimulation, s0: np.ndarray, t_eval: np.ndarray, atol: np.ndarray):
+    dyn = sim.dyn
+    sol = solve_ivp(sim.rhs, (t_eval[0], t_eval[-1]), s0, method=dyn.method, t_eval=t_eval, jac=sim.jac,
+                    rtol=dyn.rtol, atol=atol, max_step=dyn.max_step_s)
+    if sol.status != 0:
+        raise DynamicsError(f"solver {dyn.method} failed at t = {sol.t[-1]:.6g} s: {sol.message}")
+    return sol.t, sol.y, {"rhs_calls": int(sol.nfev), "jacobian_calls": int(sol.njev),
+                          "solver_status": int(sol.status), "solver_message": str(sol.message)}
+
+
+def _lsoda(sim: GaitSimulation, s0: np.ndarray, t_eval: np.ndarray, atol: np.ndarray):
+    """ODEPACK's LSODA (scipy.integrate.odeint): BDF while the problem is stiff, Adams
+    while it is not, with the analytic Jacobian; the whole output grid in one call.
+
+    (scipy's other compiled BDF, ``ode``/VODE, reads a full Jacobian transposed in scipy
+    1.17 -- scipy issue 24933 -- so it is not offered.)
+    """
+    dyn = sim.dyn
+    states, info = odeint(sim.rhs, s0, t_eval, Dfun=sim.jac, tfirst=True, rtol=dyn.rtol, atol=atol,
+                          hmax=dyn.max_step_s, mxstep=1_000_000, full_output=True, printmessg=False)
+    if info["message"] != "Integration successful.":
+        bad = int(np.argmax(info["tcur"] < t_eval[1:] - 1e-12)) if np.any(info["tcur"] < t_eval[1:] - 1e-12) else -1
+        raise DynamicsError(f"solver LSODA failed near t = {info['tcur'][bad]:.6g} s: {info['message']}")
+    modes = np.asarray(info["mused"])
+    return t_eval, states.T, {"rhs_calls": int(info["nfe"][-1]), "jacobian_calls": int(info["nje"][-1]),
+                              "solver_status": 0, "solver_message": str(info["message"]),
+                              "stiff_fraction": float(np.mean(modes == 2))}
+
+
+_INTEGRATORS = {"BDF": _solve_ivp, "Radau": _solve_ivp, "LSODA": _lsoda}
 
 
 def simulate(backend: ForceBackend, gait: Gait, dyn: DynamicsConfig) -> Trajectory:

@@ -62,6 +62,10 @@ class Gait:
         tt = np.mod(t, self.period)
         return self.ap(tt), -self.axial(tt)
 
+    def sampler(self) -> GaitSampler:
+        """A fast scalar evaluator of the three inputs (the integrator's hot path)."""
+        return GaitSampler(self)
+
     def sample(self, n: int = 201) -> dict[str, np.ndarray]:
         t = np.linspace(0.0, self.period, n)
         return {"t": t, "flexion_deg": np.degrees(self.z_r(t)), "axial_n": self.axial(t), "ap_n": self.ap(t)}
@@ -153,3 +157,38 @@ def load_gait(path: str | Path, period: float = 1.0) -> Gait:
 
 def _closes(data: np.ndarray) -> bool:
     return bool(np.allclose(data[0, 1:], data[-1, 1:]))
+
+
+class GaitSampler:
+    """The gait's three cubic splines re-expressed on their merged breakpoints.
+
+    scipy's spline objects cost microseconds per call; an integrator calls the inputs
+    thousands of times, so here one bisection and three Horner evaluations in plain
+    Python give flexion (and its rate), AP force and axial force, identical to the
+    splines to round-off.
+    """
+
+    def __init__(self, gait: Gait):
+        self.period = gait.period
+        knots = np.unique(np.concatenate([gait.flexion.x, gait.axial.x, gait.ap.x]))
+        self.knots = knots.tolist()
+        left = knots[:-1]
+        rows = []
+        for sp in (gait.flexion, gait.ap, gait.axial):
+            d = [sp(left, nu) for nu in range(4)]  # value and derivatives at each piece's left end
+            rows.append(np.stack([d[3] / 6.0, d[2] / 2.0, d[1], d[0]], axis=1))
+        self.coef = np.stack(rows, axis=1).tolist()  # [piece][signal][c3, c2, c1, c0]
+
+    def __call__(self, t: float) -> tuple[float, float, float, float]:
+        """(z_r rad, dz_r/dt rad/s, applied F_x N, applied F_y N) at time t."""
+        import bisect
+
+        tt = t % self.period
+        i = min(max(bisect.bisect_right(self.knots, tt) - 1, 0), len(self.coef) - 1)
+        h = tt - self.knots[i]
+        (a3, a2, a1, a0), (b3, b2, b1, b0), (c3, c2, c1, c0) = self.coef[i]
+        zr = ((a3 * h + a2) * h + a1) * h + a0
+        dzr = (3.0 * a3 * h + 2.0 * a2) * h + a1
+        fx = ((b3 * h + b2) * h + b1) * h + b0
+        axial = ((c3 * h + c2) * h + c1) * h + c0
+        return zr, dzr, fx, -axial

@@ -163,6 +163,27 @@ class _KrigingStack:
             w1[rows, nf + f] = -2.0 * self.theta[f, 0] * gamma[f]
             w1[rows, 2 * nf + f] = 2.0 * self.theta[f, 0] * gamma[f] * self.xt[:, 0]
         self.w1 = w1
+        # single(): exponent weights over (u^2, u, v^2, v, 1) per group and training point,
+        # and one weight matrix for [exponentials, monomials, d/du monomials].
+        tu = np.repeat(self.neg_theta[:, 0], m)[:, None]  # -theta_u per row
+        tv = np.repeat(self.neg_theta[:, 1], m)[:, None]
+        uu, vv = np.tile(self.ux, len(groups))[:, None], np.tile(self.vx, len(groups))[:, None]
+        self.w_exp = np.ascontiguousarray(np.hstack([tu, -2 * tu * uu, tv, -2 * tv * vv, tu * uu**2 + tv * vv**2]))
+        p = len(e)
+        gm = len(groups) * m
+        # Rows: exponentials (gm), then monomials (p). Columns: value, u-part and constant
+        # part of d/du, per field; scaled to physical units, the mean on the constant term.
+        w_all = np.zeros((gm + p, 3 * nf))
+        w_all[:gm] = w1
+        w_all[gm:, :nf] = self.beta
+        w_all[gm:, 2 * nf:] = _du_coefficients(self.beta, e)
+        w_all *= np.concatenate([self.std, self.std, self.std])
+        const = self.exps_list.index((0, 0))
+        w_all[gm + const, :nf] += self.mean
+        self.w_all_t = np.ascontiguousarray(w_all.T)  # row-major (3 f, rows): the faster product
+        self._nf = nf
+        self._gm = gm
+        self._z = np.empty(gm + p)
 
     def __call__(self, u: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """Field values (n, f) and d/du (n, f) at scaled inputs u (n, 2)."""
@@ -202,30 +223,42 @@ class _KrigingStack:
         The Kriging sums are one product with the stacked weights ``w1``:
         value = sum r gamma, d/du = u sum r (-2 theta_u gamma) + sum r (2 theta_u gamma U).
         """
-        x2 = self._x2
-        np.subtract(u, self.ux, out=x2[0])
-        np.subtract(v, self.vx, out=x2[1])
-        np.multiply(x2, x2, out=x2)
-        r = self.neg_theta @ x2  # (groups, m)
-        np.maximum(r, -60.0, out=r)
-        np.exp(r, out=r)
-        t = r.ravel() @ self.w1  # (3 f,)
-        tr = _scalar_trend(u, v, self.exps_list, self.deg) @ self.beta  # (2, f)
-        nf = len(self.mean)
-        val = tr[0] + t[:nf]
-        dval = tr[1] + u * t[nf:2 * nf] + t[2 * nf:]
-        return self.mean + self.std * val, self.std * dval
+        # Exponents of all groups as one product over the features (u^2, u, v^2, v, 1),
+        # exponentials written into the head of z, the monomials into its tail; then one
+        # product with the stacked, pre-scaled weights gives the fields and both parts
+        # of their u-derivative in physical units.
+        z = self._z
+        arg = z[: self._gm]
+        np.matmul(self.w_exp, np.array([u * u, u, v * v, v, 1.0]), out=arg)
+        np.maximum(arg, -60.0, out=arg)
+        np.exp(arg, out=arg)
+        z[self._gm:] = _scalar_monomials(u, v, self.exps_list, self.deg)
+        t = np.dot(self.w_all_t, z).tolist()  # (3 f,)
+        nf = self._nf
+        return t[:nf], [u * a + b for a, b in zip(t[nf:2 * nf], t[2 * nf:], strict=True)]
 
 
-def _scalar_trend(u: float, v: float, exps: list[tuple[int, int]], deg: int) -> np.ndarray:
-    """Monomials u^i v^j and their d/du at one point, (2, p)."""
+def _scalar_monomials(u: float, v: float, exps: list[tuple[int, int]], deg: int) -> list[float]:
+    """[u^i v^j for (i, j)] at one point."""
     pu = [1.0]
     pv = [1.0]
     for _ in range(deg):
         pu.append(pu[-1] * u)
         pv.append(pv[-1] * v)
-    return np.array([[pu[i] * pv[j] for i, j in exps],
-                     [i * pu[i - 1] * pv[j] if i else 0.0 for i, j in exps]])
+    return [pu[i] * pv[j] for i, j in exps]
+
+
+def _du_coefficients(beta: np.ndarray, exps: np.ndarray) -> np.ndarray:
+    """Coefficients (p, f) of d/du of the polynomial sum_k beta_k u^i v^j, on the same
+    monomials: the u^a v^b term gets (a + 1) beta_{(a+1, b)} (the basis is closed
+    under d/du for total-degree sets)."""
+    index = {(int(i), int(j)): k for k, (i, j) in enumerate(exps)}
+    out = np.zeros_like(beta)
+    for k, (a, b) in enumerate(exps):
+        src = index.get((int(a) + 1, int(b)))
+        if src is not None:
+            out[k] = (a + 1) * beta[src]
+    return out
 
 
 class _PolyFourierStack:
@@ -248,7 +281,14 @@ class _PolyFourierStack:
         self.exps_list = [(int(i), int(j)) for i, j in e]
         # Harmonic coefficients per field: (H, 8, f), and per field as scalars for single().
         self.harm = self.coef[self.np_poly:].reshape(self.harmonics, 8, -1) if self.harmonics else None
-        self.harm_list = [[(h * self.omega[f, 0], h * self.omega[f, 1], *self.harm[h - 1][:, f].tolist())
+        # single(): trend weights for [value, d/du] in physical units (mean on the constant
+        # term), harmonic coefficients scaled by std, per field as plain floats.
+        trend = np.concatenate([self.poly, _du_coefficients(self.poly, e)], axis=1)
+        trend *= np.concatenate([self.std, self.std])
+        trend[self.exps_list.index((0, 0)), : len(models)] += self.mean
+        self.trend_t = np.ascontiguousarray(trend.T)
+        self.harm_list = [[(h * self.omega[f, 0], h * self.omega[f, 1],
+                            *(self.std[f] * self.harm[h - 1][:, f]).tolist())
                            for h in range(1, self.harmonics + 1)] for f in range(len(models))]
 
     def __call__(self, u: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
@@ -267,10 +307,12 @@ class _PolyFourierStack:
                                 + cu * cv * c[6] + cu * sv * c[7])
         return self.mean + self.std * val, self.std * dval
 
-    def single(self, u: float, v: float) -> tuple[np.ndarray, np.ndarray]:
-        """One scaled input: the trend as one product, the harmonics in scalar arithmetic."""
-        tr = _scalar_trend(u, v, self.exps_list, self.deg) @ self.poly
-        val, dval = tr[0].tolist(), tr[1].tolist()
+    def single(self, u: float, v: float) -> tuple[list[float], list[float]]:
+        """Fields and d/du (physical units) at one scaled input: the trend as one product,
+        the harmonics in scalar arithmetic."""
+        t = np.dot(self.trend_t, np.array(_scalar_monomials(u, v, self.exps_list, self.deg))).tolist()
+        nf = len(self.mean)
+        val, dval = t[:nf], t[nf:]
         cos, sin = math.cos, math.sin
         for f, terms in enumerate(self.harm_list):
             for wu, wv, c0, c1, c2, c3, c4, c5, c6, c7 in terms:
@@ -279,7 +321,7 @@ class _PolyFourierStack:
                 q = c1 + c6 * cv + c7 * sv
                 val[f] += cu * p + su * q + c2 * cv + c3 * sv
                 dval[f] += wu * (cu * q - su * p)
-        return self.mean + self.std * np.array(val), self.std * np.array(dval)
+        return val, dval
 
 
 class SurrogateContact:
@@ -339,8 +381,9 @@ class SurrogateContact:
         The same formulas as :meth:`evaluate`, in scalar arithmetic.
         """
         vals, dvals = self._stack.single((x - self._cx) * self._dudx, (zr - self._cz) * self._dvdz)
-        logf, n, ymax, ratio, arm = vals.tolist()
-        dlogf, dn, dymax, dratio, _ = (dvals * self._dudx).tolist()
+        logf, n, ymax, ratio, arm = vals
+        k = self._dudx
+        dlogf, dn, dymax, dratio = dvals[0] * k, dvals[1] * k, dvals[2] * k, dvals[3] * k
         d = ymax - y
         if d <= 0.0:
             return 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0
