@@ -79,6 +79,25 @@ def build_parser() -> argparse.ArgumentParser:
     _common(p)
     p.set_defaults(func=cmd_build_surrogate)
 
+    p = sub.add_parser("simulate", help="one gait cycle driven by a backend, recorded to a bag",
+                       description="Integrate one gait cycle (prescribed flexion, gait loads) with "
+                                   "the chosen contact backend and record it as an MCAP rosbag2 bag.")
+    p.add_argument("--backend", choices=["ef", "kriging", "polyfourier"], required=True)
+    p.add_argument("--model", metavar="DIR", help="surrogate model directory (kriging, polyfourier)")
+    p.add_argument("--gait", metavar="FILE", help="gait CSV (time_s or percent, flexion_deg, axial_n, ap_n)")
+    p.add_argument("--out", required=True, metavar="BAG", help="bag directory to create (must not exist)")
+    _common(p)
+    p.set_defaults(func=cmd_simulate)
+
+    p = sub.add_parser("compare", help="compare runs with a reference run (table, figure)",
+                       description="RMS and max differences of x_t, y_t, F_x, F_y of each BAG "
+                                   "against REF_BAG, CPU time ratios, and comparison.png/.json in DIR.")
+    p.add_argument("ref_bag", metavar="REF_BAG")
+    p.add_argument("bags", metavar="BAG", nargs="+")
+    p.add_argument("--out", required=True, metavar="DIR", help="directory for comparison.png/.json")
+    _common(p)
+    p.set_defaults(func=cmd_compare)
+
     p = sub.add_parser("export-geometry", help="write the implant meshes as STL",
                        description="Write the femoral component and tibial insert meshes "
                                    "(STL, in mm) so that they can be viewed.")
@@ -222,6 +241,48 @@ def cmd_static(args: argparse.Namespace) -> None:
             f"  y_t = {res.y * 1e3:.6f} mm   F_x = {res.fx:.3f} N   F_y = {res.fy:.6f} N   "
             f"M_z = {res.mz:.4f} N*m\n  {res.evaluations} EF evaluations, {wall * 1e3:.1f} ms")
     _emit(args, obj, text)
+
+
+def cmd_simulate(args: argparse.Namespace) -> None:
+    from .backends import make_backend, run_gait
+    from .bag import write_trajectory
+    from .dynamics import simulate
+
+    cfg = _load(args)
+    out = Path(args.out)
+    if out.exists():
+        raise KneeContactError(f"bag '{out}' already exists; choose a new path (nothing is overwritten)")
+    if not out.parent.is_dir():
+        raise KneeContactError(f"cannot write bag '{out}': directory '{out.parent}' does not exist")
+    backend = make_backend(cfg, args.backend, args.model)
+    gait = run_gait(cfg, args.gait)
+    traj = simulate(backend, gait, cfg.dynamics)
+    info = {**traj.info, "config": cfg.to_dict(), "config_hash": cfg.hash(), "model_dir": args.model}
+    counts = write_trajectory(out, traj, info)
+    keys = ("backend", "cpu_s", "wall_s", "force_evaluations", "rhs_calls", "jacobian_calls", "solver",
+            "solver_status", "solver_message", "samples", "in_domain", "in_domain_fraction", "model_hash")
+    obj = {**{k: traj.info.get(k) for k in keys}, "bag": str(out), "messages": counts,
+           "x_range": [float(traj.x.min()), float(traj.x.max())],
+           "y_range": [float(traj.y.min()), float(traj.y.max())]}
+    text = (f"{args.backend}: one cycle in {traj.info['cpu_s']:.3f} s CPU ({traj.info['force_evaluations']} force "
+            f"evaluations, solver {traj.info['solver']} status {traj.info['solver_status']}), {len(traj.t)} samples"
+            f"{'' if traj.info['in_domain'] else ', LEFT the surrogate domain'} -> {out}")
+    _emit(args, obj, text)
+
+
+def cmd_compare(args: argparse.Namespace) -> None:
+    from .compare import compare
+
+    res = compare(args.ref_bag, args.bags, args.out)
+    lines = [f"reference {res['reference']} ({res['reference_backend']}, {res['reference_cpu_s']:.3f} s CPU)",
+             f"  {'backend':>12} {'RMS x_t um':>11} {'RMS y_t um':>11} {'RMS F_x N':>10} {'RMS F_y N':>10} "
+             f"{'CPU ratio':>10}"]
+    for r in res["runs"]:
+        ratio = f"{r['cpu_ratio']:.1f}" if r["cpu_ratio"] else "n/a"
+        lines.append(f"  {r['backend']:>12} {r['rms']['x_t'] * 1e6:11.3f} {r['rms']['y_t'] * 1e6:11.3f} "
+                     f"{r['rms']['fx']:10.3f} {r['rms']['fy']:10.3f} {ratio:>10}")
+    lines.append(f"  figure: {res['figure']}")
+    _emit(args, res, "\n".join(lines))
 
 
 def cmd_export(args: argparse.Namespace) -> None:

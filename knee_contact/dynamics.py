@@ -177,14 +177,20 @@ class GaitSimulation:
         d = (max(axial, 1.0) / f["k"][0]) ** (1.0 / f["n"][0])
         return self.x0, float(f["y_max"][0] - d)
 
-    def run(self) -> Trajectory:
+    def run(self, initial: tuple[float, float, float, float] | None = None) -> Trajectory:
+        """Integrate one cycle from static equilibrium at t = 0, or from ``initial``
+        (x_t, y_t, x_t', y_t')."""
         dyn, g = self.dyn, self.gait
         cpu0, wall0 = time.process_time(), time.perf_counter()
-        x0, y0 = self.equilibrium(0.0)
+        if initial is None:
+            x0, y0 = self.equilibrium(0.0)
+            v0 = (0.0, 0.0)
+        else:
+            x0, y0, *v0 = map(float, initial)
         n_out = round(g.period / dyn.output_step_s) + 1
         t_eval = np.linspace(0.0, g.period, n_out)
         atol = np.array([dyn.atol_m, dyn.atol_m, dyn.atol_m_per_s, dyn.atol_m_per_s])
-        s0 = np.array([x0, y0, 0.0, 0.0])
+        s0 = np.array([x0, y0, *v0])
         try:
             t_out, states, stats = _INTEGRATORS[dyn.method](self, s0, t_eval, atol)
         except KneeContactError as e:

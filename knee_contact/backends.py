@@ -1,0 +1,36 @@
+"""Building a contact backend and the gait of a run from the configuration."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+from .config import Config
+from .dynamics import EFBackend, ForceBackend, SurrogateBackend
+from .errors import KneeContactError
+from .gait import Gait, default_gait, load_gait
+
+BACKENDS = ("ef", "kriging", "polyfourier")
+
+
+def make_backend(cfg: Config, name: str, model_dir: str | Path | None = None) -> ForceBackend:
+    """The EF model of ``cfg``, or a surrogate family loaded from ``model_dir``."""
+    if name == "ef":
+        from .ef import ef_model_from_config
+
+        return EFBackend(ef_model_from_config(cfg))
+    if name in ("kriging", "polyfourier"):
+        if not model_dir:
+            raise KneeContactError(f"backend '{name}' needs a surrogate model directory (build-surrogate --out DIR)")
+        from .surrogate import load_surrogate
+
+        return SurrogateBackend(load_surrogate(model_dir, name))
+    raise KneeContactError(f"unknown backend '{name}': expected one of {', '.join(BACKENDS)}")
+
+
+def run_gait(cfg: Config, gait_file: str | Path | None = None) -> Gait:
+    """The gait of a run: ``gait_file``, else ``dynamics.gait_file``, else the built-in cycle."""
+    if gait_file is not None:
+        return load_gait(gait_file, cfg.dynamics.cycle_s)
+    if cfg.dynamics.gait_file:
+        return load_gait(cfg.resolve_path(cfg.dynamics.gait_file), cfg.dynamics.cycle_s)
+    return default_gait(cfg.dynamics.cycle_s)

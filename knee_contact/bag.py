@@ -1,0 +1,269 @@
+"""rosbag2 bags (MCAP) of a gait run, written and read with ``rosbags`` (no ROS needed).
+
+Layout, standard messages only, timestamps = simulated time from 0 at the cycle start:
+
+=========================  =============================  ====================================
+topic                      type                           content
+=========================  =============================  ====================================
+``/knee/joint_states``     sensor_msgs/msg/JointState     joints x_t, y_t, z_r: position (m,
+                                                          m, rad), velocity, effort = contact
+                                                          F_x, F_y (N) and M_z (N*m)
+``/knee/contact_wrench``   geometry_msgs/msg/WrenchStamped  contact load on the femur, frame
+                                                          ``tibia``
+``/knee/applied_wrench``   geometry_msgs/msg/WrenchStamped  applied gait load on the femur
+``/knee/run_info``         std_msgs/msg/String            one JSON message: backend, model
+                                                          hash, config, CPU and wall time,
+                                                          force evaluations, solver status
+=========================  =============================  ====================================
+
+The same JSON is stored as ``custom_data['knee_contact.run_info']`` in metadata.yaml.
+The ROS recorder node writes this layout too, from the messages it receives.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+from collections.abc import Iterator
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+from rosbags.rosbag2 import Reader, StoragePlugin, Writer
+from rosbags.typesys import Stores, get_typestore
+
+from .errors import KneeContactError
+
+JOINTS = ("x_t", "y_t", "z_r")
+FRAME = "tibia"
+TOPIC_JOINTS = "/knee/joint_states"
+TOPIC_CONTACT = "/knee/contact_wrench"
+TOPIC_APPLIED = "/knee/applied_wrench"
+TOPIC_INFO = "/knee/run_info"
+INFO_KEY = "knee_contact.run_info"
+
+TYPES = {
+    TOPIC_JOINTS: "sensor_msgs/msg/JointState",
+    TOPIC_CONTACT: "geometry_msgs/msg/WrenchStamped",
+    TOPIC_APPLIED: "geometry_msgs/msg/WrenchStamped",
+    TOPIC_INFO: "std_msgs/msg/String",
+}
+
+
+class BagError(KneeContactError):
+    """A bag cannot be written, read, or lacks what a knee_contact run records."""
+
+
+_TYPESTORE = None
+
+
+def typestore():
+    """The ROS 2 Kilted typestore of rosbags (message classes and CDR (de)serialisers)."""
+    global _TYPESTORE
+    if _TYPESTORE is None:
+        _TYPESTORE = get_typestore(Stores.ROS2_KILTED)
+    return _TYPESTORE
+
+
+def reliable_qos():
+    """Reliable, volatile, keep-last-1000 profile recorded as the topics' offered QoS."""
+    from rosbags.rosbag2.metadata import Qos, QosDurability, QosHistory, QosLiveliness, QosReliability, QosTime
+
+    inf = QosTime(sec=0x7FFFFFFF, nsec=0xFFFFFFFF)
+    return Qos(QosHistory.KEEP_LAST, 1000, QosReliability.RELIABLE, QosDurability.VOLATILE, inf, inf,
+               QosLiveliness.AUTOMATIC, inf, False)
+
+
+def _stamp(ts, t: float):
+    Time = ts.types["builtin_interfaces/msg/Time"]
+    sec = math.floor(t)
+    return Time(sec=int(sec), nanosec=round((t - sec) * 1e9) % 1_000_000_000)
+
+
+@dataclass
+class Sample:
+    """One instant of a run, SI units."""
+
+    t: float
+    x: float
+    y: float
+    z_r: float
+    vx: float
+    vy: float
+    vz: float
+    fx: float
+    fy: float
+    mz: float
+    applied_fx: float
+    applied_fy: float
+
+
+def make_messages(s: Sample) -> dict[str, Any]:
+    """The three per-sample messages (rosbags message objects) for a sample."""
+    ts = typestore()
+    Header = ts.types["std_msgs/msg/Header"]
+    JointState = ts.types["sensor_msgs/msg/JointState"]
+    WrenchStamped = ts.types["geometry_msgs/msg/WrenchStamped"]
+    Wrench = ts.types["geometry_msgs/msg/Wrench"]
+    Vector3 = ts.types["geometry_msgs/msg/Vector3"]
+    stamp = _stamp(ts, s.t)
+    js = JointState(header=Header(stamp=stamp, frame_id=FRAME), name=list(JOINTS),
+                    position=np.array([s.x, s.y, s.z_r]), velocity=np.array([s.vx, s.vy, s.vz]),
+                    effort=np.array([s.fx, s.fy, s.mz]))
+    contact = WrenchStamped(header=Header(stamp=stamp, frame_id=FRAME),
+                            wrench=Wrench(force=Vector3(x=s.fx, y=s.fy, z=0.0), torque=Vector3(x=0.0, y=0.0, z=s.mz)))
+    applied = WrenchStamped(header=Header(stamp=stamp, frame_id=FRAME),
+                            wrench=Wrench(force=Vector3(x=s.applied_fx, y=s.applied_fy, z=0.0),
+                                          torque=Vector3(x=0.0, y=0.0, z=0.0)))
+    return {TOPIC_JOINTS: js, TOPIC_CONTACT: contact, TOPIC_APPLIED: applied}
+
+
+class RunBagWriter:
+    """Context manager that writes a run's bag; an exception aborts it cleanly.
+
+    ``path`` must not exist yet (rosbag2 bags are directories): nothing is overwritten.
+    """
+
+    def __init__(self, path: str | Path):
+        self.path = Path(path)
+        self._writer: Writer | None = None
+        self._conns: dict[str, Any] = {}
+        self.counts: dict[str, int] = {t: 0 for t in TYPES}
+
+    def __enter__(self) -> RunBagWriter:
+        if self.path.exists():
+            raise BagError(f"bag '{self.path}' already exists; choose a new path (nothing is overwritten)")
+        parent = self.path.parent
+        if not parent.is_dir():
+            raise BagError(f"cannot write bag '{self.path}': directory '{parent}' does not exist")
+        try:
+            self._writer = Writer(self.path, version=9, storage_plugin=StoragePlugin.MCAP)
+            self._writer.open()
+        except Exception as e:
+            raise BagError(f"cannot write bag '{self.path}': {e}") from None
+        ts = typestore()
+        for topic, msgtype in TYPES.items():
+            self._conns[topic] = self._writer.add_connection(topic, msgtype, typestore=ts,
+                                                             offered_qos_profiles=[reliable_qos()])
+        return self
+
+    def write_raw(self, topic: str, t_ns: int, data: bytes) -> None:
+        """Write already CDR-serialised bytes (as rclpy or the typestore produce them)."""
+        assert self._writer is not None
+        try:
+            self._writer.write(self._conns[topic], t_ns, data)
+        except OSError as e:
+            raise BagError(f"cannot write bag '{self.path}': {e.strerror or e}") from None
+        self.counts[topic] += 1
+
+    def write_sample(self, s: Sample) -> None:
+        ts = typestore()
+        t_ns = round(s.t * 1e9)
+        for topic, msg in make_messages(s).items():
+            self.write_raw(topic, t_ns, bytes(ts.serialize_cdr(msg, TYPES[topic])))
+
+    def write_info(self, info: dict[str, Any], t: float = 0.0) -> None:
+        ts = typestore()
+        text = json.dumps(info, sort_keys=True, default=_json_default)
+        msg = ts.types["std_msgs/msg/String"](data=text)
+        self.write_raw(TOPIC_INFO, round(t * 1e9), bytes(ts.serialize_cdr(msg, TYPES[TOPIC_INFO])))
+        assert self._writer is not None
+        self._writer.set_custom_data(INFO_KEY, text)
+
+    def __exit__(self, exc_type, exc, tb) -> None:
+        if self._writer is None:
+            return
+        try:
+            self._writer.close()
+        except OSError as e:
+            raise BagError(f"cannot finalise bag '{self.path}': {e.strerror or e}") from None
+        self._writer = None
+
+
+def _json_default(o: Any) -> Any:
+    if isinstance(o, (np.floating, np.integer)):
+        return o.item()
+    if isinstance(o, np.ndarray):
+        return o.tolist()
+    raise TypeError(f"not JSON serialisable: {type(o).__name__}")
+
+
+def write_trajectory(path: str | Path, traj, info: dict[str, Any]) -> dict[str, int]:
+    """Write a :class:`~knee_contact.dynamics.Trajectory` and its run info; message counts."""
+    with RunBagWriter(path) as w:
+        w.write_info(info)
+        for i in range(len(traj.t)):
+            w.write_sample(Sample(float(traj.t[i]), float(traj.x[i]), float(traj.y[i]), float(traj.z_r[i]),
+                                  float(traj.vx[i]), float(traj.vy[i]), float(traj.vz[i]), float(traj.fx[i]),
+                                  float(traj.fy[i]), float(traj.mz[i]), float(traj.applied_fx[i]),
+                                  float(traj.applied_fy[i])))
+    return dict(w.counts)
+
+
+@dataclass
+class RunRecord:
+    """A run read back from its bag: arrays (n,) in SI units, and the run info."""
+
+    t: np.ndarray
+    x: np.ndarray
+    y: np.ndarray
+    z_r: np.ndarray
+    vx: np.ndarray
+    vy: np.ndarray
+    vz: np.ndarray
+    fx: np.ndarray
+    fy: np.ndarray
+    mz: np.ndarray
+    applied_fx: np.ndarray
+    applied_fy: np.ndarray
+    info: dict[str, Any] = field(default_factory=dict)
+    counts: dict[str, int] = field(default_factory=dict)
+
+
+def iter_raw(path: str | Path) -> Iterator[tuple[str, int, bytes, str]]:
+    """(topic, timestamp ns, CDR bytes, msgtype) of every message, in time order."""
+    try:
+        with Reader(Path(path)) as reader:
+            for conn, t_ns, data in reader.messages():
+                yield conn.topic, t_ns, bytes(data), conn.msgtype
+    except BagError:
+        raise
+    except Exception as e:  # rosbags raises several reader errors on a damaged bag
+        raise BagError(f"cannot read bag '{path}': {e}") from None
+
+
+def read_run(path: str | Path) -> RunRecord:
+    """Read a knee_contact run bag with rosbags."""
+    ts = typestore()
+    js, cw, aw, info = [], {}, {}, {}
+    counts: dict[str, int] = {}
+    for topic, t_ns, data, msgtype in iter_raw(path):
+        counts[topic] = counts.get(topic, 0) + 1
+        if topic == TOPIC_JOINTS:
+            m = ts.deserialize_cdr(data, msgtype)
+            names = list(m.name)
+            if names != list(JOINTS):
+                raise BagError(f"bag '{path}': {TOPIC_JOINTS} has joints {names}, expected {list(JOINTS)}")
+            t = m.header.stamp.sec + m.header.stamp.nanosec * 1e-9
+            js.append((t, *m.position, *m.velocity, *m.effort))
+        elif topic in (TOPIC_CONTACT, TOPIC_APPLIED):
+            m = ts.deserialize_cdr(data, msgtype)
+            t = m.header.stamp.sec + m.header.stamp.nanosec * 1e-9
+            (cw if topic == TOPIC_CONTACT else aw)[t_ns] = (m.wrench.force.x, m.wrench.force.y, m.wrench.torque.z)
+        elif topic == TOPIC_INFO:
+            try:
+                info = json.loads(ts.deserialize_cdr(data, msgtype).data)
+            except json.JSONDecodeError:
+                raise BagError(f"bag '{path}': {TOPIC_INFO} is not JSON") from None
+    if not js:
+        raise BagError(f"bag '{path}' has no {TOPIC_JOINTS} messages: not a knee_contact run")
+    a = np.array(js)
+    order = np.argsort(a[:, 0], kind="stable")
+    a = a[order]
+    app = np.array([aw[k] for k in sorted(aw)]) if aw else np.full((len(a), 3), np.nan)
+    if len(app) != len(a):
+        app = np.full((len(a), 3), np.nan)
+    return RunRecord(t=a[:, 0], x=a[:, 1], y=a[:, 2], z_r=a[:, 3], vx=a[:, 4], vy=a[:, 5], vz=a[:, 6],
+                     fx=a[:, 7], fy=a[:, 8], mz=a[:, 9], applied_fx=app[:, 0], applied_fy=app[:, 1],
+                     info=info, counts=counts)
