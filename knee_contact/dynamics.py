@@ -40,6 +40,10 @@ class ForceBackend(Protocol):
         """(F_x, F_y, M_z, dF_x/dx, dF_x/dy, dF_y/dx, dF_y/dy) at a pose, SI units."""
         ...
 
+    def static_y(self, x: float, zr: float, load: float) -> float:
+        """The y_t (m) at which F_y equals ``load`` (N) at x_t, z_r: a start for equilibria."""
+        ...
+
 
 class EFBackend:
     """The EF model as a dynamics backend (analytic Jacobian)."""
@@ -53,6 +57,11 @@ class EFBackend:
     def force(self, x: float, y: float, zr: float):
         o = self.model.loads(x, y, zr, jacobian=True, detail=False)
         return o.fx, o.fy, o.mz, o.dfx_dx, o.dfx_dy, o.dfy_dx, o.dfy_dy
+
+    def static_y(self, x: float, zr: float, load: float) -> float:
+        from .static import static_analysis
+
+        return static_analysis(self.model, x, zr, [load])[0].y
 
     def in_domain(self, x: np.ndarray, zr: np.ndarray) -> np.ndarray:
         return np.ones(np.shape(x), bool)
@@ -68,6 +77,11 @@ class SurrogateBackend:
 
     def force(self, x: float, y: float, zr: float):
         return self.s.force(x, y, zr)
+
+    def static_y(self, x: float, zr: float, load: float) -> float:
+        """Inverse of F_y = k (y_max - y)^n."""
+        f = self.s.field_values(np.array([x]), np.array([zr]))
+        return float(f["y_max"][0] - (load / f["k"][0]) ** (1.0 / f["n"][0]))
 
     def force_batch(self, x: np.ndarray, y: np.ndarray, zr: np.ndarray) -> np.ndarray:
         b = self.s.evaluate(x, y, zr)
@@ -166,16 +180,8 @@ class GaitSimulation:
         return float(sol.x[0]), float(sol.x[1])
 
     def _guess(self, zr: float, axial: float) -> tuple[float, float]:
-        """Start for the equilibrium: the onset at x_0, pressed by a small penetration."""
-        model = getattr(self.backend, "model", None)
-        if model is not None:
-            from .static import static_analysis
-
-            (r,) = static_analysis(model, self.x0, zr, [max(axial, 1.0)])
-            return self.x0, r.y
-        f = self.backend.s.field_values(np.array([self.x0]), np.array([zr]))  # type: ignore[attr-defined]
-        d = (max(axial, 1.0) / f["k"][0]) ** (1.0 / f["n"][0])
-        return self.x0, float(f["y_max"][0] - d)
+        """Start for the equilibrium: x_0 and the y_t that carries the axial load there."""
+        return self.x0, self.backend.static_y(self.x0, zr, max(axial, 1.0))
 
     def run(self, initial: tuple[float, float, float, float] | None = None) -> Trajectory:
         """Integrate one cycle from static equilibrium at t = 0, or from ``initial``

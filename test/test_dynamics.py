@@ -1,0 +1,259 @@
+"""Gait input, dynamics against closed-form solutions, bags and comparison."""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+
+import numpy as np
+import pytest
+
+from knee_contact.bag import TOPIC_APPLIED, TOPIC_CONTACT, TOPIC_INFO, TOPIC_JOINTS, read_run, write_trajectory
+from knee_contact.compare import compare
+from knee_contact.config import load_config
+from knee_contact.dynamics import EFBackend, GaitSimulation, simulate
+from knee_contact.gait import GaitError, default_gait, load_gait
+from knee_contact.static import static_analysis
+
+
+class SpringBackend:
+    """Analytic contact: a linear spring F_y = k (y0 - y), F_x = -kx x (always in contact)."""
+
+    name = "spring"
+
+    def __init__(self, k: float, y0: float, kx: float = 0.0):
+        self.k, self.y0, self.kx = k, y0, kx
+
+    def force(self, x, y, zr):
+        return (-self.kx * x, self.k * (self.y0 - y), 0.0, -self.kx, 0.0, 0.0, -self.k)
+
+    def static_y(self, x, zr, load):
+        return self.y0 - load / self.k
+
+    def in_domain(self, x, zr):
+        return np.ones(np.shape(x), bool)
+
+
+def _constant_gait(tmp_path, flexion_deg=30.0, axial=2000.0, ap=0.0, period=1.0):
+    f = tmp_path / "const.csv"
+    rows = ["time_s,flexion_deg,axial_n,ap_n"]
+    for i in range(6):
+        rows.append(f"{i * period / 5:.6f},{flexion_deg},{axial},{ap}")
+    f.write_text("\n".join(rows) + "\n")
+    return load_gait(f)
+
+
+# ------------------------------------------------------------------------ gait input
+def test_default_gait_is_periodic_at_iso_levels():
+    g = default_gait()
+    s = g.sample(2001)
+    assert s["axial_n"].max() == pytest.approx(2600, abs=30)
+    assert 150 < s["axial_n"][s["t"] > 0.7].min() and s["axial_n"][s["t"] > 0.7].max() < 200
+    assert 0 <= s["flexion_deg"].min() < 0.5 and 57 < s["flexion_deg"].max() < 59
+    assert -275 < s["ap_n"].min() < -255 and 105 < s["ap_n"].max() < 115
+    for sp in (g.flexion, g.axial, g.ap):  # smooth and periodic: value and slope close up
+        assert sp(0.0) == pytest.approx(sp(1.0)) and sp(0.0, 1) == pytest.approx(sp(1.0, 1))
+
+
+def test_gait_sampler_matches_the_splines():
+    g = default_gait()
+    s = g.sampler()
+    for t in np.linspace(0, 2.0, 97):
+        zr, dzr, fx, fy = s(t)
+        assert zr == pytest.approx(float(g.z_r(t)), abs=1e-14)
+        assert dzr == pytest.approx(float(g.z_r(t, 1)), abs=1e-12)
+        assert fx == pytest.approx(float(g.ap(t % 1.0)), abs=1e-9)
+        assert fy == pytest.approx(-float(g.axial(t % 1.0)), abs=1e-9)
+
+
+def test_percent_csv_and_closing_row(tmp_path):
+    f = tmp_path / "g.csv"
+    f.write_text("percent,flexion_deg,axial_n,ap_n\n0,0,200,0\n25,20,2000,-100\n50,5,2500,80\n"
+                 "75,50,170,0\n100,0,200,0\n")
+    g = load_gait(f, period=2.0)
+    assert g.period == 2.0
+    assert math.degrees(float(g.z_r(0.5))) == pytest.approx(20.0)
+    assert float(g.axial(1.0)) == pytest.approx(2500.0)
+
+
+@pytest.mark.parametrize("text,match", [
+    ("time_s,flexion_deg,axial_n\n0,0,1\n", "missing column 'ap_n'"),
+    ("flexion_deg,axial_n,ap_n\n0,1,2\n", "exactly one time column"),
+    ("time_s,flexion_deg,axial_n,ap_n\n0,0,100,0\n0.1,abc,100,0\n0.2,0,100,0\n0.3,0,100,0\n",
+     "row 3, column 'flexion_deg': 'abc' is not a number"),
+    ("time_s,flexion_deg,axial_n,ap_n\n0,0,100,0\n0.1,0,nan,0\n0.2,0,100,0\n0.3,0,100,0\n",
+     "row 3, column 'axial_n': 'nan' is not finite"),
+    ("time_s,flexion_deg,axial_n,ap_n\n0,0,100,0\n0.2,0,100,0\n0.1,0,100,0\n0.3,0,100,0\n",
+     "row 4, column 'time_s': time 0.1 does not increase"),
+    ("time_s,flexion_deg,axial_n,ap_n\n0,0,100,0\n0.1,0,100,0\n0.2,0,100\n0.3,0,100,0\n",
+     "row 4, column 'ap_n': '' is not a number"),
+    ("time_s,flexion_deg,axial_n,ap_n\n0,0,100,0\n0.1,0,-5,0\n0.2,0,100,0\n0.3,0,100,0\n",
+     "row 3, column 'axial_n': a negative axial force"),
+    ("time_s,flexion_deg,axial_n,ap_n\n0,0,100,0\n", "at least 4"),
+    ("", "is empty"),
+])
+def test_bad_gait_files_are_refused_with_row_and_column(tmp_path, text, match):
+    f = tmp_path / "bad.csv"
+    f.write_text(text)
+    with pytest.raises(GaitError, match=match):
+        load_gait(f)
+
+
+# ------------------------------------------------------------------------ closed forms
+def test_damped_linear_spring_matches_the_analytic_solution(tmp_path):
+    cfg = load_config()
+    k, m, c, axial = 1e5, 5.0, 50.0, 1000.0
+    dyn = dataclasses.replace(cfg.dynamics, mass_kg=m, damping_y_ns_per_m=c, ap_stiffness_n_per_mm=0.0,
+                              rtol=1e-9, atol_m=1e-12, atol_m_per_s=1e-10)
+    g = _constant_gait(tmp_path, axial=axial)
+    y0 = 0.02
+    y_eq = y0 - axial / k
+    a0 = 1e-4
+    traj = GaitSimulation(SpringBackend(k, y0), g, dyn).run(initial=(0.0, y_eq + a0, 0.0, 0.0))
+    w = math.sqrt(k / m)
+    z = c / (2 * math.sqrt(k * m))
+    wd = w * math.sqrt(1 - z * z)
+    t = traj.t
+    exact = y_eq + a0 * np.exp(-z * w * t) * (np.cos(wd * t) + z * w / wd * np.sin(wd * t))
+    assert np.max(np.abs(traj.y - exact)) < 1e-4 * a0
+    assert traj.info["solver_status"] == 0
+    # It oscillates (zero crossings at the damped frequency) and decays.
+    crossings = np.count_nonzero(np.diff(np.sign(traj.y - y_eq)))
+    assert crossings == pytest.approx(2 * wd / (2 * math.pi) * t[-1], abs=2)
+    assert abs(traj.y[-1] - y_eq) < a0 * math.exp(-z * w * t[-1]) * 1.01
+
+
+def test_undamped_spring_conserves_energy(tmp_path):
+    cfg = load_config()
+    k, m = 2e5, 5.0
+    dyn = dataclasses.replace(cfg.dynamics, mass_kg=m, damping_y_ns_per_m=0.0, damping_x_ns_per_m=0.0,
+                              ap_stiffness_n_per_mm=0.0, rtol=1e-10, atol_m=1e-13, atol_m_per_s=1e-11)
+    g = _constant_gait(tmp_path, axial=500.0)
+    sim = GaitSimulation(SpringBackend(k, 0.02, kx=3e4), g, dyn)
+    y_eq = 0.02 - 500.0 / k
+    traj = sim.run(initial=(1e-4, y_eq - 5e-5, 0.0, 0.01))
+    energy = 0.5 * m * (traj.vx**2 + traj.vy**2) + 0.5 * k * (traj.y - y_eq) ** 2 + 0.5 * 3e4 * traj.x**2
+    # BDF is slightly dissipative; at rtol 1e-10 over 32 periods the drift stays tiny.
+    assert np.ptp(energy) < 1e-5 * energy[0]
+
+
+def test_constant_load_settles_at_the_static_analysis(tmp_path, default_model, default_config):
+    """EF contact, constant 2 kN at 30 deg: released from 20 um above the static y_t, the
+    run settles where the static analysis puts it (and F_y carries the load)."""
+    zr = math.radians(30.0)
+    (res,) = static_analysis(default_model, 0.0, zr, [2000.0])
+    dyn = dataclasses.replace(default_config.dynamics, ap_stiffness_n_per_mm=0.0, cycle_s=0.3)
+    g = _constant_gait(tmp_path, flexion_deg=30.0, axial=2000.0, period=0.3)
+    sim = GaitSimulation(EFBackend(default_model), g, dyn)
+    x0, y0 = sim.equilibrium(0.0)
+    assert x0 == pytest.approx(0.0, abs=1e-9) and y0 == pytest.approx(res.y, abs=1e-10)
+    traj = sim.run(initial=(0.0, res.y + 2e-5, 0.0, 0.0))
+    assert traj.y[-1] == pytest.approx(res.y, abs=2e-8)
+    assert traj.fy[-1] == pytest.approx(2000.0, rel=1e-3)
+    assert abs(traj.x[-1]) < 1e-7
+
+
+def test_bdf_and_lsoda_agree_on_the_default_cycle_with_a_spring(tmp_path):
+    cfg = load_config()
+    g = default_gait()
+    back = SpringBackend(4e7, 0.02, kx=5e4)
+    runs = {}
+    for method in ("LSODA", "BDF"):
+        dyn = dataclasses.replace(cfg.dynamics, method=method)
+        runs[method] = simulate(back, g, dyn)
+    assert np.max(np.abs(runs["LSODA"].y - runs["BDF"].y)) < 1e-8
+    assert np.max(np.abs(runs["LSODA"].x - runs["BDF"].x)) < 1e-7
+
+
+# ------------------------------------------------------------------------ bags
+@pytest.fixture(scope="module")
+def spring_run():
+    cfg = load_config()
+    return simulate(SpringBackend(4e7, 0.02, kx=5e4), default_gait(), cfg.dynamics)
+
+
+def test_bag_round_trip_with_rosbags_and_mcap(tmp_path, spring_run):
+    info = {**spring_run.info, "note": "test"}
+    counts = write_trajectory(tmp_path / "run", spring_run, info)
+    n = len(spring_run.t)
+    assert counts == {TOPIC_JOINTS: n, TOPIC_CONTACT: n, TOPIC_APPLIED: n, TOPIC_INFO: 1}
+    rec = read_run(tmp_path / "run")
+    for key in ("t", "x", "y", "z_r", "vx", "vy", "vz", "fx", "fy", "mz", "applied_fx", "applied_fy"):
+        assert np.allclose(getattr(rec, key), getattr(spring_run, key), rtol=0, atol=1e-9 if key == "t" else 0)
+    assert rec.info["note"] == "test" and rec.info["backend"] == "spring"
+    # The mcap reader with its own ROS 2 decoder sees the same samples.
+    from mcap.reader import make_reader
+    from mcap_ros2.decoder import DecoderFactory
+
+    mcaps = list((tmp_path / "run").glob("*.mcap"))
+    assert len(mcaps) == 1
+    ys, fys, seen = [], [], set()
+    with open(mcaps[0], "rb") as fh:
+        for _, channel, _, msg in make_reader(fh, decoder_factories=[DecoderFactory()]).iter_decoded_messages():
+            seen.add(channel.topic)
+            if channel.topic == TOPIC_JOINTS:
+                assert list(msg.name) == ["x_t", "y_t", "z_r"]
+                ys.append(msg.position[1])
+            elif channel.topic == TOPIC_CONTACT:
+                assert msg.header.frame_id == "tibia"
+                fys.append(msg.wrench.force.y)
+    assert seen == {TOPIC_JOINTS, TOPIC_CONTACT, TOPIC_APPLIED, TOPIC_INFO}
+    assert np.array_equal(ys, spring_run.y) and np.array_equal(fys, spring_run.fy)
+    meta = (tmp_path / "run" / "metadata.yaml").read_text()
+    assert "knee_contact.run_info" in meta and "mcap" in meta
+
+
+def test_bag_is_never_overwritten(tmp_path, spring_run):
+    from knee_contact.bag import BagError
+
+    write_trajectory(tmp_path / "run", spring_run, spring_run.info)
+    with pytest.raises(BagError, match="already exists"):
+        write_trajectory(tmp_path / "run", spring_run, spring_run.info)
+    with pytest.raises(BagError, match="does not exist"):
+        write_trajectory(tmp_path / "nodir" / "run", spring_run, spring_run.info)
+
+
+def test_compare_identical_bags_gives_zero(tmp_path, spring_run):
+    write_trajectory(tmp_path / "a", spring_run, spring_run.info)
+    write_trajectory(tmp_path / "b", spring_run, spring_run.info)
+    res = compare(tmp_path / "a", [tmp_path / "b"], tmp_path / "cmp")
+    (run,) = res["runs"]
+    assert run["rms"] == {"x_t": 0.0, "y_t": 0.0, "fx": 0.0, "fy": 0.0}
+    assert run["max"] == {"x_t": 0.0, "y_t": 0.0, "fx": 0.0, "fy": 0.0}
+    assert run["cpu_ratio"] == pytest.approx(1.0)
+    assert (tmp_path / "cmp" / "comparison.png").stat().st_size > 10000
+    assert (tmp_path / "cmp" / "comparison.json").is_file()
+
+
+def test_compare_measures_a_known_offset(tmp_path, spring_run):
+    shifted = dataclasses.replace(spring_run, y=spring_run.y + 3e-6, fx=spring_run.fx - 2.0)
+    write_trajectory(tmp_path / "a", spring_run, spring_run.info)
+    write_trajectory(tmp_path / "b", shifted, {**spring_run.info, "cpu_s": spring_run.info["cpu_s"] / 4})
+    (run,) = compare(tmp_path / "a", [tmp_path / "b"], None)["runs"]
+    assert run["rms"]["y_t"] == pytest.approx(3e-6) and run["max"]["fx"] == pytest.approx(2.0)
+    assert run["rms"]["x_t"] == 0.0 and run["cpu_ratio"] == pytest.approx(4.0)
+
+
+def test_cli_simulate_and_compare(cli, tmp_path):
+    gait = tmp_path / "g.csv"
+    gait.write_text("percent,flexion_deg,axial_n,ap_n\n0,10,800,0\n25,30,1500,-50\n50,20,1000,40\n"
+                    "75,40,300,0\n")
+    cfg = tmp_path / "c.yaml"
+    cfg.write_text("dynamics:\n  cycle_s: 0.2\n")
+    r = cli("simulate", "--backend", "ef", "--gait", str(gait), "--config", str(cfg), "--out",
+            str(tmp_path / "ef"), "--json")
+    assert r.code == 0, r.err
+    d = r.json()
+    assert d["solver_status"] == 0 and d["samples"] == 201 and d["force_evaluations"] > 0
+    assert d["cpu_s"] > 0 and d["wall_s"] > 0 and d["in_domain"] is True
+    r = cli("compare", str(tmp_path / "ef"), str(tmp_path / "ef"), "--out", str(tmp_path / "cmp"), "--json")
+    assert r.code == 0, r.err
+    assert r.json()["runs"][0]["rms"]["y_t"] == 0.0
+    r = cli("simulate", "--backend", "ef", "--out", str(tmp_path / "ef"))
+    assert r.code == 2 and "already exists" in r.err
+    r = cli("simulate", "--backend", "kriging", "--out", str(tmp_path / "k"))
+    assert r.code == 2 and "needs a surrogate model directory" in r.err
+    bad = tmp_path / "bad.csv"
+    bad.write_text("time_s,flexion_deg,axial_n,ap_n\n0,0,100,0\n0.1,x,100,0\n0.2,0,100,0\n0.3,0,100,0\n")
+    r = cli("simulate", "--backend", "ef", "--gait", str(bad), "--out", str(tmp_path / "b"))
+    assert r.code == 2 and "row 3, column 'flexion_deg'" in r.err and "Traceback" not in r.err
