@@ -1,0 +1,64 @@
+#!/usr/bin/env python3
+"""Benchmark: one gait cycle driven by EF and by each surrogate, side by side in one run.
+
+Default implant, gait and dynamics settings. Builds (or reuses, with --model) the
+surrogate, then runs each backend --repeat times (EF fewer, it is slow) and reports the
+median CPU time of a cycle, the speed-ups measured here, and each surrogate run's RMS
+differences to the EF run. Prints JSON. Run: .venv/bin/python bench/simulate.py
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import statistics
+import tempfile
+from pathlib import Path
+
+import numpy as np
+
+from knee_contact.backends import make_backend, run_gait
+from knee_contact.config import load_config
+from knee_contact.dynamics import simulate
+from knee_contact.surrogate.build import build_surrogate
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__)
+    ap.add_argument("--repeat", type=int, default=11, help="runs of each surrogate (EF: a third, at least 3)")
+    ap.add_argument("--model", help="existing surrogate model directory (else built in a temporary one)")
+    args = ap.parse_args()
+    cfg = load_config()
+    gait = run_gait(cfg)
+    with tempfile.TemporaryDirectory() as tmp:
+        model = Path(args.model) if args.model else Path(tmp) / "model"
+        build_surrogate(cfg, model, progress=False)
+        out: dict = {"solver": cfg.dynamics.method, "rtol": cfg.dynamics.rtol}
+        runs = {}
+        for name in ("ef", "kriging", "polyfourier"):
+            backend = make_backend(cfg, name, model)
+            n = max(3, args.repeat // 3) if name == "ef" else args.repeat
+            cpu = []
+            for _ in range(n):
+                traj = simulate(backend, gait, cfg.dynamics)
+                cpu.append(traj.info["cpu_s"])
+            runs[name] = traj
+            out[f"{name}_cpu_s"] = statistics.median(cpu)
+            out[f"{name}_force_evaluations"] = traj.info["force_evaluations"]
+            out[f"{name}_rhs_calls"] = traj.info["rhs_calls"]
+        ef = runs["ef"]
+        for name in ("kriging", "polyfourier"):
+            out[f"{name}_speedup"] = out["ef_cpu_s"] / out[f"{name}_cpu_s"]
+            r = runs[name]
+            out[f"{name}_rms"] = {"x_t": float(np.sqrt(np.mean((r.x - ef.x) ** 2))),
+                                  "y_t": float(np.sqrt(np.mean((r.y - ef.y) ** 2))),
+                                  "fx": float(np.sqrt(np.mean((r.fx - ef.fx) ** 2))),
+                                  "fy": float(np.sqrt(np.mean((r.fy - ef.fy) ** 2)))}
+            out[f"{name}_in_domain"] = r.info["in_domain"]
+        out["ef_peak_abs_fx"] = float(np.max(np.abs(ef.fx)))
+        out["repeat"] = args.repeat
+    print(json.dumps(out, indent=2))
+
+
+if __name__ == "__main__":
+    main()
