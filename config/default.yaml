@@ -86,3 +86,9 @@ dynamics:
   atol_m_per_s: 1.0e-6          # absolute tolerance on their velocities
   max_step_s: 0.01
   output_step_s: 0.001          # fixed output grid of the recorded trajectory
+
+ros:
+  service: /knee_contact/compute_loads   # the contact node's ComputeLoads service
+  max_batch: 5000               # poses per request; larger requests are refused
+  service_timeout_s: 10.0       # how long the dynamics node waits for one answer
+  startup_timeout_s: 30.0       # how long a node waits for its peers to appear

@@ -171,6 +171,11 @@ class RunBagWriter:
         assert self._writer is not None
         self._writer.set_custom_data(INFO_KEY, text)
 
+    def set_info_text(self, text: str) -> None:
+        """Store the run info JSON in metadata.yaml's custom_data (written at close)."""
+        assert self._writer is not None
+        self._writer.set_custom_data(INFO_KEY, text)
+
     def __exit__(self, exc_type, exc, tb) -> None:
         if self._writer is None:
             return

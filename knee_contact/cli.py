@@ -23,6 +23,10 @@ examples:
   knee-contact build-surrogate --out model/ --json
   knee-contact loads --backend kriging --model model/ --x-mm 0 --y-mm 19.9 --flexion-deg 30
   knee-contact static --x-mm 0 --flexion-deg 30 --load-n 2000 --json
+  knee-contact simulate --backend kriging --model model/ --out runs/kriging
+  knee-contact compare runs/ef runs/kriging --out cmp/
+  knee-contact demo                        # everything, over ROS 2 nodes (make demo)
+  knee-contact replay runs/ef --rate 1
   knee-contact export-geometry --out implant/
   knee-contact config                      # the effective configuration, as YAML
 
@@ -105,12 +109,25 @@ def build_parser() -> argparse.ArgumentParser:
     _common(p)
     p.set_defaults(func=cmd_export)
 
-    p = sub.add_parser("demo", help="the main job on the built-in implant (run by `make demo`)",
-                       description="Static analyses of the default implant over flexion at a "
-                                   "stance-phase axial load, with the EF loads at each.")
-    p.add_argument("--load-n", type=float, default=2000.0, help="axial load in N (default 2000)")
+    p = sub.add_parser("demo", help="the EF-versus-surrogate comparison over ROS 2 (run by `make demo`)",
+                       description="Build or reuse the surrogate; for EF and each surrogate start "
+                                   "contact_node, recorder_node and dynamics_node as processes on a private "
+                                   "ROS domain; compare the bags (comparison.png/.json) and write report.md.")
+    p.add_argument("--out", metavar="DIR", help="new output directory (default out/demo-<date-time>)")
+    p.add_argument("--model", metavar="DIR", help="surrogate model directory (default: out/model, reused "
+                                                  "when its config matches)")
+    p.add_argument("--backends", default="ef,kriging,polyfourier",
+                   help="comma-separated backends to run (default: ef,kriging,polyfourier)")
     _common(p)
     p.set_defaults(func=cmd_demo)
+
+    p = sub.add_parser("replay", help="republish a bag on its topics with /clock",
+                       description="Republish a knee_contact (or any rosbag2) bag on its original topics, "
+                                   "with /clock from the bag's timestamps. Needs ROS 2 (rclpy).")
+    p.add_argument("bag", metavar="BAG")
+    p.add_argument("--rate", type=float, default=1.0, help="playback rate: 1 real time, 0 as fast as possible")
+    p.add_argument("--wait-subscribers", type=int, default=0, help="wait for this many subscribers per topic")
+    p.set_defaults(func=cmd_replay)
 
     p = sub.add_parser("config", help="print the effective configuration",
                        description="Print the configuration after merging --config over "
@@ -300,35 +317,32 @@ def cmd_export(args: argparse.Namespace) -> None:
 
 
 def cmd_demo(args: argparse.Namespace) -> None:
-    from .ef import ef_model_from_config
-    from .static import static_analysis
+    from .ros.orchestrate import BACKENDS, run_demo
 
-    load = _finite("--load-n", args.load_n)
     cfg = _load(args)
-    t0 = time.perf_counter()
-    model = ef_model_from_config(cfg)
-    build = time.perf_counter() - t0
-    rows = []
-    for flex in (0.0, 10.0, 20.0, 30.0, 45.0, 60.0):
-        zr = math.radians(flex)
-        t1 = time.perf_counter()
-        (res,) = static_analysis(model, 0.0, zr, [load])
-        wall = time.perf_counter() - t1
-        out = model.loads(0.0, res.y, zr)
-        rows.append({"flexion_deg": flex, "static": res.to_dict(), "static_wall_s": wall,
-                     "loads": out.to_dict()})
-    obj = {"implant": cfg.geometry.femoral_mesh or "parametric", "elements": model.n_elements,
-           "law": cfg.contact.law, "load_n": load, "model_build_s": build, "rows": rows}
-    lines = [f"EF model: {model.n_elements} elements ({cfg.contact.law} law), built in {build:.2f} s",
-             f"static analyses at x_t = 0, axial load {load:g} N:",
-             "  flexion   y_t [mm]     F_x [N]   area [mm^2]  peak [MPa]  medial/lateral F_y [N]  evals  ms"]
-    for r in rows:
-        st, ld = r["static"], r["loads"]
-        reg = "/".join(f"{v['fy']:.0f}" for v in ld["regions"].values())
-        lines.append(f"  {r['flexion_deg']:5.0f}   {st['y'] * 1e3:9.5f}  {st['fx']:9.2f}  "
-                     f"{ld['contact_area'] * 1e6:10.2f}  {ld['peak_pressure'] / 1e6:9.2f}  {reg:>22}  "
-                     f"{st['evaluations']:5d}  {r['static_wall_s'] * 1e3:4.1f}")
-    _emit(args, obj, "\n".join(lines))
+    backends = tuple(b.strip() for b in args.backends.split(",") if b.strip())
+    bad = [b for b in backends if b not in BACKENDS]
+    if bad or not backends:
+        raise KneeContactError(f"--backends {args.backends!r}: expected a comma-separated subset of "
+                               f"{', '.join(BACKENDS)}")
+    say = (lambda m: print(m, file=sys.stderr, flush=True)) if args.json else (lambda m: print(m, flush=True))
+    res = run_demo(cfg, args.config, Path(args.out) if args.out else None,
+                   Path(args.model) if args.model else None, backends, say=say)
+    if args.json:
+        print(json.dumps(res, indent=2, default=float))
+    else:
+        print(Path(res["out"], "report.md").read_text())
+
+
+def cmd_replay(args: argparse.Namespace) -> None:
+    try:
+        from .ros.replay_node import main as replay_main
+    except ImportError as e:
+        raise KneeContactError(f"replay needs ROS 2 (rclpy): {e}") from None
+    argv = [args.bag, "--rate", str(args.rate), "--wait-subscribers", str(args.wait_subscribers)]
+    code = replay_main(argv)
+    if code:
+        raise SystemExit(code)
 
 
 def cmd_config(args: argparse.Namespace) -> None:

@@ -290,11 +290,29 @@ class DynamicsConfig:
 
 
 @dataclass(frozen=True)
+class RosConfig:
+    """ROS 2 layer: the contact service and the nodes' time-outs (DESIGN.md section 6)."""
+
+    service: str = "/knee_contact/compute_loads"
+    max_batch: int = 5000
+    service_timeout_s: float = 10.0
+    startup_timeout_s: float = 30.0
+
+    def validate(self, path: str) -> None:
+        _require(self.service.startswith("/") and " " not in self.service, f"{path}.service", self.service,
+                 "an absolute ROS name such as /knee_contact/compute_loads")
+        _require(1 <= self.max_batch <= 1_000_000, f"{path}.max_batch", self.max_batch, "an integer in 1..1e6")
+        _require(self.service_timeout_s > 0, f"{path}.service_timeout_s", self.service_timeout_s, "a positive time")
+        _require(self.startup_timeout_s > 0, f"{path}.startup_timeout_s", self.startup_timeout_s, "a positive time")
+
+
+@dataclass(frozen=True)
 class Config:
     geometry: GeometryConfig = field(default_factory=GeometryConfig)
     contact: ContactConfig = field(default_factory=ContactConfig)
     surrogate: SurrogateConfig = field(default_factory=SurrogateConfig)
     dynamics: DynamicsConfig = field(default_factory=DynamicsConfig)
+    ros: RosConfig = field(default_factory=RosConfig)
     source: str = field(default="", compare=False)
 
     def to_dict(self) -> dict[str, Any]:

@@ -1,0 +1,76 @@
+"""Shared pieces of the nodes: QoS, configuration parameters, clean shutdown."""
+
+from __future__ import annotations
+
+import signal
+import sys
+from collections.abc import Callable
+
+import rclpy
+from rclpy.node import Node
+from rclpy.qos import DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPolicy
+
+from ..config import Config, load_config
+from ..errors import KneeContactError
+
+# Every sample must reach the recorder: reliable delivery with the whole history kept
+# until it is acknowledged (KEEP_LAST could drop samples a slow subscriber has not read).
+RELIABLE_ALL = QoSProfile(history=HistoryPolicy.KEEP_ALL, reliability=ReliabilityPolicy.RELIABLE,
+                          durability=DurabilityPolicy.VOLATILE)
+# The run info is published once, at the end; late joiners still get it.
+LATCHED = QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=1, reliability=ReliabilityPolicy.RELIABLE,
+                     durability=DurabilityPolicy.TRANSIENT_LOCAL)
+
+
+def node_config(node: Node) -> Config:
+    """Declare ``config_file`` and load it (merged over the defaults)."""
+    path = node.declare_parameter("config_file", "").value
+    return load_config(path or None)
+
+
+class StopFlag:
+    """SIGINT/SIGTERM set a flag that the node's loop polls, so it can finish cleanly
+    (finalise a bag, answer the last request) instead of being torn down mid-write."""
+
+    def __init__(self) -> None:
+        self.stopped = False
+        self.signal = 0
+        for s in (signal.SIGINT, signal.SIGTERM):
+            signal.signal(s, self._handler)
+
+    def _handler(self, signum, frame) -> None:
+        self.stopped = True
+        self.signal = signum
+
+
+def run_node(make: Callable[[], Node], loop: Callable[[Node, StopFlag], int] | None = None,
+             argv: list[str] | None = None) -> int:
+    """Init rclpy without its signal handlers, build the node, spin until stopped."""
+    from rclpy.signals import SignalHandlerOptions
+
+    rclpy.init(args=argv if argv is not None else sys.argv, signal_handler_options=SignalHandlerOptions.NO)
+    stop = StopFlag()
+    code = 0
+    node = None
+    try:
+        node = make()
+        if loop is not None:
+            code = loop(node, stop)
+        else:
+            from rclpy.executors import SingleThreadedExecutor
+
+            executor = SingleThreadedExecutor()
+            executor.add_node(node)
+            while rclpy.ok() and not stop.stopped:
+                executor.spin_once(timeout_sec=0.1)
+    except KneeContactError as e:
+        if node is not None:
+            node.get_logger().fatal(str(e))
+        else:
+            print(f"[FATAL] {e}", file=sys.stderr, flush=True)
+        code = 2
+    finally:
+        if node is not None:
+            node.destroy_node()
+        rclpy.try_shutdown()
+    return code

@@ -1,0 +1,62 @@
+"""contact_node: serves ComputeLoads (batch of poses in, loads and Jacobians out).
+
+Parameters: ``backend`` (ef | kriging | polyfourier), ``model_dir`` (surrogates),
+``config_file`` (YAML merged over the defaults), ``max_batch`` (0 = ros.max_batch),
+``service`` ('' = ros.service). A bad request, or a backend that could not be loaded,
+is answered with success = false and a message; the node keeps serving.
+"""
+
+from __future__ import annotations
+
+import sys
+
+import numpy as np
+from rclpy.node import Node
+
+from knee_contact_interfaces.srv import ComputeLoads
+
+from ..service import OUTPUTS, LoadService
+from .common import node_config, run_node
+
+
+class ContactNode(Node):
+    def __init__(self) -> None:
+        super().__init__("contact_node")
+        cfg = node_config(self)
+        backend = self.declare_parameter("backend", "ef").value
+        model_dir = self.declare_parameter("model_dir", "").value
+        max_batch = self.declare_parameter("max_batch", 0).value
+        service = self.declare_parameter("service", "").value or cfg.ros.service
+        self.loads = LoadService(cfg, backend, model_dir or None, max_batch or None)
+        if self.loads.ok:
+            self.get_logger().info(f"backend {backend}: {self.loads.description}; serving {service} "
+                                   f"(max batch {self.loads.max_batch})")
+        else:
+            self.get_logger().error(f"backend not available, every request will be refused: {self.loads.error}")
+        self.requests = 0
+        self.create_service(ComputeLoads, service, self._on_request)
+
+    def _on_request(self, req: ComputeLoads.Request, resp: ComputeLoads.Response) -> ComputeLoads.Response:
+        self.requests += 1
+        try:
+            ans = self.loads.compute(np.asarray(req.x_t), np.asarray(req.y_t), np.asarray(req.z_r))
+        except Exception as e:  # a bug must not take the service down: answer and log it
+            self.get_logger().error(f"request {self.requests} failed: {type(e).__name__}: {e}")
+            resp.success, resp.message = False, f"internal error: {type(e).__name__}: {e}"
+            return resp
+        resp.success, resp.message = ans.success, ans.message
+        if ans.success:
+            for k in OUTPUTS:
+                setattr(resp, k, ans.arrays[k])
+            resp.in_domain = ans.in_domain.tolist()
+        else:
+            self.get_logger().warning(f"request {self.requests} refused: {ans.message}")
+        return resp
+
+
+def main(argv: list[str] | None = None) -> int:
+    return run_node(ContactNode, argv=argv)
+
+
+if __name__ == "__main__":
+    sys.exit(main())

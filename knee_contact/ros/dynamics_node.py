@@ -1,0 +1,213 @@
+"""dynamics_node: integrates one gait cycle with every force answered by contact_node.
+
+Parameters: ``gait_file`` ('' = dynamics.gait_file or the built-in cycle), ``config_file``,
+``output_bag`` ('' = none; the recorder node records the topics), ``service`` ('' =
+ros.service), ``service_timeout_s`` and ``startup_timeout_s`` (0 = ros.*),
+``wait_for_subscribers`` (publish only once that many subscribers listen on each topic),
+``contact_node`` (name of the node serving the loads, to label the run).
+
+Publishes /knee/joint_states, /knee/contact_wrench, /knee/applied_wrench and /clock
+(simulated time) with reliable QoS, then /knee/run_info (latched JSON). Exit status:
+0 done, 3 contact service missing, 4 integration failed or service stopped answering,
+5 no subscribers, 2 bad configuration or input.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import sys
+import time
+
+import numpy as np
+import rclpy
+from geometry_msgs.msg import WrenchStamped
+from rclpy.executors import SingleThreadedExecutor
+from rclpy.node import Node
+from rosgraph_msgs.msg import Clock
+from sensor_msgs.msg import JointState
+from std_msgs.msg import String
+
+from knee_contact_interfaces.srv import ComputeLoads
+
+from ..backends import run_gait
+from ..bag import TOPIC_APPLIED, TOPIC_CONTACT, TOPIC_INFO, TOPIC_JOINTS, Sample, write_trajectory
+from ..dynamics import DynamicsError, GaitSimulation
+from ..errors import KneeContactError
+from .common import LATCHED, RELIABLE_ALL, StopFlag, node_config, run_node
+from .convert import sample_messages
+
+
+class ServiceError(DynamicsError):
+    """The contact service is missing, stopped answering, or refused a request."""
+
+
+class ServiceBackend:
+    """Contact loads over the ComputeLoads service (one pose per integrator call)."""
+
+    def __init__(self, node: Node, service: str, timeout: float, stop: StopFlag, max_batch: int):
+        self.node = node
+        self.service = service
+        self.timeout = timeout
+        self.stop = stop
+        self.max_batch = max_batch
+        self.client = node.create_client(ComputeLoads, service)
+        self.executor = SingleThreadedExecutor()
+        self.executor.add_node(node)
+        self.name = "service"
+        self.model_hash = ""
+        self.calls = 0
+        self._in_domain: np.ndarray | None = None
+
+    def wait(self, timeout: float) -> bool:
+        return self.client.wait_for_service(timeout_sec=timeout)
+
+    def call(self, x, y, z) -> ComputeLoads.Response:
+        if self.stop.stopped:
+            raise ServiceError("interrupted")
+        req = ComputeLoads.Request(x_t=x, y_t=y, z_r=z)
+        fut = self.client.call_async(req)
+        self.executor.spin_until_future_complete(fut, timeout_sec=self.timeout)
+        self.calls += 1
+        if not fut.done():
+            self.client.remove_pending_request(fut)
+            raise ServiceError(f"contact service {self.service} did not answer within {self.timeout:g} s "
+                               f"(request {self.calls})")
+        resp = fut.result()
+        if not resp.success:
+            raise ServiceError(f"contact service {self.service} refused a request: {resp.message}")
+        return resp
+
+    def force(self, x: float, y: float, zr: float):
+        r = self.call([x], [y], [zr])
+        return r.fx[0], r.fy[0], r.mz[0], r.dfx_dx[0], r.dfx_dy[0], r.dfy_dx[0], r.dfy_dy[0]
+
+    def force_batch(self, x: np.ndarray, y: np.ndarray, zr: np.ndarray) -> np.ndarray:
+        out, flags = [], []
+        for a in range(0, len(x), self.max_batch):
+            r = self.call(x[a:a + self.max_batch], y[a:a + self.max_batch], zr[a:a + self.max_batch])
+            out.append(np.stack([np.asarray(r.fx), np.asarray(r.fy), np.asarray(r.mz)], axis=1))
+            flags.append(np.asarray(r.in_domain, bool))
+        self._in_domain = np.concatenate(flags)
+        return np.concatenate(out)
+
+    def in_domain(self, x: np.ndarray, zr: np.ndarray) -> np.ndarray:
+        if self._in_domain is not None and len(self._in_domain) == len(x):
+            return self._in_domain
+        return np.ones(len(x), bool)
+
+    def static_y(self, x: float, zr: float, load: float) -> float:
+        """y_t carrying ``load`` at (x, z_r), found by bisection over the service: a refused
+        pose (too deep for the layer) counts as carrying more than any load."""
+        lo, hi = -0.05, 0.1
+        for _ in range(60):
+            mid = 0.5 * (lo + hi)
+            try:
+                fy = self.force(x, mid, zr)[1]
+            except ServiceError as e:
+                if "refused" not in str(e):
+                    raise
+                fy = math.inf
+            lo, hi = (mid, hi) if fy >= load else (lo, mid)
+            if hi - lo < 1e-10:
+                break
+        return 0.5 * (lo + hi)
+
+
+class DynamicsNode(Node):
+    def __init__(self) -> None:
+        super().__init__("dynamics_node")
+        self.cfg = node_config(self)
+        self.gait_file = self.declare_parameter("gait_file", "").value
+        self.output_bag = self.declare_parameter("output_bag", "").value
+        self.service_name = self.declare_parameter("service", "").value or self.cfg.ros.service
+        self.timeout = self.declare_parameter("service_timeout_s", 0.0).value or self.cfg.ros.service_timeout_s
+        self.startup = self.declare_parameter("startup_timeout_s", 0.0).value or self.cfg.ros.startup_timeout_s
+        self.subscribers = int(self.declare_parameter("wait_for_subscribers", 0).value)
+        self.contact_node = self.declare_parameter("contact_node", "contact_node").value
+        self.gait = run_gait(self.cfg, self.gait_file or None)
+        self.pub_clock = self.create_publisher(Clock, "/clock", RELIABLE_ALL)
+        self.pub_js = self.create_publisher(JointState, TOPIC_JOINTS, RELIABLE_ALL)
+        self.pub_cw = self.create_publisher(WrenchStamped, TOPIC_CONTACT, RELIABLE_ALL)
+        self.pub_aw = self.create_publisher(WrenchStamped, TOPIC_APPLIED, RELIABLE_ALL)
+        self.pub_info = self.create_publisher(String, TOPIC_INFO, LATCHED)
+
+    def _contact_params(self, backend: ServiceBackend) -> tuple[str, str]:
+        """backend and model_dir parameters of the contact node, to label the run."""
+        from rcl_interfaces.srv import GetParameters
+
+        cli = self.create_client(GetParameters, f"/{self.contact_node}/get_parameters")
+        if not cli.wait_for_service(timeout_sec=2.0):
+            return "unknown", ""
+        fut = cli.call_async(GetParameters.Request(names=["backend", "model_dir"]))
+        backend.executor.spin_until_future_complete(fut, timeout_sec=2.0)
+        if not fut.done() or fut.result() is None:
+            return "unknown", ""
+        vals = [v.string_value for v in fut.result().values]
+        return ([*vals, "unknown", ""])[0], ([*vals, "", ""])[1]
+
+    def run(self, stop: StopFlag) -> int:
+        log = self.get_logger()
+        backend = ServiceBackend(self, self.service_name, self.timeout, stop, self.cfg.ros.max_batch)
+        if not backend.wait(self.startup):
+            log.fatal(f"contact service {self.service_name} not available after {self.startup:g} s: "
+                      "is contact_node running (same ROS_DOMAIN_ID)?")
+            return 3
+        label, model_dir = self._contact_params(backend)
+        backend.name = label
+        if model_dir:
+            try:
+                from ..surrogate.model import read_metadata
+
+                backend.model_hash = read_metadata(model_dir)["files"].get(label, {}).get("sha256", "")
+            except KneeContactError:
+                pass
+        log.info(f"integrating one {self.gait.period:g} s cycle with {label} loads from {self.service_name}")
+        try:
+            traj = GaitSimulation(backend, self.gait, self.cfg.dynamics).run()
+        except ServiceError as e:
+            log.fatal(f"run stopped: {e}")
+            return 4
+        except DynamicsError as e:
+            log.fatal(f"integration failed: {e}")
+            return 4
+        log.info(f"cycle done: {traj.info['cpu_s']:.3f} s CPU, {backend.calls} service calls, "
+                 f"solver status {traj.info['solver_status']}")
+        pubs = (self.pub_clock, self.pub_js, self.pub_cw, self.pub_aw)
+        if self.subscribers:
+            deadline = time.monotonic() + self.startup
+            while any(p.get_subscription_count() < self.subscribers for p in pubs[1:]):
+                if time.monotonic() > deadline or stop.stopped:
+                    log.fatal(f"fewer than {self.subscribers} subscribers on the knee topics after "
+                              f"{self.startup:g} s: is recorder_node running?")
+                    return 5
+                time.sleep(0.02)
+        counts = dict.fromkeys((TOPIC_JOINTS, TOPIC_CONTACT, TOPIC_APPLIED, "/clock"), 0)
+        for i in range(len(traj.t)):
+            s = Sample(*(float(v[i]) for v in (traj.t, traj.x, traj.y, traj.z_r, traj.vx, traj.vy, traj.vz,
+                                                traj.fx, traj.fy, traj.mz, traj.applied_fx, traj.applied_fy)))
+            for pub, msg, topic in zip(pubs, sample_messages(s), ("/clock", TOPIC_JOINTS, TOPIC_CONTACT,
+                                                                   TOPIC_APPLIED), strict=True):
+                pub.publish(msg)
+                counts[topic] += 1
+        info = {**traj.info, "service": self.service_name, "service_calls": backend.calls,
+                "config": self.cfg.to_dict(), "config_hash": self.cfg.hash(), "published": counts,
+                "transport": "ros2"}
+        self.pub_info.publish(String(data=json.dumps(info, sort_keys=True, default=float)))
+        for p in (*pubs, self.pub_info):
+            if not p.wait_for_all_acked(rclpy.duration.Duration(seconds=self.startup)):
+                log.error(f"not every message on {p.topic_name} was acknowledged")
+                return 5
+        if self.output_bag:
+            write_trajectory(self.output_bag, traj, info)
+            log.info(f"bag written: {self.output_bag}")
+        log.info(f"published {counts[TOPIC_JOINTS]} samples on each topic; done")
+        return 0
+
+
+def main(argv: list[str] | None = None) -> int:
+    return run_node(DynamicsNode, loop=lambda node, stop: node.run(stop), argv=argv)
+
+
+if __name__ == "__main__":
+    sys.exit(main())

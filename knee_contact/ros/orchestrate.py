@@ -1,0 +1,248 @@
+"""The EF-versus-surrogate comparison over ROS 2, without ros2 launch.
+
+For each backend it starts contact_node, recorder_node and dynamics_node as separate
+processes on a private ROS_DOMAIN_ID with discovery limited to this machine, waits for
+them, stops them cleanly and checks that every published message is in the bag. Then
+it compares the bags (comparison.png, comparison.json), checks each ROS run against the
+same backend in process, and writes report.md. A node that fails stops the others; the
+run exits non-zero with the node's last log lines.
+
+This module starts processes; it does not import rclpy itself.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import random
+import signal
+import subprocess
+import sys
+import time
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+from ..bag import TOPIC_APPLIED, TOPIC_CONTACT, TOPIC_JOINTS, read_run
+from ..config import Config
+from ..errors import KneeContactError
+
+BACKENDS = ("ef", "kriging", "polyfourier")
+
+
+class OrchestrationError(KneeContactError):
+    """A node failed or the results could not be written."""
+
+
+def ros_env(domain_id: int, log_dir: Path) -> dict[str, str]:
+    """Environment of the nodes: a private domain, discovery on this machine only."""
+    env = dict(os.environ)
+    env.update(ROS_DOMAIN_ID=str(domain_id), ROS_AUTOMATIC_DISCOVERY_RANGE="LOCALHOST",
+               ROS_LOG_DIR=str(log_dir), PYTHONUNBUFFERED="1", RCUTILS_COLORIZED_OUTPUT="0")
+    env.pop("ROS_LOCALHOST_ONLY", None)  # no effect in Kilted, and deprecated
+    return env
+
+
+def pick_domain_id() -> int:
+    """A domain id unlikely to be shared with another run on this machine (1..200)."""
+    return random.Random(os.getpid() * 7919 + time.time_ns()).randint(1, 200)
+
+
+@dataclass
+class NodeProcess:
+    name: str
+    proc: subprocess.Popen
+    log: Path
+
+    def tail(self, n: int = 15) -> str:
+        try:
+            lines = self.log.read_text(errors="replace").splitlines()
+        except OSError:
+            return "(no log)"
+        return "\n".join(lines[-n:])
+
+    def stop(self, timeout: float = 15.0) -> int:
+        if self.proc.poll() is None:
+            self.proc.send_signal(signal.SIGINT)
+            try:
+                self.proc.wait(timeout=timeout)
+            except subprocess.TimeoutExpired:
+                self.proc.kill()
+                self.proc.wait()
+        return self.proc.returncode
+
+
+def start_node(module: str, name: str, params: dict[str, Any], env: dict[str, str], log: Path) -> NodeProcess:
+    args = [sys.executable, "-m", f"knee_contact.ros.{module}", "--ros-args"]
+    for k, v in params.items():
+        if v != "":  # an empty override does not parse; the node's default is empty anyway
+            args += ["-p", f"{k}:={v}"]
+    fh = open(log, "w")
+    proc = subprocess.Popen(args, stdout=fh, stderr=subprocess.STDOUT, env=env, stdin=subprocess.DEVNULL)
+    fh.close()
+    return NodeProcess(name, proc, log)
+
+
+def wait_log(node: NodeProcess, text: str, timeout: float) -> None:
+    deadline = time.monotonic() + timeout
+    while time.monotonic() < deadline:
+        if node.proc.poll() is not None:
+            raise OrchestrationError(f"{node.name} exited with status {node.proc.returncode}:\n{node.tail()}")
+        try:
+            if text in node.log.read_text(errors="replace"):
+                return
+        except OSError:
+            pass
+        time.sleep(0.05)
+    raise OrchestrationError(f"{node.name} not ready after {timeout:g} s:\n{node.tail()}")
+
+
+def run_backend(backend: str, cfg_file: str, model_dir: Path, bags: Path, logs: Path, domain_id: int,
+                timeout: float, say) -> dict[str, Any]:
+    """contact_node + recorder_node + dynamics_node for one backend; the recorded bag."""
+    env = ros_env(domain_id, logs)
+    bag = bags / backend
+    nodes: list[NodeProcess] = []
+    t0 = time.monotonic()
+    try:
+        contact = start_node("contact_node", f"{backend} contact_node",
+                             {"backend": backend, "model_dir": str(model_dir), "config_file": cfg_file},
+                             env, logs / f"{backend}_contact_node.log")
+        nodes.append(contact)
+        recorder = start_node("recorder_node", f"{backend} recorder_node", {"output_bag": str(bag)}, env,
+                              logs / f"{backend}_recorder_node.log")
+        nodes.append(recorder)
+        wait_log(contact, "serving", timeout)
+        wait_log(recorder, "recording to", timeout)
+        say(f"[{backend}] contact_node and recorder_node up ({time.monotonic() - t0:.1f} s); integrating")
+        dyn = start_node("dynamics_node", f"{backend} dynamics_node",
+                         {"config_file": cfg_file, "wait_for_subscribers": 1}, env,
+                         logs / f"{backend}_dynamics_node.log")
+        nodes.append(dyn)
+        try:
+            code = dyn.proc.wait(timeout=timeout * 20)
+        except subprocess.TimeoutExpired:
+            raise OrchestrationError(f"{dyn.name} still running after {timeout * 20:g} s:\n{dyn.tail()}") from None
+        if code != 0:
+            raise OrchestrationError(f"{dyn.name} exited with status {code}:\n{dyn.tail()}")
+        try:
+            rcode = recorder.proc.wait(timeout=timeout)
+        except subprocess.TimeoutExpired:
+            raise OrchestrationError(f"{recorder.name} did not finish:\n{recorder.tail()}") from None
+        if rcode != 0:
+            raise OrchestrationError(f"{recorder.name} exited with status {rcode}:\n{recorder.tail()}")
+        if contact.stop() not in (0, -signal.SIGINT):
+            raise OrchestrationError(f"{contact.name} exited with status {contact.proc.returncode}:\n"
+                                     f"{contact.tail()}")
+    except BaseException:
+        for n in nodes:
+            n.stop(timeout=5.0)
+        raise
+    rec = read_run(bag)
+    published = rec.info.get("published", {})
+    recorded = {t: rec.counts.get(t, 0) for t in (TOPIC_JOINTS, TOPIC_CONTACT, TOPIC_APPLIED)}
+    complete = all(published.get(t) == n for t, n in recorded.items())
+    say(f"[{backend}] done in {time.monotonic() - t0:.1f} s: {rec.info.get('cpu_s', 0):.3f} s CPU in "
+        f"dynamics_node, {rec.info.get('service_calls')} service calls; recorded {recorded[TOPIC_JOINTS]} of "
+        f"{published.get(TOPIC_JOINTS)} samples per topic")
+    if not complete:
+        raise OrchestrationError(f"[{backend}] messages lost: published {published}, recorded {recorded}")
+    return {"bag": str(bag), "published": {t: published.get(t) for t in recorded}, "recorded": recorded,
+            "cpu_s": rec.info.get("cpu_s"), "wall_s": time.monotonic() - t0,
+            "service_calls": rec.info.get("service_calls"), "in_domain": rec.info.get("in_domain")}
+
+
+def new_out_dir(out: Path | None) -> Path:
+    if out is None:
+        out = Path("out") / time.strftime("demo-%Y%m%d-%H%M%S")
+    if out.exists() and any(out.iterdir()):
+        raise OrchestrationError(f"output directory '{out}' is not empty; nothing is overwritten "
+                                 "(choose another --out)")
+    try:
+        out.mkdir(parents=True, exist_ok=True)
+        probe = out / ".write_probe"
+        probe.write_text("")
+        probe.unlink()
+    except OSError as e:
+        raise OrchestrationError(f"cannot write to '{out}': {e.strerror or e}") from None
+    return out
+
+
+def run_demo(cfg: Config, cfg_file: str | None, out: Path | None, model_dir: Path | None = None,
+             backends: tuple[str, ...] = BACKENDS, say=print) -> dict[str, Any]:
+    from ..backends import make_backend, run_gait
+    from ..compare import compare, compare_records
+    from ..dynamics import simulate
+    from ..surrogate.build import build_surrogate
+
+    out = new_out_dir(out)
+    model_dir = model_dir or out.parent / "model"
+    logs, bags = out / "logs", out / "bags"
+    logs.mkdir()
+    bags.mkdir()
+    cfg_path = str(Path(cfg_file).resolve()) if cfg_file else ""
+    say(f"knee_contact demo -> {out}")
+    t0 = time.monotonic()
+    rep = build_surrogate(cfg, model_dir, progress=sys.stderr.isatty(), log=say)
+    say(f"surrogate {'reused' if rep.get('reused') else 'built'}: {model_dir} (hold-out F_y rel RMS kriging "
+        f"{rep['holdout']['kriging']['fy_rel_rms'] * 100:.2f} %, polyfourier "
+        f"{rep['holdout']['polyfourier']['fy_rel_rms'] * 100:.2f} %)")
+    domain = pick_domain_id()
+    say(f"ROS_DOMAIN_ID={domain}, discovery on localhost only; logs in {logs}")
+    ros_runs = {}
+    for b in backends:
+        ros_runs[b] = run_backend(b, cfg_path, model_dir, bags, logs, domain, cfg.ros.startup_timeout_s, say)
+
+    # The same backend in process: the ROS transport must not change the trajectory.
+    gait = run_gait(cfg)
+    for b in backends:
+        traj = simulate(make_backend(cfg, b, model_dir), gait, cfg.dynamics)
+        ros = read_run(ros_runs[b]["bag"])
+        inproc = type(ros)(t=traj.t, x=traj.x, y=traj.y, z_r=traj.z_r, vx=traj.vx, vy=traj.vy, vz=traj.vz,
+                           fx=traj.fx, fy=traj.fy, mz=traj.mz, applied_fx=traj.applied_fx,
+                           applied_fy=traj.applied_fy, info=traj.info)
+        c = compare_records(inproc, ros)
+        ros_runs[b]["vs_in_process"] = {"rms": c["rms"], "in_process_cpu_s": traj.info["cpu_s"]}
+        say(f"[{b}] ROS vs in process: RMS y_t {c['rms']['y_t'] * 1e6:.4f} um, x_t {c['rms']['x_t'] * 1e6:.4f} um")
+    ref = ros_runs.get("ef", {}).get("bag")
+    others = [ros_runs[b]["bag"] for b in backends if b != "ef"]
+    comparison = compare(ref, others, out) if ref and others else {}
+    result = {"out": str(out), "model_dir": str(model_dir), "domain_id": domain, "runs": ros_runs,
+              "comparison": comparison, "surrogate": {k: rep.get(k) for k in ("holdout", "wall_s", "reused")},
+              "wall_s": time.monotonic() - t0}
+    (out / "demo.json").write_text(json.dumps(result, indent=2, default=float))
+    (out / "report.md").write_text(report_markdown(result, cfg))
+    say(f"wrote {out / 'report.md'}, {out / 'comparison.png'} ({result['wall_s']:.0f} s in all)")
+    return result
+
+
+def report_markdown(res: dict[str, Any], cfg: Config) -> str:
+    cmp_runs = {Path(r["bag"]).name: r for r in res.get("comparison", {}).get("runs", [])}
+    ef = res["runs"].get("ef", {})
+    lines = ["# knee_contact: EF versus surrogates over ROS 2", "",
+             f"Default implant and gait, {cfg.dynamics.method} integrator, rtol {cfg.dynamics.rtol:g}. "
+             "Every force evaluation of each run went over the ComputeLoads service; the bags were written "
+             "by recorder_node.", "",
+             "| backend | RMS x_t (um) | RMS y_t (um) | RMS F_x (N) | RMS F_y (N) | max F_y (N) | "
+             "CPU dynamics_node (s) | CPU in process (s) | EF/backend CPU, in process |",
+             "|---|---|---|---|---|---|---|---|---|"]
+    ef_cpu = ef.get("vs_in_process", {}).get("in_process_cpu_s")
+    for b, r in res["runs"].items():
+        c = cmp_runs.get(b)
+        inproc = r.get("vs_in_process", {}).get("in_process_cpu_s")
+        ratio = f"{ef_cpu / inproc:.0f}x" if ef_cpu and inproc and b != "ef" else "-"
+        if c:
+            rms, mx = c["rms"], c["max"]
+            acc = (f"{rms['x_t'] * 1e6:.2f} | {rms['y_t'] * 1e6:.3f} | {rms['fx']:.3f} | {rms['fy']:.3f} | "
+                   f"{mx['fy']:.2f}")
+        else:
+            acc = "reference | reference | reference | reference | reference"
+        lines.append(f"| {b} | {acc} | {r['cpu_s']:.3f} | {inproc:.3f} | {ratio} |")
+    lines += ["", "Messages (published = recorded, checked):", ""]
+    for b, r in res["runs"].items():
+        lines.append(f"- {b}: {r['recorded']} ({r['service_calls']} service calls); ROS vs in process RMS "
+                     f"y_t {r['vs_in_process']['rms']['y_t'] * 1e6:.4f} um")
+    lines += ["", "![comparison](comparison.png)", ""]
+    return "\n".join(lines)
+
+

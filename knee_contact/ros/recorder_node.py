@@ -1,0 +1,99 @@
+"""recorder_node: records the knee topics to an MCAP bag with rosbags, losing nothing.
+
+Parameters: ``output_bag`` (a new directory), ``exit_when_complete`` (finish once the
+run info has arrived and every sample it announces has been recorded),
+``complete_timeout_s`` (how long to wait for missing samples after the run info).
+Subscriptions are reliable with the whole history kept. SIGINT or SIGTERM finalise the
+bag and exit 0; the bag then holds every message received before the signal.
+"""
+
+from __future__ import annotations
+
+import json
+import sys
+import time
+
+from geometry_msgs.msg import WrenchStamped
+from rclpy.executors import SingleThreadedExecutor
+from rclpy.node import Node
+from rclpy.serialization import serialize_message
+from sensor_msgs.msg import JointState
+from std_msgs.msg import String
+
+from ..bag import TOPIC_APPLIED, TOPIC_CONTACT, TOPIC_INFO, TOPIC_JOINTS, RunBagWriter
+from ..errors import KneeContactError
+from .common import LATCHED, RELIABLE_ALL, StopFlag, run_node
+from .convert import stamp_ns
+
+
+class RecorderNode(Node):
+    def __init__(self) -> None:
+        super().__init__("recorder_node")
+        path = self.declare_parameter("output_bag", "").value
+        self.exit_when_complete = self.declare_parameter("exit_when_complete", True).value
+        self.complete_timeout = self.declare_parameter("complete_timeout_s", 30.0).value
+        if not path:
+            raise KneeContactError("parameter output_bag is required (a new bag directory)")
+        self.writer = RunBagWriter(path).__enter__()
+        self.path = path
+        self.expected: dict[str, int] | None = None
+        self.info_time: float | None = None
+        self.last_ns = 0
+        for topic, mtype in ((TOPIC_JOINTS, JointState), (TOPIC_CONTACT, WrenchStamped),
+                             (TOPIC_APPLIED, WrenchStamped)):
+            self.create_subscription(mtype, topic, lambda m, t=topic: self._sample(t, m), RELIABLE_ALL)
+        self.create_subscription(String, TOPIC_INFO, self._info, LATCHED)
+        self.get_logger().info(f"recording to {path}")
+
+    def _sample(self, topic: str, msg) -> None:
+        t = stamp_ns(msg)
+        self.last_ns = max(self.last_ns, t)
+        self.writer.write_raw(topic, t, serialize_message(msg))
+
+    def _info(self, msg: String) -> None:
+        self.writer.write_raw(TOPIC_INFO, self.last_ns, serialize_message(msg))
+        try:
+            info = json.loads(msg.data)
+            self.writer.set_info_text(msg.data)  # the same place as in-process bags
+            self.expected = {k: int(v) for k, v in info.get("published", {}).items() if k != "/clock"}
+        except (json.JSONDecodeError, AttributeError, TypeError, ValueError):
+            self.get_logger().warning("run info is not the JSON of a knee_contact run")
+            self.expected = {}
+        self.info_time = time.monotonic()
+
+    def complete(self) -> bool:
+        if self.expected is None:
+            return False
+        return all(self.writer.counts.get(k, 0) >= v for k, v in self.expected.items())
+
+    def finish(self) -> dict[str, int]:
+        counts = dict(self.writer.counts)
+        self.writer.__exit__(None, None, None)
+        return counts
+
+    def loop(self, stop: StopFlag) -> int:
+        ex = SingleThreadedExecutor()
+        ex.add_node(self)
+        code = 0
+        while not stop.stopped:
+            ex.spin_once(timeout_sec=0.05)
+            if self.exit_when_complete and self.expected is not None:
+                if self.complete():
+                    break
+                if time.monotonic() - self.info_time > self.complete_timeout:
+                    self.get_logger().error(f"missing samples after {self.complete_timeout:g} s: recorded "
+                                            f"{self.writer.counts}, announced {self.expected}")
+                    code = 6
+                    break
+        counts = self.finish()
+        why = f"signal {stop.signal}" if stop.stopped else "run complete"
+        self.get_logger().info(f"bag finalised ({why}): {self.path} {json.dumps(counts)}")
+        return code
+
+
+def main(argv: list[str] | None = None) -> int:
+    return run_node(RecorderNode, loop=lambda node, stop: node.loop(stop), argv=argv)
+
+
+if __name__ == "__main__":
+    sys.exit(main())

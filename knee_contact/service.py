@@ -1,0 +1,105 @@
+"""The contact-load service, without ROS: validate a batch request and answer it.
+
+The ROS contact node converts ComputeLoads messages to arrays, calls
+:meth:`LoadService.compute` and converts back; everything that can go wrong with a
+request is decided here, so it is tested without a ROS graph.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+
+from .backends import BACKENDS
+from .config import Config
+from .errors import KneeContactError
+
+OUTPUTS = ("fx", "fy", "mz", "dfx_dx", "dfx_dy", "dfy_dx", "dfy_dy")
+
+
+@dataclass
+class Answer:
+    success: bool
+    message: str
+    arrays: dict[str, np.ndarray] = field(default_factory=dict)
+    in_domain: np.ndarray = field(default_factory=lambda: np.zeros(0, bool))
+
+
+class LoadService:
+    """Batched loads from one backend. A backend that cannot be loaded is reported in
+    every answer (success false) instead of stopping the service."""
+
+    def __init__(self, cfg: Config, backend: str, model_dir: str | Path | None = None,
+                 max_batch: int | None = None):
+        self.cfg = cfg
+        self.backend_name = backend
+        self.max_batch = int(max_batch or cfg.ros.max_batch)
+        self.error = ""
+        self.model = None
+        self.surrogate = None
+        self.description = ""
+        try:
+            if backend == "ef":
+                from .ef import ef_model_from_config
+
+                self.model = ef_model_from_config(cfg)
+                self.description = f"EF model, {self.model.n_elements} elements, {cfg.contact.law} law"
+            elif backend in ("kriging", "polyfourier"):
+                if not model_dir:
+                    raise KneeContactError(f"backend '{backend}' needs the model_dir parameter")
+                from .surrogate import load_surrogate
+
+                self.surrogate = load_surrogate(model_dir, backend)
+                self.description = f"{backend} surrogate from {model_dir} (sha256 {self.surrogate.model_hash[:12]})"
+            else:
+                raise KneeContactError(f"unknown backend '{backend}': expected one of {', '.join(BACKENDS)}")
+        except KneeContactError as e:
+            self.error = str(e)
+
+    @property
+    def ok(self) -> bool:
+        return not self.error
+
+    def check(self, x: np.ndarray, y: np.ndarray, z: np.ndarray) -> str:
+        """Empty string for a valid request, else why it is refused."""
+        n = {len(x), len(y), len(z)}
+        if len(n) != 1:
+            return f"x_t, y_t and z_r must have equal lengths, got {len(x)}, {len(y)}, {len(z)}"
+        (count,) = n
+        if count == 0:
+            return "empty request: send at least one pose"
+        if count > self.max_batch:
+            return f"{count} poses exceed the maximum batch of {self.max_batch} (ros.max_batch)"
+        for name, a in (("x_t", x), ("y_t", y), ("z_r", z)):
+            bad = np.flatnonzero(~np.isfinite(a))
+            if bad.size:
+                return f"{name}[{bad[0]}] = {a[bad[0]]} is not a finite number"
+        return ""
+
+    def compute(self, x, y, z) -> Answer:
+        if self.error:
+            return Answer(False, self.error)
+        x, y, z = (np.asarray(a, dtype=float).ravel() for a in (x, y, z))
+        problem = self.check(x, y, z)
+        if problem:
+            return Answer(False, problem)
+        if self.surrogate is not None:
+            b = self.surrogate.evaluate(x, y, z)
+            arrays = {k: np.asarray(getattr(b, k), float) for k in OUTPUTS}
+            bad = [k for k, v in arrays.items() if not np.all(np.isfinite(v))]
+            if bad:
+                i = int(np.flatnonzero(~np.isfinite(arrays[bad[0]]))[0])
+                return Answer(False, f"pose {i} is far outside the surrogate's domain: {bad[0]} is not finite")
+            return Answer(True, "", arrays, np.asarray(b.in_domain, bool))
+        out = np.empty((len(OUTPUTS), len(x)))
+        for i in range(len(x)):
+            try:
+                o = self.model.loads(float(x[i]), float(y[i]), float(z[i]), jacobian=True, detail=False)
+            except KneeContactError as e:
+                return Answer(False, f"pose {i}: {e}")
+            out[:, i] = (o.fx, o.fy, o.mz, o.dfx_dx, o.dfx_dy, o.dfy_dx, o.dfy_dy)
+        return Answer(True, "", dict(zip(OUTPUTS, out, strict=True)), np.ones(len(x), bool))
+
+
