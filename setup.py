@@ -1,11 +1,23 @@
 """ament_python package knee_contact (also a plain pip-installable package)."""
 
+import sys
 from pathlib import Path
 
 from setuptools import find_packages, setup
 
 PACKAGE = "knee_contact"
 HERE = Path(__file__).parent
+
+
+NODES = ["contact_node", "dynamics_node", "recorder_node", "replay_node"]
+
+
+def _ros2_run_wrappers() -> list[tuple[str, list[str]]]:
+    """lib/knee_contact/<node> for `ros2 run` when pip builds a wheel (pip ignores setup.cfg's
+    install_scripts). colcon runs setup.py itself, which puts the console scripts there."""
+    if "bdist_wheel" not in sys.argv and "editable_wheel" not in sys.argv:
+        return []
+    return [(f"lib/{PACKAGE}", [f"scripts/ros2_run/{n}" for n in NODES])]
 
 
 def _requirements() -> list[str]:
@@ -26,6 +38,7 @@ setup(
         ("share/ament_index/resource_index/packages", [f"resource/{PACKAGE}"]),
         (f"share/{PACKAGE}", ["package.xml"]),
         (f"share/{PACKAGE}/config", [str(p) for p in sorted(Path("config").glob("*.yaml"))]),
+        *_ros2_run_wrappers(),
     ],
     zip_safe=False,
     maintainer="knee_contact developers",
@@ -35,6 +48,7 @@ setup(
     entry_points={
         "console_scripts": [
             "knee-contact = knee_contact.cli:main",
+            *(f"{n} = knee_contact.ros.{n}:main" for n in NODES),
         ],
     },
 )

@@ -4,8 +4,8 @@
   <name>knee_contact_interfaces</name>
   <version>0.1.0</version>
   <description>Service types of knee_contact: batched contact-load queries (ComputeLoads).</description>
-  <maintainer email="knee_contact@example.com">knee_contact maintainers</maintainer>
-  <license>MIT</license>
+  <maintainer email="dev@knee-contact.invalid">knee_contact developers</maintainer>
+  <license>Apache-2.0</license>
 
   <buildtool_depend>ament_cmake</buildtool_depend>
   <buildtool_depend>rosidl_default_generators</buildtool_depend>

@@ -1,0 +1,320 @@
+"""Real nodes in real processes over DDS, on a private domain with localhost discovery."""
+
+from __future__ import annotations
+
+import json
+import math
+import os
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+rclpy = pytest.importorskip("rclpy", reason="ROS 2 (rclpy) is installed by `make test`")
+
+from rclpy.executors import SingleThreadedExecutor  # noqa: E402
+
+from knee_contact.bag import TOPIC_JOINTS, read_run  # noqa: E402
+from knee_contact.config import load_config  # noqa: E402
+from knee_contact.service import LoadService  # noqa: E402
+from knee_contact.surrogate.build import build_surrogate  # noqa: E402
+from knee_contact_interfaces.srv import ComputeLoads  # noqa: E402
+
+DOMAIN = 150 + os.getpid() % 80
+SMALL = {
+    "contact": {"regions": {
+        "medial": {"x_mm": [-26.0, 26.0], "z_mm": [-34.0, -8.0], "cells": [50, 40]},
+        "lateral": {"x_mm": [-26.0, 26.0], "z_mm": [8.0, 34.0], "cells": [50, 40]}}},
+    "surrogate": {"points": 40, "loads_n": [10.0, 1010.0, 2010.0, 3010.0], "holdout_poses": 0, "workers": 2},
+}
+
+
+@pytest.fixture(scope="module")
+def env(tmp_path_factory):
+    e = dict(os.environ)
+    e.update(ROS_DOMAIN_ID=str(DOMAIN), ROS_AUTOMATIC_DISCOVERY_RANGE="LOCALHOST",
+             ROS_LOG_DIR=str(tmp_path_factory.mktemp("roslog")), PYTHONUNBUFFERED="1")
+    os.environ.update({k: e[k] for k in ("ROS_DOMAIN_ID", "ROS_AUTOMATIC_DISCOVERY_RANGE", "ROS_LOG_DIR")})
+    return e
+
+
+@pytest.fixture(scope="module")
+def ros(env):
+    rclpy.init()
+    node = rclpy.create_node("knee_contact_test")
+    ex = SingleThreadedExecutor()
+    ex.add_node(node)
+    yield node, ex
+    node.destroy_node()
+    rclpy.try_shutdown()
+
+
+@pytest.fixture(scope="module")
+def small(tmp_path_factory):
+    import yaml
+
+    d = tmp_path_factory.mktemp("small")
+    (d / "small.yaml").write_text(yaml.safe_dump(SMALL))
+    cfg = load_config(d / "small.yaml")
+    build_surrogate(cfg, d / "model", progress=False)
+    return cfg, d / "small.yaml", d / "model"
+
+
+class Proc:
+    def __init__(self, args, env, log: Path):
+        self.log = log
+        self.fh = open(log, "w")
+        self.p = subprocess.Popen(args, stdout=self.fh, stderr=subprocess.STDOUT, env=env, stdin=subprocess.DEVNULL)
+
+    def text(self) -> str:
+        return self.log.read_text(errors="replace")
+
+    def wait_for(self, needle: str, timeout: float = 60.0) -> None:
+        deadline = time.monotonic() + timeout
+        while time.monotonic() < deadline:
+            if needle in self.text():
+                return
+            if self.p.poll() is not None:
+                raise AssertionError(f"process exited ({self.p.returncode}):\n{self.text()}")
+            time.sleep(0.05)
+        raise AssertionError(f"'{needle}' not logged in {timeout} s:\n{self.text()}")
+
+    def stop(self, sig=signal.SIGINT, timeout: float = 20.0) -> int:
+        if self.p.poll() is None:
+            self.p.send_signal(sig)
+            try:
+                self.p.wait(timeout=timeout)
+            except subprocess.TimeoutExpired:
+                self.p.kill()
+                self.p.wait()
+        self.fh.close()
+        return self.p.returncode
+
+
+def node(module: str, env, log: Path, *params: str, extra: list[str] | None = None) -> Proc:
+    args = [sys.executable, "-m", f"knee_contact.ros.{module}", *(extra or []), "--ros-args"]
+    for p in params:
+        args += ["-p", p]
+    return Proc(args, env, log)
+
+
+def call(ros, service: str, x, y, z, timeout=30.0) -> ComputeLoads.Response:
+    n, ex = ros
+    cli = n.create_client(ComputeLoads, service)
+    try:
+        assert cli.wait_for_service(timeout_sec=timeout), f"{service} not discovered"
+        fut = cli.call_async(ComputeLoads.Request(x_t=x, y_t=y, z_r=z))
+        ex.spin_until_future_complete(fut, timeout_sec=timeout)
+        assert fut.done(), "no answer"
+        return fut.result()
+    finally:
+        n.destroy_client(cli)
+
+
+@pytest.mark.parametrize("backend", ["ef", "kriging", "polyfourier"])
+def test_service_round_trip_matches_the_in_process_backend(ros, env, small, tmp_path, backend):
+    cfg, cfg_file, model = small
+    svc = f"/test_{backend}/compute_loads"
+    p = node("contact_node", env, tmp_path / "c.log", f"backend:={backend}", f"model_dir:={model}",
+             f"config_file:={cfg_file}", f"service:={svc}")
+    try:
+        p.wait_for("serving")
+        rng = np.random.default_rng(3)
+        x = rng.uniform(-4e-3, 2e-3, 20)
+        z = np.radians(rng.uniform(0, 60, 20))
+        y = np.full(20, 0.0199)
+        resp = call(ros, svc, x.tolist(), y.tolist(), z.tolist())
+        assert resp.success, resp.message
+        ref = LoadService(cfg, backend, model).compute(x, y, z)
+        for k in ("fx", "fy", "mz", "dfx_dx", "dfx_dy", "dfy_dx", "dfy_dy"):
+            assert np.array_equal(np.asarray(getattr(resp, k)), ref.arrays[k]), k
+        assert list(resp.in_domain) == ref.in_domain.tolist()
+        assert f"backend {backend}" in p.text()  # it logs which backend and model it loaded
+    finally:
+        assert p.stop() == 0
+
+
+def test_bad_requests_are_refused_and_the_node_keeps_serving(ros, env, tmp_path, small):
+    _, cfg_file, _ = small
+    svc = "/test_bad/compute_loads"
+    p = node("contact_node", env, tmp_path / "c.log", "backend:=ef", f"config_file:={cfg_file}",
+             f"service:={svc}", "max_batch:=8")
+    try:
+        p.wait_for("serving")
+        cases = [
+            (([0.0, math.nan], [0.02, 0.02], [0.0, 0.0]), "x_t[1] = nan"),
+            (([0.0], [math.inf], [0.0]), "y_t[0] = inf"),
+            (([0.0, 0.0], [0.02], [0.0, 0.0]), "equal lengths"),
+            (([], [], []), "empty request"),
+            (([0.0] * 9, [0.02] * 9, [0.0] * 9), "exceed the maximum batch of 8"),
+            (([0.0], [0.0], [0.5]), "layer thickness"),
+            (([0.2], [0.02], [0.5]), "outside contact.pose_limits"),
+        ]
+        for (x, y, z), msg in cases:
+            r = call(ros, svc, x, y, z)
+            assert not r.success and msg in r.message, (msg, r.message)
+        ok = call(ros, svc, [0.0], [0.0199], [0.5])
+        assert ok.success and ok.fy[0] > 0
+        assert p.p.poll() is None
+    finally:
+        assert p.stop() == 0
+
+
+def test_unknown_backend_answers_false_and_keeps_running(ros, env, tmp_path):
+    svc = "/test_unknown/compute_loads"
+    p = node("contact_node", env, tmp_path / "c.log", "backend:=spline", f"service:={svc}")
+    try:
+        p.wait_for("every request will be refused")
+        r = call(ros, svc, [0.0], [0.02], [0.0])
+        assert not r.success and "unknown backend 'spline'" in r.message
+        assert p.p.poll() is None
+    finally:
+        assert p.stop() == 0
+
+
+def test_dynamics_node_exits_cleanly_without_contact_service(env, tmp_path):
+    p = node("dynamics_node", env, tmp_path / "d.log", "service:=/nobody/compute_loads",
+             "startup_timeout_s:=2.0")
+    assert p.p.wait(timeout=60) == 3
+    assert "contact service /nobody/compute_loads not available after 2 s" in p.text()
+    assert "Traceback" not in p.text()
+
+
+def test_dynamics_node_exits_when_the_contact_node_is_killed(env, tmp_path, small):
+    _, cfg_file, _ = small
+    svc = "/test_kill/compute_loads"
+    c = node("contact_node", env, tmp_path / "c.log", "backend:=ef", f"config_file:={cfg_file}", f"service:={svc}")
+    c.wait_for("serving")
+    d = node("dynamics_node", env, tmp_path / "d.log", f"service:={svc}", f"config_file:={cfg_file}",
+             "service_timeout_s:=2.0")
+    d.wait_for("integrating one")
+    time.sleep(0.3)
+    c.stop(signal.SIGKILL)
+    assert d.p.wait(timeout=60) == 4
+    assert "did not answer within 2 s" in d.text() and "Traceback" not in d.text()
+
+
+def test_full_run_over_ros_is_recorded_and_matches_in_process(env, tmp_path, small):
+    from knee_contact.backends import make_backend, run_gait
+    from knee_contact.dynamics import simulate
+
+    cfg, cfg_file, model = small
+    svc = "/test_run/compute_loads"
+    c = node("contact_node", env, tmp_path / "c.log", "backend:=kriging", f"model_dir:={model}",
+             f"config_file:={cfg_file}", f"service:={svc}")
+    r = node("recorder_node", env, tmp_path / "r.log", f"output_bag:={tmp_path / 'bag'}")
+    try:
+        c.wait_for("serving")
+        r.wait_for("recording to")
+        d = node("dynamics_node", env, tmp_path / "d.log", f"service:={svc}", f"config_file:={cfg_file}",
+                 "wait_for_subscribers:=1")
+        assert d.p.wait(timeout=120) == 0, d.text()
+        assert r.p.wait(timeout=60) == 0, r.text()
+    finally:
+        c.stop()
+        r.stop()
+    rec = read_run(tmp_path / "bag")
+    assert rec.info["backend"] == "kriging" and rec.info["transport"] == "ros2"
+    for topic, n in rec.info["published"].items():
+        if topic != "/clock":
+            assert rec.counts[topic] == n == 1001
+    traj = simulate(make_backend(cfg, "kriging", model), run_gait(cfg), cfg.dynamics)
+    # Same equations, same integrator; only the start's equilibrium solve differs (over the
+    # service it starts from a bisection), which moves the solver's steps by nanometres.
+    assert np.sqrt(np.mean((rec.y - traj.y) ** 2)) < 1e-6
+    assert np.sqrt(np.mean((rec.fy - traj.fy) ** 2)) < 0.05  # ~4e7 N/m x 1 nm
+
+
+def test_recorder_sigint_leaves_a_complete_readable_bag(ros, env, tmp_path):
+    from rclpy.duration import Duration
+    from sensor_msgs.msg import JointState
+
+    from knee_contact.bag import Sample
+    from knee_contact.ros.common import RELIABLE_ALL
+    from knee_contact.ros.convert import sample_messages
+
+    n, _ = ros
+    r = node("recorder_node", env, tmp_path / "r.log", f"output_bag:={tmp_path / 'bag'}")
+    r.wait_for("recording to")
+    pub = n.create_publisher(JointState, TOPIC_JOINTS, RELIABLE_ALL)
+    try:
+        deadline = time.monotonic() + 30
+        while pub.get_subscription_count() < 1:
+            assert time.monotonic() < deadline, "recorder never subscribed"
+            time.sleep(0.05)
+        for i in range(300):
+            pub.publish(sample_messages(Sample(i * 1e-3, 0.0, 0.02 + i * 1e-7, 0.1, 0, 0, 0, 1, 2, 3, 0, 0))[1])
+        assert pub.wait_for_all_acked(Duration(seconds=30))
+    finally:
+        n.destroy_publisher(pub)
+    assert r.stop(signal.SIGINT) == 0
+    assert '"/knee/joint_states": 300' in r.text()
+    rec = read_run(tmp_path / "bag")
+    assert rec.counts[TOPIC_JOINTS] == 300
+    assert np.allclose(rec.y, 0.02 + np.arange(300) * 1e-7)
+    from mcap.reader import make_reader
+    from mcap_ros2.decoder import DecoderFactory
+
+    (mcap,) = (tmp_path / "bag").glob("*.mcap")
+    with open(mcap, "rb") as fh:
+        msgs = list(make_reader(fh, decoder_factories=[DecoderFactory()]).iter_decoded_messages())
+    assert len(msgs) == 300
+
+
+def test_replay_republishes_the_bag(ros, env, tmp_path):
+    from geometry_msgs.msg import WrenchStamped
+    from sensor_msgs.msg import JointState
+    from std_msgs.msg import String
+
+    from knee_contact.bag import TOPIC_APPLIED, TOPIC_CONTACT, TOPIC_INFO, write_trajectory
+    from knee_contact.dynamics import Trajectory
+    from knee_contact.ros.common import LATCHED, RELIABLE_ALL
+
+    t = np.linspace(0, 0.2, 201)
+    tr = Trajectory(t, 1e-3 * t, 0.02 - 1e-4 * t, 0.5 * t, t * 0, t * 0, t * 0 + 0.5, 10 * t, 1000 * t,
+                    t * 0, t * 0, -1000 * t, {})
+    write_trajectory(tmp_path / "bag", tr, {"backend": "test"})
+    n, ex = ros
+    got_js, got_cw = [], []
+    s1 = n.create_subscription(JointState, TOPIC_JOINTS, lambda m: got_js.append(m.position[1]), RELIABLE_ALL)
+    s2 = n.create_subscription(WrenchStamped, TOPIC_CONTACT, lambda m: got_cw.append(m.wrench.force.y),
+                               RELIABLE_ALL)
+    got_aw, got_info = [], []
+    s3 = n.create_subscription(WrenchStamped, TOPIC_APPLIED, lambda m: got_aw.append(m), RELIABLE_ALL)
+    s4 = n.create_subscription(String, TOPIC_INFO, lambda m: got_info.append(m.data), LATCHED)
+    p = Proc([sys.executable, "-m", "knee_contact.cli", "replay", str(tmp_path / "bag"), "--rate", "0",
+              "--wait-subscribers", "1"], env, tmp_path / "replay.log")
+    try:
+        deadline = time.monotonic() + 60
+        while (min(len(got_js), len(got_cw), len(got_aw)) < 201 or not got_info) and time.monotonic() < deadline:
+            ex.spin_once(timeout_sec=0.05)
+        assert p.p.wait(timeout=60) == 0, p.text()
+    finally:
+        p.stop()
+        for sub in (s1, s2, s3, s4):
+            n.destroy_subscription(sub)
+    assert np.array_equal(got_js, tr.y) and np.array_equal(got_cw, tr.fy)
+    assert len(got_aw) == 201 and json.loads(got_info[0])["backend"] == "test"
+
+
+def test_ament_index_layout_for_ros2_run():
+    prefix = Path(sys.prefix)
+    assert (prefix / "share/ament_index/resource_index/packages/knee_contact").is_file()
+    assert (prefix / "share/knee_contact/package.xml").is_file()
+    assert (prefix / "share/knee_contact/config/default.yaml").is_file()
+    for exe in ("contact_node", "dynamics_node", "recorder_node", "replay_node"):
+        f = prefix / "lib/knee_contact" / exe
+        assert f.is_file() and os.access(f, os.X_OK), f
+    env = {**os.environ, "AMENT_PREFIX_PATH": str(prefix)}
+    out = subprocess.run([sys.executable, "-c", "from ament_index_python.packages import "
+                          "get_package_share_directory as g; print(g('knee_contact'))"],
+                         capture_output=True, text=True, env=env, timeout=60)
+    assert out.returncode == 0 and Path(out.stdout.strip()) == prefix / "share/knee_contact"
+    # What `ros2 run knee_contact replay_node` executes, end to end.
+    r = subprocess.run([str(prefix / "lib/knee_contact/replay_node"), "--help"], capture_output=True, text=True,
+                       env=env, timeout=60)
+    assert r.returncode == 0 and "republishes a bag" in r.stdout
