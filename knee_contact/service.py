@@ -85,6 +85,14 @@ class LoadService:
         problem = self.check(x, y, z)
         if problem:
             return Answer(False, problem)
+        if self.surrogate is not None and len(x) == 1:
+            # One pose, the dynamics' case: the scalar path (same formulas, ~10x faster).
+            vals = np.array(self.surrogate.force(float(x[0]), float(y[0]), float(z[0])), float)
+            if not np.all(np.isfinite(vals)):
+                return Answer(False, "pose 0 is far outside the surrogate's domain: its loads are not finite")
+            arrays = {k: vals[i:i + 1] for i, k in enumerate(("fx", "fy", "mz", "dfx_dx", "dfx_dy", "dfy_dx",
+                                                                "dfy_dy"))}
+            return Answer(True, "", arrays, self.surrogate.domain.contains(x, z))
         if self.surrogate is not None:
             b = self.surrogate.evaluate(x, y, z)
             arrays = {k: np.asarray(getattr(b, k), float) for k in OUTPUTS}
