@@ -58,14 +58,16 @@ class ServiceBackend:
         self.model_hash = ""
         self.calls = 0
         self._in_domain: np.ndarray | None = None
+        self._one = ComputeLoads.Request(x_t=[0.0], y_t=[0.0], z_r=[0.0])
 
     def wait(self, timeout: float) -> bool:
         return self.client.wait_for_service(timeout_sec=timeout)
 
-    def call(self, x, y, z) -> ComputeLoads.Response:
+    def call(self, x, y, z, req: ComputeLoads.Request | None = None) -> ComputeLoads.Response:
         if self.stop.stopped:
             raise ServiceError("interrupted")
-        req = ComputeLoads.Request(x_t=x, y_t=y, z_r=z)
+        if req is None:
+            req = ComputeLoads.Request(x_t=x, y_t=y, z_r=z)
         fut = self.client.call_async(req)
         # A plain spin_once loop: spin_until_future_complete costs ~0.15 ms more a call.
         deadline = time.monotonic() + self.timeout
@@ -86,7 +88,11 @@ class ServiceBackend:
         return resp
 
     def force(self, x: float, y: float, zr: float):
-        r = self.call([x], [y], [zr])
+        # One request object reused: its arrays are changed in place (call_async has
+        # serialised the previous request already), which skips the message's setters.
+        req = self._one
+        req.x_t[0], req.y_t[0], req.z_r[0] = x, y, zr
+        r = self.call(None, None, None, req)
         return r.fx[0], r.fy[0], r.mz[0], r.dfx_dx[0], r.dfx_dy[0], r.dfy_dx[0], r.dfy_dy[0]
 
     def force_batch(self, x: np.ndarray, y: np.ndarray, zr: np.ndarray) -> np.ndarray:
