@@ -71,6 +71,17 @@ class RecorderNode(Node):
         self.writer.__exit__(None, None, None)
         return counts
 
+    def drain(self, ex: SingleThreadedExecutor, quiet: float = 0.3, limit: float = 10.0) -> None:
+        """Take what DDS has already delivered (acknowledged to the publisher) before the
+        signal: spin until nothing new arrives for ``quiet`` seconds."""
+        end = time.monotonic() + limit
+        last, still = sum(self.writer.counts.values()), time.monotonic()
+        while time.monotonic() < end and time.monotonic() - still < quiet:
+            ex.spin_once(timeout_sec=0.02)
+            now = sum(self.writer.counts.values())
+            if now != last:
+                last, still = now, time.monotonic()
+
     def loop(self, stop: StopFlag) -> int:
         ex = SingleThreadedExecutor()
         ex.add_node(self)
@@ -85,6 +96,8 @@ class RecorderNode(Node):
                                             f"{self.writer.counts}, announced {self.expected}")
                     code = 6
                     break
+        if stop.stopped:
+            self.drain(ex)
         counts = self.finish()
         why = f"signal {stop.signal}" if stop.stopped else "run complete"
         self.get_logger().info(f"bag finalised ({why}): {self.path} {json.dumps(counts)}")
