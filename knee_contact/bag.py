@@ -33,6 +33,7 @@ import numpy as np
 from rosbags.rosbag2 import Reader, StoragePlugin, Writer
 from rosbags.typesys import Stores, get_typestore
 
+from .dynamics import Trajectory
 from .errors import KneeContactError
 
 JOINTS = ("x_t", "y_t", "z_r")
@@ -194,7 +195,7 @@ def _json_default(o: Any) -> Any:
     raise TypeError(f"not JSON serialisable: {type(o).__name__}")
 
 
-def write_trajectory(path: str | Path, traj, info: dict[str, Any]) -> dict[str, int]:
+def write_trajectory(path: str | Path, traj: Trajectory, info: dict[str, Any]) -> dict[str, int]:
     """Write a :class:`~knee_contact.dynamics.Trajectory` and its run info; message counts."""
     with RunBagWriter(path) as w:
         w.write_info(info)
@@ -207,22 +208,9 @@ def write_trajectory(path: str | Path, traj, info: dict[str, Any]) -> dict[str, 
 
 
 @dataclass
-class RunRecord:
-    """A run read back from its bag: arrays (n,) in SI units, and the run info."""
+class RunRecord(Trajectory):
+    """A run read back from its bag: the trajectory, its run info and message counts."""
 
-    t: np.ndarray
-    x: np.ndarray
-    y: np.ndarray
-    z_r: np.ndarray
-    vx: np.ndarray
-    vy: np.ndarray
-    vz: np.ndarray
-    fx: np.ndarray
-    fy: np.ndarray
-    mz: np.ndarray
-    applied_fx: np.ndarray
-    applied_fy: np.ndarray
-    info: dict[str, Any] = field(default_factory=dict)
     counts: dict[str, int] = field(default_factory=dict)
 
 

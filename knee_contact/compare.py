@@ -15,16 +15,17 @@ from typing import Any
 
 import numpy as np
 
-from .bag import BagError, RunRecord, read_run
+from .bag import BagError, read_run
+from .dynamics import Trajectory
 
 KEYS = ("x_t", "y_t", "fx", "fy")
 
 
-def _series(r: RunRecord, key: str) -> np.ndarray:
+def _series(r: Trajectory, key: str) -> np.ndarray:
     return {"x_t": r.x, "y_t": r.y, "fx": r.fx, "fy": r.fy}[key]
 
 
-def compare_records(ref: RunRecord, run: RunRecord) -> dict[str, Any]:
+def compare_records(ref: Trajectory, run: Trajectory) -> dict[str, Any]:
     if ref.t[0] > run.t[-1] or run.t[0] > ref.t[-1]:
         raise BagError("runs do not overlap in time")
     rms, mx = {}, {}
@@ -69,7 +70,7 @@ def compare(ref_bag: str | Path, bags: list[str | Path], out: str | Path | None 
 STYLES = {"ef": ("k", "-", 2.2), "kriging": ("tab:blue", "--", 1.5), "polyfourier": ("tab:orange", ":", 1.8)}
 
 
-def plot(ref: RunRecord, runs: list[RunRecord], path: Path) -> None:
+def plot(ref: Trajectory, runs: list[Trajectory], path: Path) -> None:
     """The comparison figure (PNG): motions and loads over the cycle, and differences."""
     import matplotlib
 

@@ -26,6 +26,7 @@ from typing import Any
 from ..bag import TOPIC_APPLIED, TOPIC_CONTACT, TOPIC_JOINTS, read_run
 from ..config import Config
 from ..errors import KneeContactError
+from ..fsutil import ensure_writable_dir
 
 BACKENDS = ("ef", "kriging", "polyfourier")
 
@@ -158,13 +159,7 @@ def new_out_dir(out: Path | None) -> Path:
     if out.exists() and any(out.iterdir()):
         raise OrchestrationError(f"output directory '{out}' is not empty; nothing is overwritten "
                                  "(choose another --out)")
-    try:
-        out.mkdir(parents=True, exist_ok=True)
-        probe = out / ".write_probe"
-        probe.write_text("")
-        probe.unlink()
-    except OSError as e:
-        raise OrchestrationError(f"cannot write to '{out}': {e.strerror or e}") from None
+    ensure_writable_dir(out, "the demo results")
     return out
 
 
@@ -197,11 +192,7 @@ def run_demo(cfg: Config, cfg_file: str | None, out: Path | None, model_dir: Pat
     gait = run_gait(cfg)
     for b in backends:
         traj = simulate(make_backend(cfg, b, model_dir), gait, cfg.dynamics)
-        ros = read_run(ros_runs[b]["bag"])
-        inproc = type(ros)(t=traj.t, x=traj.x, y=traj.y, z_r=traj.z_r, vx=traj.vx, vy=traj.vy, vz=traj.vz,
-                           fx=traj.fx, fy=traj.fy, mz=traj.mz, applied_fx=traj.applied_fx,
-                           applied_fy=traj.applied_fy, info=traj.info)
-        c = compare_records(inproc, ros)
+        c = compare_records(traj, read_run(ros_runs[b]["bag"]))
         ros_runs[b]["vs_in_process"] = {"rms": c["rms"], "in_process_cpu_s": traj.info["cpu_s"]}
         say(f"[{b}] ROS vs in process: RMS y_t {c['rms']['y_t'] * 1e6:.4f} um, x_t {c['rms']['x_t'] * 1e6:.4f} um")
     ref = ros_runs.get("ef", {}).get("bag")

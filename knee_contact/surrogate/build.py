@@ -28,6 +28,7 @@ from scipy.stats import qmc
 from ..config import Config
 from ..ef import EFModel, ef_model_from_config
 from ..errors import KneeContactError
+from ..fsutil import ensure_writable_dir
 from .fields import Kriging, PolyFourier, SurrogateError
 from .hertz import fit_hertz
 from .model import D_REF, FAMILIES, FIELDS, Domain, SurrogateContact, read_metadata, save_model
@@ -122,7 +123,7 @@ def build_surrogate(cfg: Config, out: Path, *, rebuild: bool = False, progress: 
             return {**meta.get("report", {}), "reused": True, "model_dir": str(out)}
         if meta:
             log(f"config changed since {out} was built: rebuilding")
-    _check_writable(out)
+    ensure_writable_dir(out, "the model")
     s = cfg.surrogate
     workers = s.workers or os.cpu_count() or 1
     t0 = time.perf_counter()
@@ -255,16 +256,6 @@ def validate_holdout(cfg: Config, surrogates: dict[str, SurrogateContact], worke
 
 def _rel_rms(pred: np.ndarray, ref: np.ndarray) -> float:
     return float(np.sqrt(np.mean((pred - ref) ** 2)) / max(np.sqrt(np.mean(ref**2)), 1e-300))
-
-
-def _check_writable(out: Path) -> None:
-    try:
-        out.mkdir(parents=True, exist_ok=True)
-        probe = out / ".write_probe"
-        probe.write_text("")
-        probe.unlink()
-    except OSError as e:
-        raise KneeContactError(f"cannot write the model to '{out}': {e.strerror or e}") from None
 
 
 def _versions() -> dict[str, str]:
