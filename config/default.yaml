@@ -91,4 +91,5 @@ ros:
   service: /knee_contact/compute_loads   # the contact node's ComputeLoads service
   max_batch: 5000               # poses per request; larger requests are refused
   service_timeout_s: 10.0       # how long the dynamics node waits for one answer
+  service_retry_s: 60.0         # how long it keeps re-sending an unanswered request (restarts)
   startup_timeout_s: 30.0       # how long a node waits for its peers to appear

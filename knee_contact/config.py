@@ -296,6 +296,7 @@ class RosConfig:
     service: str = "/knee_contact/compute_loads"
     max_batch: int = 5000
     service_timeout_s: float = 10.0
+    service_retry_s: float = 60.0
     startup_timeout_s: float = 30.0
 
     def validate(self, path: str) -> None:
@@ -304,6 +305,7 @@ class RosConfig:
         _require(1 <= self.max_batch <= 1_000_000, f"{path}.max_batch", self.max_batch, "an integer in 1..1e6")
         _require(self.service_timeout_s > 0, f"{path}.service_timeout_s", self.service_timeout_s, "a positive time")
         _require(self.startup_timeout_s > 0, f"{path}.startup_timeout_s", self.startup_timeout_s, "a positive time")
+        _require(self.service_retry_s >= 0, f"{path}.service_retry_s", self.service_retry_s, "a time >= 0")
 
 
 @dataclass(frozen=True)

@@ -190,12 +190,36 @@ def test_dynamics_node_exits_when_the_contact_node_is_killed(env, tmp_path, smal
     c = node("contact_node", env, tmp_path / "c.log", "backend:=ef", f"config_file:={cfg_file}", f"service:={svc}")
     c.wait_for("serving")
     d = node("dynamics_node", env, tmp_path / "d.log", f"service:={svc}", f"config_file:={cfg_file}",
-             "service_timeout_s:=2.0")
+             "service_timeout_s:=1.0", "service_retry_s:=3.0")
     d.wait_for("integrating one")
     time.sleep(0.3)
     c.stop(signal.SIGKILL)
     assert d.p.wait(timeout=60) == 4
-    assert "did not answer within 2 s" in d.text() and "Traceback" not in d.text()
+    assert "did not answer within 1 s" in d.text() and "over 3 s" in d.text() and "Traceback" not in d.text()
+
+
+def test_dynamics_survives_a_contact_node_restart_with_the_same_trajectory(env, tmp_path):
+    """SIGKILL the contact node mid-run and start a new one: the pending request is sent
+    again and the cycle ends exactly as an uninterrupted one (the service is stateless)."""
+    svc = "/test_restart/compute_loads"
+    runs = {}
+    for name in ("plain", "restart"):
+        c = node("contact_node", env, tmp_path / f"c_{name}.log", "backend:=ef", f"service:={svc}")
+        c.wait_for("serving")
+        d = node("dynamics_node", env, tmp_path / f"d_{name}.log", f"service:={svc}",
+                 f"output_bag:={tmp_path / name}", "service_timeout_s:=1.0", "service_retry_s:=60.0")
+        if name == "restart":
+            d.wait_for("integrating one")
+            time.sleep(1.0)
+            c.stop(signal.SIGKILL)
+            c = node("contact_node", env, tmp_path / "c_again.log", "backend:=ef", f"service:={svc}")
+        assert d.p.wait(timeout=300) == 0, d.text()
+        c.stop()
+        runs[name] = read_run(tmp_path / name)
+    assert "sending the request again" in (tmp_path / "d_restart.log").read_text()
+    assert runs["restart"].info["service_retries"] >= 1 and runs["plain"].info["service_retries"] == 0
+    for key in ("x", "y", "fx", "fy"):
+        assert np.array_equal(getattr(runs["restart"], key), getattr(runs["plain"], key)), key
 
 
 def test_full_run_over_ros_is_recorded_and_matches_in_process(env, tmp_path, small):

@@ -2,7 +2,9 @@
 
 Parameters: ``gait_file`` ('' = dynamics.gait_file or the built-in cycle), ``config_file``,
 ``output_bag`` ('' = none; the recorder node records the topics), ``service`` ('' =
-ros.service), ``service_timeout_s`` and ``startup_timeout_s`` (0 = ros.*),
+ros.service), ``service_timeout_s`` (one attempt), ``service_retry_s`` (how long an
+unanswered request is sent again, e.g. across a restart of contact_node; -1 = ros.*) and
+``startup_timeout_s`` (0 = ros.*),
 ``wait_for_subscribers`` (publish only once that many subscribers listen on each topic),
 ``contact_node`` (name of the node serving the loads, to label the run).
 
@@ -45,10 +47,13 @@ class ServiceError(DynamicsError):
 class ServiceBackend:
     """Contact loads over the ComputeLoads service (one pose per integrator call)."""
 
-    def __init__(self, node: Node, service: str, timeout: float, stop: StopFlag, max_batch: int):
+    def __init__(self, node: Node, service: str, timeout: float, stop: StopFlag, max_batch: int,
+                 retry_s: float = 0.0):
         self.node = node
         self.service = service
         self.timeout = timeout
+        self.retry_s = retry_s
+        self.retries = 0
         self.stop = stop
         self.max_batch = max_batch
         self.client = node.create_client(ComputeLoads, service)
@@ -64,24 +69,36 @@ class ServiceBackend:
         return self.client.wait_for_service(timeout_sec=timeout)
 
     def call(self, x, y, z, req: ComputeLoads.Request | None = None) -> ComputeLoads.Response:
-        if self.stop.stopped:
-            raise ServiceError("interrupted")
+        """One request. The service is stateless, so a request left unanswered (a contact
+        node killed and restarted) is sent again, until ``retry_s`` has passed."""
         if req is None:
             req = ComputeLoads.Request(x_t=x, y_t=y, z_r=z)
-        fut = self.client.call_async(req)
-        # A plain spin_once loop: spin_until_future_complete costs ~0.15 ms more a call.
-        deadline = time.monotonic() + self.timeout
+        give_up = time.monotonic() + self.retry_s
+        attempts = 0
         spin = self.executor.spin_once
-        while not fut.done():
-            left = deadline - time.monotonic()
-            if left <= 0:
+        while True:
+            if self.stop.stopped:
+                raise ServiceError("interrupted")
+            attempts += 1
+            fut = self.client.call_async(req)
+            # A plain spin_once loop: spin_until_future_complete costs ~0.15 ms more a call.
+            deadline = time.monotonic() + self.timeout
+            while not fut.done():
+                left = deadline - time.monotonic()
+                if left <= 0 or self.stop.stopped:
+                    break
+                spin(timeout_sec=left)
+            if fut.done():
                 break
-            spin(timeout_sec=left)
-        self.calls += 1
-        if not fut.done():
             self.client.remove_pending_request(fut)
-            raise ServiceError(f"contact service {self.service} did not answer within {self.timeout:g} s "
-                               f"(request {self.calls})")
+            if time.monotonic() >= give_up:
+                raise ServiceError(f"contact service {self.service} did not answer within {self.timeout:g} s, "
+                                   f"{attempts} attempt(s) over {self.retry_s:g} s (request {self.calls + 1})")
+            self.node.get_logger().warning(f"no answer from {self.service} in {self.timeout:g} s; sending the "
+                                           f"request again (attempt {attempts + 1})")
+            self.retries += 1
+            self.client.wait_for_service(timeout_sec=max(0.0, give_up - time.monotonic()))
+        self.calls += 1
         resp = fut.result()
         if not resp.success:
             raise ServiceError(f"contact service {self.service} refused a request: {resp.message}")
@@ -135,6 +152,9 @@ class DynamicsNode(Node):
         self.output_bag = self.declare_parameter("output_bag", "").value
         self.service_name = self.declare_parameter("service", "").value or self.cfg.ros.service
         self.timeout = self.declare_parameter("service_timeout_s", 0.0).value or self.cfg.ros.service_timeout_s
+        self.retry_s = self.declare_parameter("service_retry_s", -1.0).value
+        if self.retry_s < 0:
+            self.retry_s = self.cfg.ros.service_retry_s
         self.startup = self.declare_parameter("startup_timeout_s", 0.0).value or self.cfg.ros.startup_timeout_s
         self.subscribers = int(self.declare_parameter("wait_for_subscribers", 0).value)
         self.contact_node = self.declare_parameter("contact_node", "contact_node").value
@@ -161,7 +181,7 @@ class DynamicsNode(Node):
 
     def run(self, stop: StopFlag) -> int:
         log = self.get_logger()
-        backend = ServiceBackend(self, self.service_name, self.timeout, stop, self.cfg.ros.max_batch)
+        backend = ServiceBackend(self, self.service_name, self.timeout, stop, self.cfg.ros.max_batch, self.retry_s)
         if not backend.wait(self.startup):
             log.fatal(f"contact service {self.service_name} not available after {self.startup:g} s: "
                       "is contact_node running (same ROS_DOMAIN_ID)?")
@@ -204,6 +224,7 @@ class DynamicsNode(Node):
                 pub.publish(msg)
                 counts[topic] += 1
         info = {**traj.info, "service": self.service_name, "service_calls": backend.calls,
+                "service_retries": backend.retries,
                 "config": self.cfg.to_dict(), "config_hash": self.cfg.hash(), "published": counts,
                 "transport": "ros2"}
         self.pub_info.publish(String(data=json.dumps(info, sort_keys=True, default=float)))
