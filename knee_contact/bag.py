@@ -24,6 +24,7 @@ from __future__ import annotations
 
 import json
 import math
+import struct
 from collections.abc import Iterator
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -172,6 +173,21 @@ class RunBagWriter:
         assert self._writer is not None
         self._writer.set_custom_data(INFO_KEY, text)
 
+    def flush(self) -> bool:
+        """Put every message written so far on disk, so that it survives a SIGKILL.
+
+        rosbags' MCAP writer keeps up to 1 MiB of messages in an open chunk and has no
+        public flush; closing that chunk early (what it does when the chunk is full) and
+        flushing the file is the only way. Returns whether anything was written.
+        """
+        storage = getattr(self._writer, "storage", None)
+        chunk = getattr(storage, "chunk", None)
+        if storage is None or chunk is None or not getattr(chunk, "msgs", None):
+            return False
+        storage.close_chunk()
+        storage.bio.flush()
+        return True
+
     def set_info_text(self, text: str) -> None:
         """Store the run info JSON in metadata.yaml's custom_data (written at close)."""
         assert self._writer is not None
@@ -260,3 +276,66 @@ def read_run(path: str | Path) -> RunRecord:
     return RunRecord(t=a[:, 0], x=a[:, 1], y=a[:, 2], z_r=a[:, 3], vx=a[:, 4], vy=a[:, 5], vz=a[:, 6],
                      fx=a[:, 7], fy=a[:, 8], mz=a[:, 9], applied_fx=app[:, 0], applied_fy=app[:, 1],
                      info=info, counts=counts)
+
+
+def recover(path: str | Path, out: str | Path | None = None) -> dict[str, Any]:
+    """Rebuild a complete bag from a bag whose writer died (no metadata.yaml, no MCAP summary).
+
+    Reads the MCAP records in order (every chunk the recorder flushed), stops at the first
+    truncated record, and writes the messages to a new bag ``out`` (default: ``<path>-recovered``).
+    The damaged bag is left as it is. Returns the new path and the message counts.
+    """
+    from mcap.exceptions import McapError
+    from mcap.records import Channel, Message, Schema
+    from mcap.stream_reader import StreamReader
+
+    path = Path(path)
+    mcaps = [path] if path.suffix == ".mcap" else sorted(path.glob("*.mcap"))
+    if not mcaps:
+        raise BagError(f"'{path}' holds no .mcap file to recover")
+    out = Path(out) if out is not None else path.with_name(path.name + "-recovered")
+    schemas: dict[int, str] = {}
+    channels: dict[int, tuple[str, str]] = {}
+    messages: list[tuple[int, int, bytes]] = []
+    truncated = False
+    for f in mcaps:
+        with open(f, "rb") as fh:
+            try:
+                for rec in StreamReader(fh, record_size_limit=1 << 30).records:
+                    if isinstance(rec, Schema):
+                        schemas[rec.id] = rec.name
+                    elif isinstance(rec, Channel):
+                        channels[rec.id] = (rec.topic, schemas.get(rec.schema_id, ""))
+                    elif isinstance(rec, Message):
+                        messages.append((rec.log_time, rec.channel_id, bytes(rec.data)))
+            except (McapError, EOFError, ValueError, OSError, struct.error):
+                truncated = True
+    if not messages:
+        raise BagError(f"no complete message could be read from '{path}'")
+    ts = typestore()
+    counts: dict[str, int] = {}
+    info_text = ""
+    try:
+        writer = Writer(out, version=9, storage_plugin=StoragePlugin.MCAP)
+        writer.open()
+    except Exception as e:
+        raise BagError(f"cannot write the recovered bag '{out}': {e}") from None
+    try:
+        conns = {}
+        for cid, (topic, msgtype) in channels.items():
+            if msgtype not in ts.types:
+                raise BagError(f"channel {topic} has type {msgtype!r}, unknown to the ROS 2 Kilted typestore")
+            conns[cid] = writer.add_connection(topic, msgtype, typestore=ts, offered_qos_profiles=[reliable_qos()])
+        for t_ns, cid, data in sorted(messages, key=lambda m: m[0]):
+            writer.write(conns[cid], t_ns, data)
+            topic = channels[cid][0]
+            counts[topic] = counts.get(topic, 0) + 1
+            if topic == TOPIC_INFO:
+                info_text = ts.deserialize_cdr(data, TYPES[TOPIC_INFO]).data
+        if info_text:
+            writer.set_custom_data(INFO_KEY, info_text)
+    except BaseException:
+        writer.abort()
+        raise
+    writer.close()
+    return {"recovered": str(out), "source": str(path), "messages": counts, "truncated_tail": truncated}

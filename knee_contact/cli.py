@@ -102,6 +102,15 @@ def build_parser() -> argparse.ArgumentParser:
     _common(p)
     p.set_defaults(func=cmd_compare)
 
+    p = sub.add_parser("bag-recover", help="rebuild a complete bag from one whose recorder was killed",
+                       description="Read every message that reached the disk of a bag whose writer died "
+                                   "(no metadata.yaml, no MCAP summary) and write a complete new bag. The "
+                                   "damaged bag is left as it is.")
+    p.add_argument("bag", metavar="BAG")
+    p.add_argument("--out", metavar="NEW", help="new bag directory (default: BAG-recovered)")
+    _common(p)
+    p.set_defaults(func=cmd_recover)
+
     p = sub.add_parser("export-geometry", help="write the implant meshes as STL",
                        description="Write the femoral component and tibial insert meshes "
                                    "(STL, in mm) so that they can be viewed.")
@@ -300,6 +309,15 @@ def cmd_compare(args: argparse.Namespace) -> None:
                      f"{r['rms']['fx']:10.3f} {r['rms']['fy']:10.3f} {ratio:>10}")
     lines.append(f"  figure: {res['figure']}")
     _emit(args, res, "\n".join(lines))
+
+
+def cmd_recover(args: argparse.Namespace) -> None:
+    from .bag import recover
+
+    res = recover(args.bag, args.out)
+    text = (f"recovered {sum(res['messages'].values())} messages into {res['recovered']}: {res['messages']}"
+            + (" (the damaged file's unfinished tail was skipped)" if res["truncated_tail"] else ""))
+    _emit(args, res, text)
 
 
 def cmd_export(args: argparse.Namespace) -> None:

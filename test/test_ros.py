@@ -342,3 +342,46 @@ def test_ament_index_layout_for_ros2_run():
     r = subprocess.run([str(prefix / "lib/knee_contact/replay_node"), "--help"], capture_output=True, text=True,
                        env=env, timeout=60)
     assert r.returncode == 0 and "republishes a bag" in r.stdout
+
+
+def test_recorder_sigkill_then_bag_recover_reads_every_flushed_message(ros, env, tmp_path, cli):
+    from rclpy.duration import Duration
+    from sensor_msgs.msg import JointState
+
+    from knee_contact.bag import BagError, Sample
+    from knee_contact.ros.common import RELIABLE_ALL
+    from knee_contact.ros.convert import sample_messages
+
+    n, _ = ros
+    r = node("recorder_node", env, tmp_path / "r.log", f"output_bag:={tmp_path / 'bag'}", "flush_period_s:=0.1")
+    r.wait_for("recording to")
+    pub = n.create_publisher(JointState, TOPIC_JOINTS, RELIABLE_ALL)
+    try:
+        deadline = time.monotonic() + 30
+        while pub.get_subscription_count() < 1:
+            assert time.monotonic() < deadline, "recorder never subscribed"
+            time.sleep(0.05)
+        for i in range(250):
+            pub.publish(sample_messages(Sample(i * 1e-3, 0.0, 0.02 + i * 1e-7, 0.1, 0, 0, 0, 1, 2, 3, 0, 0))[1])
+        assert pub.wait_for_all_acked(Duration(seconds=30))
+        time.sleep(1.0)  # several flush periods
+    finally:
+        n.destroy_publisher(pub)
+    assert r.stop(signal.SIGKILL) == -signal.SIGKILL
+    assert not (tmp_path / "bag" / "metadata.yaml").exists()  # the writer never finished
+    with pytest.raises(BagError):
+        read_run(tmp_path / "bag")
+    res = cli("bag-recover", str(tmp_path / "bag"), "--json")
+    assert res.code == 0, res.err
+    assert res.json()["messages"] == {TOPIC_JOINTS: 250}
+    rec = read_run(tmp_path / "bag-recovered")
+    assert rec.counts[TOPIC_JOINTS] == 250
+    assert np.allclose(rec.y, 0.02 + np.arange(250) * 1e-7)
+    from mcap.reader import make_reader
+    from mcap_ros2.decoder import DecoderFactory
+
+    (mcap,) = (tmp_path / "bag-recovered").glob("*.mcap")
+    with open(mcap, "rb") as fh:
+        assert len(list(make_reader(fh, decoder_factories=[DecoderFactory()]).iter_decoded_messages())) == 250
+    # The damaged bag is left untouched, and recovering again refuses to overwrite.
+    assert cli("bag-recover", str(tmp_path / "bag")).code == 2
