@@ -385,3 +385,22 @@ def test_recorder_sigkill_then_bag_recover_reads_every_flushed_message(ros, env,
         assert len(list(make_reader(fh, decoder_factories=[DecoderFactory()]).iter_decoded_messages())) == 250
     # The damaged bag is left untouched, and recovering again refuses to overwrite.
     assert cli("bag-recover", str(tmp_path / "bag")).code == 2
+
+
+def test_two_demos_at_once_do_not_see_each_other(env, tmp_path, small):
+    """Each demo holds its own ROS domain: both record exactly their own 1001 samples."""
+    _, cfg_file, model = small
+    procs = [Proc([sys.executable, "-m", "knee_contact.cli", "demo", "--config", str(cfg_file), "--model",
+                   str(model), "--backends", "kriging", "--out", str(tmp_path / f"demo{i}"), "--json"],
+                  env, tmp_path / f"demo{i}.log") for i in (0, 1)]
+    outs = []
+    for p in procs:
+        assert p.p.wait(timeout=300) == 0, p.text()
+        p.fh.close()
+        outs.append(json.loads((tmp_path / f"demo{len(outs)}" / "demo.json").read_text()))
+    assert outs[0]["domain_id"] != outs[1]["domain_id"]
+    for o in outs:
+        run = o["runs"]["kriging"]
+        assert run["published"] == run["recorded"] == {TOPIC_JOINTS: 1001, "/knee/contact_wrench": 1001,
+                                                        "/knee/applied_wrench": 1001}
+        assert run["vs_in_process"]["rms"]["y_t"] < 1e-6

@@ -49,6 +49,38 @@ def pick_domain_id() -> int:
     return random.Random(os.getpid() * 7919 + time.time_ns()).randint(1, 200)
 
 
+class DomainReservation:
+    """A ROS domain id held for this process by an exclusive lock file, so that two runs
+    started at once on one machine never share a domain (and never see each other)."""
+
+    def __init__(self, lock_dir: Path | None = None):
+        import tempfile
+
+        self.lock_dir = Path(lock_dir or tempfile.gettempdir())
+        self.fh = None
+        self.domain_id = -1
+
+    def __enter__(self) -> DomainReservation:
+        import fcntl
+
+        start = pick_domain_id()
+        for k in range(200):
+            d = (start - 1 + k) % 200 + 1
+            fh = open(self.lock_dir / f"knee_contact_ros_domain_{d}.lock", "w")
+            try:
+                fcntl.flock(fh, fcntl.LOCK_EX | fcntl.LOCK_NB)
+            except OSError:
+                fh.close()
+                continue
+            self.fh, self.domain_id = fh, d
+            return self
+        raise OrchestrationError("no free ROS domain id in 1..200 on this machine")
+
+    def __exit__(self, *exc) -> None:
+        if self.fh is not None:
+            self.fh.close()  # releases the lock
+
+
 @dataclass
 class NodeProcess:
     name: str
@@ -179,14 +211,16 @@ def run_demo(cfg: Config, cfg_file: str | None, out: Path | None, model_dir: Pat
     say(f"knee_contact demo -> {out}")
     t0 = time.monotonic()
     rep = build_surrogate(cfg, model_dir, progress=sys.stderr.isatty(), log=say)
-    say(f"surrogate {'reused' if rep.get('reused') else 'built'}: {model_dir} (hold-out F_y rel RMS kriging "
-        f"{rep['holdout']['kriging']['fy_rel_rms'] * 100:.2f} %, polyfourier "
-        f"{rep['holdout']['polyfourier']['fy_rel_rms'] * 100:.2f} %)")
-    domain = pick_domain_id()
-    say(f"ROS_DOMAIN_ID={domain}, discovery on localhost only; logs in {logs}")
+    hold = rep.get("holdout") or {}
+    scores = ", ".join(f"{f} {hold[f]['fy_rel_rms'] * 100:.2f} %" for f in ("kriging", "polyfourier") if f in hold)
+    say(f"surrogate {'reused' if rep.get('reused') else 'built'}: {model_dir}"
+        + (f" (hold-out F_y rel RMS {scores})" if scores else ""))
     ros_runs = {}
-    for b in backends:
-        ros_runs[b] = run_backend(b, cfg_path, model_dir, bags, logs, domain, cfg.ros.startup_timeout_s, say)
+    with DomainReservation() as res:
+        domain = res.domain_id
+        say(f"ROS_DOMAIN_ID={domain}, discovery on localhost only; logs in {logs}")
+        for b in backends:
+            ros_runs[b] = run_backend(b, cfg_path, model_dir, bags, logs, domain, cfg.ros.startup_timeout_s, say)
 
     # The same backend in process: the ROS transport must not change the trajectory.
     gait = run_gait(cfg)
