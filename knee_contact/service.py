@@ -72,10 +72,17 @@ class LoadService:
             return "empty request: send at least one pose"
         if count > self.max_batch:
             return f"{count} poses exceed the maximum batch of {self.max_batch} (ros.max_batch)"
-        for name, a in (("x_t", x), ("y_t", y), ("z_r", z)):
+        lim = self.cfg.contact.pose_limits
+        for name, a, (lo, hi), unit in (("x_t", x, np.array(lim.x_mm) * 1e-3, "m"),
+                                        ("y_t", y, np.array(lim.y_mm) * 1e-3, "m"),
+                                        ("z_r", z, np.radians(lim.flexion_deg), "rad")):
             bad = np.flatnonzero(~np.isfinite(a))
             if bad.size:
                 return f"{name}[{bad[0]}] = {a[bad[0]]} is not a finite number"
+            out = np.flatnonzero((a < lo) | (a > hi))
+            if out.size:
+                return (f"{name}[{out[0]}] = {a[out[0]]:.6g} {unit} is outside contact.pose_limits "
+                        f"[{lo:.6g}, {hi:.6g}] {unit}")
         return ""
 
     def compute(self, x, y, z) -> Answer:

@@ -14,6 +14,12 @@ from knee_contact.config import load_config
 from knee_contact.ef import EFModel, ef_model_from_config
 
 BIN = Path(sys.executable).parent
+FUZZ_COUNTS: dict[str, int] = {}
+
+
+def pytest_terminal_summary(terminalreporter):
+    if FUZZ_COUNTS:
+        terminalreporter.write_line("fuzzed inputs tried: " + ", ".join(f"{k} {v}" for k, v in FUZZ_COUNTS.items()))
 
 
 @pytest.fixture(scope="session")

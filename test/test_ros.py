@@ -404,3 +404,33 @@ def test_two_demos_at_once_do_not_see_each_other(env, tmp_path, small):
         assert run["published"] == run["recorded"] == {TOPIC_JOINTS: 1001, "/knee/contact_wrench": 1001,
                                                         "/knee/applied_wrench": 1001}
         assert run["vs_in_process"]["rms"]["y_t"] < 1e-6
+
+
+def test_fuzzed_requests_over_dds_never_stop_the_node(ros, env, tmp_path, small):
+    from conftest import FUZZ_COUNTS
+    from hypothesis import HealthCheck, given, settings
+    from hypothesis import strategies as st
+
+    _, cfg_file, model = small
+    svc = "/test_fuzz/compute_loads"
+    p = node("contact_node", env, tmp_path / "c.log", "backend:=kriging", f"model_dir:={model}",
+             f"config_file:={cfg_file}", f"service:={svc}", "max_batch:=32")
+    p.wait_for("serving")
+    num = st.one_of(st.floats(allow_nan=True, allow_infinity=True), st.floats(-0.01, 0.03))
+    arr = st.lists(num, max_size=40)
+
+    @settings(derandomize=True, deadline=None, max_examples=40, suppress_health_check=list(HealthCheck))
+    @given(x=arr, y=arr, z=arr)
+    def one(x, y, z):
+        FUZZ_COUNTS["service requests over DDS"] = FUZZ_COUNTS.get("service requests over DDS", 0) + 1
+        r = call(ros, svc, x, y, z)
+        assert r.success or r.message
+        if r.success:
+            assert len(r.fy) == len(x) == len(y) == len(z) <= 32
+
+    try:
+        one()
+        assert p.p.poll() is None
+        assert call(ros, svc, [0.0], [0.0199], [0.5]).success
+    finally:
+        assert p.stop() == 0

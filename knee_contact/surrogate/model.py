@@ -42,6 +42,7 @@ import numpy as np
 
 from ..config import KrigingConfig, PolyFourierConfig
 from ..ef import ContactLoads
+from ..errors import KneeContactError
 from .fields import Kriging, PolyFourier, SurrogateError
 
 FORMAT = "knee_contact.surrogate"
@@ -449,6 +450,13 @@ def read_metadata(model_dir: Path) -> dict[str, Any]:
     for key in ("domain", "files", "config_hash", "config"):
         if key not in meta:
             raise SurrogateError(f"{path} lacks '{key}'")
+    # The shapes every reader relies on; anything else is a damaged or edited file.
+    expect = {"domain": dict, "files": dict, "config_hash": str, "config": dict}
+    for key, tp in expect.items():
+        if not isinstance(meta[key], tp):
+            raise SurrogateError(f"{path}: '{key}' is a {type(meta[key]).__name__}, expected a {tp.__name__}")
+    if not isinstance(meta["config"].get("surrogate"), dict):
+        raise SurrogateError(f"{path}: 'config.surrogate' is missing or not a mapping")
     return meta
 
 
@@ -503,6 +511,6 @@ def load_surrogate(model_dir: str | Path, family: str) -> SurrogateContact:
                 fields[name] = PolyFourier.from_arrays(arrays, f"{name}.", opts2)
     except SurrogateError:
         raise
-    except (KeyError, TypeError, ValueError) as e:
+    except (KeyError, TypeError, ValueError, AttributeError, KneeContactError) as e:
         raise SurrogateError(f"model in '{model_dir}' is malformed: {type(e).__name__}: {e}") from None
     return SurrogateContact(family, domain, fields, model_hash=meta["files"][family]["sha256"])
