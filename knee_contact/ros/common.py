@@ -17,6 +17,10 @@ from ..errors import KneeContactError
 # until it is acknowledged (KEEP_LAST could drop samples a slow subscriber has not read).
 RELIABLE_ALL = QoSProfile(history=HistoryPolicy.KEEP_ALL, reliability=ReliabilityPolicy.RELIABLE,
                           durability=DurabilityPolicy.VOLATILE)
+# Services: the default profile keeps the last 10 requests, so 16 clients asking at once
+# lost requests under load (bench/load.py); keep every one until it is served.
+SERVICE_QOS = QoSProfile(history=HistoryPolicy.KEEP_ALL, reliability=ReliabilityPolicy.RELIABLE,
+                         durability=DurabilityPolicy.VOLATILE)
 # The run info is published once, at the end; late joiners still get it.
 LATCHED = QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=1, reliability=ReliabilityPolicy.RELIABLE,
                      durability=DurabilityPolicy.TRANSIENT_LOCAL)

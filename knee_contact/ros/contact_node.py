@@ -16,7 +16,7 @@ from rclpy.node import Node
 from knee_contact_interfaces.srv import ComputeLoads
 
 from ..service import OUTPUTS, LoadService
-from .common import node_config, run_node
+from .common import SERVICE_QOS, node_config, run_node
 
 
 class ContactNode(Node):
@@ -34,7 +34,7 @@ class ContactNode(Node):
         else:
             self.get_logger().error(f"backend not available, every request will be refused: {self.loads.error}")
         self.requests = 0
-        self.create_service(ComputeLoads, service, self._on_request)
+        self.create_service(ComputeLoads, service, self._on_request, qos_profile=SERVICE_QOS)
 
     def _on_request(self, req: ComputeLoads.Request, resp: ComputeLoads.Response) -> ComputeLoads.Response:
         self.requests += 1

@@ -36,7 +36,7 @@ from ..backends import run_gait
 from ..bag import TOPIC_APPLIED, TOPIC_CONTACT, TOPIC_INFO, TOPIC_JOINTS, Sample, write_trajectory
 from ..dynamics import DynamicsError, GaitSimulation
 from ..errors import KneeContactError
-from .common import LATCHED, RELIABLE_ALL, StopFlag, node_config, run_node
+from .common import LATCHED, RELIABLE_ALL, SERVICE_QOS, StopFlag, node_config, run_node
 from .convert import sample_messages
 
 
@@ -56,7 +56,7 @@ class ServiceBackend:
         self.retries = 0
         self.stop = stop
         self.max_batch = max_batch
-        self.client = node.create_client(ComputeLoads, service)
+        self.client = node.create_client(ComputeLoads, service, qos_profile=SERVICE_QOS)
         self.executor = SingleThreadedExecutor()
         self.executor.add_node(node)
         self.name = "service"
