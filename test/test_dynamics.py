@@ -257,3 +257,37 @@ def test_cli_simulate_and_compare(cli, tmp_path):
     bad.write_text("time_s,flexion_deg,axial_n,ap_n\n0,0,100,0\n0.1,x,100,0\n0.2,0,100,0\n0.3,0,100,0\n")
     r = cli("simulate", "--backend", "ef", "--gait", str(bad), "--out", str(tmp_path / "b"))
     assert r.code == 2 and "row 3, column 'flexion_deg'" in r.err and "Traceback" not in r.err
+
+
+def test_unwritable_output_is_refused_before_the_run(cli, tmp_path):
+    r = cli("simulate", "--backend", "ef", "--out", "/proc/knee_contact_test/bag")
+    assert r.code == 2 and "does not exist" in r.err and "Traceback" not in r.err
+    r = cli("build-surrogate", "--out", "/proc/knee_contact_test_model")
+    assert r.code == 2 and "cannot write the model" in r.err and "Traceback" not in r.err
+    r = cli("compare", str(tmp_path / "none"), str(tmp_path / "none"), "--out", str(tmp_path / "cmp"))
+    assert r.code == 2 and "cannot read bag" in r.err
+
+
+@pytest.fixture
+def full_disk(tmp_path):
+    """A 120 kB file system: a one-second run's bag (about 450 kB) does not fit."""
+    import subprocess
+
+    mnt = tmp_path / "small"
+    mnt.mkdir()
+    if subprocess.run(["mount", "-t", "tmpfs", "-o", "size=120k", "tmpfs", str(mnt)],
+                      capture_output=True).returncode != 0:
+        pytest.skip("cannot mount a small tmpfs here (needs root)")
+    yield mnt
+    subprocess.run(["umount", str(mnt)], check=False)
+
+
+def test_disk_full_stops_the_run_with_a_clear_error(cli, tmp_path, full_disk):
+    (full_disk / "earlier.txt").write_text("an earlier result")
+    gait = tmp_path / "g.csv"
+    gait.write_text("percent,flexion_deg,axial_n,ap_n\n0,10,800,0\n25,30,1500,-50\n50,20,1000,40\n75,40,300,0\n")
+    r = cli("simulate", "--backend", "ef", "--gait", str(gait), "--out", str(full_disk / "bag"))
+    assert r.code == 2, r.err
+    lines = r.err.strip().splitlines()
+    assert len(lines) == 1 and "No space left on device" in lines[0] and "Traceback" not in r.err
+    assert (full_disk / "earlier.txt").read_text() == "an earlier result"
