@@ -33,7 +33,7 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from .config import ContactConfig
-from .errors import ContactError
+from .errors import ContactError, GeometryError
 from .geometry import FemoralSurface, InsertSurface
 
 MM = 1e-3
@@ -96,8 +96,6 @@ class Grid:
 
 def build_grid(insert: InsertSurface, contact: ContactConfig) -> Grid:
     """Project each region's regular (x, z) grid onto the insert surface."""
-    from .errors import GeometryError
-
     cents, norms, areas, regs, cols, colz, cdx = [], [], [], [], [], [], []
     for r_i, (name, reg) in enumerate(contact.regions.items()):
         (x0, x1), (z0, z1), (nx, nz) = reg.x_mm, reg.z_mm, reg.cells
@@ -154,8 +152,6 @@ class EFModel:
         self._inv_dphi = nphi / (2 * math.pi)
         rho, rho_z = femur.radial_profile(self._phi, g.column_z)
         if not np.any(rho > 0):
-            from .errors import GeometryError
-
             raise GeometryError("the femoral surface crosses no slice of the contact regions "
                                 "(is its origin on the flexion axis, between the condyles?)")
         rho[:, -1] = rho[:, 0]  # periodic wrap

@@ -253,7 +253,8 @@ def test_full_run_over_ros_is_recorded_and_matches_in_process(env, tmp_path, sma
     assert np.sqrt(np.mean((rec.fy - traj.fy) ** 2)) < 0.05  # ~4e7 N/m x 1 nm
 
 
-def test_recorder_sigint_leaves_a_complete_readable_bag(ros, env, tmp_path):
+def publish_joint_states(ros, count: int) -> None:
+    """Publish ``count`` joint states (y_t = 0.02 + i * 1e-7) to the recorder, acknowledged."""
     from rclpy.duration import Duration
     from sensor_msgs.msg import JointState
 
@@ -262,19 +263,23 @@ def test_recorder_sigint_leaves_a_complete_readable_bag(ros, env, tmp_path):
     from knee_contact.ros.convert import sample_messages
 
     n, _ = ros
-    r = node("recorder_node", env, tmp_path / "r.log", f"output_bag:={tmp_path / 'bag'}")
-    r.wait_for("recording to")
     pub = n.create_publisher(JointState, TOPIC_JOINTS, RELIABLE_ALL)
     try:
         deadline = time.monotonic() + 30
         while pub.get_subscription_count() < 1:
             assert time.monotonic() < deadline, "recorder never subscribed"
             time.sleep(0.05)
-        for i in range(300):
+        for i in range(count):
             pub.publish(sample_messages(Sample(i * 1e-3, 0.0, 0.02 + i * 1e-7, 0.1, 0, 0, 0, 1, 2, 3, 0, 0))[1])
         assert pub.wait_for_all_acked(Duration(seconds=30))
     finally:
         n.destroy_publisher(pub)
+
+
+def test_recorder_sigint_leaves_a_complete_readable_bag(ros, env, tmp_path):
+    r = node("recorder_node", env, tmp_path / "r.log", f"output_bag:={tmp_path / 'bag'}")
+    r.wait_for("recording to")
+    publish_joint_states(ros, 300)
     assert r.stop(signal.SIGINT) == 0
     assert '"/knee/joint_states": 300' in r.text()
     rec = read_run(tmp_path / "bag")
@@ -345,28 +350,12 @@ def test_ament_index_layout_for_ros2_run():
 
 
 def test_recorder_sigkill_then_bag_recover_reads_every_flushed_message(ros, env, tmp_path, cli):
-    from rclpy.duration import Duration
-    from sensor_msgs.msg import JointState
+    from knee_contact.bag import BagError
 
-    from knee_contact.bag import BagError, Sample
-    from knee_contact.ros.common import RELIABLE_ALL
-    from knee_contact.ros.convert import sample_messages
-
-    n, _ = ros
     r = node("recorder_node", env, tmp_path / "r.log", f"output_bag:={tmp_path / 'bag'}", "flush_period_s:=0.1")
     r.wait_for("recording to")
-    pub = n.create_publisher(JointState, TOPIC_JOINTS, RELIABLE_ALL)
-    try:
-        deadline = time.monotonic() + 30
-        while pub.get_subscription_count() < 1:
-            assert time.monotonic() < deadline, "recorder never subscribed"
-            time.sleep(0.05)
-        for i in range(250):
-            pub.publish(sample_messages(Sample(i * 1e-3, 0.0, 0.02 + i * 1e-7, 0.1, 0, 0, 0, 1, 2, 3, 0, 0))[1])
-        assert pub.wait_for_all_acked(Duration(seconds=30))
-        time.sleep(1.0)  # several flush periods
-    finally:
-        n.destroy_publisher(pub)
+    publish_joint_states(ros, 250)
+    time.sleep(1.0)  # several flush periods
     assert r.stop(signal.SIGKILL) == -signal.SIGKILL
     assert not (tmp_path / "bag" / "metadata.yaml").exists()  # the writer never finished
     with pytest.raises(BagError):

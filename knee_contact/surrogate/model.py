@@ -163,7 +163,6 @@ class _KrigingStack:
             w1[rows, f] = gamma[f]
             w1[rows, nf + f] = -2.0 * self.theta[f, 0] * gamma[f]
             w1[rows, 2 * nf + f] = 2.0 * self.theta[f, 0] * gamma[f] * self.xt[:, 0]
-        self.w1 = w1
         # single(): exponent weights over (u^2, u, v^2, v, 1) per group and training point,
         # and one weight matrix for [exponentials, monomials, d/du monomials].
         tu = np.repeat(self.neg_theta[:, 0], m)[:, None]  # -theta_u per row
