@@ -352,10 +352,10 @@ def test_ament_index_layout_for_ros2_run():
 def test_recorder_sigkill_then_bag_recover_reads_every_flushed_message(ros, env, tmp_path, cli):
     from knee_contact.bag import BagError
 
-    r = node("recorder_node", env, tmp_path / "r.log", f"output_bag:={tmp_path / 'bag'}", "flush_period_s:=0.1")
+    r = node("recorder_node", env, tmp_path / "r.log", f"output_bag:={tmp_path / 'bag'}")
     r.wait_for("recording to")
     publish_joint_states(ros, 250)
-    time.sleep(1.0)  # several flush periods
+    time.sleep(0.3)  # the acks came from DDS; give the recorder's loop time to take the last ones
     assert r.stop(signal.SIGKILL) == -signal.SIGKILL
     assert not (tmp_path / "bag" / "metadata.yaml").exists()  # the writer never finished
     with pytest.raises(BagError):

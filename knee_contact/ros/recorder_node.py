@@ -3,8 +3,8 @@
 Parameters: ``output_bag`` (a new directory), ``exit_when_complete`` (finish once the
 run info has arrived and every sample it announces has been recorded),
 ``complete_timeout_s`` (how long to wait for missing samples after the run info),
-``flush_period_s`` (how often what was received is put on disk; after a SIGKILL,
-``knee-contact bag-recover BAG`` rebuilds a complete bag from it).
+``flush_period_s`` (how often what was received is put on disk; 0, the default, after
+every message; after a SIGKILL, ``knee-contact bag-recover BAG`` rebuilds a complete bag).
 Subscriptions are reliable with the whole history kept. SIGINT or SIGTERM finalise the
 bag and exit 0; the bag then holds every message received before the signal.
 """
@@ -34,7 +34,7 @@ class RecorderNode(Node):
         path = self.declare_parameter("output_bag", "").value
         self.exit_when_complete = self.declare_parameter("exit_when_complete", True).value
         self.complete_timeout = self.declare_parameter("complete_timeout_s", 30.0).value
-        self.flush_period = self.declare_parameter("flush_period_s", 0.2).value
+        self.flush_period = self.declare_parameter("flush_period_s", 0.0).value
         if not path:
             raise KneeContactError("parameter output_bag is required (a new bag directory)")
         self.writer = RunBagWriter(path).__enter__()
@@ -93,7 +93,8 @@ class RecorderNode(Node):
         while not stop.stopped:
             ex.spin_once(timeout_sec=0.05)
             if time.monotonic() >= next_flush:
-                # On disk every flush period: a SIGKILL loses at most that much.
+                # On disk after every message (flush_period_s 0) or every period: a
+                # SIGKILL then loses nothing that was written, or at most one period.
                 self.writer.flush()
                 next_flush = time.monotonic() + self.flush_period
             if self.exit_when_complete and self.expected is not None:
