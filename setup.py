@@ -31,7 +31,7 @@ setup(
     packages=find_packages(exclude=["test", "test.*", "bench"]),
     python_requires=">=3.10",
     install_requires=_requirements(),
-    extras_require={"test": ["pytest>=7", "hypothesis>=6", "ruff>=0.5"]},
+    extras_require={"test": ["pytest>=7", "hypothesis>=6", "ruff>=0.17,<0.18"]},
     # pip ignores setup.cfg's install_scripts, so what `ros2 run` looks for (the ament
     # index marker, package.xml, config) is installed as data files.
     data_files=[
