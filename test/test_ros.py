@@ -423,3 +423,15 @@ def test_fuzzed_requests_over_dds_never_stop_the_node(ros, env, tmp_path, small)
         assert call(ros, svc, [0.0], [0.0199], [0.5]).success
     finally:
         assert p.stop() == 0
+
+
+def test_bad_node_parameters_end_in_one_line(env, tmp_path):
+    p = node("contact_node", env, tmp_path / "a.log", "backend:=3")
+    assert p.p.wait(timeout=60) == 2
+    assert "expecting type 'STRING'" in p.text() and "Traceback" not in p.text()
+    p = node("recorder_node", env, tmp_path / "b.log")
+    assert p.p.wait(timeout=60) == 2
+    assert "output_bag is required" in p.text() and "Traceback" not in p.text()
+    p = node("dynamics_node", env, tmp_path / "c.log", f"gait_file:={tmp_path / 'none.csv'}")
+    assert p.p.wait(timeout=60) == 2
+    assert "cannot read gait file" in p.text() and "Traceback" not in p.text()

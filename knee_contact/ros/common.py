@@ -7,6 +7,7 @@ import sys
 from collections.abc import Callable
 
 import rclpy
+from rclpy.exceptions import ParameterException
 from rclpy.node import Node
 from rclpy.qos import DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPolicy
 
@@ -67,11 +68,14 @@ def run_node(make: Callable[[], Node], loop: Callable[[Node, StopFlag], int] | N
             executor.add_node(node)
             while rclpy.ok() and not stop.stopped:
                 executor.spin_once(timeout_sec=0.1)
-    except KneeContactError as e:
+    except (KeyboardInterrupt, SystemExit):
+        raise
+    except (KneeContactError, ParameterException) as e:
+        # Bad configuration or a parameter of the wrong type (-p backend:=3): one line.
         if node is not None:
             node.get_logger().fatal(str(e))
         else:
-            print(f"[FATAL] {e}", file=sys.stderr, flush=True)
+            print(f"[FATAL] {type(e).__name__}: {e}", file=sys.stderr, flush=True)
         code = 2
     finally:
         if node is not None:
