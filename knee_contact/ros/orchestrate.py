@@ -145,17 +145,25 @@ def run_backend(backend: str, cfg_file: str, model_dir: Path, bags: Path, logs: 
         recorder = start_node("recorder_node", f"{backend} recorder_node", {"output_bag": str(bag)}, env,
                               logs / f"{backend}_recorder_node.log")
         nodes.append(recorder)
-        wait_log(contact, "serving", timeout)
-        wait_log(recorder, "recording to", timeout)
-        say(f"[{backend}] contact_node and recorder_node up ({time.monotonic() - t0:.1f} s); integrating")
+        # All three start together (their imports overlap); dynamics_node itself waits for
+        # the service and for the recorder to subscribe.
         dyn = start_node("dynamics_node", f"{backend} dynamics_node",
                          {"config_file": cfg_file, "wait_for_subscribers": 1}, env,
                          logs / f"{backend}_dynamics_node.log")
         nodes.append(dyn)
-        try:
-            code = dyn.proc.wait(timeout=timeout * 20)
-        except subprocess.TimeoutExpired:
-            raise OrchestrationError(f"{dyn.name} still running after {timeout * 20:g} s:\n{dyn.tail()}") from None
+        wait_log(contact, "serving", timeout)
+        wait_log(recorder, "recording to", timeout)
+        say(f"[{backend}] contact_node and recorder_node up ({time.monotonic() - t0:.1f} s); integrating")
+        deadline = time.monotonic() + timeout * 20
+        while (code := dyn.proc.poll()) is None:
+            # The recorder may finish first (status 0: it holds every announced sample).
+            for n in (contact, recorder):
+                rc = n.proc.poll()
+                if rc is not None and (n is contact or rc != 0):
+                    raise OrchestrationError(f"{n.name} exited with status {rc} during the run:\n{n.tail()}")
+            if time.monotonic() > deadline:
+                raise OrchestrationError(f"{dyn.name} still running after {timeout * 20:g} s:\n{dyn.tail()}")
+            time.sleep(0.05)
         if code != 0:
             raise OrchestrationError(f"{dyn.name} exited with status {code}:\n{dyn.tail()}")
         try:
