@@ -112,10 +112,16 @@ class ServiceBackend:
         r = self.call(None, None, None, req)
         return r.fx[0], r.fy[0], r.mz[0], r.dfx_dx[0], r.dfx_dy[0], r.dfy_dx[0], r.dfy_dy[0]
 
+    # Output poses go in requests of this many: each answer then comes back well within a
+    # one-pose time-out even from the EF (~0.05 s); one request of 1001 EF poses took over
+    # the 1 s time-out of a test and was re-sent again and again.
+    BATCH = 64
+
     def force_batch(self, x: np.ndarray, y: np.ndarray, zr: np.ndarray) -> np.ndarray:
         out, flags = [], []
-        for a in range(0, len(x), self.max_batch):
-            r = self.call(x[a:a + self.max_batch], y[a:a + self.max_batch], zr[a:a + self.max_batch])
+        step = min(self.max_batch, self.BATCH)
+        for a in range(0, len(x), step):
+            r = self.call(x[a:a + step], y[a:a + step], zr[a:a + step])
             out.append(np.stack([np.asarray(r.fx), np.asarray(r.fy), np.asarray(r.mz)], axis=1))
             flags.append(np.asarray(r.in_domain, bool))
         self._in_domain = np.concatenate(flags)
