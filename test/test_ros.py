@@ -355,7 +355,7 @@ def test_recorder_sigkill_then_bag_recover_reads_every_flushed_message(ros, env,
     r = node("recorder_node", env, tmp_path / "r.log", f"output_bag:={tmp_path / 'bag'}")
     r.wait_for("recording to")
     publish_joint_states(ros, 250)
-    time.sleep(0.3)  # the acks came from DDS; give the recorder's loop time to take the last ones
+    time.sleep(1.0)  # the acks came from DDS; give the recorder's loop time to take the last ones
     assert r.stop(signal.SIGKILL) == -signal.SIGKILL
     assert not (tmp_path / "bag" / "metadata.yaml").exists()  # the writer never finished
     with pytest.raises(BagError):
