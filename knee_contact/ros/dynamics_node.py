@@ -48,8 +48,9 @@ class ServiceBackend:
     """Contact loads over the ComputeLoads service (one pose per integrator call)."""
 
     def __init__(self, node: Node, service: str, timeout: float, stop: StopFlag, max_batch: int,
-                 retry_s: float = 0.0):
+                 retry_s: float = 0.0, y_range: tuple[float, float] = (-0.05, 0.1)):
         self.node = node
+        self.y_range = y_range
         self.service = service
         self.timeout = timeout
         self.retry_s = retry_s
@@ -135,7 +136,7 @@ class ServiceBackend:
     def static_y(self, x: float, zr: float, load: float) -> float:
         """y_t carrying ``load`` at (x, z_r), found by bisection over the service: a refused
         pose (too deep for the layer) counts as carrying more than any load."""
-        lo, hi = -0.05, 0.1
+        lo, hi = self.y_range  # contact.pose_limits: the contact node refuses poses outside
         for _ in range(60):
             mid = 0.5 * (lo + hi)
             try:
@@ -187,7 +188,9 @@ class DynamicsNode(Node):
 
     def run(self, stop: StopFlag) -> int:
         log = self.get_logger()
-        backend = ServiceBackend(self, self.service_name, self.timeout, stop, self.cfg.ros.max_batch, self.retry_s)
+        y_lim = self.cfg.contact.pose_limits.y_mm
+        backend = ServiceBackend(self, self.service_name, self.timeout, stop, self.cfg.ros.max_batch, self.retry_s,
+                                 (y_lim[0] * 1e-3, y_lim[1] * 1e-3))
         if not backend.wait(self.startup):
             log.fatal(f"contact service {self.service_name} not available after {self.startup:g} s: "
                       "is contact_node running (same ROS_DOMAIN_ID)?")
