@@ -121,6 +121,14 @@ def make_messages(s: Sample) -> dict[str, Any]:
     return {TOPIC_JOINTS: js, TOPIC_CONTACT: contact, TOPIC_APPLIED: applied}
 
 
+def check_new_bag(path: Path) -> None:
+    """Refuse a bag path that exists (nothing is overwritten) or whose directory does not."""
+    if path.exists():
+        raise BagError(f"bag '{path}' already exists; choose a new path (nothing is overwritten)")
+    if not path.parent.is_dir():
+        raise BagError(f"cannot write bag '{path}': directory '{path.parent}' does not exist")
+
+
 class RunBagWriter:
     """Context manager that writes a run's bag; an exception aborts it cleanly.
 
@@ -134,11 +142,7 @@ class RunBagWriter:
         self.counts: dict[str, int] = {t: 0 for t in TYPES}
 
     def __enter__(self) -> RunBagWriter:
-        if self.path.exists():
-            raise BagError(f"bag '{self.path}' already exists; choose a new path (nothing is overwritten)")
-        parent = self.path.parent
-        if not parent.is_dir():
-            raise BagError(f"cannot write bag '{self.path}': directory '{parent}' does not exist")
+        check_new_bag(self.path)
         try:
             self._writer = Writer(self.path, version=9, storage_plugin=StoragePlugin.MCAP)
             self._writer.open()

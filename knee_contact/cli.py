@@ -271,15 +271,12 @@ def cmd_static(args: argparse.Namespace) -> None:
 
 def cmd_simulate(args: argparse.Namespace) -> None:
     from .backends import make_backend, run_gait
-    from .bag import write_trajectory
+    from .bag import check_new_bag, write_trajectory
     from .dynamics import simulate
 
     cfg = _load(args)
     out = Path(args.out)
-    if out.exists():
-        raise KneeContactError(f"bag '{out}' already exists; choose a new path (nothing is overwritten)")
-    if not out.parent.is_dir():
-        raise KneeContactError(f"cannot write bag '{out}': directory '{out.parent}' does not exist")
+    check_new_bag(out)  # before the run, not after it
     backend = make_backend(cfg, args.backend, args.model)
     gait = run_gait(cfg, args.gait)
     traj = simulate(backend, gait, cfg.dynamics)

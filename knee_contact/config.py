@@ -147,6 +147,12 @@ class PoseLimitsConfig:
             lo, hi = getattr(self, key)
             _require(lo < hi, f"{path}.{key}", [lo, hi], "[lo, hi] with lo < hi")
 
+    def si(self) -> tuple[tuple[str, tuple[float, float], str], ...]:
+        """(pose name, (lo, hi) in SI, unit) for x_t, y_t, z_r."""
+        return (("x_t", (self.x_mm[0] * 1e-3, self.x_mm[1] * 1e-3), "m"),
+                ("y_t", (self.y_mm[0] * 1e-3, self.y_mm[1] * 1e-3), "m"),
+                ("z_r", (math.radians(self.flexion_deg[0]), math.radians(self.flexion_deg[1])), "rad"))
+
 
 def _default_regions() -> dict[str, RegionConfig]:
     return {

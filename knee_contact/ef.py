@@ -140,12 +140,7 @@ class EFModel:
         self.h = contact.layer_thickness
         self.k_agg = contact.aggregate_modulus
         self.linear = contact.law == "linear"
-        lim = contact.pose_limits
-        self._limits = (
-            ("x_t", np.array(lim.x_mm) * MM, "m"),
-            ("y_t", np.array(lim.y_mm) * MM, "m"),
-            ("z_r", np.radians(lim.flexion_deg), "rad"),
-        )
+        self.limits = contact.pose_limits.si()
         # Radial profile table over phi in [-pi, pi], one row per grid column.
         nphi = math.ceil(360.0 / contact.angular_step_deg)
         self._phi = np.linspace(-math.pi, math.pi, nphi + 1)
@@ -176,7 +171,7 @@ class EFModel:
     # ------------------------------------------------------------------ penetration
     def check_pose(self, x: float, y: float, zr: float) -> None:
         """Refuse NaN, infinite or out-of-limit poses with a ContactError."""
-        for (name, (lo, hi), unit), v in zip(self._limits, (x, y, zr), strict=True):
+        for (name, (lo, hi), unit), v in zip(self.limits, (x, y, zr), strict=True):
             if not math.isfinite(v):
                 raise ContactError(f"pose {name} = {v} is not a finite number")
             if not lo <= v <= hi:

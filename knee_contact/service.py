@@ -72,10 +72,7 @@ class LoadService:
             return "empty request: send at least one pose"
         if count > self.max_batch:
             return f"{count} poses exceed the maximum batch of {self.max_batch} (ros.max_batch)"
-        lim = self.cfg.contact.pose_limits
-        for name, a, (lo, hi), unit in (("x_t", x, np.array(lim.x_mm) * 1e-3, "m"),
-                                        ("y_t", y, np.array(lim.y_mm) * 1e-3, "m"),
-                                        ("z_r", z, np.radians(lim.flexion_deg), "rad")):
+        for (name, (lo, hi), unit), a in zip(self.cfg.contact.pose_limits.si(), (x, y, z), strict=True):
             bad = np.flatnonzero(~np.isfinite(a))
             if bad.size:
                 return f"{name}[{bad[0]}] = {a[bad[0]]} is not a finite number"
@@ -97,8 +94,7 @@ class LoadService:
             vals = np.array(self.surrogate.force(float(x[0]), float(y[0]), float(z[0])), float)
             if not np.all(np.isfinite(vals)):
                 return Answer(False, "pose 0 is far outside the surrogate's domain: its loads are not finite")
-            arrays = {k: vals[i:i + 1] for i, k in enumerate(("fx", "fy", "mz", "dfx_dx", "dfx_dy", "dfy_dx",
-                                                                "dfy_dy"))}
+            arrays = {k: vals[i:i + 1] for i, k in enumerate(OUTPUTS)}  # force()'s order
             return Answer(True, "", arrays, self.surrogate.domain.contains(x, z))
         if self.surrogate is not None:
             b = self.surrogate.evaluate(x, y, z)

@@ -39,7 +39,7 @@ class StaticResult:
 def contact_onset(model: EFModel, x: float, zr: float, y0: float | None = None,
                   tol: float = 1e-10, max_iter: int = 50) -> tuple[float, int]:
     """The y_t (m) at which the femur first touches the insert, and evaluations used."""
-    lo, hi = model._limits[1][1]
+    lo, hi = model.limits[1][1]
     y = 0.5 * (lo + hi) if y0 is None else y0
     model.check_pose(x, y, zr)
     for it in range(1, max_iter + 1):
@@ -62,7 +62,7 @@ def static_analysis(model: EFModel, x: float, zr: float, loads: Sequence[float],
             raise StaticAnalysisError(f"applied load {load!r} N: expected a finite load > 0 N")
     yc, evals = contact_onset(model, x, zr)
     h = model.h
-    y_floor = model._limits[1][1][0]
+    y_floor = model.limits[1][1][0]
     results: dict[float, StaticResult] = {}
     prev: tuple[float, float] | None = None  # (delta, load) of the last solution
     counter = [0]

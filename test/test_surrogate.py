@@ -237,6 +237,15 @@ def test_tampered_array_is_refused(small_model, tmp_path):
         load_surrogate(m, "kriging")
 
 
+def _rehash(m, family: str) -> None:
+    """Record the SHA-256 of an edited array file in model.json, as a careful attacker would."""
+    import hashlib
+
+    meta = json.loads((m / "model.json").read_text())
+    meta["files"][family]["sha256"] = hashlib.sha256((m / f"{family}.npz").read_bytes()).hexdigest()
+    (m / "model.json").write_text(json.dumps(meta))
+
+
 def test_truncated_file_is_refused(small_model, tmp_path):
     _, out, _ = small_model
     m = _copy(out, tmp_path)
@@ -247,16 +256,12 @@ def test_truncated_file_is_refused(small_model, tmp_path):
 
 
 def test_pickle_inside_npz_is_refused_even_with_a_matching_hash(small_model, tmp_path):
-    import hashlib
-
     _, out, _ = small_model
     m = _copy(out, tmp_path)
     arrays = dict(np.load(m / "kriging.npz"))
     arrays["evil"] = np.array([{"a": 1}], dtype=object)
     np.savez(m / "kriging.npz", **arrays)
-    meta = json.loads((m / "model.json").read_text())
-    meta["files"]["kriging"]["sha256"] = hashlib.sha256((m / "kriging.npz").read_bytes()).hexdigest()
-    (m / "model.json").write_text(json.dumps(meta))
+    _rehash(m, "kriging")
     with pytest.raises(SurrogateError, match="cannot be read as plain arrays"):
         load_surrogate(m, "kriging")
 
@@ -278,16 +283,12 @@ def test_bad_metadata_is_refused(small_model, tmp_path, edit, match):
 
 
 def test_wrong_shape_with_a_matching_hash_is_refused(small_model, tmp_path):
-    import hashlib
-
     _, out, _ = small_model
     m = _copy(out, tmp_path)
     arrays = dict(np.load(m / "kriging.npz"))
     arrays["n.gamma"] = arrays["n.gamma"][:-1]
     np.savez(m / "kriging.npz", **arrays)
-    meta = json.loads((m / "model.json").read_text())
-    meta["files"]["kriging"]["sha256"] = hashlib.sha256((m / "kriging.npz").read_bytes()).hexdigest()
-    (m / "model.json").write_text(json.dumps(meta))
+    _rehash(m, "kriging")
     with pytest.raises(SurrogateError, match="shape"):
         load_surrogate(m, "kriging")
 

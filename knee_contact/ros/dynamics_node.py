@@ -188,9 +188,8 @@ class DynamicsNode(Node):
 
     def run(self, stop: StopFlag) -> int:
         log = self.get_logger()
-        y_lim = self.cfg.contact.pose_limits.y_mm
         backend = ServiceBackend(self, self.service_name, self.timeout, stop, self.cfg.ros.max_batch, self.retry_s,
-                                 (y_lim[0] * 1e-3, y_lim[1] * 1e-3))
+                                 self.cfg.contact.pose_limits.si()[1][1])
         if not backend.wait(self.startup):
             log.fatal(f"contact service {self.service_name} not available after {self.startup:g} s: "
                       "is contact_node running (same ROS_DOMAIN_ID)?")
