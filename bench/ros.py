@@ -23,7 +23,7 @@ from knee_contact.backends import make_backend, run_gait
 from knee_contact.bag import read_run
 from knee_contact.config import load_config
 from knee_contact.dynamics import simulate
-from knee_contact.ros.orchestrate import NodeProcess, pick_domain_id, ros_env, start_node, wait_log
+from knee_contact.ros.orchestrate import DomainReservation, NodeProcess, ros_env, start_node, wait_log
 from knee_contact.surrogate.build import build_surrogate
 
 
@@ -62,7 +62,7 @@ def main() -> None:
         tmp = Path(tmp)
         model = Path(args.model) if args.model else tmp / "model"
         build_surrogate(cfg, model, progress=False)
-        domain = pick_domain_id()
+        domain = DomainReservation().__enter__().domain_id  # held until the process ends
         env = ros_env(domain, tmp)
         os.environ.update({k: env[k] for k in ("ROS_DOMAIN_ID", "ROS_AUTOMATIC_DISCOVERY_RANGE", "ROS_LOG_DIR")})
         gait = run_gait(cfg)

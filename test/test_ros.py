@@ -20,11 +20,15 @@ from rclpy.executors import SingleThreadedExecutor  # noqa: E402
 
 from knee_contact.bag import TOPIC_JOINTS, read_run  # noqa: E402
 from knee_contact.config import load_config  # noqa: E402
+from knee_contact.ros.orchestrate import DomainReservation  # noqa: E402
 from knee_contact.service import LoadService  # noqa: E402
 from knee_contact.surrogate.build import build_surrogate  # noqa: E402
 from knee_contact_interfaces.srv import ComputeLoads  # noqa: E402
 
-DOMAIN = 150 + os.getpid() % 80
+# A domain held by a lock file for the whole session, as the demo does: test runs from
+# two checkouts on one machine never share a domain (and never answer each other).
+_DOMAIN_LOCK = DomainReservation().__enter__()
+DOMAIN = _DOMAIN_LOCK.domain_id
 SMALL = {
     "contact": {"regions": {
         "medial": {"x_mm": [-26.0, 26.0], "z_mm": [-34.0, -8.0], "cells": [50, 40]},
