@@ -89,6 +89,9 @@ dynamics:
 
 ros:
   service: /knee_contact/compute_loads   # the contact node's ComputeLoads service
+  model_topic: /knee_contact/model       # latched ContactModel: what the contact node serves
+  contact_mode: model           # dynamics_node: 'model' builds the served model in its own process
+                                # (no round trip per evaluation); 'service' asks for every evaluation
   max_batch: 5000               # poses per request; larger requests are refused
   service_timeout_s: 10.0       # how long the dynamics node waits for one answer
   service_retry_s: 60.0         # how long it keeps re-sending an unanswered request (restarts)

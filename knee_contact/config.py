@@ -300,6 +300,8 @@ class RosConfig:
     """ROS 2 layer: the contact service and the nodes' time-outs (DESIGN.md section 6)."""
 
     service: str = "/knee_contact/compute_loads"
+    model_topic: str = "/knee_contact/model"
+    contact_mode: Literal["model", "service"] = "model"
     max_batch: int = 5000
     service_timeout_s: float = 10.0
     service_retry_s: float = 60.0
@@ -308,6 +310,11 @@ class RosConfig:
     def validate(self, path: str) -> None:
         _require(self.service.startswith("/") and " " not in self.service, f"{path}.service", self.service,
                  "an absolute ROS name such as /knee_contact/compute_loads")
+        _require(self.model_topic.startswith("/") and " " not in self.model_topic, f"{path}.model_topic",
+                 self.model_topic, "an absolute ROS name such as /knee_contact/model")
+        _require(self.contact_mode in ("model", "service"), f"{path}.contact_mode", self.contact_mode,
+                 "'model' (evaluate the contact node's model in process) or 'service' (one request per "
+                 "evaluation)")
         _require(1 <= self.max_batch <= 1_000_000, f"{path}.max_batch", self.max_batch, "an integer in 1..1e6")
         _require(self.service_timeout_s > 0, f"{path}.service_timeout_s", self.service_timeout_s, "a positive time")
         _require(self.startup_timeout_s > 0, f"{path}.startup_timeout_s", self.startup_timeout_s, "a positive time")

@@ -5,6 +5,8 @@ find_package(ament_cmake REQUIRED)
 find_package(rosidl_default_generators REQUIRED)
 
 rosidl_generate_interfaces(${PROJECT_NAME}
+  "msg/ModelFile.msg"
+  "msg/ContactModel.msg"
   "srv/ComputeLoads.srv"
 )
 

@@ -2,8 +2,13 @@
 
 Parameters: ``backend`` (ef | kriging | polyfourier), ``model_dir`` (surrogates),
 ``config_file`` (YAML merged over the defaults), ``max_batch`` (0 = ros.max_batch),
-``service`` ('' = ros.service). A bad request, or a backend that could not be loaded,
-is answered with success = false and a message; the node keeps serving.
+``service`` ('' = ros.service), ``model_topic`` ('' = ros.model_topic). A bad request, or a
+backend that could not be loaded, is answered with success = false and a message; the node
+keeps serving.
+
+It also publishes what it serves on ``model_topic``, latched (transient local): a
+ContactModel with the backend, the configuration, the model's files and their SHA-256, from
+which a client builds the same backend in its own process (knee_contact.model_bundle).
 """
 
 from __future__ import annotations
@@ -13,10 +18,14 @@ import sys
 import numpy as np
 from rclpy.node import Node
 
+from knee_contact_interfaces.msg import ContactModel
 from knee_contact_interfaces.srv import ComputeLoads
 
+from ..errors import KneeContactError
+from ..model_bundle import make_bundle
 from ..service import OUTPUTS, LoadService
-from .common import SERVICE_QOS, node_config, run_node
+from .common import LATCHED, SERVICE_QOS, node_config, run_node
+from .convert import float_array, model_message
 
 
 class ContactNode(Node):
@@ -27,8 +36,17 @@ class ContactNode(Node):
         model_dir = self.declare_parameter("model_dir", "").value
         max_batch = self.declare_parameter("max_batch", 0).value
         service = self.declare_parameter("service", "").value or cfg.ros.service
+        topic = self.declare_parameter("model_topic", "").value or cfg.ros.model_topic
         self.loads = LoadService(cfg, backend, model_dir or None, max_batch or None)
+        self.pub_model = self.create_publisher(ContactModel, topic, LATCHED)
         if self.loads.ok:
+            try:
+                bundle = make_bundle(cfg, backend, model_dir or None)
+                self.pub_model.publish(model_message(bundle))
+                self.get_logger().info(f"model published on {topic} ({len(bundle.files)} files, "
+                                       f"{bundle.size} bytes, sha256 {bundle.sha256[:12]})")
+            except (KneeContactError, OSError) as e:
+                self.get_logger().error(f"model not published on {topic}: {e}")
             self.get_logger().info(f"backend {backend}: {self.loads.description}; serving {service} "
                                    f"(max batch {self.loads.max_batch})")
         else:
@@ -47,7 +65,7 @@ class ContactNode(Node):
         resp.success, resp.message = ans.success, ans.message
         if ans.success:
             for k in OUTPUTS:
-                setattr(resp, k, ans.arrays[k])
+                setattr(resp, k, float_array(ans.arrays[k]))
             resp.in_domain = ans.in_domain.tolist()
         else:
             self.get_logger().warning(f"request {self.requests} refused: {ans.message}")

@@ -1,4 +1,12 @@
-"""dynamics_node: integrates one gait cycle with every force answered by contact_node.
+"""dynamics_node: integrates one gait cycle with the loads of contact_node's backend.
+
+``contact_mode`` ('' = ros.contact_mode) says how it gets them:
+
+- ``model``: it takes the ContactModel that contact_node publishes latched on
+  ``model_topic`` ('' = ros.model_topic), checks its SHA-256 and that it was made for this
+  node's configuration, builds the same backend in its own process and integrates with it:
+  no round trip per evaluation, answers bit-identical to the service's.
+- ``service``: one ComputeLoads request per integrator evaluation (the reference path).
 
 Parameters: ``gait_file`` ('' = dynamics.gait_file or the built-in cycle), ``config_file``,
 ``output_bag`` ('' = none; the recorder node records the topics), ``service`` ('' =
@@ -10,8 +18,8 @@ unanswered request is sent again, e.g. across a restart of contact_node; -1 = ro
 
 Publishes /knee/joint_states, /knee/contact_wrench, /knee/applied_wrench and /clock
 (simulated time) with reliable QoS, then /knee/run_info (latched JSON). Exit status:
-0 done, 3 contact service missing, 4 integration failed or service stopped answering,
-5 no subscribers, 2 bad configuration or input.
+0 done, 3 contact service or model missing, 4 integration failed or service stopped
+answering, 5 no subscribers, 2 bad configuration or input (a model refused included).
 """
 
 from __future__ import annotations
@@ -19,6 +27,7 @@ from __future__ import annotations
 import json
 import math
 import sys
+import tempfile
 import time
 
 import numpy as np
@@ -30,14 +39,16 @@ from rosgraph_msgs.msg import Clock
 from sensor_msgs.msg import JointState
 from std_msgs.msg import String
 
+from knee_contact_interfaces.msg import ContactModel
 from knee_contact_interfaces.srv import ComputeLoads
 
 from ..backends import run_gait
 from ..bag import TOPIC_APPLIED, TOPIC_CONTACT, TOPIC_INFO, TOPIC_JOINTS, Sample, write_trajectory
 from ..dynamics import DynamicsError, GaitSimulation
-from ..errors import KneeContactError
+from ..errors import ConfigError, KneeContactError
+from ..model_bundle import build_backend
 from .common import LATCHED, RELIABLE_ALL, SERVICE_QOS, StopFlag, node_config, run_node
-from .convert import sample_messages
+from .convert import float_array, model_bundle, sample_messages
 
 
 class ServiceError(DynamicsError):
@@ -122,7 +133,7 @@ class ServiceBackend:
         out, flags = [], []
         step = min(self.max_batch, self.BATCH)
         for a in range(0, len(x), step):
-            r = self.call(x[a:a + step], y[a:a + step], zr[a:a + step])
+            r = self.call(float_array(x[a:a + step]), float_array(y[a:a + step]), float_array(zr[a:a + step]))
             out.append(np.stack([np.asarray(r.fx), np.asarray(r.fy), np.asarray(r.mz)], axis=1))
             flags.append(np.asarray(r.in_domain, bool))
         self._in_domain = np.concatenate(flags)
@@ -165,6 +176,10 @@ class DynamicsNode(Node):
         self.startup = self.declare_parameter("startup_timeout_s", 0.0).value or self.cfg.ros.startup_timeout_s
         self.subscribers = int(self.declare_parameter("wait_for_subscribers", 0).value)
         self.contact_node = self.declare_parameter("contact_node", "contact_node").value
+        self.mode = self.declare_parameter("contact_mode", "").value or self.cfg.ros.contact_mode
+        if self.mode not in ("model", "service"):
+            raise ConfigError(f"contact_mode '{self.mode}': expected 'model' or 'service'")
+        self.model_topic = self.declare_parameter("model_topic", "").value or self.cfg.ros.model_topic
         self.gait = run_gait(self.cfg, self.gait_file or None)
         self.pub_clock = self.create_publisher(Clock, "/clock", RELIABLE_ALL)
         self.pub_js = self.create_publisher(JointState, TOPIC_JOINTS, RELIABLE_ALL)
@@ -186,24 +201,58 @@ class DynamicsNode(Node):
         vals = [v.string_value for v in fut.result().values]
         return ([*vals, "unknown", ""])[0], ([*vals, "", ""])[1]
 
+    def _model(self, stop: StopFlag, executor: SingleThreadedExecutor) -> ContactModel | None:
+        """The latched ContactModel on model_topic, or None after startup_timeout_s."""
+        got: list[ContactModel] = []
+        sub = self.create_subscription(ContactModel, self.model_topic, got.append, LATCHED)
+        deadline = time.monotonic() + self.startup
+        while not got and not stop.stopped and time.monotonic() < deadline:
+            executor.spin_once(timeout_sec=0.05)
+        self.destroy_subscription(sub)
+        return got[0] if got else None
+
     def run(self, stop: StopFlag) -> int:
         log = self.get_logger()
-        backend = ServiceBackend(self, self.service_name, self.timeout, stop, self.cfg.ros.max_batch, self.retry_s,
-                                 self.cfg.contact.pose_limits.si()[1][1])
-        if not backend.wait(self.startup):
-            log.fatal(f"contact service {self.service_name} not available after {self.startup:g} s: "
-                      "is contact_node running (same ROS_DOMAIN_ID)?")
-            return 3
-        label, model_dir = self._contact_params(backend)
-        backend.name = label
-        if model_dir:
+        extra: dict = {"contact_mode": self.mode}
+        workdir = None
+        if self.mode == "model":
+            executor = SingleThreadedExecutor()
+            executor.add_node(self)
+            t0 = time.perf_counter()
+            msg = self._model(stop, executor)
+            if msg is None:
+                log.fatal(f"no contact model on {self.model_topic} after {self.startup:g} s: is contact_node "
+                          "running (same ROS_DOMAIN_ID) with a backend it could load?")
+                return 3
             try:
-                from ..surrogate.model import read_metadata
+                bundle = model_bundle(msg)
+                workdir = tempfile.TemporaryDirectory(prefix="knee_contact_model_")
+                backend = build_backend(bundle, self.cfg, workdir.name)
+            except KneeContactError as e:
+                log.fatal(f"contact model on {self.model_topic} refused, not integrating: {e}")
+                return 2
+            label = bundle.backend
+            extra.update(model_topic=self.model_topic, model_sha256=bundle.sha256, model_bytes=bundle.size,
+                         model_setup_s=time.perf_counter() - t0)
+            log.info(f"integrating one {self.gait.period:g} s cycle with the {label} model from "
+                     f"{self.model_topic} (sha256 {bundle.sha256[:12]}), in process")
+        else:
+            backend = ServiceBackend(self, self.service_name, self.timeout, stop, self.cfg.ros.max_batch,
+                                     self.retry_s, self.cfg.contact.pose_limits.si()[1][1])
+            if not backend.wait(self.startup):
+                log.fatal(f"contact service {self.service_name} not available after {self.startup:g} s: "
+                          "is contact_node running (same ROS_DOMAIN_ID)?")
+                return 3
+            label, model_dir = self._contact_params(backend)
+            backend.name = label
+            if model_dir:
+                try:
+                    from ..surrogate.model import read_metadata
 
-                backend.model_hash = read_metadata(model_dir)["files"].get(label, {}).get("sha256", "")
-            except KneeContactError:
-                pass
-        log.info(f"integrating one {self.gait.period:g} s cycle with {label} loads from {self.service_name}")
+                    backend.model_hash = read_metadata(model_dir)["files"].get(label, {}).get("sha256", "")
+                except KneeContactError:
+                    pass
+            log.info(f"integrating one {self.gait.period:g} s cycle with {label} loads from {self.service_name}")
         try:
             traj = GaitSimulation(backend, self.gait, self.cfg.dynamics).run()
         except ServiceError as e:
@@ -212,7 +261,13 @@ class DynamicsNode(Node):
         except DynamicsError as e:
             log.fatal(f"integration failed: {e}")
             return 4
-        log.info(f"cycle done: {traj.info['cpu_s']:.3f} s CPU, {backend.calls} service calls, "
+        finally:
+            if workdir is not None:
+                workdir.cleanup()
+        calls = getattr(backend, "calls", 0)
+        extra.update(service_calls=calls, service_retries=getattr(backend, "retries", 0))
+        log.info(f"cycle done: {traj.info['cpu_s']:.3f} s CPU, {traj.info['wall_s']:.3f} s wall, "
+                 f"{traj.info['force_evaluations']} evaluations ({calls} service calls), "
                  f"solver status {traj.info['solver_status']}")
         pubs = (self.pub_clock, self.pub_js, self.pub_cw, self.pub_aw)
         if self.subscribers:
@@ -231,8 +286,7 @@ class DynamicsNode(Node):
                                                                    TOPIC_APPLIED), strict=True):
                 pub.publish(msg)
                 counts[topic] += 1
-        info = {**traj.info, "service": self.service_name, "service_calls": backend.calls,
-                "service_retries": backend.retries,
+        info = {**traj.info, **extra, "service": self.service_name,
                 "config": self.cfg.to_dict(), "config_hash": self.cfg.hash(), "published": counts,
                 "transport": "ros2"}
         self.pub_info.publish(String(data=json.dumps(info, sort_keys=True, default=float)))
