@@ -64,9 +64,9 @@ def determining_sections(backend: str) -> tuple[str, ...]:
     return ("geometry", "contact") if backend == "ef" else ("geometry", "contact", "surrogate")
 
 
-def determining_hash(cfg: Config, backend: str) -> str:
-    """SHA-256 of the sections that determine ``backend``, with each user mesh's path
-    replaced by the SHA-256 of its bytes (the same mesh elsewhere is the same model)."""
+def determining_dict(cfg: Config, backend: str) -> dict:
+    """The sections that determine ``backend``, each user mesh's path replaced by the
+    SHA-256 of its bytes (the same mesh elsewhere is the same model)."""
     d = cfg.to_dict()
     d = {k: d[k] for k in determining_sections(backend)}
     for key in MESH_KEYS:
@@ -76,7 +76,12 @@ def determining_hash(cfg: Config, backend: str) -> str:
                 d["geometry"][key] = "sha256:" + _sha(cfg.resolve_path(p).read_bytes())
             except OSError as e:
                 raise ModelBundleError(f"cannot read geometry.{key} {p}: {e.strerror or e}") from None
-    return _sha(json.dumps(d, sort_keys=True).encode())
+    return d
+
+
+def determining_hash(cfg: Config, backend: str) -> str:
+    """SHA-256 of :func:`determining_dict`."""
+    return _sha(json.dumps(determining_dict(cfg, backend), sort_keys=True).encode())
 
 
 def digest(backend: str, config_json: str, config_hash: str, files: tuple[ModelFile, ...]) -> str:
@@ -114,7 +119,7 @@ def make_bundle(cfg: Config, backend: str, model_dir: str | Path | None = None) 
         for name in ("model.json", Path(entry["file"]).name):
             data = (model_dir / name).read_bytes()
             files.append(ModelFile(name, data, _sha(data)))
-    cfg_json = json.dumps(cfg.to_dict(), sort_keys=True)
+    cfg_json = json.dumps(cfg.to_dict())  # key order kept: the EF sums its regions in that order
     chash = determining_hash(cfg, backend)
     ft = tuple(files)
     return ModelBundle(backend, cfg_json, chash, ft, digest(backend, cfg_json, chash, ft))
@@ -138,11 +143,17 @@ def verify(b: ModelBundle) -> None:
                                "damaged in transit")
 
 
-def _differing_section(a: dict, b: dict, sections: tuple[str, ...]) -> str:
-    for s in sections:
-        if a.get(s) != b.get(s):
+def _differing_section(b: ModelBundle, theirs: dict, mine: dict) -> str:
+    """The first determining section in which the bundle's configuration differs from ours."""
+    theirs = {k: dict(v) if isinstance(v, dict) else v for k, v in theirs.items()}
+    shas = {f.name.split(".")[0]: f.sha256 for f in b.files}
+    for key in MESH_KEYS:
+        if isinstance(theirs.get("geometry"), dict) and theirs["geometry"].get(key) and key in shas:
+            theirs["geometry"][key] = "sha256:" + shas[key]
+    for s in mine:
+        if theirs.get(s) != mine[s]:
             return s
-    return "mesh file contents"
+    return "geometry"  # the mesh bytes of a surrogate's configuration, which it does not carry
 
 
 def build_backend(b: ModelBundle, cfg: Config, workdir: str | Path | None = None):
@@ -156,7 +167,8 @@ def build_backend(b: ModelBundle, cfg: Config, workdir: str | Path | None = None
     from .backends import make_backend
 
     verify(b)
-    mine = determining_hash(cfg, b.backend)
+    mine_d = determining_dict(cfg, b.backend)
+    mine = _sha(json.dumps(mine_d, sort_keys=True).encode())
     try:
         theirs = json.loads(b.config_json)
     except json.JSONDecodeError as e:
@@ -164,7 +176,7 @@ def build_backend(b: ModelBundle, cfg: Config, workdir: str | Path | None = None
     if not isinstance(theirs, dict):
         raise ModelBundleError("model bundle configuration is not a mapping")
     if mine != b.config_hash:
-        section = _differing_section(theirs, cfg.to_dict(), determining_sections(b.backend))
+        section = _differing_section(b, theirs, mine_d)
         raise ModelBundleError(f"model for another configuration: its hash is {b.config_hash[:12]}, this "
                                f"node's is {mine[:12]} ({section} differs)")
     d = Path(workdir) if workdir is not None else Path(tempfile.mkdtemp(prefix="knee_contact_model_"))

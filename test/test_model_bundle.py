@@ -1,0 +1,111 @@
+"""Model bundles (what contact_node publishes for clients to evaluate in process), without ROS."""
+
+from __future__ import annotations
+
+import dataclasses
+
+import numpy as np
+import pytest
+import yaml
+
+from knee_contact.backends import make_backend
+from knee_contact.config import load_config
+from knee_contact.geometry import export_meshes, load_implant
+from knee_contact.model_bundle import ModelBundleError, build_backend, determining_hash, make_bundle, verify
+from knee_contact.surrogate.build import build_surrogate
+
+SMALL = {
+    "contact": {"regions": {
+        "medial": {"x_mm": [-26.0, 26.0], "z_mm": [-34.0, -8.0], "cells": [40, 30]},
+        "lateral": {"x_mm": [-26.0, 26.0], "z_mm": [8.0, 34.0], "cells": [40, 30]}}},
+    "surrogate": {"points": 30, "loads_n": [10.0, 1510.0, 3010.0], "holdout_poses": 0, "workers": 1},
+}
+
+
+@pytest.fixture(scope="module")
+def small(tmp_path_factory):
+    cfg = load_config(overrides=SMALL)
+    out = tmp_path_factory.mktemp("model")
+    build_surrogate(cfg, out, progress=False)
+    return cfg, out
+
+
+def poses(n: int = 200, seed: int = 11):
+    rng = np.random.default_rng(seed)
+    return (rng.uniform(-5e-3, 2e-3, n), rng.uniform(0.0196, 0.0203, n), np.radians(rng.uniform(0, 60, n)))
+
+
+@pytest.mark.parametrize("backend", ["ef", "kriging", "polyfourier"])
+def test_bundle_builds_a_backend_with_bit_identical_answers(small, tmp_path, backend):
+    cfg, model = small
+    b = make_bundle(cfg, backend, model)
+    verify(b)
+    mine = make_backend(cfg, backend, model)
+    theirs = build_backend(b, cfg, tmp_path / "w")
+    for x, y, z in zip(*poses(60), strict=True):
+        assert mine.force(x, y, z) == theirs.force(x, y, z)
+
+
+def test_bundle_of_user_meshes_carries_their_bytes(tmp_path):
+    cfg0 = load_config(overrides=SMALL)
+    fem, tib = export_meshes(load_implant(cfg0.geometry), tmp_path / "stl")
+    (tmp_path / "user.yaml").write_text(yaml.safe_dump({**SMALL, "geometry": {
+        "femoral_mesh": "stl/femoral_component.stl", "tibial_mesh": "stl/tibial_insert.stl"}}))
+    cfg = load_config(tmp_path / "user.yaml")
+    b = make_bundle(cfg, "ef", None)
+    assert sorted(f.name for f in b.files) == ["femoral_mesh.stl", "tibial_mesh.stl"]
+    assert {f.data for f in b.files} == {fem.read_bytes(), tib.read_bytes()}
+    theirs = build_backend(b, cfg, tmp_path / "w")
+    # Built from the bundle's copies: the same loads as from the user's own files.
+    assert theirs.force(0.0, 0.0199, 0.5) == make_backend(cfg, "ef").force(0.0, 0.0199, 0.5)
+    # The same bytes under another path are the same model; other bytes are not.
+    moved = tmp_path / "moved"
+    moved.mkdir()
+    for p in (fem, tib):
+        (moved / p.name).write_bytes(p.read_bytes())
+    cfg_moved = load_config(overrides={**SMALL, "geometry": {"femoral_mesh": str(moved / fem.name),
+                                                             "tibial_mesh": str(moved / tib.name)}})
+    assert determining_hash(cfg_moved, "ef") == determining_hash(cfg, "ef")
+    (moved / tib.name).write_bytes(tib.read_bytes()[:-50] + b"\0" * 50)
+    assert determining_hash(cfg_moved, "ef") != determining_hash(cfg, "ef")
+    with pytest.raises(ModelBundleError, match=r"\(geometry differs\)"):
+        build_backend(b, cfg_moved, tmp_path / "w2")
+
+
+def test_damaged_bundles_are_refused(small, tmp_path):
+    cfg, model = small
+    b = make_bundle(cfg, "kriging", model)
+    f0 = b.files[1]
+    truncated = dataclasses.replace(b, files=(b.files[0], dataclasses.replace(f0, data=f0.data[:-100])))
+    with pytest.raises(ModelBundleError, match=r"npz' \(\d+ bytes\) has SHA-256 .* truncated or corrupted"):
+        verify(truncated)
+    flipped = bytearray(f0.data)
+    flipped[len(flipped) // 2] ^= 1
+    with pytest.raises(ModelBundleError, match="truncated or corrupted"):
+        build_backend(dataclasses.replace(b, files=(b.files[0], dataclasses.replace(f0, data=bytes(flipped)))),
+                      cfg, tmp_path / "a")
+    # Consistent file hashes, but the bundle's own digest does not cover what it holds.
+    renamed = dataclasses.replace(b, backend="polyfourier")
+    with pytest.raises(ModelBundleError, match="damaged in transit"):
+        verify(renamed)
+    with pytest.raises(ModelBundleError, match="unknown backend 'spline'"):
+        verify(dataclasses.replace(b, backend="spline"))
+
+
+def test_bundle_for_another_configuration_is_refused_naming_hashes_and_section(small, tmp_path):
+    cfg, model = small
+    b = make_bundle(cfg, "kriging", model)
+    other = load_config(overrides={**SMALL, "contact": {**SMALL["contact"], "elastic_modulus_pa": 600e6}})
+    with pytest.raises(ModelBundleError) as e:
+        build_backend(b, other, tmp_path / "w")
+    msg = str(e.value)
+    assert b.config_hash[:12] in msg and determining_hash(other, "kriging")[:12] in msg
+    assert "(contact differs)" in msg and "\n" not in msg
+    # What does not determine the model (dynamics, ros) may differ.
+    client = load_config(overrides={**SMALL, "dynamics": {"mass_kg": 7.0}, "ros": {"max_batch": 10}})
+    build_backend(b, client, tmp_path / "ok")
+    # An EF bundle ignores the surrogate's design; a surrogate's does not.
+    design = load_config(overrides={**SMALL, "surrogate": {**SMALL["surrogate"], "points": 31}})
+    build_backend(make_bundle(cfg, "ef"), design, tmp_path / "ef")
+    with pytest.raises(ModelBundleError, match=r"\(surrogate differs\)"):
+        build_backend(b, design, tmp_path / "s")
