@@ -182,10 +182,14 @@ def test_unknown_backend_answers_false_and_keeps_running(ros, env, tmp_path):
 
 def test_dynamics_node_exits_cleanly_without_contact_service(env, tmp_path):
     p = node("dynamics_node", env, tmp_path / "d.log", "service:=/nobody/compute_loads",
-             "startup_timeout_s:=2.0")
+             "startup_timeout_s:=2.0", "contact_mode:=service")
     assert p.p.wait(timeout=60) == 3
     assert "contact service /nobody/compute_loads not available after 2 s" in p.text()
     assert "Traceback" not in p.text()
+    p = node("dynamics_node", env, tmp_path / "m.log", "model_topic:=/nobody/model", "startup_timeout_s:=2.0",
+             "contact_mode:=model")
+    assert p.p.wait(timeout=60) == 3
+    assert "no contact model on /nobody/model after 2 s" in p.text() and "Traceback" not in p.text()
 
 
 def test_dynamics_node_exits_when_the_contact_node_is_killed(env, tmp_path, small):
@@ -194,7 +198,7 @@ def test_dynamics_node_exits_when_the_contact_node_is_killed(env, tmp_path, smal
     c = node("contact_node", env, tmp_path / "c.log", "backend:=ef", f"config_file:={cfg_file}", f"service:={svc}")
     c.wait_for("serving")
     d = node("dynamics_node", env, tmp_path / "d.log", f"service:={svc}", f"config_file:={cfg_file}",
-             "service_timeout_s:=1.0", "service_retry_s:=3.0")
+             "service_timeout_s:=1.0", "service_retry_s:=3.0", "contact_mode:=service")
     d.wait_for("integrating one")
     time.sleep(0.3)
     c.stop(signal.SIGKILL)
@@ -202,44 +206,55 @@ def test_dynamics_node_exits_when_the_contact_node_is_killed(env, tmp_path, smal
     assert "did not answer within 1 s" in d.text() and "over 3 s" in d.text() and "Traceback" not in d.text()
 
 
-def test_dynamics_survives_a_contact_node_restart_with_the_same_trajectory(env, tmp_path):
-    """SIGKILL the contact node mid-run and start a new one: the pending request is sent
-    again and the cycle ends exactly as an uninterrupted one (the service is stateless)."""
-    svc = "/test_restart/compute_loads"
+@pytest.mark.parametrize("mode", ["service", "model"])
+def test_dynamics_survives_a_contact_node_restart_with_the_same_trajectory(env, tmp_path, mode):
+    """SIGKILL the contact node mid-run and start a new one. Over the service the pending
+    request is sent again (the service is stateless); with the model in process the run
+    needs no contact node once it has the model. Either way the cycle ends exactly as an
+    uninterrupted one."""
+    svc, topic = f"/test_restart_{mode}/compute_loads", f"/test_restart_{mode}/model"
     runs = {}
     for name in ("plain", "restart"):
-        c = node("contact_node", env, tmp_path / f"c_{name}.log", "backend:=ef", f"service:={svc}")
+        c = node("contact_node", env, tmp_path / f"c_{name}.log", "backend:=ef", f"service:={svc}",
+                 f"model_topic:={topic}")
         c.wait_for("serving")
-        d = node("dynamics_node", env, tmp_path / f"d_{name}.log", f"service:={svc}",
-                 f"output_bag:={tmp_path / name}", "service_timeout_s:=1.0", "service_retry_s:=60.0")
+        d = node("dynamics_node", env, tmp_path / f"d_{name}.log", f"service:={svc}", f"model_topic:={topic}",
+                 f"output_bag:={tmp_path / name}", "service_timeout_s:=1.0", "service_retry_s:=60.0",
+                 f"contact_mode:={mode}")
         if name == "restart":
             d.wait_for("integrating one")
-            time.sleep(1.0)
+            time.sleep(1.0 if mode == "service" else 0.2)
             c.stop(signal.SIGKILL)
-            c = node("contact_node", env, tmp_path / "c_again.log", "backend:=ef", f"service:={svc}")
+            c = node("contact_node", env, tmp_path / "c_again.log", "backend:=ef", f"service:={svc}",
+                     f"model_topic:={topic}")
         assert d.p.wait(timeout=300) == 0, d.text()
         c.stop()
         runs[name] = read_run(tmp_path / name)
-    assert "sending the request again" in (tmp_path / "d_restart.log").read_text()
-    assert runs["restart"].info["service_retries"] >= 1 and runs["plain"].info["service_retries"] == 0
+    assert runs[name].info["contact_mode"] == mode
+    if mode == "service":
+        assert "sending the request again" in (tmp_path / "d_restart.log").read_text()
+        assert runs["restart"].info["service_retries"] >= 1 and runs["plain"].info["service_retries"] == 0
+    else:
+        assert runs["restart"].info["service_calls"] == 0
     for key in ("x", "y", "fx", "fy"):
         assert np.array_equal(getattr(runs["restart"], key), getattr(runs["plain"], key)), key
 
 
-def test_full_run_over_ros_is_recorded_and_matches_in_process(env, tmp_path, small):
+@pytest.mark.parametrize("mode", ["service", "model"])
+def test_full_run_over_ros_is_recorded_and_matches_in_process(env, tmp_path, small, mode):
     from knee_contact.backends import make_backend, run_gait
     from knee_contact.dynamics import simulate
 
     cfg, cfg_file, model = small
-    svc = "/test_run/compute_loads"
+    svc, topic = f"/test_run_{mode}/compute_loads", f"/test_run_{mode}/model"
     c = node("contact_node", env, tmp_path / "c.log", "backend:=kriging", f"model_dir:={model}",
-             f"config_file:={cfg_file}", f"service:={svc}")
+             f"config_file:={cfg_file}", f"service:={svc}", f"model_topic:={topic}")
     r = node("recorder_node", env, tmp_path / "r.log", f"output_bag:={tmp_path / 'bag'}")
     try:
         c.wait_for("serving")
         r.wait_for("recording to")
         d = node("dynamics_node", env, tmp_path / "d.log", f"service:={svc}", f"config_file:={cfg_file}",
-                 "wait_for_subscribers:=1")
+                 "wait_for_subscribers:=1", f"model_topic:={topic}", f"contact_mode:={mode}")
         assert d.p.wait(timeout=120) == 0, d.text()
         assert r.p.wait(timeout=60) == 0, r.text()
     finally:
@@ -247,10 +262,18 @@ def test_full_run_over_ros_is_recorded_and_matches_in_process(env, tmp_path, sma
         r.stop()
     rec = read_run(tmp_path / "bag")
     assert rec.info["backend"] == "kriging" and rec.info["transport"] == "ros2"
-    for topic, n in rec.info["published"].items():
-        if topic != "/clock":
-            assert rec.counts[topic] == n == 1001
+    assert rec.info["contact_mode"] == mode
+    for name, n in rec.info["published"].items():
+        if name != "/clock":
+            assert rec.counts[name] == n == 1001
     traj = simulate(make_backend(cfg, "kriging", model), run_gait(cfg), cfg.dynamics)
+    if mode == "model":
+        # The same backend, built from the published files, in the same process as the
+        # integrator: the trajectory is the in-process one.
+        assert np.sqrt(np.mean((rec.y - traj.y) ** 2)) <= 1e-9
+        assert rec.info["service_calls"] == 0
+        assert rec.info["model_sha256"] and rec.info["model_bytes"] > 0
+        return
     # Same equations, same integrator; only the start's equilibrium solve differs (over the
     # service it starts from a bisection), which moves the solver's steps by nanometres.
     assert np.sqrt(np.mean((rec.y - traj.y) ** 2)) < 1e-6
@@ -439,3 +462,93 @@ def test_bad_node_parameters_end_in_one_line(env, tmp_path):
     p = node("dynamics_node", env, tmp_path / "c.log", f"gait_file:={tmp_path / 'none.csv'}")
     assert p.p.wait(timeout=60) == 2
     assert "cannot read gait file" in p.text() and "Traceback" not in p.text()
+
+
+def take_model(ros, topic: str, timeout: float = 30.0):
+    """The latched ContactModel on ``topic``, as a bundle."""
+    from knee_contact.ros.common import LATCHED
+    from knee_contact.ros.convert import model_bundle
+    from knee_contact_interfaces.msg import ContactModel
+
+    n, ex = ros
+    got = []
+    sub = n.create_subscription(ContactModel, topic, got.append, LATCHED)
+    try:
+        deadline = time.monotonic() + timeout
+        while not got and time.monotonic() < deadline:
+            ex.spin_once(timeout_sec=0.05)
+    finally:
+        n.destroy_subscription(sub)
+    assert got, f"no model on {topic}"
+    return model_bundle(got[0])
+
+
+@pytest.mark.parametrize("backend", ["ef", "kriging", "polyfourier"])
+def test_model_from_the_topic_answers_bit_identically_to_the_service(ros, env, small, tmp_path, backend):
+    """200 random poses: the backend a client builds from the published model gives the
+    service's answers exactly, one pose at a time (the dynamics' path) and batched."""
+    from knee_contact.model_bundle import build_backend
+
+    cfg, cfg_file, model = small
+    svc, topic = f"/test_model_{backend}/compute_loads", f"/test_model_{backend}/model"
+    p = node("contact_node", env, tmp_path / "c.log", f"backend:={backend}", f"model_dir:={model}",
+             f"config_file:={cfg_file}", f"service:={svc}", f"model_topic:={topic}")
+    try:
+        p.wait_for("serving")
+        local = build_backend(take_model(ros, topic), cfg, tmp_path / "w")
+        rng = np.random.default_rng(17)
+        x = rng.uniform(-6e-3, 3e-3, 200)
+        z = np.radians(rng.uniform(-2, 62, 200))
+        y = rng.uniform(0.0195, 0.0208, 200)
+        for i in range(200):
+            r = call(ros, svc, [x[i]], [y[i]], [z[i]])
+            assert r.success, r.message
+            got = (r.fx[0], r.fy[0], r.mz[0], r.dfx_dx[0], r.dfx_dy[0], r.dfy_dx[0], r.dfy_dy[0])
+            assert got == tuple(local.force(x[i], y[i], z[i])), i
+        r = call(ros, svc, x.tolist(), y.tolist(), z.tolist())
+        assert r.success, r.message
+        batch = (local.force_batch(x, y, z) if hasattr(local, "force_batch")
+                 else np.array([local.force(*q)[:3] for q in zip(x, y, z, strict=True)]))
+        assert np.array_equal(np.stack([r.fx, r.fy, r.mz], axis=1), batch)
+    finally:
+        assert p.stop() == 0
+
+
+def test_dynamics_node_refuses_a_bad_model_and_never_integrates(ros, env, small, tmp_path):
+    """A model whose file does not match its hash, a truncated one, and a sound one made for
+    another configuration: one log line each, a non-zero exit, no integration."""
+    import dataclasses
+
+    from knee_contact.model_bundle import make_bundle
+    from knee_contact.ros.common import LATCHED
+    from knee_contact.ros.convert import model_message
+    from knee_contact_interfaces.msg import ContactModel
+
+    cfg, cfg_file, model = small
+    good = make_bundle(cfg, "kriging", model)
+    npz = good.files[1]
+    flipped = bytearray(npz.data)
+    flipped[100] ^= 0xFF
+    other = load_config(cfg_file, overrides={"contact": {"layer_thickness_mm": 7.0}})
+    cases = {
+        "tampered": (dataclasses.replace(good, files=(good.files[0], dataclasses.replace(npz, data=bytes(flipped)))),
+                     "truncated or corrupted"),
+        "truncated": (dataclasses.replace(good, files=(good.files[0], dataclasses.replace(npz, data=npz.data[:999]))),
+                      "(999 bytes) has SHA-256"),
+        "other_config": (make_bundle(other, "kriging", model), "model for another configuration"),
+    }
+    n, _ = ros
+    for name, (bundle, why) in cases.items():
+        topic = f"/test_refuse_{name}/model"
+        pub = n.create_publisher(ContactModel, topic, LATCHED)
+        try:
+            pub.publish(model_message(bundle))
+            d = node("dynamics_node", env, tmp_path / f"{name}.log", f"config_file:={cfg_file}",
+                     f"model_topic:={topic}", "contact_mode:=model", f"output_bag:={tmp_path / name}")
+            assert d.p.wait(timeout=60) == 2, d.text()
+        finally:
+            n.destroy_publisher(pub)
+        text = d.text()
+        assert f"contact model on {topic} refused, not integrating" in text and why in text, text
+        assert "integrating one" not in text and "Traceback" not in text
+        assert not (tmp_path / name).exists()
