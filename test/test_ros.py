@@ -203,7 +203,8 @@ def test_dynamics_node_exits_when_the_contact_node_is_killed(env, tmp_path, smal
     time.sleep(0.3)
     c.stop(signal.SIGKILL)
     assert d.p.wait(timeout=60) == 4
-    assert "did not answer within 1 s" in d.text() and "over 3 s" in d.text() and "Traceback" not in d.text()
+    assert "did not answer request" in d.text() and "(time-out 1 s, retry window 3 s)" in d.text()
+    assert "Traceback" not in d.text()
 
 
 @pytest.mark.parametrize("mode", ["service", "model"])

@@ -47,12 +47,9 @@ from ..bag import TOPIC_APPLIED, TOPIC_CONTACT, TOPIC_INFO, TOPIC_JOINTS, Sample
 from ..dynamics import DynamicsError, GaitSimulation
 from ..errors import ConfigError, KneeContactError
 from ..model_bundle import build_backend
-from .common import LATCHED, RELIABLE_ALL, SERVICE_QOS, StopFlag, node_config, run_node
-from .convert import float_array, model_bundle, sample_messages
-
-
-class ServiceError(DynamicsError):
-    """The contact service is missing, stopped answering, or refused a request."""
+from .client import LoadsClient, ServiceError
+from .common import LATCHED, RELIABLE_ALL, StopFlag, node_config, run_node
+from .convert import model_bundle, sample_messages
 
 
 class ServiceBackend:
@@ -60,58 +57,30 @@ class ServiceBackend:
 
     def __init__(self, node: Node, service: str, timeout: float, stop: StopFlag, max_batch: int,
                  retry_s: float = 0.0, y_range: tuple[float, float] = (-0.05, 0.1)):
-        self.node = node
+        self.client = LoadsClient(node, service, timeout_s=timeout, retry_s=retry_s,
+                                  stopped=lambda: stop.stopped)
+        self.executor = self.client.executor
         self.y_range = y_range
         self.service = service
-        self.timeout = timeout
-        self.retry_s = retry_s
-        self.retries = 0
-        self.stop = stop
         self.max_batch = max_batch
-        self.client = node.create_client(ComputeLoads, service, qos_profile=SERVICE_QOS)
-        self.executor = SingleThreadedExecutor()
-        self.executor.add_node(node)
         self.name = "service"
         self.model_hash = ""
-        self.calls = 0
         self._in_domain: np.ndarray | None = None
         self._one = ComputeLoads.Request(x_t=[0.0], y_t=[0.0], z_r=[0.0])
 
-    def wait(self, timeout: float) -> bool:
-        return self.client.wait_for_service(timeout_sec=timeout)
+    @property
+    def calls(self) -> int:
+        return self.client.calls
 
-    def call(self, x, y, z, req: ComputeLoads.Request | None = None) -> ComputeLoads.Response:
-        """One request. The service is stateless, so a request left unanswered (a contact
-        node killed and restarted) is sent again, until ``retry_s`` has passed."""
-        if req is None:
-            req = ComputeLoads.Request(x_t=x, y_t=y, z_r=z)
-        give_up = time.monotonic() + self.retry_s
-        attempts = 0
-        spin = self.executor.spin_once
-        while True:
-            if self.stop.stopped:
-                raise ServiceError("interrupted")
-            attempts += 1
-            fut = self.client.call_async(req)
-            # A plain spin_once loop: spin_until_future_complete costs ~0.15 ms more a call.
-            deadline = time.monotonic() + self.timeout
-            while not fut.done():
-                left = deadline - time.monotonic()
-                if left <= 0 or self.stop.stopped:
-                    break
-                spin(timeout_sec=left)
-            if fut.done():
-                break
-            self.client.remove_pending_request(fut)
-            if time.monotonic() >= give_up:
-                raise ServiceError(f"contact service {self.service} did not answer within {self.timeout:g} s, "
-                                   f"{attempts} attempt(s) over {self.retry_s:g} s (request {self.calls + 1})")
-            self.node.get_logger().warning(f"no answer from {self.service} in {self.timeout:g} s; sending the "
-                                           f"request again (attempt {attempts + 1})")
-            self.retries += 1
-            self.client.wait_for_service(timeout_sec=max(0.0, give_up - time.monotonic()))
-        self.calls += 1
-        resp = fut.result()
+    @property
+    def retries(self) -> int:
+        return self.client.retries
+
+    def wait(self, timeout: float) -> bool:
+        return self.client.wait(timeout)
+
+    def call(self, req: ComputeLoads.Request) -> ComputeLoads.Response:
+        resp = self.client.call(req)
         if not resp.success:
             raise ServiceError(f"contact service {self.service} refused a request: {resp.message}")
         return resp
@@ -121,7 +90,7 @@ class ServiceBackend:
         # serialised the previous request already), which skips the message's setters.
         req = self._one
         req.x_t[0], req.y_t[0], req.z_r[0] = x, y, zr
-        r = self.call(None, None, None, req)
+        r = self.call(req)
         return r.fx[0], r.fy[0], r.mz[0], r.dfx_dx[0], r.dfx_dy[0], r.dfy_dx[0], r.dfy_dy[0]
 
     # Output poses go in requests of this many: each answer then comes back well within a
@@ -133,9 +102,9 @@ class ServiceBackend:
         out, flags = [], []
         step = min(self.max_batch, self.BATCH)
         for a in range(0, len(x), step):
-            r = self.call(float_array(x[a:a + step]), float_array(y[a:a + step]), float_array(zr[a:a + step]))
-            out.append(np.stack([np.asarray(r.fx), np.asarray(r.fy), np.asarray(r.mz)], axis=1))
-            flags.append(np.asarray(r.in_domain, bool))
+            r = self.client.loads(x[a:a + step], y[a:a + step], zr[a:a + step])
+            out.append(np.stack([r["fx"], r["fy"], r["mz"]], axis=1))
+            flags.append(r["in_domain"])
         self._in_domain = np.concatenate(flags)
         return np.concatenate(out)
 

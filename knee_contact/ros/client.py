@@ -1,0 +1,111 @@
+"""A ComputeLoads client: batched queries as numpy arrays, unanswered requests re-sent.
+
+For any node that asks a contact node for loads (dynamics_node, the benchmarks, a user's
+own node)::
+
+    client = LoadsClient(node, "/knee_contact/compute_loads")
+    client.wait(10.0)
+    out = client.loads(x, y, z)          # dict of (n,) arrays: fx, fy, mz, dfx_dx, ...
+
+Why re-send: a service response can be lost without any error on either side when the
+server's response writer has not yet matched a new client's response reader (Fast DDS
+drops it after ~100 ms: ros2/ros2#1253, rmw_fastrtps#842), most likely when many clients
+start at once on busy cores. The service is stateless, so asking again is safe. The first
+attempt waits ``first_timeout_s``, each further one twice as long (at most ``timeout_s``),
+until ``retry_s`` has passed; every request sent stays pending, so a late answer to an
+earlier attempt is taken as well (each answer matches its own request's sequence number).
+"""
+
+from __future__ import annotations
+
+import time
+from collections.abc import Callable
+
+import numpy as np
+from rclpy.executors import SingleThreadedExecutor
+from rclpy.node import Node
+
+from knee_contact_interfaces.srv import ComputeLoads
+
+from ..errors import KneeContactError
+from ..service import OUTPUTS
+from .common import SERVICE_QOS
+from .convert import float_array
+
+
+class ServiceError(KneeContactError):
+    """The contact service is missing, stopped answering, or refused a request."""
+
+
+class LoadsClient:
+    """ComputeLoads requests from ``node``, spun on a private single-threaded executor."""
+
+    def __init__(self, node: Node, service: str, timeout_s: float = 10.0, retry_s: float = 0.0,
+                 first_timeout_s: float = 0.25, stopped: Callable[[], bool] | None = None):
+        self.node = node
+        self.service = service
+        self.timeout_s = float(timeout_s)
+        self.retry_s = float(retry_s)
+        self.first_timeout_s = min(float(first_timeout_s), self.timeout_s)
+        self.stopped = stopped or (lambda: False)
+        self.client = node.create_client(ComputeLoads, service, qos_profile=SERVICE_QOS)
+        self.executor = SingleThreadedExecutor()
+        self.executor.add_node(node)
+        self.calls = 0  # answered requests
+        self.retries = 0  # requests sent again
+
+    def wait(self, timeout: float) -> bool:
+        return self.client.wait_for_service(timeout_sec=timeout)
+
+    def call(self, req: ComputeLoads.Request) -> ComputeLoads.Response:
+        """One answered request (success or not); ServiceError when none came in time."""
+        start = time.monotonic()
+        give_up = start + max(self.retry_s, self.timeout_s)
+        wait = self.first_timeout_s
+        pending = []
+        spin = self.executor.spin_once
+        try:
+            while True:
+                if self.stopped():
+                    raise ServiceError("interrupted")
+                pending.append(self.client.call_async(req))
+                # A plain spin_once loop: spin_until_future_complete costs ~0.15 ms more a call.
+                deadline = min(time.monotonic() + wait, give_up)
+                done = None
+                while done is None:
+                    done = next((f for f in pending if f.done()), None)
+                    left = deadline - time.monotonic()
+                    if done is not None or left <= 0 or self.stopped():
+                        break
+                    spin(timeout_sec=left)
+                if done is not None:
+                    self.calls += 1
+                    return done.result()
+                if time.monotonic() >= give_up:
+                    raise ServiceError(f"contact service {self.service} did not answer request "
+                                       f"{self.calls + 1}: {len(pending)} attempt(s) over "
+                                       f"{time.monotonic() - start:.3g} s (time-out {self.timeout_s:g} s, "
+                                       f"retry window {self.retry_s:g} s)")
+                self.retries += 1
+                self.node.get_logger().warning(
+                    f"no answer from {self.service} in {wait:g} s; sending the request again "
+                    f"(attempt {len(pending) + 1})")
+                wait = min(2.0 * wait, self.timeout_s)
+                if not self.client.service_is_ready():
+                    self.client.wait_for_service(timeout_sec=max(0.0, give_up - time.monotonic()))
+        finally:
+            for f in pending:
+                if not f.done():
+                    self.client.remove_pending_request(f)
+
+    def loads(self, x, y, z) -> dict[str, np.ndarray]:
+        """Loads at poses x_t, y_t (m), z_r (rad): arrays (n,) per output and ``in_domain``.
+        Raises ServiceError for a request the service refused, with its message."""
+        req = ComputeLoads.Request()
+        req.x_t, req.y_t, req.z_r = float_array(x), float_array(y), float_array(z)
+        r = self.call(req)
+        if not r.success:
+            raise ServiceError(f"contact service {self.service} refused a request: {r.message}")
+        out = {k: np.frombuffer(getattr(r, k), dtype=np.float64) for k in OUTPUTS}
+        out["in_domain"] = np.asarray(r.in_domain, bool)
+        return out
