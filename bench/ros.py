@@ -1,10 +1,19 @@
 #!/usr/bin/env python3
-"""Benchmark: gait cycles with forces over the ROS 2 service against in process, one run.
+"""Benchmark: gait cycles over ROS 2 in both contact modes against in process, one run.
 
-Starts a contact_node per backend (kriging, ef) on a private domain, runs dynamics_node
-against it (every force and Jacobian over ComputeLoads), and the same cycle in process;
-reports the wall time of each integration (dynamics_node's own figure), their ratio, and
-the median service round trip of a one-pose request measured from this process. JSON.
+For each backend (ef, kriging, polyfourier) it starts a contact_node on a private domain and
+runs dynamics_node against it ``--repeat`` times in each mode:
+
+- ``service``: every force and Jacobian of the integrator is one ComputeLoads request;
+- ``model``: dynamics_node builds the backend from the published ContactModel and
+  integrates in its own process;
+
+and the same cycle in this process. Wall times are the integration's own (dynamics_node's
+figure; the model's set-up, discovery included, is reported apart as ``model_setup_s``).
+Against the Kriging node it also measures the one-pose round trip and the throughput of
+sequential batches of 1, 64, 1000 and 5000 poses, beside the same batches in process
+(LoadService.compute: the node's own validation and evaluation). Prints one JSON object,
+medians of ``--repeat`` (SI units), and the ratios the bars are stated in.
 Run: .venv/bin/python bench/ros.py [--model DIR] [--repeat N]
 """
 
@@ -19,45 +28,76 @@ import tempfile
 import time
 from pathlib import Path
 
+import numpy as np
+
 from knee_contact.backends import make_backend, run_gait
 from knee_contact.bag import read_run
 from knee_contact.config import load_config
 from knee_contact.dynamics import simulate
 from knee_contact.ros.orchestrate import DomainReservation, NodeProcess, ros_env, start_node, wait_log
+from knee_contact.service import LoadService
 from knee_contact.surrogate.build import build_surrogate
 
+BACKENDS = ("ef", "kriging", "polyfourier")
+BATCHES = (1, 64, 1000, 5000)
 
-def round_trip_ms(service: str, n: int) -> float:
+
+def batch_poses(n: int, seed: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    rng = np.random.default_rng(seed)
+    return rng.uniform(-5e-3, 2e-3, n), rng.uniform(0.0197, 0.0201, n), np.radians(rng.uniform(0, 60, n))
+
+
+def client_figures(service: str, cfg, model: Path, repeat: int) -> dict:
+    """One-pose round trip and batch throughput over the service, with the same batches in
+    process alternating with them (so both see the same machine load)."""
     import rclpy
-    from rclpy.executors import SingleThreadedExecutor
 
-    from knee_contact_interfaces.srv import ComputeLoads
+    from knee_contact.ros.client import LoadsClient
 
     rclpy.init()
     node = rclpy.create_node("bench_client")
-    ex = SingleThreadedExecutor()
-    ex.add_node(node)
-    cli = node.create_client(ComputeLoads, service)
-    assert cli.wait_for_service(timeout_sec=30)
-    times = []
-    for i in range(n + 5):
-        req = ComputeLoads.Request(x_t=[0.0], y_t=[0.0199 - 1e-6 * (i % 7)], z_r=[0.5])
-        t0 = time.perf_counter()
-        fut = cli.call_async(req)
-        ex.spin_until_future_complete(fut, timeout_sec=10)
-        times.append(time.perf_counter() - t0)
-    node.destroy_node()
-    rclpy.try_shutdown()
-    return statistics.median(times[5:]) * 1e3  # the first calls include discovery
+    client = LoadsClient(node, service, timeout_s=30.0, retry_s=30.0)
+    local = LoadService(cfg, "kriging", model)
+    try:
+        assert client.wait(30.0), f"{service} not found"
+        x, y, z = batch_poses(1, 0)
+        times = []
+        for i in range(305):
+            y[0] = 0.0199 - 1e-6 * (i % 7)
+            t0 = time.perf_counter()
+            client.loads(x, y, z)
+            times.append(time.perf_counter() - t0)
+        out: dict = {"round_trip_median_ms": statistics.median(times[5:]) * 1e3, "batch": {}}
+        for b in BATCHES:
+            x, y, z = batch_poses(b, b)
+            reps = max(5, min(200, 20000 // b))
+            ros_rates, local_rates = [], []
+            for _ in range(repeat):
+                t0 = time.perf_counter()
+                for _ in range(reps):
+                    client.loads(x, y, z)
+                ros_rates.append(reps * b / (time.perf_counter() - t0))
+                t0 = time.perf_counter()
+                for _ in range(reps):
+                    ans = local.compute(x, y, z)
+                local_rates.append(reps * b / (time.perf_counter() - t0))
+                assert ans.success, ans.message
+            out["batch"][str(b)] = {"poses_per_s": statistics.median(ros_rates),
+                                    "in_process_poses_per_s": statistics.median(local_rates)}
+        out["in_process_batch_poses_per_s"] = out["batch"]["5000"]["in_process_poses_per_s"]
+        return out
+    finally:
+        node.destroy_node()
+        rclpy.try_shutdown()
 
 
 def main() -> None:
-    ap = argparse.ArgumentParser(description=__doc__)
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--model", help="surrogate model directory (else built in a temporary one)")
-    ap.add_argument("--repeat", type=int, default=3, help="runs per backend and transport (medians)")
+    ap.add_argument("--repeat", type=int, default=3, help="runs per backend and mode (medians); default 3")
     args = ap.parse_args()
     cfg = load_config()
-    out: dict = {}
+    out: dict = {"in_process": {}, "service": {}, "model": {}}
     with tempfile.TemporaryDirectory() as tmp:
         tmp = Path(tmp)
         model = Path(args.model) if args.model else tmp / "model"
@@ -66,35 +106,46 @@ def main() -> None:
         env = ros_env(domain, tmp)
         os.environ.update({k: env[k] for k in ("ROS_DOMAIN_ID", "ROS_AUTOMATIC_DISCOVERY_RANGE", "ROS_LOG_DIR")})
         gait = run_gait(cfg)
-        for backend in ("kriging", "ef"):
-            svc = f"/bench_{backend}/compute_loads"
+        for backend in BACKENDS:
+            svc, topic = f"/bench_{backend}/compute_loads", f"/bench_{backend}/model"
             contact: NodeProcess = start_node("contact_node", backend,
-                                              {"backend": backend, "model_dir": str(model), "service": svc},
-                                              env, tmp / f"{backend}_contact.log")
+                                              {"backend": backend, "model_dir": str(model), "service": svc,
+                                               "model_topic": topic}, env, tmp / f"{backend}_contact.log")
             try:
                 wait_log(contact, "serving", 60)
-                ros_wall, ros_cpu, calls = [], [], 0
-                for i in range(args.repeat):
-                    bag = tmp / f"{backend}_{i}"
-                    d = start_node("dynamics_node", backend, {"service": svc, "output_bag": str(bag)}, env,
-                                   tmp / f"{backend}_dyn_{i}.log")
-                    if d.proc.wait(timeout=600) != 0:
-                        sys.exit(f"dynamics_node failed:\n{d.tail()}")
-                    info = read_run(bag).info
-                    ros_wall.append(info["wall_s"])
-                    ros_cpu.append(info["cpu_s"])
-                    calls = info["service_calls"]
+                for mode in ("service", "model"):
+                    infos = []
+                    for i in range(args.repeat):
+                        bag = tmp / f"{backend}_{mode}_{i}"
+                        d = start_node("dynamics_node", backend, {"service": svc, "model_topic": topic,
+                                                                  "contact_mode": mode, "output_bag": str(bag)},
+                                       env, tmp / f"{backend}_{mode}_{i}.log")
+                        if d.proc.wait(timeout=900) != 0:
+                            sys.exit(f"dynamics_node ({backend}, {mode}) failed:\n{d.tail()}")
+                        infos.append(read_run(bag).info)
+                    row = {k: statistics.median(float(i[k]) for i in infos) for k in ("wall_s", "cpu_s")}
+                    row.update(calls=infos[0]["service_calls"], force_evaluations=infos[0]["force_evaluations"])
+                    if mode == "model":
+                        row["model_setup_s"] = statistics.median(i["model_setup_s"] for i in infos)
+                        row["model_bytes"] = infos[0]["model_bytes"]
+                    out[mode][backend] = row
                 if backend == "kriging":
-                    out["service_round_trip_median_ms"] = round_trip_ms(svc, 300)
+                    out.update(client_figures(svc, cfg, model, args.repeat))
             finally:
                 contact.stop()
-            local = [simulate(make_backend(cfg, backend, model), gait, cfg.dynamics).info["wall_s"]
+            local = [simulate(make_backend(cfg, backend, model), gait, cfg.dynamics).info
                      for _ in range(args.repeat)]
-            out[f"{backend}_ros_wall_s"] = statistics.median(ros_wall)
-            out[f"{backend}_ros_dynamics_cpu_s"] = statistics.median(ros_cpu)
-            out[f"{backend}_in_process_wall_s"] = statistics.median(local)
-            out[f"{backend}_ros_over_in_process"] = out[f"{backend}_ros_wall_s"] / out[f"{backend}_in_process_wall_s"]
-            out[f"{backend}_service_calls"] = calls
+            out["in_process"][backend] = {k: statistics.median(i[k] for i in local) for k in ("wall_s", "cpu_s")}
+    ip, sv, md = out["in_process"], out["service"], out["model"]
+    out["ratios"] = {
+        "model_kriging_over_in_process": md["kriging"]["wall_s"] / ip["kriging"]["wall_s"],
+        "model_ef_over_kriging": md["ef"]["wall_s"] / md["kriging"]["wall_s"],
+        "model_ef_over_polyfourier": md["ef"]["wall_s"] / md["polyfourier"]["wall_s"],
+        "service_ef_over_in_process": sv["ef"]["wall_s"] / ip["ef"]["wall_s"],
+        "service_ef_over_kriging": sv["ef"]["wall_s"] / sv["kriging"]["wall_s"],
+        "in_process_ef_over_kriging": ip["ef"]["wall_s"] / ip["kriging"]["wall_s"],
+        "batch_5000_over_in_process": out["batch"]["5000"]["poses_per_s"] / out["in_process_batch_poses_per_s"],
+    }
     out.update(repeat=args.repeat, domain_id=domain)
     print(json.dumps(out, indent=2))
 

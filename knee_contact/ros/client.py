@@ -29,6 +29,7 @@ from knee_contact_interfaces.srv import ComputeLoads
 
 from ..errors import KneeContactError
 from ..service import OUTPUTS
+from . import lean
 from .common import SERVICE_QOS
 from .convert import float_array
 
@@ -41,7 +42,8 @@ class LoadsClient:
     """ComputeLoads requests from ``node``, spun on a private single-threaded executor."""
 
     def __init__(self, node: Node, service: str, timeout_s: float = 10.0, retry_s: float = 0.0,
-                 first_timeout_s: float = 0.25, stopped: Callable[[], bool] | None = None):
+                 first_timeout_s: float = 0.25, stopped: Callable[[], bool] | None = None,
+                 use_lean: bool = True):
         self.node = node
         self.service = service
         self.timeout_s = float(timeout_s)
@@ -51,6 +53,8 @@ class LoadsClient:
         self.client = node.create_client(ComputeLoads, service, qos_profile=SERVICE_QOS)
         self.executor = SingleThreadedExecutor()
         self.executor.add_node(node)
+        # Lean waits on this one client (knee_contact.ros.lean), else the executor's.
+        self._lean = lean.ClientWait(self.client, node.context) if use_lean and lean.available() else None
         self.calls = 0  # answered requests
         self.retries = 0  # requests sent again
 
@@ -62,41 +66,50 @@ class LoadsClient:
         start = time.monotonic()
         give_up = start + max(self.retry_s, self.timeout_s)
         wait = self.first_timeout_s
-        pending = []
-        spin = self.executor.spin_once
+        sent: list = []  # sequence numbers (lean path) or futures (executor path)
         try:
             while True:
                 if self.stopped():
                     raise ServiceError("interrupted")
-                pending.append(self.client.call_async(req))
-                # A plain spin_once loop: spin_until_future_complete costs ~0.15 ms more a call.
-                deadline = min(time.monotonic() + wait, give_up)
-                done = None
-                while done is None:
-                    done = next((f for f in pending if f.done()), None)
-                    left = deadline - time.monotonic()
-                    if done is not None or left <= 0 or self.stopped():
-                        break
-                    spin(timeout_sec=left)
-                if done is not None:
+                sent.append(self._lean.send(req) if self._lean else self.client.call_async(req))
+                resp = self._answer(sent, min(time.monotonic() + wait, give_up))
+                if resp is not None:
                     self.calls += 1
-                    return done.result()
-                if time.monotonic() >= give_up:
+                    return resp
+                if time.monotonic() >= give_up or self.stopped():
                     raise ServiceError(f"contact service {self.service} did not answer request "
-                                       f"{self.calls + 1}: {len(pending)} attempt(s) over "
+                                       f"{self.calls + 1}: {len(sent)} attempt(s) over "
                                        f"{time.monotonic() - start:.3g} s (time-out {self.timeout_s:g} s, "
                                        f"retry window {self.retry_s:g} s)")
                 self.retries += 1
                 self.node.get_logger().warning(
                     f"no answer from {self.service} in {wait:g} s; sending the request again "
-                    f"(attempt {len(pending) + 1})")
+                    f"(attempt {len(sent) + 1})")
                 wait = min(2.0 * wait, self.timeout_s)
                 if not self.client.service_is_ready():
                     self.client.wait_for_service(timeout_sec=max(0.0, give_up - time.monotonic()))
         finally:
-            for f in pending:
-                if not f.done():
-                    self.client.remove_pending_request(f)
+            if not self._lean:
+                for f in sent:
+                    if not f.done():
+                        self.client.remove_pending_request(f)
+
+    def _answer(self, sent: list, deadline: float) -> ComputeLoads.Response | None:
+        """The first answer to any request in ``sent`` before ``deadline``, else None."""
+        if self._lean:
+            wanted = set(sent)
+            while True:
+                left = deadline - time.monotonic()
+                resp = self._lean.take(wanted, min(max(left, 0.0), 0.1))
+                if resp is not None or left <= 0 or self.stopped():
+                    return resp
+        spin = self.executor.spin_once
+        while True:
+            done = next((f for f in sent if f.done()), None)
+            left = deadline - time.monotonic()
+            if done is not None or left <= 0 or self.stopped():
+                return None if done is None else done.result()
+            spin(timeout_sec=left)
 
     def loads(self, x, y, z) -> dict[str, np.ndarray]:
         """Loads at poses x_t, y_t (m), z_r (rad): arrays (n,) per output and ``in_domain``.

@@ -16,6 +16,8 @@ from __future__ import annotations
 import sys
 
 import numpy as np
+import rclpy
+from rclpy.executors import SingleThreadedExecutor
 from rclpy.node import Node
 
 from knee_contact_interfaces.msg import ContactModel
@@ -24,7 +26,8 @@ from knee_contact_interfaces.srv import ComputeLoads
 from ..errors import KneeContactError
 from ..model_bundle import make_bundle
 from ..service import OUTPUTS, LoadService
-from .common import LATCHED, SERVICE_QOS, node_config, run_node
+from . import lean
+from .common import LATCHED, SERVICE_QOS, StopFlag, node_config, run_node
 from .convert import float_array, model_message
 
 
@@ -52,7 +55,39 @@ class ContactNode(Node):
         else:
             self.get_logger().error(f"backend not available, every request will be refused: {self.loads.error}")
         self.requests = 0
-        self.create_service(ComputeLoads, service, self._on_request, qos_profile=SERVICE_QOS)
+        self.dropped = 0  # responses the middleware could not deliver
+        self.srv = self.create_service(ComputeLoads, service, self._on_request, qos_profile=SERVICE_QOS)
+
+    def serve(self, stop: StopFlag) -> int:
+        """Answer requests until stopped: lean waits on the ComputeLoads service
+        (knee_contact.ros.lean), the executor for everything else (parameter services) when
+        idle and at least every 64 requests."""
+        ex = SingleThreadedExecutor()
+        ex.add_node(self)
+        w = lean.ServiceWait(self.srv, self.context) if lean.available() else None
+        busy = 0
+        while rclpy.ok() and not stop.stopped:
+            if w is None:
+                ex.spin_once(timeout_sec=0.1)
+                continue
+            w.wait(0.05)
+            answered = 0
+            while (taken := w.take()) is not None:
+                req, header = taken
+                why = w.send(self._on_request(req, ComputeLoads.Response()), header)
+                if why:
+                    self.dropped += 1
+                    rid = header.request_id
+                    self.get_logger().error(
+                        f"response to request {rid.sequence_number} of client "
+                        f"{bytes(rid.writer_guid).hex()[:16]} not delivered: {why} "
+                        f"({self.dropped} dropped so far); the client must send it again")
+                answered += 1
+            busy += answered
+            if not answered or busy >= 64:
+                ex.spin_once(timeout_sec=0.0)
+                busy = 0
+        return 0
 
     def _on_request(self, req: ComputeLoads.Request, resp: ComputeLoads.Response) -> ComputeLoads.Response:
         self.requests += 1
@@ -73,7 +108,7 @@ class ContactNode(Node):
 
 
 def main(argv: list[str] | None = None) -> int:
-    return run_node(ContactNode, argv=argv)
+    return run_node(ContactNode, loop=lambda node, stop: node.serve(stop), argv=argv)
 
 
 if __name__ == "__main__":
