@@ -35,6 +35,12 @@ from .config import GeometryConfig, ImplantConfig
 from .errors import GeometryError
 
 MM = 1e-3
+# The exported femoral solid (not the contact model): its bone side lies this fraction of
+# the posterior radius below the articular arcs, and the intercondylar bridge is this
+# fraction thick under the notch (defaults: 15 mm and 3 mm, so the notch's roof is 12 mm
+# above the condyles' lowest line and clears the insert's 10 mm central ridge).
+BONE_DEPTH = 0.75
+BRIDGE = 0.15
 
 
 class FemoralSurface(Protocol):
@@ -175,7 +181,16 @@ class ParametricFemur:
         return np.where(keep, rho, 0.0), np.where(keep, rho_z, 0.0)
 
     def to_mesh(self, step: float | None = None) -> trimesh.Trimesh:
-        """Triangle mesh of both condyles' articular surfaces (open shells), in m."""
+        """Closed triangle mesh of the femoral component (one solid), in m.
+
+        The articular surface is the two condyles' torus patches, sampled as the
+        radial profile describes them. To make a closed solid for CAD, FE or OpenSim
+        mesh contact, the condyles are joined by an intercondylar bridge recessed
+        well above the insert's central ridge, and the whole cross-section is swept
+        along the J-curve down to a bone side parallel to the arcs, with end caps.
+        Only the condyles reach the contact regions, so the contact model reads the
+        same articular triangles as before; the rest lies radially inside them.
+        """
         imp = self.implant
         step = (step or imp.mesh_step_mm * MM)
         rf, half = imp.frontal_radius_mm * MM, imp.condyle_width_mm * MM / 2
@@ -187,26 +202,33 @@ class ParametricFemur:
                             max(2, math.ceil((math.radians(imp.posterior_limit_deg) - psi_t) * rp / step)))
         beta_max = math.asin(half / rf)
         beta = np.linspace(-beta_max, beta_max, max(2, math.ceil(2 * beta_max * rf / step)) + 1)
-        parts = []
-        for zc in self.condyle_centres:
+        # Cross-section, from medial to lateral: (z, offset of the surface below the arc).
+        drop_edge = rf * (1 - math.cos(beta_max))
+        bone = BONE_DEPTH * rp            # bone side, below the arcs
+        notch = bone - BRIDGE * rp        # bridge's top surface, below the arcs
+        zc_m, zc_l = self.condyle_centres
+        gap = zc_l - zc_m - 2 * half      # between the condyles' inner edges
+        z_condyle = rf * np.sin(beta)
+        off_condyle = rf * (1 - np.cos(beta))
+        wall = min(step, gap / 4)         # the notch's side walls lean over this width
+        nb = max(2, math.ceil((gap - 2 * wall) / step) + 1)
+        z_bridge = np.linspace(zc_m + half + wall, zc_l - half - wall, nb)
+        z = np.concatenate([zc_m + z_condyle, z_bridge, zc_l + z_condyle])
+        off = np.concatenate([off_condyle, np.full(nb, notch), off_condyle])
+        if not (drop_edge < notch < bone < rp and gap > 0):
+            raise GeometryError("implant: the condyles' edges, the intercondylar notch and the bone side "
+                                "do not nest (condyle_width_mm, frontal_radius_mm, posterior_radius_mm)")
+        grids = []
+        for offsets in (off, np.full(len(z), bone)):
             rows = []
             for psis, centre, radius in ((psi_d[:-1], self.distal_centre, rd), (psi_p, np.zeros(2), rp)):
                 u = _u(psis)  # (a, 2)
-                rr = radius - rf + rf * np.cos(beta)  # (b,)
+                rr = radius - offsets  # (b,)
                 xy = centre[None, None, :] + rr[None, :, None] * u[:, None, :]
-                zz = np.broadcast_to(zc + rf * np.sin(beta)[None, :], xy.shape[:2])
+                zz = np.broadcast_to(z[None, :], xy.shape[:2])
                 rows.append(np.concatenate([xy, zz[..., None]], axis=-1))
-            grid = np.concatenate(rows, axis=0)  # (a, b, 3)
-            a, b, _ = grid.shape
-            parts.append(trimesh.Trimesh(grid.reshape(-1, 3), _grid_faces(a, b), process=False))
-        mesh = trimesh.util.concatenate(parts)
-        # Orient faces outward: away from the z axis (the flexion axis).
-        c = mesh.triangles_center
-        radial = np.concatenate([c[:, :2], np.zeros((len(c), 1))], axis=1)
-        flip = np.einsum("ij,ij->i", mesh.face_normals, radial) < 0
-        faces = mesh.faces.copy()
-        faces[flip] = faces[flip][:, ::-1]
-        return trimesh.Trimesh(mesh.vertices, faces, process=False)
+            grids.append(np.concatenate(rows, axis=0))  # (a, b, 3)
+        return _shell_mesh(grids[0], grids[1])
 
 
 @dataclass(frozen=True)
@@ -319,7 +341,15 @@ class MeshInsert:
         y = np.full(x.size, np.nan)
         n = np.full((x.size, 3), np.nan)
         y[iray] = loc[:, 1]
-        nrm = self.mesh.face_normals[itri]
+        # Normals interpolated from the vertices (barycentric): a facet's own normal
+        # steps by the facet's angle, and F_x, made of the normals' x components, follows.
+        tri = self.mesh.faces[itri]
+        bary = trimesh.triangles.points_to_barycentric(self.mesh.vertices[tri], loc)
+        vn = self.mesh.vertex_normals[tri]  # (k, 3, 3)
+        fn = self.mesh.face_normals[itri]
+        vn = np.where(np.einsum("kij,kj->ki", vn, fn)[..., None] < 0, -vn, vn)  # winding-agnostic
+        nrm = np.einsum("ki,kij->kj", bary, vn)
+        nrm /= np.linalg.norm(nrm, axis=1, keepdims=True)
         nrm = np.where(nrm[:, 1:2] < 0, -nrm, nrm)  # outward = upward, whatever the winding
         n[iray] = nrm
         return y, n
@@ -383,10 +413,16 @@ def load_mesh(path: Path, scale: float, role: str) -> trimesh.Trimesh:
     lo, hi = EXTENT_RANGE_M
     if not lo <= extent <= hi:
         unit = "mm" if scale == 1e-3 else "m"
-        hint = "m" if extent * 1000 > hi and unit == "mm" else "mm"
+        # Too small when read in mm: probably metres; too large when read in m: probably mm.
+        if extent < lo and unit == "mm":
+            hint = "are its units m? (set geometry.mesh_units: m)"
+        elif extent > hi and unit == "m":
+            hint = "are its units mm? (set geometry.mesh_units: mm)"
+        else:
+            hint = "is it a knee component in mm or m? (geometry.mesh_units)"
         raise GeometryError(
             f"{role} mesh '{path}' is {extent:.4g} m across when read in {unit}, expected "
-            f"{lo}-{hi} m: are its units {hint}? (set geometry.mesh_units)")
+            f"{lo}-{hi} m: {hint}")
     return mesh
 
 
@@ -410,6 +446,32 @@ def _grid_faces(a: int, b: int, offset: int = 0) -> np.ndarray:
     v01, v10, v11 = v00 + 1, v00 + b, v00 + b + 1
     f = np.concatenate([np.stack([v00, v10, v11], -1), np.stack([v00, v11, v01], -1)])
     return f.reshape(-1, 3)
+
+
+def _shell_mesh(outer: np.ndarray, inner: np.ndarray) -> trimesh.Trimesh:
+    """Closed, consistently wound mesh between an outer and an inner grid of one (a, b) shape.
+
+    The outer grid's faces keep their winding, the inner's are reversed, and each side
+    quad along the grids' boundary ring is wound against the outer face that shares its
+    edge; the whole is then flipped if needed so that the normals point outward.
+    """
+    a, b, _ = outer.shape
+    n = a * b
+    verts = np.concatenate([outer.reshape(-1, 3), inner.reshape(-1, 3)])
+    idx = np.arange(n).reshape(a, b)
+    ring = np.concatenate([idx[0, :], idx[1:, -1], idx[-1, -2::-1], idx[-2:0:-1, 0]])
+    r0, r1 = ring, np.roll(ring, -1)
+    out_f = _grid_faces(a, b)
+    in_f = _grid_faces(a, b, n)[:, ::-1]
+    directed = {(int(f[i]), int(f[(i + 1) % 3])) for f in out_f for i in range(3)}
+    same = np.array([(int(p), int(q)) in directed for p, q in zip(r0, r1, strict=True)])
+    p, q = np.where(same, r1, r0), np.where(same, r0, r1)  # p -> q runs against the outer face
+    side_f = np.concatenate([np.stack([p, q, q + n], -1), np.stack([p, q + n, p + n], -1)])
+    faces = np.concatenate([out_f, in_f, side_f])
+    mesh = trimesh.Trimesh(verts, faces, process=True)
+    if mesh.volume < 0:
+        mesh = trimesh.Trimesh(mesh.vertices, mesh.faces[:, ::-1], process=False)
+    return mesh
 
 
 def _slab_mesh(top: np.ndarray, bottom: np.ndarray) -> trimesh.Trimesh:

@@ -55,21 +55,40 @@ def test_insert_dish_bottom_and_normals(default_config):
     assert dx**2 / (2 * yy[0]) == pytest.approx(imp.insert_sagittal_radius_mm * 1e-3, rel=1e-3)
 
 
-def test_exported_meshes_reload_and_give_the_same_loads(tmp_path, default_config, default_model):
+def test_exported_pair_is_closed_and_reloads_to_the_same_static_answers(tmp_path, default_config, default_model):
     files = export_meshes(load_implant(default_config.geometry), tmp_path)
     assert [f.name for f in files] == ["femoral_component.stl", "tibial_insert.stl"]
-    tib = trimesh.load(str(files[1]))
-    assert tib.is_watertight and tib.volume > 0
+    for f in files:  # closed solids, as CAD, FE and OpenSim mesh contact need
+        m = trimesh.load(str(f))
+        assert m.is_watertight and m.is_winding_consistent and m.volume > 0, f.name
+    femur = trimesh.load(str(files[0]))
+    assert femur.body_count == 1  # one component: the condyles joined by the intercondylar bridge
     geo = dataclasses.replace(default_config.geometry, femoral_mesh=str(files[0]), tibial_mesh=str(files[1]))
     implant = load_implant(geo)
     mesh_model = EFModel(implant.femur, implant.insert, default_config.contact)
-    for flex in (5.0, 35.0):
+    insert = ParametricInsert(default_config.geometry.implant)
+    # (flexion, x_t, y_t tolerance, F_x checked): 0.5 mm facets on the 20 mm posterior arc
+    # lie up to l^2 / 8R = 1.6 um inside the smooth surface, so y_t moves by up to about
+    # 1 um where the facets fall unluckily (x_t = -3 mm at 30 deg); at 30 deg and x_t = 0
+    # the parametric F_x vanishes by symmetry, so F_x is compared where it is not small.
+    for flex, x, y_tol, check_fx in ((0.0, 0.0, 1e-6, True), (30.0, 0.0, 1e-6, False),
+                                     (30.0, -3e-3, 1.6e-6, True)):
         zr = math.radians(flex)
-        (res,) = static_analysis(default_model, 0.0, zr, [2000.0])
-        # Triangles of 0.5 mm sag up to about 1.6 um inside the analytic surface:
-        # against a ~120 um penetration the mesh model carries slightly less.
-        fy = mesh_model.loads(0.0, res.y, zr).fy
-        assert fy == pytest.approx(2000.0, rel=0.02)
+        (ref,) = static_analysis(default_model, x, zr, [2000.0])
+        (res,) = static_analysis(mesh_model, x, zr, [2000.0])
+        assert abs(res.y - ref.y) < y_tol, (flex, x, res.y - ref.y)
+        if check_fx:
+            assert abs(ref.fx) > 50.0
+            assert res.fx == pytest.approx(ref.fx, rel=0.005), (flex, x)
+        # The solid reaches the insert only at the condyles' contact patches: no vertex of
+        # the posed femur (bridge, bone side, end caps) lies deeper than the contact's 0.2 mm.
+        c, s_ = math.cos(zr), math.sin(zr)
+        v = femur.vertices * 1e-3
+        px = c * v[:, 0] - s_ * v[:, 1] + x
+        py = s_ * v[:, 0] + c * v[:, 1] + ref.y
+        hy, _ = insert.project(px, v[:, 2])
+        below = hy - py
+        assert np.nanmax(below) < 2e-4, (flex, x, np.nanmax(below))
 
 
 def test_user_stl_pair_from_a_config_file(tmp_path, default_config):
@@ -95,8 +114,12 @@ def test_missing_and_broken_meshes_are_refused(tmp_path):
 def test_wrong_units_are_detected(tmp_path):
     box = trimesh.creation.box(extents=[0.06, 0.02, 0.08])  # a 60 x 20 x 80 mm insert, written in m
     box.export(str(tmp_path / "m.stl"))
-    with pytest.raises(GeometryError, match="units m"):
+    with pytest.raises(GeometryError, match=r"when read in mm, .* are its units m\? "):
         load_mesh(tmp_path / "m.stl", 1e-3, "tibial")
+    big = trimesh.creation.box(extents=[60, 20, 80])  # the same insert in mm, read as m
+    big.export(str(tmp_path / "mm.stl"))
+    with pytest.raises(GeometryError, match=r"when read in m, .* are its units mm\? "):
+        load_mesh(tmp_path / "mm.stl", 1.0, "tibial")
     assert load_mesh(tmp_path / "m.stl", 1.0, "tibial").extents[2] == pytest.approx(0.08)
 
 
