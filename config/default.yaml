@@ -74,6 +74,9 @@ dynamics:
   #   m y'' = F_y,contact - F_axial(t) - c_y y'
   # with z_r(t) prescribed. Identical for every contact backend.
   gait_file: null               # CSV (time_s or percent, flexion_deg, axial_n, ap_n); null = built-in
+  gait_close: none              # none: a CSV whose last row (the cycle's end) differs from its first is
+                                # refused; blend: the difference is blended out over the cycle's last
+  gait_close_fraction: 0.1      # ... this fraction, with a smooth (C2) step, and a note says how large it was
   cycle_s: 1.0                  # cycle length for the built-in gait or a percent-based CSV
   mass_kg: 5.0                  # effective mass moving with the femoral component
   ap_stiffness_n_per_mm: 30.0   # soft-tissue restraint in AP, as knee wear simulators use

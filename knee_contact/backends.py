@@ -28,9 +28,14 @@ def make_backend(cfg: Config, name: str, model_dir: str | Path | None = None) ->
 
 
 def run_gait(cfg: Config, gait_file: str | Path | None = None) -> Gait:
-    """The gait of a run: ``gait_file``, else ``dynamics.gait_file``, else the built-in cycle."""
+    """The gait of a run: ``gait_file``, else ``dynamics.gait_file``, else the built-in cycle.
+
+    A CSV is closed as ``dynamics.gait_close`` says (``none`` or ``blend``); the returned
+    gait's ``note`` then says how large the closed jump was.
+    """
+    d = cfg.dynamics
+    if gait_file is None and d.gait_file:
+        gait_file = cfg.resolve_path(d.gait_file)
     if gait_file is not None:
-        return load_gait(gait_file, cfg.dynamics.cycle_s)
-    if cfg.dynamics.gait_file:
-        return load_gait(cfg.resolve_path(cfg.dynamics.gait_file), cfg.dynamics.cycle_s)
-    return default_gait(cfg.dynamics.cycle_s)
+        return load_gait(gait_file, d.cycle_s, close=d.gait_close, fraction=d.gait_close_fraction)
+    return default_gait(d.cycle_s)

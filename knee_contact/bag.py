@@ -121,10 +121,20 @@ def make_messages(s: Sample) -> dict[str, Any]:
     return {TOPIC_JOINTS: js, TOPIC_CONTACT: contact, TOPIC_APPLIED: applied}
 
 
-def check_new_bag(path: Path) -> None:
-    """Refuse a bag path that exists (nothing is overwritten) or whose directory does not."""
+def check_new_bag(path: Path, make_parents: bool = False) -> None:
+    """Refuse a bag path that exists (nothing is overwritten) or whose directory does not.
+
+    ``make_parents``: create missing parent directories instead, as ``ros2 bag record -o``
+    does; the bag itself must still be new.
+    """
     if path.exists():
         raise BagError(f"bag '{path}' already exists; choose a new path (nothing is overwritten)")
+    if make_parents and not path.parent.is_dir():
+        try:
+            path.parent.mkdir(parents=True, exist_ok=True)
+        except OSError as e:
+            raise BagError(f"cannot write bag '{path}': cannot create directory '{path.parent}' "
+                           f"({e.strerror or e})") from None
     if not path.parent.is_dir():
         raise BagError(f"cannot write bag '{path}': directory '{path.parent}' does not exist")
 

@@ -89,7 +89,12 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--backend", choices=["ef", "kriging", "polyfourier"], required=True)
     p.add_argument("--model", metavar="DIR", help="surrogate model directory (kriging, polyfourier)")
     p.add_argument("--gait", metavar="FILE", help="gait CSV (time_s or percent, flexion_deg, axial_n, ap_n)")
-    p.add_argument("--out", required=True, metavar="BAG", help="bag directory to create (must not exist)")
+    p.add_argument("--gait-close", choices=["none", "blend"],
+                   help="a CSV cycle whose last row differs from its first: none refuses it, blend closes it "
+                        "smoothly over the cycle's last dynamics.gait_close_fraction (default 10 %%) and notes "
+                        "the jump (default: dynamics.gait_close, none)")
+    p.add_argument("--out", required=True, metavar="BAG",
+                   help="bag directory to create (must not exist; missing parent directories are created)")
     _common(p)
     p.set_defaults(func=cmd_simulate)
 
@@ -270,21 +275,27 @@ def cmd_static(args: argparse.Namespace) -> None:
 
 
 def cmd_simulate(args: argparse.Namespace) -> None:
+    import dataclasses
+
     from .backends import make_backend, run_gait
     from .bag import check_new_bag, write_trajectory
     from .dynamics import simulate
 
     cfg = _load(args)
+    if args.gait_close:
+        cfg = dataclasses.replace(cfg, dynamics=dataclasses.replace(cfg.dynamics, gait_close=args.gait_close))
     out = Path(args.out)
-    check_new_bag(out)  # before the run, not after it
+    check_new_bag(out, make_parents=True)  # before the run, not after it
     backend = make_backend(cfg, args.backend, args.model)
     gait = run_gait(cfg, args.gait)
+    if gait.note:
+        print(f"knee-contact: note: {gait.note}", file=sys.stderr)
     traj = simulate(backend, gait, cfg.dynamics)
     info = {**traj.info, "config": cfg.to_dict(), "config_hash": cfg.hash(), "model_dir": args.model}
     counts = write_trajectory(out, traj, info)
     keys = ("backend", "cpu_s", "wall_s", "force_evaluations", "rhs_calls", "jacobian_calls", "solver",
             "solver_status", "solver_message", "samples", "in_domain", "in_domain_fraction", "model_hash")
-    obj = {**{k: traj.info.get(k) for k in keys}, "bag": str(out), "messages": counts,
+    obj = {**{k: traj.info.get(k) for k in keys}, "bag": str(out), "messages": counts, "gait_note": gait.note,
            "x_range": [float(traj.x.min()), float(traj.x.max())],
            "y_range": [float(traj.y.min()), float(traj.y.max())]}
     text = (f"{args.backend}: one cycle in {traj.info['cpu_s']:.3f} s CPU ({traj.info['force_evaluations']} force "

@@ -272,6 +272,8 @@ class DynamicsConfig:
     """Planar gait dynamics of the femoral component (DESIGN.md section 5)."""
 
     gait_file: str | None = None
+    gait_close: Literal["none", "blend"] = "none"
+    gait_close_fraction: float = 0.1
     cycle_s: float = 1.0
     mass_kg: float = 5.0
     ap_stiffness_n_per_mm: float = 30.0
@@ -293,6 +295,8 @@ class DynamicsConfig:
         _require(self.output_step_s <= self.cycle_s / 10, f"{path}.output_step_s", self.output_step_s,
                  "at most a tenth of cycle_s")
         _require(self.rtol < 0.1, f"{path}.rtol", self.rtol, "a tolerance below 0.1")
+        _require(0 < self.gait_close_fraction <= 0.5, f"{path}.gait_close_fraction", self.gait_close_fraction,
+                 "a fraction of the cycle in (0, 0.5]")
 
 
 @dataclass(frozen=True)

@@ -14,6 +14,14 @@ A user's cycle comes from a CSV file with a header row and the columns
 (time in s, or percent of the cycle; the cycle is then ``dynamics.cycle_s`` long).
 Signs: the axial force presses the femur onto the insert (applied F_y = -axial_n);
 ap_n acts on the femur along +x (anterior).
+
+Where the cycle ends: with ``time_s`` at the last row (a recording from one heel strike
+to the next); with ``percent`` at 100 %, where a row at 100 is the end and rows that stop
+short of it wrap round to the first. The row at the end must repeat the first (the
+cycle is periodic). A recorded cycle does not end exactly where it starts: with
+``close="blend"`` (``--gait-close blend``, ``dynamics.gait_close``) the difference is
+blended out over the cycle's last ``fraction`` with a C2 smooth step, and the gait's
+``note`` says how large it was.
 """
 
 from __future__ import annotations
@@ -52,6 +60,7 @@ class Gait:
     axial: CubicSpline
     ap: CubicSpline
     source: str
+    note: str | None = None  # what was done to the input (a closed jump), for the user
 
     def z_r(self, t: float | np.ndarray, nu: int = 0) -> float | np.ndarray:
         """Prescribed flexion z_r (rad), or its ``nu``-th time derivative."""
@@ -88,8 +97,19 @@ TIME_COLUMNS = ("time_s", "percent")
 VALUE_COLUMNS = ("flexion_deg", "axial_n", "ap_n")
 
 
-def load_gait(path: str | Path, period: float = 1.0) -> Gait:
-    """Read a user's cycle from CSV; refuses malformed input naming the row and column."""
+CLOSE_MODES = ("none", "blend")
+
+
+def load_gait(path: str | Path, period: float = 1.0, close: str = "none", fraction: float = 0.1) -> Gait:
+    """Read a user's cycle from CSV; refuses malformed input naming the row and column.
+
+    ``close``: ``none`` refuses a cycle whose end row differs from its first; ``blend``
+    closes it over the last ``fraction`` of the cycle (see the module docstring).
+    """
+    if close not in CLOSE_MODES:
+        raise GaitError(f"gait close mode {close!r}: expected one of {', '.join(CLOSE_MODES)}")
+    if not 0 < fraction <= 0.5:
+        raise GaitError(f"gait close fraction {fraction!r}: expected a fraction of the cycle in (0, 0.5]")
     path = Path(path)
     try:
         text = path.read_text()
@@ -128,31 +148,51 @@ def load_gait(path: str | Path, period: float = 1.0) -> Gait:
         r = int(bad[0]) + 3
         raise GaitError(f"gait file '{path}' row {r}, column '{cols[0]}': time {t[bad[0] + 1]:g} does not "
                         f"increase (previous {t[bad[0]]:g})")
-    t = t - t[0] if tcol[0] == "time_s" else t
+    if np.any(data[:, 2] < 0):
+        r = int(np.flatnonzero(data[:, 2] < 0)[0]) + 2
+        raise GaitError(f"gait file '{path}' row {r}, column 'axial_n': a negative axial force pulls the "
+                        "femur off the insert")
     if tcol[0] == "percent":
         if t[0] < 0 or t[-1] > 100:
             raise GaitError(f"gait file '{path}' column 'percent' must lie in 0..100")
         t = t / 100.0 * period
-        end = period
+        at_end = math.isclose(t[-1], period, rel_tol=1e-9)
     else:
-        # The cycle ends one sample step after the last row, unless that row repeats the first.
-        end = float(t[-1]) if _closes(data) else float(t[-1] + np.median(np.diff(t)))
-        period = end
-    if math.isclose(t[-1], end, rel_tol=1e-9):
+        t = t - t[0]
+        period = float(t[-1])
+        at_end = True
+    note = None
+    if at_end:
+        jump = data[-1, 1:] - data[0, 1:]
         if not _closes(data):
-            raise GaitError(f"gait file '{path}' row {len(data) + 1}: the row at the cycle's end must "
-                            "repeat the first row (the cycle is periodic)")
+            what = (f"flexion {jump[0]:+.4g} deg, axial {jump[1]:+.4g} N, AP {jump[2]:+.4g} N "
+                    f"(last row minus first)")
+            if close == "none":
+                raise GaitError(
+                    f"gait file '{path}' row {len(data) + 1}: the cycle's last row must repeat the first (the "
+                    f"cycle is periodic), but differs by {what}; repeat the first row at the end, or pass "
+                    f"--gait-close blend (dynamics.gait_close: blend) to close the cycle smoothly")
+            data = data.copy()
+            data[:, 1:] -= jump[None, :] * _smooth_step((t / period - (1.0 - fraction)) / fraction)[:, None]
+            note = (f"gait file '{path}': the cycle ended {what} away from its start; blended out over the "
+                    f"last {fraction * 100:g} % of the cycle")
+            if np.any(data[:, 2] < 0):
+                r = int(np.flatnonzero(data[:, 2] < 0)[0]) + 2
+                raise GaitError(f"gait file '{path}' row {r}, column 'axial_n': closing the cycle by blending "
+                                "makes the axial force negative there; edit the file's end instead")
         t, data = t[:-1], data[:-1]
     tt = np.append(t, period)
     splines = []
     for j, scale in ((1, math.pi / 180.0), (2, 1.0), (3, 1.0)):
         v = np.append(data[:, j], data[0, j]) * scale
         splines.append(CubicSpline(tt, v, bc_type="periodic"))
-    if np.any(data[:, 2] < 0):
-        r = int(np.flatnonzero(data[:, 2] < 0)[0]) + 2
-        raise GaitError(f"gait file '{path}' row {r}, column 'axial_n': a negative axial force pulls the "
-                        "femur off the insert")
-    return Gait(period, splines[0], splines[1], splines[2], str(path))
+    return Gait(period, splines[0], splines[1], splines[2], str(path), note)
+
+
+def _smooth_step(s: np.ndarray) -> np.ndarray:
+    """0 below 0, 1 above 1, the quintic 10 s^3 - 15 s^4 + 6 s^5 between (C2 at both ends)."""
+    s = np.clip(s, 0.0, 1.0)
+    return s**3 * (10.0 + s * (-15.0 + 6.0 * s))
 
 
 def _closes(data: np.ndarray) -> bool:

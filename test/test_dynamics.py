@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import dataclasses
+import json
 import math
 
 import numpy as np
@@ -97,6 +98,39 @@ def test_bad_gait_files_are_refused_with_row_and_column(tmp_path, text, match):
     f.write_text(text)
     with pytest.raises(GaitError, match=match):
         load_gait(f)
+    with pytest.raises(GaitError, match=match):  # closing a cycle never excuses bad data
+        load_gait(f, close="blend")
+
+
+# A recorded cycle: its last row (the cycle's end) is near, not at, its first.
+OPEN_CYCLE = ("time_s,flexion_deg,axial_n,ap_n\n0.0,2,300,10\n0.25,20,2400,-200\n0.5,8,1500,60\n"
+              "0.8,55,200,5\n0.9,40,190,0\n1.0,3.5,330,14\n")
+
+
+def test_an_open_cycle_is_refused_naming_gait_close(tmp_path):
+    f = tmp_path / "open.csv"
+    f.write_text(OPEN_CYCLE)
+    with pytest.raises(GaitError, match=r"row 7: .* differs by flexion \+1\.5 deg, axial \+30 N, AP \+4 N.*"
+                                        r"--gait-close blend"):
+        load_gait(f)
+
+
+def test_blend_closes_an_open_cycle_over_the_stated_fraction(tmp_path):
+    f = tmp_path / "open.csv"
+    f.write_text(OPEN_CYCLE)
+    g = load_gait(f, close="blend", fraction=0.2)
+    assert g.period == 1.0
+    assert "+1.5 deg" in g.note and "+30 N" in g.note and "+4 N" in g.note and "20 %" in g.note
+    # Rows before the last 20 % are kept as they are; at the window's middle (t = 0.9, the
+    # quintic step's w = 1/2) half the jump is taken off; the end is the start.
+    for t, flex, axial, ap in ((0.0, 2, 300, 10), (0.25, 20, 2400, -200), (0.5, 8, 1500, 60), (0.8, 55, 200, 5),
+                               (0.9, 40 - 0.75, 190 - 15, 0 - 2), (1.0, 2, 300, 10)):
+        assert math.degrees(float(g.z_r(t))) == pytest.approx(flex, abs=1e-9), t
+        assert float(g.axial(t % 1.0)) == pytest.approx(axial, abs=1e-9), t
+        assert float(g.ap(t % 1.0)) == pytest.approx(ap, abs=1e-9), t
+    closed = tmp_path / "closed.csv"
+    closed.write_text(OPEN_CYCLE.replace("1.0,3.5,330,14", "1.0,2,300,10"))
+    assert load_gait(closed, close="blend").note is None  # nothing to close
 
 
 # ------------------------------------------------------------------------ closed forms
@@ -213,25 +247,22 @@ def test_bag_is_never_overwritten(tmp_path, spring_run):
         write_trajectory(tmp_path / "nodir" / "run", spring_run, spring_run.info)
 
 
-def test_compare_identical_bags_gives_zero(tmp_path, spring_run):
-    write_trajectory(tmp_path / "a", spring_run, spring_run.info)
-    write_trajectory(tmp_path / "b", spring_run, spring_run.info)
-    res = compare(tmp_path / "a", [tmp_path / "b"], tmp_path / "cmp")
-    (run,) = res["runs"]
-    assert run["rms"] == {"x_t": 0.0, "y_t": 0.0, "fx": 0.0, "fy": 0.0}
-    assert run["max"] == {"x_t": 0.0, "y_t": 0.0, "fx": 0.0, "fy": 0.0}
-    assert run["cpu_ratio"] == pytest.approx(1.0)
-    assert (tmp_path / "cmp" / "comparison.png").stat().st_size > 10000
-    assert (tmp_path / "cmp" / "comparison.json").is_file()
-
-
 def test_compare_measures_a_known_offset(tmp_path, spring_run):
-    shifted = dataclasses.replace(spring_run, y=spring_run.y + 3e-6, fx=spring_run.fx - 2.0)
+    # A sine on y_t (RMS = amplitude / sqrt 2 over whole periods) and a constant on F_x.
+    t = spring_run.t
+    dy = 3e-6 * np.sin(2 * np.pi * 5 * t / t[-1])
+    shifted = dataclasses.replace(spring_run, y=spring_run.y + dy, fx=spring_run.fx - 2.0)
     write_trajectory(tmp_path / "a", spring_run, spring_run.info)
     write_trajectory(tmp_path / "b", shifted, {**spring_run.info, "cpu_s": spring_run.info["cpu_s"] / 4})
-    (run,) = compare(tmp_path / "a", [tmp_path / "b"], None)["runs"]
-    assert run["rms"]["y_t"] == pytest.approx(3e-6) and run["max"]["fx"] == pytest.approx(2.0)
+    res = compare(tmp_path / "a", [tmp_path / "b"], tmp_path / "cmp")
+    (run,) = res["runs"]
+    assert run["rms"]["y_t"] == pytest.approx(3e-6 / math.sqrt(2), rel=1e-3)
+    assert run["max"]["y_t"] == pytest.approx(3e-6, rel=1e-3)
+    assert run["rms"]["fx"] == pytest.approx(2.0) and run["max"]["fx"] == pytest.approx(2.0)
     assert run["rms"]["x_t"] == 0.0 and run["cpu_ratio"] == pytest.approx(4.0)
+    assert (tmp_path / "cmp" / "comparison.png").stat().st_size > 10000
+    saved = json.loads((tmp_path / "cmp" / "comparison.json").read_text())
+    assert saved["runs"][0]["rms"]["y_t"] == pytest.approx(run["rms"]["y_t"])
 
 
 def test_cli_simulate_and_compare(cli, tmp_path):
@@ -240,17 +271,19 @@ def test_cli_simulate_and_compare(cli, tmp_path):
                     "75,40,300,0\n")
     cfg = tmp_path / "c.yaml"
     cfg.write_text("dynamics:\n  cycle_s: 0.2\n")
+    bag = tmp_path / "runs" / "deep" / "ef"  # parents created, as ros2 bag record -o does
     r = cli("simulate", "--backend", "ef", "--gait", str(gait), "--config", str(cfg), "--out",
-            str(tmp_path / "ef"), "--json")
+            str(bag), "--json")
     assert r.code == 0, r.err
     d = r.json()
     assert d["solver_status"] == 0 and d["samples"] == 201 and d["force_evaluations"] > 0
     assert d["cpu_s"] > 0 and d["wall_s"] > 0 and d["in_domain"] is True
-    r = cli("compare", str(tmp_path / "ef"), str(tmp_path / "ef"), "--out", str(tmp_path / "cmp"), "--json")
-    assert r.code == 0, r.err
-    assert r.json()["runs"][0]["rms"]["y_t"] == 0.0
-    r = cli("simulate", "--backend", "ef", "--out", str(tmp_path / "ef"))
+    rec = read_run(bag)  # the bag holds what the run reported
+    assert len(rec.t) == d["samples"] and [rec.y.min(), rec.y.max()] == pytest.approx(d["y_range"], abs=1e-12)
+    before = sorted(p.name for p in bag.iterdir())
+    r = cli("simulate", "--backend", "ef", "--out", str(bag))
     assert r.code == 2 and "already exists" in r.err
+    assert sorted(p.name for p in bag.iterdir()) == before
     r = cli("simulate", "--backend", "kriging", "--out", str(tmp_path / "k"))
     assert r.code == 2 and "needs a surrogate model directory" in r.err
     bad = tmp_path / "bad.csv"
@@ -259,9 +292,29 @@ def test_cli_simulate_and_compare(cli, tmp_path):
     assert r.code == 2 and "row 3, column 'flexion_deg'" in r.err and "Traceback" not in r.err
 
 
+def test_cli_gait_close(cli, tmp_path):
+    gait = tmp_path / "open.csv"  # the open cycle in 0.2 s, to keep the EF run short
+    head, *rows = OPEN_CYCLE.strip().splitlines()
+    gait.write_text("\n".join([head, *(f"{float(r.split(',')[0]) * 0.2:g},{r.split(',', 1)[1]}" for r in rows)]))
+    cfg = tmp_path / "c.yaml"
+    cfg.write_text("dynamics:\n  output_step_s: 0.01\n")
+    r = cli("simulate", "--backend", "ef", "--gait", str(gait), "--config", str(cfg), "--out", str(tmp_path / "a"))
+    assert r.code == 2 and "--gait-close" in r.err and len(r.err.strip().splitlines()) == 1
+    assert not (tmp_path / "a").exists()
+    r = cli("simulate", "--backend", "ef", "--gait", str(gait), "--config", str(cfg), "--gait-close", "blend",
+            "--out", str(tmp_path / "b"), "--json")
+    assert r.code == 0, r.err
+    assert "note:" in r.err and "+1.5 deg" in r.err and "10 %" in r.err
+    assert r.json()["solver_status"] == 0 and "+30 N" in r.json()["gait_note"]
+    cfg.write_text("dynamics:\n  output_step_s: 0.01\n  gait_close: blend\n  gait_close_fraction: 0.25\n")
+    r = cli("config", "--config", str(cfg), "--json")
+    assert r.json()["config"]["dynamics"]["gait_close"] == "blend"
+
+
 def test_unwritable_output_is_refused_before_the_run(cli, tmp_path):
     r = cli("simulate", "--backend", "ef", "--out", "/proc/knee_contact_test/bag")
-    assert r.code == 2 and "does not exist" in r.err and "Traceback" not in r.err
+    assert r.code == 2 and "cannot create directory '/proc/knee_contact_test'" in r.err
+    assert "Traceback" not in r.err
     r = cli("build-surrogate", "--out", "/proc/knee_contact_test_model")
     assert r.code == 2 and "cannot write the model" in r.err and "Traceback" not in r.err
     r = cli("compare", str(tmp_path / "none"), str(tmp_path / "none"), "--out", str(tmp_path / "cmp"))
