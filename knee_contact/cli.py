@@ -140,7 +140,13 @@ def build_parser() -> argparse.ArgumentParser:
                                    "with /clock from the bag's timestamps. Needs ROS 2 (rclpy).")
     p.add_argument("bag", metavar="BAG")
     p.add_argument("--rate", type=float, default=1.0, help="playback rate: 1 real time, 0 as fast as possible")
-    p.add_argument("--wait-subscribers", type=int, default=0, help="wait for this many subscribers per topic")
+    p.add_argument("--wait-subscribers", type=int, default=0, metavar="N",
+                   help="hold the replay until N subscribers are there: on every topic of --wait-topics, or "
+                        "else on any one topic of the bag (or /clock); 0 = start at once. Too few after "
+                        "ros.startup_timeout_s: exit status 5")
+    p.add_argument("--wait-topics", metavar="TOPICS",
+                   help="comma-separated topics that --wait-subscribers waits on (each in the bag, or /clock)")
+    _common(p)
     p.set_defaults(func=cmd_replay)
 
     p = sub.add_parser("config", help="print the effective configuration",
@@ -361,14 +367,16 @@ def cmd_demo(args: argparse.Namespace) -> None:
 
 
 def cmd_replay(args: argparse.Namespace) -> None:
+    cfg = _load(args)
     try:
-        from .ros.replay_node import main as replay_main
+        from .ros.replay_node import parse_topics, replay
     except ImportError as e:
         raise KneeContactError(f"replay needs ROS 2 (rclpy): {e}") from None
-    argv = [args.bag, "--rate", str(args.rate), "--wait-subscribers", str(args.wait_subscribers)]
-    code = replay_main(argv)
-    if code:
-        raise SystemExit(code)
+    res = replay(args.bag, args.rate, args.wait_subscribers, parse_topics(args.wait_topics),
+                 cfg.ros.startup_timeout_s)
+    text = (f"replayed {res['bag']}: " + ", ".join(f"{t} {n}" for t, n in res["published"].items())
+            + ("" if res["acknowledged"] else " (not every message was acknowledged)"))
+    _emit(args, res, text)
 
 
 def cmd_config(args: argparse.Namespace) -> None:
@@ -386,7 +394,7 @@ def main(argv: list[str] | None = None) -> int:
         args.func(args)
     except KneeContactError as e:
         print(f"knee-contact: error: {e}", file=sys.stderr)
-        return 2
+        return getattr(e, "exit_code", 2)  # 2, or a node's own status (replay: 5, no subscribers)
     except KeyboardInterrupt:
         print("knee-contact: interrupted", file=sys.stderr)
         return 130

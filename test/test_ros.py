@@ -18,7 +18,7 @@ rclpy = pytest.importorskip("rclpy", reason="ROS 2 (rclpy) is installed by `make
 
 from rclpy.executors import SingleThreadedExecutor  # noqa: E402
 
-from knee_contact.bag import TOPIC_JOINTS, read_run  # noqa: E402
+from knee_contact.bag import TOPIC_CONTACT, TOPIC_JOINTS, read_run  # noqa: E402
 from knee_contact.config import load_config  # noqa: E402
 from knee_contact.ros.orchestrate import DomainReservation  # noqa: E402
 from knee_contact.service import LoadService  # noqa: E402
@@ -320,7 +320,8 @@ def test_replay_republishes_the_bag(ros, env, tmp_path):
     s3 = n.create_subscription(WrenchStamped, TOPIC_APPLIED, lambda m: got_aw.append(m), RELIABLE_ALL)
     s4 = n.create_subscription(String, TOPIC_INFO, lambda m: got_info.append(m.data), LATCHED)
     p = Proc([sys.executable, "-m", "knee_contact.cli", "replay", str(tmp_path / "bag"), "--rate", "0",
-              "--wait-subscribers", "1"], env, tmp_path / "replay.log")
+              "--wait-subscribers", "1", "--wait-topics", f"{TOPIC_JOINTS},{TOPIC_CONTACT},{TOPIC_APPLIED}"],
+             env, tmp_path / "replay.log")
     try:
         deadline = time.monotonic() + 60
         while (min(len(got_js), len(got_cw), len(got_aw)) < 201 or not got_info) and time.monotonic() < deadline:
@@ -332,6 +333,50 @@ def test_replay_republishes_the_bag(ros, env, tmp_path):
             n.destroy_subscription(sub)
     assert np.array_equal(got_js, tr.y) and np.array_equal(got_cw, tr.fy)
     assert len(got_aw) == 201 and json.loads(got_info[0])["backend"] == "test"
+
+
+def test_replay_waits_for_any_topic_or_the_named_ones(ros, env, tmp_path, cli):
+    """One subscriber on one topic (as `ros2 topic echo /knee/joint_states`) starts a replay."""
+    from sensor_msgs.msg import JointState
+
+    from knee_contact.bag import write_trajectory
+    from knee_contact.dynamics import Trajectory
+    from knee_contact.ros.common import RELIABLE_ALL
+
+    t = np.linspace(0, 0.05, 51)
+    tr = Trajectory(t, 0 * t, 0.02 - 1e-4 * t, 0 * t, 0 * t, 0 * t, 0 * t, 0 * t, 1000 * t, 0 * t, 0 * t, 0 * t, {})
+    write_trajectory(tmp_path / "bag", tr, {"backend": "test"})
+    cfg = tmp_path / "c.yaml"
+    cfg.write_text("ros:\n  startup_timeout_s: 20\n")
+    n, ex = ros
+    got = []
+    sub = n.create_subscription(JointState, TOPIC_JOINTS, lambda m: got.append(m.position[1]), RELIABLE_ALL)
+    with open(tmp_path / "out.json", "w") as out, open(tmp_path / "err.log", "w") as err:
+        p = subprocess.Popen([sys.executable, "-m", "knee_contact.cli", "replay", str(tmp_path / "bag"), "--rate",
+                              "0", "--wait-subscribers", "1", "--config", str(cfg), "--json"],
+                             stdout=out, stderr=err, env=env, stdin=subprocess.DEVNULL)
+        try:
+            deadline = time.monotonic() + 30
+            while len(got) < 51 and time.monotonic() < deadline:
+                ex.spin_once(timeout_sec=0.05)
+            assert p.wait(timeout=30) == 0, (tmp_path / "err.log").read_text()
+        finally:
+            if p.poll() is None:
+                p.kill()
+                p.wait()
+    try:
+        assert np.array_equal(got, tr.y)
+        res = json.loads((tmp_path / "out.json").read_text())  # stdout is the JSON alone
+        assert res["published"][TOPIC_JOINTS] == 51 and res["waited_for"]["topics"] == "any"
+        # Named topics: nobody listens on the contact wrench, so the replay gives up (exit 5).
+        cfg.write_text("ros:\n  startup_timeout_s: 1.5\n")
+        r = cli("replay", str(tmp_path / "bag"), "--wait-subscribers", "1", "--wait-topics", TOPIC_CONTACT,
+                "--config", str(cfg))
+        assert r.code == 5 and f"on each of {TOPIC_CONTACT} after 1.5 s" in r.err, r.err
+        r = cli("replay", str(tmp_path / "bag"), "--wait-topics", "/knee/nope")
+        assert r.code == 2 and "'/knee/nope' is not a topic of bag" in r.err, r.err
+    finally:
+        n.destroy_subscription(sub)
 
 
 def test_ament_index_layout_for_ros2_run():
