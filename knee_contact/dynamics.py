@@ -7,8 +7,12 @@ contact loads (F_x, F_y) from any backend (EF or a surrogate)::
     m y'' = F_y(x, y, z_r(t)) - F_axial(t)              - c_y y'
 
 The system is stiff (contact stiffness ~4e7 N/m against a 5 kg mass), so it is
-integrated with scipy's implicit BDF or Radau method, with the Jacobian from the
-backend's partial derivatives. The run starts from static equilibrium at t = 0.
+integrated with an implicit method and the Jacobian from the backend's partial
+derivatives: by default LSODA (ODEPACK through ``scipy.integrate.odeint``: BDF while the
+problem is stiff, Adams while it is not), or scipy's ``solve_ivp`` BDF or Radau
+(``dynamics.method``). The run starts from static equilibrium at t = 0. A backend that
+refuses a pose or returns a non-finite force, or a solver that fails, ends the run with
+a DynamicsError naming the time.
 """
 
 from __future__ import annotations
@@ -123,6 +127,7 @@ class GaitSimulation:
         self.cx = dyn.damping_x_ns_per_m
         self.cy = dyn.damping_y_ns_per_m
         self.evaluations = 0
+        self.t_last = 0.0  # time of the latest right-hand side, for error messages
         self._cx_ = self._cy_ = self._cz_ = math.nan
         self._cache: tuple[float, ...] = ()
         self._backend_force = backend.force
@@ -131,7 +136,12 @@ class GaitSimulation:
     def _force(self, x: float, y: float, zr: float) -> tuple[float, ...]:
         # The integrator asks for the Jacobian at the point of its last right-hand side.
         if x != self._cx_ or y != self._cy_ or zr != self._cz_:
-            self._cache = self._backend_force(x, y, zr)
+            c = self._backend_force(x, y, zr)
+            # NaN or inf would pass silently through LSODA and break BDF's LU factorisation.
+            if not math.isfinite(sum(c)):
+                raise DynamicsError(f"backend {self.backend.name} gave a non-finite load {tuple(c)} at "
+                                    f"x_t = {x:.6g} m, y_t = {y:.6g} m, z_r = {zr:.6g} rad")
+            self._cache = c
             self._cx_, self._cy_, self._cz_ = x, y, zr
             self.evaluations += 1
         return self._cache
@@ -141,6 +151,7 @@ class GaitSimulation:
         return zr, fax, fay
 
     def rhs(self, t: float, s) -> list[float]:
+        self.t_last = t
         zr, _, fax, fay = self._sampler(t)
         x, y, vx, vy = s.tolist()
         f = self._force(x, y, zr)
@@ -199,8 +210,12 @@ class GaitSimulation:
         s0 = np.array([x0, y0, *v0])
         try:
             t_out, states, stats = _INTEGRATORS[dyn.method](self, s0, t_eval, atol)
+        except DynamicsError as e:
+            if str(e).startswith("solver "):
+                raise
+            raise DynamicsError(f"integration stopped near t = {self.t_last:.6g} s: {e}") from None
         except KneeContactError as e:
-            raise DynamicsError(f"integration stopped: {e}") from None
+            raise DynamicsError(f"integration stopped near t = {self.t_last:.6g} s: {e}") from None
         integ_evals = self.evaluations
         x, y, vx, vy = states
         zr = np.asarray(g.z_r(t_out))

@@ -133,6 +133,37 @@ def test_blend_closes_an_open_cycle_over_the_stated_fraction(tmp_path):
     assert load_gait(closed, close="blend").note is None  # nothing to close
 
 
+class _BrokenBelow(SpringBackend):
+    """A spring that fails below y0 - 20 um: NaN loads, or a refused pose (as the EF refuses one)."""
+
+    def __init__(self, k, y0, how):
+        super().__init__(k, y0)
+        self.how = how
+
+    def force(self, x, y, zr):
+        if y < self.y0 - 2e-5:
+            if self.how == "nan":
+                return (math.nan,) * 7
+            from knee_contact.errors import ContactError
+
+            raise ContactError(f"pose y_t = {y:.6g} m refused")
+        return super().force(x, y, zr)
+
+
+@pytest.mark.parametrize("method", ["LSODA", "BDF"])
+@pytest.mark.parametrize("how,match", [("nan", "gave a non-finite load"), ("refuse", "refused")])
+def test_integration_failure_is_an_error_naming_the_time(tmp_path, method, how, match):
+    from knee_contact.dynamics import DynamicsError
+
+    dyn = dataclasses.replace(load_config().dynamics, method=method)
+    g = _constant_gait(tmp_path, axial=2000.0)  # equilibrium 50 um down: the spring breaks on the way
+    with pytest.raises(DynamicsError, match=rf"integration stopped near t = (\S+) s: .*{match}") as err:
+        GaitSimulation(_BrokenBelow(4e7, 0.02, how), g, dyn).run(initial=(0.0, 0.02, 0.0, 0.0))
+    # Free fall from rest under 2000 N on 5 kg (the spring helps, so a little later): 20 um at ~0.3 ms.
+    t_fail = float(err.value.args[0].split("t = ")[1].split(" s")[0])
+    assert math.sqrt(2 * 2e-5 / (2000.0 / 5.0)) < t_fail < 1e-3
+
+
 # ------------------------------------------------------------------------ closed forms
 def test_damped_linear_spring_matches_the_analytic_solution(tmp_path):
     cfg = load_config()

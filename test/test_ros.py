@@ -228,7 +228,7 @@ def test_dynamics_survives_a_contact_node_restart_with_the_same_trajectory(env, 
 
 def test_full_run_over_ros_is_recorded_and_matches_in_process(env, tmp_path, small):
     from knee_contact.backends import make_backend, run_gait
-    from knee_contact.dynamics import simulate
+    from knee_contact.dynamics import GaitSimulation, simulate
 
     cfg, cfg_file, model = small
     svc = "/test_run/compute_loads"
@@ -250,11 +250,22 @@ def test_full_run_over_ros_is_recorded_and_matches_in_process(env, tmp_path, sma
     for topic, n in rec.info["published"].items():
         if topic != "/clock":
             assert rec.counts[topic] == n == 1001
-    traj = simulate(make_backend(cfg, "kriging", model), run_gait(cfg), cfg.dynamics)
-    # Same equations, same integrator; only the start's equilibrium solve differs (over the
-    # service it starts from a bisection), which moves the solver's steps by nanometres.
-    assert np.sqrt(np.mean((rec.y - traj.y) ** 2)) < 1e-6
-    assert np.sqrt(np.mean((rec.fy - traj.fy) ** 2)) < 0.05  # ~4e7 N/m x 1 nm
+    backend = make_backend(cfg, "kriging", model)
+    # The transport changes nothing: from the start state the ROS run recorded, the same
+    # backend in process gives the recorded trajectory (below 1e-9 m, the README's figure;
+    # it is in fact the same to round-off).
+    start = rec.info["initial_state"]
+    same = GaitSimulation(backend, run_gait(cfg), cfg.dynamics).run((start["x_t"], start["y_t"], 0.0, 0.0))
+    for key in ("x", "y"):
+        assert np.max(np.abs(getattr(rec, key) - getattr(same, key))) < 1e-12, key
+    assert np.max(np.abs(rec.fy - same.fy)) < 1e-6
+    # Each from its own start: over the service the equilibrium comes from a bisection, in
+    # process from Newton; they agree to round-off, but an adaptive integrator's step choices
+    # amplify a 1e-17 m start difference to about a nanometre (1.2 nm RMS measured here).
+    traj = simulate(backend, run_gait(cfg), cfg.dynamics)
+    own = traj.info["initial_state"]
+    assert abs(own["x_t"] - start["x_t"]) < 1e-12 and abs(own["y_t"] - start["y_t"]) < 1e-12
+    assert np.sqrt(np.mean((rec.y - traj.y) ** 2)) < 5e-9
 
 
 def publish_joint_states(ros, count: int) -> None:

@@ -12,8 +12,9 @@ from scipy.stats import qmc
 
 from knee_contact.config import KrigingConfig, PolyFourierConfig, load_config
 from knee_contact.surrogate import FIELDS, Kriging, PolyFourier, SurrogateError, load_surrogate
-from knee_contact.surrogate.build import build_surrogate
+from knee_contact.surrogate.build import build_surrogate, fit_fields
 from knee_contact.surrogate.hertz import fit_hertz
+from knee_contact.surrogate.model import D_REF
 
 SMALL = {
     "contact": {"regions": {
@@ -205,18 +206,94 @@ def test_surrogate_agrees_with_ef_at_a_static_pose(small_model):
 
 # ----------------------------------------------------------------------- model files
 @pytest.mark.parametrize("family", ["kriging", "polyfourier"])
-def test_model_round_trip_gives_identical_predictions(small_model, family, tmp_path):
-    import shutil
-
+def test_batched_and_single_pose_paths_equal_the_fields_predict(small_model, family):
+    """The backend's two evaluation paths (vectorised stack, scalar hot path) against the
+    field classes' own predict and predict_gradient, at poses in and out of the domain."""
     _, out, _ = small_model
-    copy = tmp_path / "copy"
-    shutil.copytree(out, copy)
-    a, b = load_surrogate(out, family), load_surrogate(copy, family)
-    x = np.linspace(-5e-3, 2e-3, 17)
-    zr = np.linspace(0.0, 1.0, 17)
-    y = a.field_values(x, zr)["y_max"] - 1e-4
-    ra, rb = a.evaluate(x, y, zr), b.evaluate(x, y, zr)
-    assert np.array_equal(ra.fy, rb.fy) and np.array_equal(ra.fx, rb.fx)
+    s = load_surrogate(out, family)
+    rng = np.random.default_rng(5)
+    x = rng.uniform(-7e-3, 4e-3, 40)
+    zr = np.radians(rng.uniform(-5.0, 65.0, 40))
+    u = s.domain.scale(x, zr)
+    pred = {f: s.fields[f].predict(u) for f in FIELDS}
+    grad = {f: s.fields[f].predict_gradient(u)[:, 0] for f in FIELDS}
+    batch = s.field_values(x, zr)
+    _, dvals = s._stack(u)  # the batched stack's d/du (its values are field_values')
+    for i, f in enumerate(FIELDS):
+        tol = 1e-12 * max(1.0, float(np.max(np.abs(pred[f]))))
+        assert np.max(np.abs(batch[f] - pred[f])) < tol, f
+        assert np.max(np.abs(dvals[:, i] - grad[f])) < 1e-12 * max(1.0, float(np.max(np.abs(grad[f])))), f
+    for j in range(len(x)):
+        one, done = s._stack.single(float(u[j, 0]), float(u[j, 1]))  # the scalar path of force()
+        for i, f in enumerate(FIELDS):
+            assert abs(one[i] - pred[f][j]) < 1e-12 * max(1.0, abs(pred[f][j])), (f, j)
+            assert abs(done[i] - grad[f][j]) < 1e-12 * max(1.0, abs(grad[f][j])), (f, j)
+    # And the loads built on them: F_y = exp(log_f) (d / d_ref)^n, F_x = ratio F_y, M_z = arm F_y.
+    y = pred["y_max"] - rng.uniform(1e-5, 2e-4, len(x))
+    fy = np.exp(pred["log_f"]) * ((pred["y_max"] - y) / D_REF) ** pred["n"]
+    b = s.evaluate(x, y, zr)
+    one = np.array([s.force(a, c, e) for a, c, e in zip(x, y, zr, strict=True)])
+    for got in (b.fy, one[:, 1]):  # exp and log in another order: round-off of ~1e-12 relative
+        assert np.allclose(got, fy, rtol=1e-10, atol=0)
+    assert np.allclose(one[:, 0], pred["ratio"] * fy, rtol=1e-10) and np.allclose(b.mz, pred["arm"] * fy, rtol=1e-10)
+
+
+@pytest.mark.parametrize("family", ["kriging", "polyfourier"])
+def test_loaded_model_equals_a_fresh_fit_of_its_samples(small_model, family):
+    """What is read back from the model files is what fitting the stored point values gives."""
+    cfg, out, _ = small_model
+    s = load_surrogate(out, family)
+    smp = np.load(out / "samples.npz", allow_pickle=False)
+    u0 = s.domain.scale(smp["field.x"], smp["field.z_r"])
+    values = {f: smp[f"field.{f}"] for f in FIELDS}
+    fresh = fit_fields(u0, values, cfg)[family]
+    p = np.random.default_rng(8).uniform(-1.0, 1.0, (25, 2))
+    for f in FIELDS:
+        assert np.max(np.abs(s.fields[f].predict(p) - fresh[f].predict(p))) <= 1e-12 * np.max(np.abs(values[f])), f
+        if family == "kriging":  # nugget 1e-10: Kriging reproduces its training values
+            assert np.max(np.abs(s.fields[f].predict(u0) - values[f])) < 1e-7 * np.ptp(values[f]), f
+
+
+def _concentrated_objective(x: np.ndarray, y: np.ndarray, log_theta: np.ndarray, nugget: float, deg: int) -> float:
+    """log(sigma^2) + log(det R) / m of universal Kriging, written out independently."""
+    m = len(x)
+    r = np.exp(-(((x[:, None, :] - x[None, :, :]) ** 2) @ np.exp(log_theta)))
+    r += (nugget + 10 * np.finfo(float).eps * m) * np.eye(m)
+    f = np.stack([x[:, 0] ** i * x[:, 1] ** j for i in range(deg + 1) for j in range(deg + 1 - i)], axis=1)
+    yn = (y - y.mean()) / y.std()
+    ri_f, ri_y = np.linalg.solve(r, f), np.linalg.solve(r, yn)
+    beta = np.linalg.solve(f.T @ ri_f, f.T @ ri_y)
+    res = yn - f @ beta
+    sigma2 = float(res @ np.linalg.solve(r, res)) / m
+    return math.log(sigma2) + np.linalg.slogdet(r)[1] / m
+
+
+@pytest.mark.xfail(strict=True, reason=(
+    "known defect in fields.py (not this test's to fix): L-BFGS-B with finite-difference gradients stops "
+    "early ('relative reduction of f'), e.g. at log theta (-0.64, -0.89), objective -10.249, while "
+    "Nelder-Mead from there reaches (-0.85, -0.96), -10.324; strict, so a fix turns this into a failure "
+    "until the marker is removed"))
+def test_kriging_mle_is_at_a_likelihood_optimum():
+    x = _lhs(50, seed=4)
+    ys = [np.sin(2.5 * x[:, 0]) + 0.3 * np.cos(3 * x[:, 1]), np.exp(0.5 * x[:, 0]) * x[:, 1] ** 2]
+    opts = KrigingConfig(trend_degree=2, starts=3)
+    single = Kriging(opts).fit(x, ys[0])
+    shared = Kriging.fit_shared(x, ys, opts)
+    for models, outputs in (([single], ys[:1]), (shared, ys)):
+        lt = np.log(models[0].theta)
+        lo, hi = np.log(opts.theta_bounds)
+        assert np.all((lt > lo + 0.1) & (lt < hi - 0.1))  # an interior optimum: the test below applies
+
+        def obj(t, outputs=outputs):
+            return sum(_concentrated_objective(x, y, t, opts.nugget, opts.trend_degree) for y in outputs)
+
+        best = obj(lt)
+        # The fit's own value (Cholesky and QR) and this one (plain solves) agree to conditioning.
+        assert best == pytest.approx(sum(m.likelihood_objective for m in models), rel=1e-6)
+        # No better likelihood nearby in any direction of log theta (steps of 2 % and 0.2 %).
+        for h in (0.02, 0.002):
+            for step in ([h, 0], [-h, 0], [0, h], [0, -h], [h, h], [-h, -h], [h, -h], [-h, h]):
+                assert obj(lt + np.array(step)) >= best - 1e-9, (h, step)
 
 
 def _copy(out, tmp_path):
