@@ -7,7 +7,7 @@ geometry:
   femoral_mesh: null        # STL path (femoral component); null = built-in parametric implant
   tibial_mesh: null         # STL path (tibial insert); set both or neither
   mesh_units: mm            # mm or m, for the STL files
-  implant:                  # the built-in parametric CR implant (DESIGN.md section 3)
+  implant:                  # the built-in parametric CR implant (docs/design.md, section 3)
     distal_radius_mm: 42.0            # sagittal J-curve, distal arc
     posterior_radius_mm: 20.0         # sagittal J-curve, posterior arc (its centre is the femoral origin)
     transition_flexion_deg: 15.0      # flexion at which contact passes from the distal to the posterior arc
@@ -24,8 +24,8 @@ geometry:
     mesh_step_mm: 0.5                 # triangle size of the exported meshes
 
 contact:
-  law: linear               # linear | nonlinear (DESIGN.md section 4)
-  elastic_modulus_pa: 463.0e6   # UHMWPE (OpenSim JAM TKA model)
+  law: linear               # linear | nonlinear (docs/design.md, section 4)
+  elastic_modulus_pa: 463.0e6   # UHMWPE (OpenSim JAM TKA model; docs/design.md, section 4)
   poisson_ratio: 0.46
   layer_thickness_mm: 6.0
   regions:                  # regular grids in the insert frame, projected onto the insert surface
@@ -40,9 +40,9 @@ contact:
     flexion_deg: [-30.0, 150.0]
 
 surrogate:
-  # Design of experiments (DESIGN.md section 1): a Latin hypercube of `points` poses
+  # Design of experiments (docs/design.md, section 5): a Latin hypercube of `points` poses
   # (x_t, flexion), a static EF analysis at each of `loads_n`. The ranges cover the
-  # default gait's motion (flexion 0-58 deg, AP -8..+6 mm) with a margin.
+  # default gait's motion (flexion 0-58 deg, AP -3.7..+0.9 mm) with a margin.
   x_range_mm: [-6.0, 3.0]
   flexion_range_deg: [-2.0, 62.0]
   loads_n: [10.0, 510.0, 1010.0, 1510.0, 2010.0, 2510.0, 3010.0]
@@ -69,7 +69,7 @@ surrogate:
     ridge: 1.0e-12
 
 dynamics:
-  # One gait cycle of the femoral component on the fixed insert (DESIGN.md section 5):
+  # One gait cycle of the femoral component on the fixed insert (docs/design.md, section 6):
   #   m x'' = F_x,contact + F_x,applied(t) - k_ap (x - x_neutral) - c_x x'
   #   m y'' = F_y,contact - F_axial(t) - c_y y'
   # with z_r(t) prescribed. Identical for every contact backend.
@@ -81,8 +81,10 @@ dynamics:
   mass_kg: 5.0                  # effective mass moving with the femoral component
   ap_stiffness_n_per_mm: 30.0   # soft-tissue restraint in AP, as knee wear simulators use
   ap_neutral_mm: 0.0            # x_t at which the restraint is relaxed
-  damping_x_ns_per_m: 1000.0    # viscous damping on x_t (about 0.7 of critical in stance)
-  damping_y_ns_per_m: 10000.0   # viscous damping on y_t (about 0.7 of critical at peak load)
+  damping_x_ns_per_m: 1000.0    # viscous damping on x_t: c/(2 sqrt(k m)) = 0.68-0.89 in stance (AP spring
+                                # plus the dish's restoring 3-8e4 N/m at 2-2.6 kN), 1.29 with the spring alone
+  damping_y_ns_per_m: 10000.0   # viscous damping on y_t: 0.32-0.40 of critical at peak contact stiffness
+                                # (3.1-4.8e7 N/m at 2-2.6 kN)
   method: LSODA                 # LSODA (odeint: BDF when stiff, Adams otherwise) | BDF | Radau (solve_ivp)
   rtol: 1.0e-6
   atol_m: 1.0e-9                # absolute tolerance on x_t, y_t

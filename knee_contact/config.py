@@ -35,7 +35,7 @@ PACKAGE = "knee_contact"
 # ----------------------------------------------------------------------------- classes
 @dataclass(frozen=True)
 class ImplantConfig:
-    """The built-in parametric cruciate-retaining implant (DESIGN.md section 3)."""
+    """The built-in parametric cruciate-retaining implant (docs/design.md, section 3)."""
 
     distal_radius_mm: float = 42.0
     posterior_radius_mm: float = 20.0
@@ -241,7 +241,7 @@ class PolyFourierConfig:
 
 @dataclass(frozen=True)
 class SurrogateConfig:
-    """Design of experiments and fits of the Hertzian-form surrogate (DESIGN.md section 1)."""
+    """Design of experiments and fits of the Hertzian-form surrogate (docs/design.md, section 5)."""
 
     x_range_mm: tuple[float, float] = (-6.0, 3.0)
     flexion_range_deg: tuple[float, float] = (-2.0, 62.0)
@@ -269,7 +269,7 @@ class SurrogateConfig:
 
 @dataclass(frozen=True)
 class DynamicsConfig:
-    """Planar gait dynamics of the femoral component (DESIGN.md section 5)."""
+    """Planar gait dynamics of the femoral component (docs/design.md, section 6)."""
 
     gait_file: str | None = None
     gait_close: Literal["none", "blend"] = "none"
@@ -301,7 +301,7 @@ class DynamicsConfig:
 
 @dataclass(frozen=True)
 class RosConfig:
-    """ROS 2 layer: the contact service and the nodes' time-outs (DESIGN.md section 6)."""
+    """ROS 2 layer: the contact service and the nodes' time-outs (docs/design.md, section 7)."""
 
     service: str = "/knee_contact/compute_loads"
     max_batch: int = 5000

@@ -1,6 +1,6 @@
 """Articular surfaces of the femoral component and the tibial insert.
 
-Frames (DESIGN.md section 2): the insert frame is fixed to ground, x anterior,
+Frames (docs/design.md, section 2): the insert frame is fixed to ground, x anterior,
 y superior, z lateral for a right knee. A femoral surface is described in its own
 frame; the pose (x_t, y_t, z_r) maps a femoral point ``p_f`` to the insert frame as
 ``R_z(z_r) @ p_f + (x_t, y_t, 0)``. Positive z_r is flexion: it turns the femur's

@@ -101,3 +101,24 @@ def test_load_too_large(cli):
 def test_argparse_errors_are_one_usage_line_and_nonzero(cli):
     r = cli("loads", "--x-mm", "abc", "--y-mm", "1", "--flexion-deg", "0")
     assert r.code == 2 and "invalid float value: 'abc'" in r.err and "Traceback" not in r.err
+
+
+def test_demo_report_names_what_was_run(tmp_path):
+    """report.md says which implant and gait a run used, and never calls a surrogate the reference."""
+    from knee_contact.config import load_config
+    from knee_contact.ros.orchestrate import report_markdown
+
+    run = {"cpu_s": 0.5, "recorded": {"/knee/joint_states": 11}, "service_calls": 40,
+           "vs_in_process": {"rms": {"y_t": 0.0}, "in_process_cpu_s": 0.02}}
+    res = {"runs": {"kriging": dict(run, bag=str(tmp_path / "kriging"))}, "comparison": {}}
+    assert "Default implant" not in report_markdown(res, load_config())
+    text = report_markdown(res, load_config())
+    assert "built-in parametric implant and the built-in ISO 14243-1-like gait (default configuration)" in text
+    row = next(line for line in text.splitlines() if line.startswith("| kriging"))
+    assert "reference" not in row and "EF was not run" in text and "comparison.png" not in text
+    (tmp_path / "g.csv").write_text("percent,flexion_deg,axial_n,ap_n\n0,10,800,0\n50,20,900,0\n75,5,300,0\n"
+                                    "90,8,400,0\n")
+    user = tmp_path / "user.yaml"
+    user.write_text("dynamics:\n  gait_file: g.csv\n  gait_close: blend\n")
+    text = report_markdown(res, load_config(user))
+    assert "the gait file g.csv (closed by blending) (configuration user.yaml)" in text

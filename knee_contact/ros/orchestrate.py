@@ -249,11 +249,24 @@ def run_demo(cfg: Config, cfg_file: str | None, out: Path | None, model_dir: Pat
     return result
 
 
+def _setup_line(cfg: Config) -> str:
+    """What was run: the implant and the gait of this configuration, not always the defaults."""
+    g = cfg.geometry
+    implant = ("the built-in parametric implant" if g.femoral_mesh is None
+               else f"the user's meshes {Path(g.femoral_mesh).name} and {Path(str(g.tibial_mesh)).name}")
+    d = cfg.dynamics
+    gait = ("the built-in ISO 14243-1-like gait" if not d.gait_file
+            else f"the gait file {Path(d.gait_file).name}" + (" (closed by blending)" if d.gait_close == "blend"
+                                                             else ""))
+    source = f" (configuration {Path(cfg.source).name})" if cfg.source else " (default configuration)"
+    return f"{implant[0].upper()}{implant[1:]} and {gait}{source}"
+
+
 def report_markdown(res: dict[str, Any], cfg: Config) -> str:
     cmp_runs = {Path(r["bag"]).name: r for r in res.get("comparison", {}).get("runs", [])}
     ef = res["runs"].get("ef", {})
     lines = ["# knee_contact: EF versus surrogates over ROS 2", "",
-             f"Default implant and gait, {cfg.dynamics.method} integrator, rtol {cfg.dynamics.rtol:g}. "
+             f"{_setup_line(cfg)}, {cfg.dynamics.method} integrator, rtol {cfg.dynamics.rtol:g}. "
              "Every force evaluation of each run went over the ComputeLoads service; the bags were written "
              "by recorder_node.", "",
              "| backend | RMS x_t (um) | RMS y_t (um) | RMS F_x (N) | RMS F_y (N) | max F_y (N) | "
@@ -268,14 +281,20 @@ def report_markdown(res: dict[str, Any], cfg: Config) -> str:
             rms, mx = c["rms"], c["max"]
             acc = (f"{rms['x_t'] * 1e6:.2f} | {rms['y_t'] * 1e6:.3f} | {rms['fx']:.3f} | {rms['fy']:.3f} | "
                    f"{mx['fy']:.2f}")
-        else:
+        elif b == "ef":
             acc = "reference | reference | reference | reference | reference"
+        else:  # without an EF run there is nothing to measure a surrogate against
+            acc = "- | - | - | - | -"
         lines.append(f"| {b} | {acc} | {r['cpu_s']:.3f} | {inproc:.3f} | {ratio} |")
     lines += ["", "Messages (published = recorded, checked):", ""]
     for b, r in res["runs"].items():
         lines.append(f"- {b}: {r['recorded']} ({r['service_calls']} service calls); ROS vs in process RMS "
                      f"y_t {r['vs_in_process']['rms']['y_t'] * 1e6:.4f} um")
-    lines += ["", "![comparison](comparison.png)", ""]
+    if "ef" not in res["runs"]:
+        lines += ["", "EF was not run (--backends), so the surrogates' errors are not measured."]
+    if res.get("comparison"):
+        lines += ["", "![comparison](comparison.png)"]
+    lines.append("")
     return "\n".join(lines)
 
 

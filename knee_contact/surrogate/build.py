@@ -1,4 +1,4 @@
-"""Building a surrogate from the EF model (DESIGN.md section 1, steps 1-3).
+"""Building a surrogate from the EF model (docs/design.md, section 5).
 
 1. Design of experiments: a seeded Latin hypercube (scipy.stats.qmc) over (x_t, z_r).
 2. Computational experiments: static EF analyses at each design point for every

@@ -1,4 +1,4 @@
-"""Per-point fit of the Hertzian form F_y = k (y_max - y)^n (DESIGN.md eq. [1]).
+"""Per-point fit of the Hertzian form F_y = k (y_max - y)^n (docs/design.md, section 5, eq. 1).
 
 At one design point (x_t, z_r) the static analyses give pairs (y_i, F_i). Nonlinear
 least squares (scipy.optimize.least_squares, trust-region reflective with bounds)
