@@ -1,0 +1,198 @@
+"""Regenerate the README's tables of figures from the benchmarks' JSON.
+
+Each benchmark prints one JSON object; save runs and pass them here (repeat an option
+for repeated runs: the table then lists each run's figure, as "a, b"):
+
+    .venv/bin/python bench/ef.py > runs/ef1.json            # and again > runs/ef2.json
+    .venv/bin/python bench/report.py --ef runs/ef1.json runs/ef2.json \\
+        --surrogate runs/s1.json --simulate runs/sim1.json --ros runs/ros1.json \\
+        --load runs/load.json --build runs/build.json --demo out/demo-*/demo.json
+
+or let it run them: ``bench/report.py --run 2 --save runs/`` (ef, surrogate, simulate
+and ros, twice each; load, build and demo are given as files). Tables for which no JSON
+is given are left out; a figure missing from a JSON (another version of a benchmark) is
+shown as "-", never invented.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import subprocess
+import sys
+from collections.abc import Callable, Sequence
+from pathlib import Path
+from typing import Any
+
+HERE = Path(__file__).resolve().parent
+MISSING = "-"
+
+
+def get(d: Any, path: str) -> Any:
+    """d['a']['b'] for path 'a.b', or None when any step is missing."""
+    for key in path.split("."):
+        if not isinstance(d, dict) or key not in d:
+            return None
+        d = d[key]
+    return d
+
+
+def fmt(v: Any, spec: str = ".3g", scale: float = 1.0, suffix: str = "") -> str:
+    if v is None or isinstance(v, bool) or not isinstance(v, (int, float)):
+        return MISSING
+    return f"{v * scale:{spec}}{suffix}"
+
+
+def runs(values: Sequence[dict[str, Any]], path: str, spec: str = ".3g", scale: float = 1.0,
+         suffix: str = "") -> str:
+    """One figure of every run, 'a, b'; '-' when no run has it."""
+    got = [fmt(get(v, path), spec, scale, suffix) for v in values]
+    return MISSING if all(g == MISSING for g in got) else ", ".join(got)
+
+
+def table(header: Sequence[str], rows: Sequence[Sequence[str]]) -> str:
+    lines = ["| " + " | ".join(header) + " |", "|" + "---|" * len(header)]
+    lines += ["| " + " | ".join(r) + " |" for r in rows]
+    return "\n".join(lines)
+
+
+def benchmarks_table(ef: Sequence[dict], sur: Sequence[dict], sim: Sequence[dict], ros: Sequence[dict]) -> str:
+    """The README's "Benchmarks" table."""
+    rows: list[list[str]] = []
+    if ef:
+        rows += [["`bench/ef.py`", "`ef_eval_median_ms` (one EF evaluation, 2.6 kN, "
+                  f"~{runs(ef[:1], 'peak_load_pose.elements_in_contact', '.0f')} elements in contact)",
+                  runs(ef, "ef_eval_median_ms", ".2f", suffix=" ms"), "<= 2 ms"],
+                 ["", "`static_median_ms` (one static analysis)", runs(ef, "static_median_ms", ".1f", suffix=" ms"),
+                  "<= 30 ms"]]
+    if sur:
+        rows += [["`bench/surrogate.py`", f"`build_wall_s` ({runs(sur[:1], 'static_analyses', '.0f')} analyses + fits, "
+                  f"{runs(sur[:1], 'workers', '.0f')} processes)",
+                  runs(sur, "build_wall_s", ".1f", suffix=" s"), "<= 60 s"]]
+        for fam in ("kriging", "polyfourier"):
+            rows.append(["", f"`{fam}.eval_median_us` / `.batch_us_per_pose`",
+                         f"{runs(sur, f'{fam}.eval_median_us', '.1f')} us / "
+                         f"{runs(sur, f'{fam}.batch_us_per_pose', '.1f')} us", "<= 20 / <= 2 us"])
+    if sim:
+        rows += [["`bench/simulate.py`", "`ef_cpu_s` / `kriging_cpu_s` / `polyfourier_cpu_s`",
+                  " / ".join(runs(sim, f"{b}_cpu_s", ".3g") for b in ("ef", "kriging", "polyfourier")) + " s",
+                  "<= 60 / <= 0.5 / <= 0.5 s"],
+                 ["", "`kriging_speedup` / `polyfourier_speedup`",
+                  " / ".join(runs(sim, f"{b}_speedup", ".0f", suffix="x") for b in ("kriging", "polyfourier")),
+                  ">= 100x"]]
+    if ros:
+        rows += [["`bench/ros.py`", "`kriging_ros_wall_s` (surrogate cycle, forces over the service)",
+                  runs(ros, "kriging_ros_wall_s", ".2f", suffix=" s"), "<= 10 s"],
+                 ["", "`service_round_trip_median_ms` (one pose, Kriging)",
+                  runs(ros, "service_round_trip_median_ms", ".2f", suffix=" ms"), ""],
+                 ["", "`ef_ros_over_in_process` (EF cycle over ROS / in process, wall)",
+                  runs(ros, "ef_ros_over_in_process", ".2f", suffix="x"), "<= 1.5x"]]
+    n = max(len(ef), len(sur), len(sim), len(ros))
+    return table(["benchmark", "figure", f"measured ({n} run{'s' if n != 1 else ''})", "bar"], rows)
+
+
+def load_table(load: dict) -> str:
+    """The README's table of bench/load.py (contact_node under concurrent clients)."""
+    rows = []
+    last = None
+    for r in load.get("runs", []):
+        label = f"{r.get('backend', '?')}, {r.get('batch', '?')} poses"
+        rows.append([label if label != last else "", fmt(r.get("clients"), "d"), fmt(r.get("sent"), "d"),
+                     fmt(r.get("answered"), "d"), fmt(r.get("wrong"), "d"), fmt(r.get("lost"), "d"),
+                     f"{fmt(r.get('latency_median_ms'), '.2g')} / {fmt(r.get('latency_p99_ms'), '.2g')}",
+                     fmt(r.get("poses_per_s"), ".0f"), fmt(r.get("contact_node_peak_rss_mb"), ".0f", suffix=" MB")])
+        last = label
+    return table(["backend, batch", "N", "sent", "answered", "wrong", "lost", "latency median / p99 (ms)",
+                  "poses/s", "contact_node peak RSS"], rows)
+
+
+def build_table(builds: Sequence[dict]) -> str:
+    """The README's surrogate table, from `knee-contact build-surrogate --json`."""
+    fams = ("kriging", "polyfourier")
+    rows = [[f"`holdout.*.{k}`", *(runs(builds, f"holdout.{f}.{k}", ".3g", 100, " %") for f in fams), bar]
+            for k, bar in (("fy_rel_rms", "<= 2 %"), ("fx_rel_rms", "<= 10 %"))]
+    rows.append(["LOO RMS of y_max", *(runs(builds, f"loo.{f}.y_max.rms", ".2g", 1e6, " um") for f in fams), ""])
+    rows.append(["LOO RMS of log_f, n", *(f"{runs(builds, f'loo.{f}.log_f.rms', '.2g')}, "
+                                          f"{runs(builds, f'loo.{f}.n.rms', '.2g')}" for f in fams), ""])
+    rows.append(["build (DOE + analyses + fits), `wall_s`", runs(builds, "wall_s", ".2g", suffix=" s"), "",
+                 "<= 60 s"])
+    return table(["figure", "Kriging", "poly-Fourier", "bar"], rows)
+
+
+def demo_table(demo: dict) -> str:
+    """The README's demo table, from out/demo-*/demo.json."""
+    cmp_runs = {Path(r.get("bag", "")).name: r for r in get(demo, "comparison.runs") or []}
+    all_runs = demo.get("runs", {})
+    ef_cpu = get(all_runs, "ef.vs_in_process.in_process_cpu_s")
+    names = {"ef": "EF (reference)", "kriging": "Kriging", "polyfourier": "poly-Fourier"}
+    rows = []
+    for b, r in all_runs.items():
+        inproc = get(r, "vs_in_process.in_process_cpu_s")
+        c = cmp_runs.get(b)
+        if c:
+            acc = [fmt(get(c, "rms.x_t"), ".3g", 1e6), fmt(get(c, "rms.y_t"), ".3g", 1e6),
+                   fmt(get(c, "rms.fx"), ".3g"), fmt(get(c, "rms.fy"), ".3g"), fmt(get(c, "max.fy"), ".3g")]
+        else:
+            acc = [MISSING] * 5
+        ratio = f"{ef_cpu / inproc:.0f}x" if b != "ef" and ef_cpu and inproc else MISSING
+        rows.append([names.get(b, b), *acc, fmt(inproc, ".2g"), ratio])
+    return table(["backend", "RMS x_t (um)", "RMS y_t (um)", "RMS F_x (N)", "RMS F_y (N)", "max F_y (N)",
+                  "CPU of one cycle, in process (s)", "EF / backend CPU"], rows)
+
+
+def read_json(path: str | Path) -> dict:
+    text = Path(path).read_text()
+    try:
+        return json.loads(text)
+    except json.JSONDecodeError:
+        # A benchmark's stdout may carry log lines: take its last JSON object.
+        return json.loads(text[text.rindex("\n{") + 1:] if "\n{" in text else text[text.index("{"):])
+
+
+def run_benchmarks(repeat: int, save: Path | None) -> dict[str, list[dict]]:
+    out: dict[str, list[dict]] = {}
+    for name in ("ef", "surrogate", "simulate", "ros"):
+        for i in range(repeat):
+            proc = subprocess.run([sys.executable, str(HERE / f"{name}.py")], capture_output=True, text=True)
+            if proc.returncode != 0:
+                print(f"bench/{name}.py failed ({proc.returncode}): {proc.stderr.strip()[-500:]}", file=sys.stderr)
+                continue
+            if save is not None:
+                save.mkdir(parents=True, exist_ok=True)
+                (save / f"{name}{i + 1}.json").write_text(proc.stdout)
+            out.setdefault(name, []).append(json.loads(proc.stdout[proc.stdout.index("{"):]))
+    return out
+
+
+def main(argv: list[str] | None = None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    for name, what in (("ef", "bench/ef.py"), ("surrogate", "bench/surrogate.py"), ("simulate", "bench/simulate.py"),
+                       ("ros", "bench/ros.py"), ("build", "knee-contact build-surrogate --json")):
+        ap.add_argument(f"--{name}", nargs="+", default=[], metavar="JSON", help=f"output of {what}, one per run")
+    ap.add_argument("--load", metavar="JSON", help="output of bench/load.py")
+    ap.add_argument("--demo", metavar="JSON", help="demo.json of a `knee-contact demo` run")
+    ap.add_argument("--run", type=int, default=0, metavar="N", help="run ef, surrogate, simulate and ros N times")
+    ap.add_argument("--save", type=Path, metavar="DIR", help="with --run: keep each run's JSON in DIR")
+    args = ap.parse_args(argv)
+    data = {k: [read_json(p) for p in getattr(args, k)] for k in ("ef", "surrogate", "simulate", "ros", "build")}
+    if args.run:
+        for k, v in run_benchmarks(args.run, args.save).items():
+            data[k] += v
+    sections: list[tuple[str, Callable[[], str]]] = []
+    if args.demo:
+        sections.append((f"Demo (`bench/report.py --demo {args.demo}`)", lambda: demo_table(read_json(args.demo))))
+    if data["build"]:
+        sections.append(("Surrogate build (`knee-contact build-surrogate --json`)", lambda: build_table(data["build"])))
+    if args.load:
+        sections.append(("Load (`bench/load.py`)", lambda: load_table(read_json(args.load))))
+    if any(data[k] for k in ("ef", "surrogate", "simulate", "ros")):
+        sections.append(("Benchmarks", lambda: benchmarks_table(data["ef"], data["surrogate"], data["simulate"],
+                                                                data["ros"])))
+    if not sections:
+        ap.error("no JSON given: pass --ef/--surrogate/--simulate/--ros/--build/--load/--demo files, or --run N")
+    print("\n\n".join(f"### {title}\n\n{make()}" for title, make in sections))
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
