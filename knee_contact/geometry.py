@@ -349,7 +349,10 @@ class MeshInsert:
         fn = self.mesh.face_normals[itri]
         vn = np.where(np.einsum("kij,kj->ki", vn, fn)[..., None] < 0, -vn, vn)  # winding-agnostic
         nrm = np.einsum("ki,kij->kj", bary, vn)
-        nrm /= np.linalg.norm(nrm, axis=1, keepdims=True)
+        length = np.linalg.norm(nrm, axis=1, keepdims=True)
+        # Where the vertex normals cancel (a crease, a degenerate facet) keep the facet's own.
+        ok = np.isfinite(length) & (length > 0.5) & np.all(np.isfinite(nrm), axis=1, keepdims=True)
+        nrm = np.where(ok, nrm / np.where(ok, length, 1.0), fn)
         nrm = np.where(nrm[:, 1:2] < 0, -nrm, nrm)  # outward = upward, whatever the winding
         n[iray] = nrm
         return y, n
