@@ -130,12 +130,12 @@ def demo_table(demo: dict) -> str:
         inproc = get(r, "vs_in_process.in_process_cpu_s")
         c = cmp_runs.get(b)
         if c:
-            acc = [fmt(get(c, "rms.x_t"), ".3g", 1e6), fmt(get(c, "rms.y_t"), ".3g", 1e6),
-                   fmt(get(c, "rms.fx"), ".3g"), fmt(get(c, "rms.fy"), ".3g"), fmt(get(c, "max.fy"), ".3g")]
+            acc = [fmt(get(c, "rms.x_t"), "#.3g", 1e6), fmt(get(c, "rms.y_t"), "#.3g", 1e6),
+                   fmt(get(c, "rms.fx"), "#.3g"), fmt(get(c, "rms.fy"), "#.3g"), fmt(get(c, "max.fy"), "#.3g")]
         else:
             acc = [MISSING] * 5
         ratio = f"{ef_cpu / inproc:.0f}x" if b != "ef" and ef_cpu and inproc else MISSING
-        rows.append([names.get(b, b), *acc, fmt(inproc, ".2g"), ratio])
+        rows.append([names.get(b, b), *acc, fmt(inproc, ".3g"), ratio])
     return table(["backend", "RMS x_t (um)", "RMS y_t (um)", "RMS F_x (N)", "RMS F_y (N)", "max F_y (N)",
                   "CPU of one cycle, in process (s)", "EF / backend CPU"], rows)
 

@@ -76,8 +76,8 @@ def test_bench_report_regenerates_tables_and_shows_missing_figures(report, tmp_p
             "comparison": {"runs": [{"bag": "b/kriging", "rms": {"x_t": 6.85e-6, "y_t": 4.15e-7, "fx": 0.346,
                                                                   "fy": 0.219}, "max": {"fy": 0.98}}]}}
     rows = report.demo_table(demo).splitlines()
-    assert rows[2].startswith("| EF (reference) | - | - |") and "| 2.3 | - |" in rows[2]
-    assert rows[3] == "| Kriging | 6.85 | 0.415 | 0.346 | 0.219 | 0.98 | 0.016 | 141x |"
+    assert rows[2].startswith("| EF (reference) | - | - |") and "| 2.26 | - |" in rows[2]
+    assert rows[3] == "| Kriging | 6.85 | 0.415 | 0.346 | 0.219 | 0.980 | 0.016 | 141x |"
     # From files, as the README's commands run it; stdout with a log line before the JSON is read too.
     (tmp_path / "ef.json").write_text("[INFO] started\n" + __import__("json").dumps(ef[0]))
     out = subprocess.run([sys.executable, str(ROOT / "bench" / "report.py"), "--ef", str(tmp_path / "ef.json")],
