@@ -24,9 +24,10 @@ examples:
   knee-contact loads --backend kriging --model model/ --x-mm 0 --y-mm 19.9 --flexion-deg 30
   knee-contact static --x-mm 0 --flexion-deg 30 --load-n 2000 --json
   knee-contact simulate --backend kriging --model model/ --out runs/kriging
+  knee-contact simulate --backend ef --gait lab.csv --gait-close blend --out runs/lab/ef
   knee-contact compare runs/ef runs/kriging --out cmp/
   knee-contact demo                        # everything, over ROS 2 nodes (make demo)
-  knee-contact replay runs/ef --rate 1
+  knee-contact replay runs/ef --rate 1 --wait-subscribers 1 --wait-topics /knee/joint_states
   knee-contact export-geometry --out implant/
   knee-contact config                      # the effective configuration, as YAML
 
