@@ -24,9 +24,10 @@ examples:
   knee-contact loads --backend kriging --model model/ --x-mm 0 --y-mm 19.9 --flexion-deg 30
   knee-contact static --x-mm 0 --flexion-deg 30 --load-n 2000 --json
   knee-contact simulate --backend kriging --model model/ --out runs/kriging
+  knee-contact simulate --backend ef --gait lab.csv --gait-close blend --out runs/lab/ef
   knee-contact compare runs/ef runs/kriging --out cmp/
   knee-contact demo                        # everything, over ROS 2 nodes (make demo)
-  knee-contact replay runs/ef --rate 1
+  knee-contact replay runs/ef --rate 1 --wait-subscribers 1 --wait-topics /knee/joint_states
   knee-contact export-geometry --out implant/
   knee-contact config                      # the effective configuration, as YAML
 
@@ -89,7 +90,12 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--backend", choices=["ef", "kriging", "polyfourier"], required=True)
     p.add_argument("--model", metavar="DIR", help="surrogate model directory (kriging, polyfourier)")
     p.add_argument("--gait", metavar="FILE", help="gait CSV (time_s or percent, flexion_deg, axial_n, ap_n)")
-    p.add_argument("--out", required=True, metavar="BAG", help="bag directory to create (must not exist)")
+    p.add_argument("--gait-close", choices=["none", "blend"],
+                   help="a CSV cycle whose last row differs from its first: none refuses it, blend closes it "
+                        "smoothly over the cycle's last dynamics.gait_close_fraction (default 10 %%) and notes "
+                        "the jump (default: dynamics.gait_close, none)")
+    p.add_argument("--out", required=True, metavar="BAG",
+                   help="bag directory to create (must not exist; missing parent directories are created)")
     _common(p)
     p.set_defaults(func=cmd_simulate)
 
@@ -135,7 +141,13 @@ def build_parser() -> argparse.ArgumentParser:
                                    "with /clock from the bag's timestamps. Needs ROS 2 (rclpy).")
     p.add_argument("bag", metavar="BAG")
     p.add_argument("--rate", type=float, default=1.0, help="playback rate: 1 real time, 0 as fast as possible")
-    p.add_argument("--wait-subscribers", type=int, default=0, help="wait for this many subscribers per topic")
+    p.add_argument("--wait-subscribers", type=int, default=0, metavar="N",
+                   help="hold the replay until N subscribers are there: on every topic of --wait-topics, or "
+                        "else on any one topic of the bag (or /clock); 0 = start at once. Too few after "
+                        "ros.startup_timeout_s: exit status 5")
+    p.add_argument("--wait-topics", metavar="TOPICS",
+                   help="comma-separated topics that --wait-subscribers waits on (each in the bag, or /clock)")
+    _common(p)
     p.set_defaults(func=cmd_replay)
 
     p = sub.add_parser("config", help="print the effective configuration",
@@ -270,21 +282,27 @@ def cmd_static(args: argparse.Namespace) -> None:
 
 
 def cmd_simulate(args: argparse.Namespace) -> None:
+    import dataclasses
+
     from .backends import make_backend, run_gait
     from .bag import check_new_bag, write_trajectory
     from .dynamics import simulate
 
     cfg = _load(args)
+    if args.gait_close:
+        cfg = dataclasses.replace(cfg, dynamics=dataclasses.replace(cfg.dynamics, gait_close=args.gait_close))
     out = Path(args.out)
-    check_new_bag(out)  # before the run, not after it
+    check_new_bag(out, make_parents=True)  # before the run, not after it
     backend = make_backend(cfg, args.backend, args.model)
     gait = run_gait(cfg, args.gait)
+    if gait.note:
+        print(f"knee-contact: note: {gait.note}", file=sys.stderr)
     traj = simulate(backend, gait, cfg.dynamics)
     info = {**traj.info, "config": cfg.to_dict(), "config_hash": cfg.hash(), "model_dir": args.model}
     counts = write_trajectory(out, traj, info)
     keys = ("backend", "cpu_s", "wall_s", "force_evaluations", "rhs_calls", "jacobian_calls", "solver",
             "solver_status", "solver_message", "samples", "in_domain", "in_domain_fraction", "model_hash")
-    obj = {**{k: traj.info.get(k) for k in keys}, "bag": str(out), "messages": counts,
+    obj = {**{k: traj.info.get(k) for k in keys}, "bag": str(out), "messages": counts, "gait_note": gait.note,
            "x_range": [float(traj.x.min()), float(traj.x.max())],
            "y_range": [float(traj.y.min()), float(traj.y.max())]}
     text = (f"{args.backend}: one cycle in {traj.info['cpu_s']:.3f} s CPU ({traj.info['force_evaluations']} force "
@@ -350,14 +368,16 @@ def cmd_demo(args: argparse.Namespace) -> None:
 
 
 def cmd_replay(args: argparse.Namespace) -> None:
+    cfg = _load(args)
     try:
-        from .ros.replay_node import main as replay_main
+        from .ros.replay_node import parse_topics, replay
     except ImportError as e:
         raise KneeContactError(f"replay needs ROS 2 (rclpy): {e}") from None
-    argv = [args.bag, "--rate", str(args.rate), "--wait-subscribers", str(args.wait_subscribers)]
-    code = replay_main(argv)
-    if code:
-        raise SystemExit(code)
+    res = replay(args.bag, args.rate, args.wait_subscribers, parse_topics(args.wait_topics),
+                 cfg.ros.startup_timeout_s)
+    text = (f"replayed {res['bag']}: " + ", ".join(f"{t} {n}" for t, n in res["published"].items())
+            + ("" if res["acknowledged"] else " (not every message was acknowledged)"))
+    _emit(args, res, text)
 
 
 def cmd_config(args: argparse.Namespace) -> None:
@@ -375,7 +395,7 @@ def main(argv: list[str] | None = None) -> int:
         args.func(args)
     except KneeContactError as e:
         print(f"knee-contact: error: {e}", file=sys.stderr)
-        return 2
+        return getattr(e, "exit_code", 2)  # 2, or a node's own status (replay: 5, no subscribers)
     except KeyboardInterrupt:
         print("knee-contact: interrupted", file=sys.stderr)
         return 130

@@ -35,7 +35,7 @@ PACKAGE = "knee_contact"
 # ----------------------------------------------------------------------------- classes
 @dataclass(frozen=True)
 class ImplantConfig:
-    """The built-in parametric cruciate-retaining implant (DESIGN.md section 3)."""
+    """The built-in parametric cruciate-retaining implant (docs/design.md, section 3)."""
 
     distal_radius_mm: float = 42.0
     posterior_radius_mm: float = 20.0
@@ -241,7 +241,7 @@ class PolyFourierConfig:
 
 @dataclass(frozen=True)
 class SurrogateConfig:
-    """Design of experiments and fits of the Hertzian-form surrogate (DESIGN.md section 1)."""
+    """Design of experiments and fits of the Hertzian-form surrogate (docs/design.md, section 5)."""
 
     x_range_mm: tuple[float, float] = (-6.0, 3.0)
     flexion_range_deg: tuple[float, float] = (-2.0, 62.0)
@@ -269,9 +269,11 @@ class SurrogateConfig:
 
 @dataclass(frozen=True)
 class DynamicsConfig:
-    """Planar gait dynamics of the femoral component (DESIGN.md section 5)."""
+    """Planar gait dynamics of the femoral component (docs/design.md, section 6)."""
 
     gait_file: str | None = None
+    gait_close: Literal["none", "blend"] = "none"
+    gait_close_fraction: float = 0.1
     cycle_s: float = 1.0
     mass_kg: float = 5.0
     ap_stiffness_n_per_mm: float = 30.0
@@ -293,11 +295,13 @@ class DynamicsConfig:
         _require(self.output_step_s <= self.cycle_s / 10, f"{path}.output_step_s", self.output_step_s,
                  "at most a tenth of cycle_s")
         _require(self.rtol < 0.1, f"{path}.rtol", self.rtol, "a tolerance below 0.1")
+        _require(0 < self.gait_close_fraction <= 0.5, f"{path}.gait_close_fraction", self.gait_close_fraction,
+                 "a fraction of the cycle in (0, 0.5]")
 
 
 @dataclass(frozen=True)
 class RosConfig:
-    """ROS 2 layer: the contact service and the nodes' time-outs (DESIGN.md section 6)."""
+    """ROS 2 layer: the contact service and the nodes' time-outs (docs/design.md, section 7)."""
 
     service: str = "/knee_contact/compute_loads"
     model_topic: str = "/knee_contact/model"

@@ -18,7 +18,7 @@ rclpy = pytest.importorskip("rclpy", reason="ROS 2 (rclpy) is installed by `make
 
 from rclpy.executors import SingleThreadedExecutor  # noqa: E402
 
-from knee_contact.bag import TOPIC_JOINTS, read_run  # noqa: E402
+from knee_contact.bag import TOPIC_CONTACT, TOPIC_JOINTS, read_run  # noqa: E402
 from knee_contact.config import load_config  # noqa: E402
 from knee_contact.ros.orchestrate import DomainReservation  # noqa: E402
 from knee_contact.service import LoadService  # noqa: E402
@@ -244,7 +244,7 @@ def test_dynamics_survives_a_contact_node_restart_with_the_same_trajectory(env, 
 @pytest.mark.parametrize("mode", ["service", "model"])
 def test_full_run_over_ros_is_recorded_and_matches_in_process(env, tmp_path, small, mode):
     from knee_contact.backends import make_backend, run_gait
-    from knee_contact.dynamics import simulate
+    from knee_contact.dynamics import GaitSimulation, simulate
 
     cfg, cfg_file, model = small
     svc, topic = f"/test_run_{mode}/compute_loads", f"/test_run_{mode}/model"
@@ -267,7 +267,8 @@ def test_full_run_over_ros_is_recorded_and_matches_in_process(env, tmp_path, sma
     for name, n in rec.info["published"].items():
         if name != "/clock":
             assert rec.counts[name] == n == 1001
-    traj = simulate(make_backend(cfg, "kriging", model), run_gait(cfg), cfg.dynamics)
+    backend = make_backend(cfg, "kriging", model)
+    traj = simulate(backend, run_gait(cfg), cfg.dynamics)
     if mode == "model":
         # The same backend, built from the published files, in the same process as the
         # integrator: the trajectory is the in-process one.
@@ -275,10 +276,20 @@ def test_full_run_over_ros_is_recorded_and_matches_in_process(env, tmp_path, sma
         assert rec.info["service_calls"] == 0
         assert rec.info["model_sha256"] and rec.info["model_bytes"] > 0
         return
-    # Same equations, same integrator; only the start's equilibrium solve differs (over the
-    # service it starts from a bisection), which moves the solver's steps by nanometres.
-    assert np.sqrt(np.mean((rec.y - traj.y) ** 2)) < 1e-6
-    assert np.sqrt(np.mean((rec.fy - traj.fy) ** 2)) < 0.05  # ~4e7 N/m x 1 nm
+    # The transport changes nothing: from the start state the ROS run recorded, the same
+    # backend in process gives the recorded trajectory (below 1e-9 m, the README's figure;
+    # it is in fact the same to round-off).
+    start = rec.info["initial_state"]
+    same = GaitSimulation(backend, run_gait(cfg), cfg.dynamics).run((start["x_t"], start["y_t"], 0.0, 0.0))
+    for key in ("x", "y"):
+        assert np.max(np.abs(getattr(rec, key) - getattr(same, key))) < 1e-12, key
+    assert np.max(np.abs(rec.fy - same.fy)) < 1e-6
+    # Each from its own start: over the service the equilibrium comes from a bisection, in
+    # process from Newton; they agree to round-off, but an adaptive integrator's step choices
+    # amplify a 1e-17 m start difference to about a nanometre (1.2 nm RMS measured here).
+    own = traj.info["initial_state"]
+    assert abs(own["x_t"] - start["x_t"]) < 1e-12 and abs(own["y_t"] - start["y_t"]) < 1e-12
+    assert np.sqrt(np.mean((rec.y - traj.y) ** 2)) < 5e-9
 
 
 def publish_joint_states(ros, count: int) -> None:
@@ -344,7 +355,8 @@ def test_replay_republishes_the_bag(ros, env, tmp_path):
     s3 = n.create_subscription(WrenchStamped, TOPIC_APPLIED, lambda m: got_aw.append(m), RELIABLE_ALL)
     s4 = n.create_subscription(String, TOPIC_INFO, lambda m: got_info.append(m.data), LATCHED)
     p = Proc([sys.executable, "-m", "knee_contact.cli", "replay", str(tmp_path / "bag"), "--rate", "0",
-              "--wait-subscribers", "1"], env, tmp_path / "replay.log")
+              "--wait-subscribers", "1", "--wait-topics", f"{TOPIC_JOINTS},{TOPIC_CONTACT},{TOPIC_APPLIED}"],
+             env, tmp_path / "replay.log")
     try:
         deadline = time.monotonic() + 60
         while (min(len(got_js), len(got_cw), len(got_aw)) < 201 or not got_info) and time.monotonic() < deadline:
@@ -356,6 +368,50 @@ def test_replay_republishes_the_bag(ros, env, tmp_path):
             n.destroy_subscription(sub)
     assert np.array_equal(got_js, tr.y) and np.array_equal(got_cw, tr.fy)
     assert len(got_aw) == 201 and json.loads(got_info[0])["backend"] == "test"
+
+
+def test_replay_waits_for_any_topic_or_the_named_ones(ros, env, tmp_path, cli):
+    """One subscriber on one topic (as `ros2 topic echo /knee/joint_states`) starts a replay."""
+    from sensor_msgs.msg import JointState
+
+    from knee_contact.bag import write_trajectory
+    from knee_contact.dynamics import Trajectory
+    from knee_contact.ros.common import RELIABLE_ALL
+
+    t = np.linspace(0, 0.05, 51)
+    tr = Trajectory(t, 0 * t, 0.02 - 1e-4 * t, 0 * t, 0 * t, 0 * t, 0 * t, 0 * t, 1000 * t, 0 * t, 0 * t, 0 * t, {})
+    write_trajectory(tmp_path / "bag", tr, {"backend": "test"})
+    cfg = tmp_path / "c.yaml"
+    cfg.write_text("ros:\n  startup_timeout_s: 20\n")
+    n, ex = ros
+    got = []
+    sub = n.create_subscription(JointState, TOPIC_JOINTS, lambda m: got.append(m.position[1]), RELIABLE_ALL)
+    with open(tmp_path / "out.json", "w") as out, open(tmp_path / "err.log", "w") as err:
+        p = subprocess.Popen([sys.executable, "-m", "knee_contact.cli", "replay", str(tmp_path / "bag"), "--rate",
+                              "0", "--wait-subscribers", "1", "--config", str(cfg), "--json"],
+                             stdout=out, stderr=err, env=env, stdin=subprocess.DEVNULL)
+        try:
+            deadline = time.monotonic() + 30
+            while len(got) < 51 and time.monotonic() < deadline:
+                ex.spin_once(timeout_sec=0.05)
+            assert p.wait(timeout=30) == 0, (tmp_path / "err.log").read_text()
+        finally:
+            if p.poll() is None:
+                p.kill()
+                p.wait()
+    try:
+        assert np.array_equal(got, tr.y)
+        res = json.loads((tmp_path / "out.json").read_text())  # stdout is the JSON alone
+        assert res["published"][TOPIC_JOINTS] == 51 and res["waited_for"]["topics"] == "any"
+        # Named topics: nobody listens on the contact wrench, so the replay gives up (exit 5).
+        cfg.write_text("ros:\n  startup_timeout_s: 1.5\n")
+        r = cli("replay", str(tmp_path / "bag"), "--wait-subscribers", "1", "--wait-topics", TOPIC_CONTACT,
+                "--config", str(cfg))
+        assert r.code == 5 and f"on each of {TOPIC_CONTACT} after 1.5 s" in r.err, r.err
+        r = cli("replay", str(tmp_path / "bag"), "--wait-topics", "/knee/nope")
+        assert r.code == 2 and "'/knee/nope' is not a topic of bag" in r.err, r.err
+    finally:
+        n.destroy_subscription(sub)
 
 
 def test_ament_index_layout_for_ros2_run():
