@@ -126,13 +126,18 @@ def build_parser() -> argparse.ArgumentParser:
 
     p = sub.add_parser("demo", help="the EF-versus-surrogate comparison over ROS 2 (run by `make demo`)",
                        description="Build or reuse the surrogate; for EF and each surrogate start "
-                                   "contact_node, recorder_node and dynamics_node as processes on a private "
-                                   "ROS domain; compare the bags (comparison.png/.json) and write report.md.")
+                                   "contact_node, then per contact mode recorder_node and dynamics_node, as "
+                                   "processes on a private ROS domain; compare the bags of the first mode "
+                                   "(comparison.png/.json) and write report.md with both modes side by side.")
     p.add_argument("--out", metavar="DIR", help="new output directory (default out/demo-<date-time>)")
     p.add_argument("--model", metavar="DIR", help="surrogate model directory (default: out/model, reused "
                                                   "when its config matches)")
     p.add_argument("--backends", default="ef,kriging,polyfourier",
                    help="comma-separated backends to run (default: ef,kriging,polyfourier)")
+    p.add_argument("--modes", default="model,service",
+                   help="comma-separated contact modes of dynamics_node, the first one compared "
+                        "(default: model,service; 'model' evaluates the published model in process, "
+                        "'service' asks the contact node for every evaluation)")
     _common(p)
     p.set_defaults(func=cmd_demo)
 
@@ -350,7 +355,7 @@ def cmd_export(args: argparse.Namespace) -> None:
 
 
 def cmd_demo(args: argparse.Namespace) -> None:
-    from .ros.orchestrate import BACKENDS, run_demo
+    from .ros.orchestrate import BACKENDS, MODES, run_demo
 
     cfg = _load(args)
     backends = tuple(b.strip() for b in args.backends.split(",") if b.strip())
@@ -358,9 +363,12 @@ def cmd_demo(args: argparse.Namespace) -> None:
     if bad or not backends:
         raise KneeContactError(f"--backends {args.backends!r}: expected a comma-separated subset of "
                                f"{', '.join(BACKENDS)}")
+    modes = tuple(m.strip() for m in args.modes.split(",") if m.strip())
+    if not modes or any(m not in MODES for m in modes) or len(set(modes)) != len(modes):
+        raise KneeContactError(f"--modes {args.modes!r}: expected a comma-separated subset of {', '.join(MODES)}")
     say = (lambda m: print(m, file=sys.stderr, flush=True)) if args.json else (lambda m: print(m, flush=True))
     res = run_demo(cfg, args.config, Path(args.out) if args.out else None,
-                   Path(args.model) if args.model else None, backends, say=say)
+                   Path(args.model) if args.model else None, backends, say=say, modes=modes)
     if args.json:
         print(json.dumps(res, indent=2, default=float))
     else:

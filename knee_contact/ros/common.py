@@ -2,8 +2,12 @@
 
 from __future__ import annotations
 
+import faulthandler
+import os
 import signal
 import sys
+import threading
+import time
 from collections.abc import Callable
 
 import rclpy
@@ -48,9 +52,32 @@ class StopFlag:
         self.signal = signum
 
 
+# Seconds a node may take to shut down once its work is done (rclpy teardown, DDS threads).
+EXIT_GRACE_S = 5.0
+
+
+def exit_watchdog(code: int, grace_s: float = EXIT_GRACE_S) -> None:
+    """Make the process end within ``grace_s`` from now, whatever the shutdown of rclpy or
+    the DDS layer does: past it, every thread's stack goes to stderr (the node's log) and
+    the process exits with ``code``. A C-level faulthandler timer backs this up in case the
+    hang holds the GIL (it exits with status 1)."""
+    def bite() -> None:
+        time.sleep(grace_s)
+        print(f"[WARN] still shutting down {grace_s:g} s after the work was done (exit status {code}); "
+              "every thread's stack:", file=sys.stderr, flush=True)
+        faulthandler.dump_traceback(file=sys.stderr, all_threads=True)
+        sys.stdout.flush()
+        sys.stderr.flush()
+        os._exit(code)
+
+    threading.Thread(target=bite, name="exit_watchdog", daemon=True).start()
+    faulthandler.dump_traceback_later(2 * grace_s, exit=True, file=sys.stderr)
+
+
 def run_node(make: Callable[[], Node], loop: Callable[[Node, StopFlag], int] | None = None,
              argv: list[str] | None = None) -> int:
-    """Init rclpy without its signal handlers, build the node, spin until stopped."""
+    """Init rclpy without its signal handlers, build the node, spin until stopped. Run as a
+    program (``argv`` None), the process then ends within EXIT_GRACE_S (exit_watchdog)."""
     from rclpy.signals import SignalHandlerOptions
 
     rclpy.init(args=argv if argv is not None else sys.argv, signal_handler_options=SignalHandlerOptions.NO)
@@ -78,7 +105,15 @@ def run_node(make: Callable[[], Node], loop: Callable[[Node, StopFlag], int] | N
             print(f"[FATAL] {type(e).__name__}: {e}", file=sys.stderr, flush=True)
         code = 2
     finally:
+        if argv is None:
+            exit_watchdog(code)
         if node is not None:
             node.destroy_node()
         rclpy.try_shutdown()
+    if argv is None:
+        # Interpreter teardown joins whatever threads the middleware left; nothing of ours
+        # is left to write (bags are finalised by now), so end here.
+        sys.stdout.flush()
+        sys.stderr.flush()
+        os._exit(code)
     return code

@@ -130,48 +130,76 @@ def wait_log(node: NodeProcess, text: str, timeout: float) -> None:
     raise OrchestrationError(f"{node.name} not ready after {timeout:g} s:\n{node.tail()}")
 
 
+MODES = ("model", "service")
+
+
+def _finished(node: NodeProcess, timeout: float) -> int | None:
+    """The node's exit status, or None if it is still running after ``timeout``."""
+    try:
+        return node.proc.wait(timeout=timeout)
+    except subprocess.TimeoutExpired:
+        return None
+
+
 def run_backend(backend: str, cfg_file: str, model_dir: Path, bags: Path, logs: Path, domain_id: int,
-                timeout: float, say) -> dict[str, Any]:
-    """contact_node + recorder_node + dynamics_node for one backend; the recorded bag."""
+                timeout: float, say, modes: tuple[str, ...] = MODES) -> dict[str, Any]:
+    """One contact_node for ``backend``; per contact mode a recorder_node and a dynamics_node.
+
+    Returns the runs by mode, each with its bag, the message counts (published = recorded,
+    checked) and dynamics_node's figures; ``warnings`` lists nodes that had done their work
+    (verified in the bag) but had to be stopped.
+    """
     env = ros_env(domain_id, logs)
-    bag = bags / backend
     nodes: list[NodeProcess] = []
     t0 = time.monotonic()
+    runs: dict[str, Any] = {}
+    warnings: list[str] = []
     try:
         contact = start_node("contact_node", f"{backend} contact_node",
                              {"backend": backend, "model_dir": str(model_dir), "config_file": cfg_file},
                              env, logs / f"{backend}_contact_node.log")
         nodes.append(contact)
-        recorder = start_node("recorder_node", f"{backend} recorder_node", {"output_bag": str(bag)}, env,
-                              logs / f"{backend}_recorder_node.log")
-        nodes.append(recorder)
-        # All three start together (their imports overlap); dynamics_node itself waits for
-        # the service and for the recorder to subscribe.
-        dyn = start_node("dynamics_node", f"{backend} dynamics_node",
-                         {"config_file": cfg_file, "wait_for_subscribers": 1}, env,
-                         logs / f"{backend}_dynamics_node.log")
-        nodes.append(dyn)
-        wait_log(contact, "serving", timeout)
-        wait_log(recorder, "recording to", timeout)
-        say(f"[{backend}] contact_node and recorder_node up ({time.monotonic() - t0:.1f} s); integrating")
-        deadline = time.monotonic() + timeout * 20
-        while (code := dyn.proc.poll()) is None:
-            # The recorder may finish first (status 0: it holds every announced sample).
-            for n in (contact, recorder):
-                rc = n.proc.poll()
-                if rc is not None and (n is contact or rc != 0):
-                    raise OrchestrationError(f"{n.name} exited with status {rc} during the run:\n{n.tail()}")
-            if time.monotonic() > deadline:
-                raise OrchestrationError(f"{dyn.name} still running after {timeout * 20:g} s:\n{dyn.tail()}")
-            time.sleep(0.05)
-        if code != 0:
-            raise OrchestrationError(f"{dyn.name} exited with status {code}:\n{dyn.tail()}")
-        try:
-            rcode = recorder.proc.wait(timeout=timeout)
-        except subprocess.TimeoutExpired:
-            raise OrchestrationError(f"{recorder.name} did not finish:\n{recorder.tail()}") from None
-        if rcode != 0:
-            raise OrchestrationError(f"{recorder.name} exited with status {rcode}:\n{recorder.tail()}")
+        for mode in modes:
+            t1 = time.monotonic()
+            tag = backend if mode == modes[0] else f"{backend}_{mode}"
+            bag = bags / tag
+            recorder = start_node("recorder_node", f"{tag} recorder_node", {"output_bag": str(bag)}, env,
+                                  logs / f"{tag}_recorder_node.log")
+            nodes.append(recorder)
+            # Started together (their imports overlap); dynamics_node itself waits for the
+            # contact node and for the recorder to subscribe.
+            dyn = start_node("dynamics_node", f"{tag} dynamics_node",
+                             {"config_file": cfg_file, "wait_for_subscribers": 1, "contact_mode": mode}, env,
+                             logs / f"{tag}_dynamics_node.log")
+            nodes.append(dyn)
+            wait_log(contact, "serving", timeout)
+            wait_log(recorder, "recording to", timeout)
+            say(f"[{backend}, {mode}] nodes up ({time.monotonic() - t1:.1f} s); integrating")
+            deadline = time.monotonic() + timeout * 20
+            while (code := dyn.proc.poll()) is None:
+                # The recorder may finish first (status 0: it holds every announced sample).
+                for n in (contact, recorder):
+                    rc = n.proc.poll()
+                    if rc is not None and (n is contact or rc != 0):
+                        raise OrchestrationError(f"{n.name} exited with status {rc} during the run:\n{n.tail()}")
+                if time.monotonic() > deadline:
+                    raise OrchestrationError(f"{dyn.name} still running after {timeout * 20:g} s:\n{dyn.tail()}")
+                time.sleep(0.05)
+            if code != 0:
+                raise OrchestrationError(f"{dyn.name} exited with status {code}:\n{dyn.tail()}")
+            rcode = _finished(recorder, timeout)
+            if rcode is None:
+                # Its work may be done (the bag finalised and complete) while it lingers in
+                # shutdown: judge it by its data, stop it, and report it.
+                if "bag finalised" not in recorder.tail(5):
+                    raise OrchestrationError(f"{recorder.name} did not finish:\n{recorder.tail()}")
+                recorder.stop(timeout=5.0)
+                warnings.append(f"{recorder.name} finalised its bag but had not exited {timeout:g} s later; "
+                                f"stopped (its log: {recorder.log.name})")
+                say(f"warning: {warnings[-1]}")
+            elif rcode != 0:
+                raise OrchestrationError(f"{recorder.name} exited with status {rcode}:\n{recorder.tail()}")
+            runs[mode] = _checked_run(backend, mode, bag, t1, say)
         if contact.stop() not in (0, -signal.SIGINT):
             raise OrchestrationError(f"{contact.name} exited with status {contact.proc.returncode}:\n"
                                      f"{contact.tail()}")
@@ -179,18 +207,25 @@ def run_backend(backend: str, cfg_file: str, model_dir: Path, bags: Path, logs: 
         for n in nodes:
             n.stop(timeout=5.0)
         raise
+    out = {**runs[modes[0]], "modes": runs, "warnings": warnings, "wall_s": time.monotonic() - t0}
+    return out
+
+
+def _checked_run(backend: str, mode: str, bag: Path, t0: float, say) -> dict[str, Any]:
+    """A run's bag, checked: every published message recorded."""
     rec = read_run(bag)
     published = rec.info.get("published", {})
     recorded = {t: rec.counts.get(t, 0) for t in (TOPIC_JOINTS, TOPIC_CONTACT, TOPIC_APPLIED)}
     complete = all(published.get(t) == n for t, n in recorded.items())
-    say(f"[{backend}] done in {time.monotonic() - t0:.1f} s: {rec.info.get('cpu_s', 0):.3f} s CPU in "
-        f"dynamics_node, {rec.info.get('service_calls')} service calls; recorded {recorded[TOPIC_JOINTS]} of "
-        f"{published.get(TOPIC_JOINTS)} samples per topic")
+    say(f"[{backend}, {mode}] done in {time.monotonic() - t0:.1f} s: integration {rec.info.get('wall_s', 0):.3f} s "
+        f"wall, {rec.info.get('cpu_s', 0):.3f} s CPU in dynamics_node, {rec.info.get('service_calls')} service "
+        f"calls; recorded {recorded[TOPIC_JOINTS]} of {published.get(TOPIC_JOINTS)} samples per topic")
     if not complete:
-        raise OrchestrationError(f"[{backend}] messages lost: published {published}, recorded {recorded}")
-    return {"bag": str(bag), "published": {t: published.get(t) for t in recorded}, "recorded": recorded,
-            "cpu_s": rec.info.get("cpu_s"), "wall_s": time.monotonic() - t0,
-            "service_calls": rec.info.get("service_calls"), "in_domain": rec.info.get("in_domain")}
+        raise OrchestrationError(f"[{backend}, {mode}] messages lost: published {published}, recorded {recorded}")
+    return {"bag": str(bag), "contact_mode": mode, "published": {t: published.get(t) for t in recorded},
+            "recorded": recorded, "cpu_s": rec.info.get("cpu_s"), "integration_wall_s": rec.info.get("wall_s"),
+            "run_wall_s": time.monotonic() - t0, "service_calls": rec.info.get("service_calls"),
+            "in_domain": rec.info.get("in_domain"), "model_sha256": rec.info.get("model_sha256", "")}
 
 
 def new_out_dir(out: Path | None) -> Path:
@@ -204,7 +239,9 @@ def new_out_dir(out: Path | None) -> Path:
 
 
 def run_demo(cfg: Config, cfg_file: str | None, out: Path | None, model_dir: Path | None = None,
-             backends: tuple[str, ...] = BACKENDS, say=print) -> dict[str, Any]:
+             backends: tuple[str, ...] = BACKENDS, say=print, modes: tuple[str, ...] = MODES) -> dict[str, Any]:
+    """Every backend over ROS in each contact mode (the first mode's bags are compared),
+    checked against the same backend in process; demo.json and report.md in ``out``."""
     from ..backends import make_backend, run_gait
     from ..compare import compare, compare_records
     from ..dynamics import simulate
@@ -228,19 +265,25 @@ def run_demo(cfg: Config, cfg_file: str | None, out: Path | None, model_dir: Pat
         domain = res.domain_id
         say(f"ROS_DOMAIN_ID={domain}, discovery on localhost only; logs in {logs}")
         for b in backends:
-            ros_runs[b] = run_backend(b, cfg_path, model_dir, bags, logs, domain, cfg.ros.startup_timeout_s, say)
+            ros_runs[b] = run_backend(b, cfg_path, model_dir, bags, logs, domain, cfg.ros.startup_timeout_s, say,
+                                      modes)
 
     # The same backend in process: the ROS transport must not change the trajectory.
     gait = run_gait(cfg)
     for b in backends:
         traj = simulate(make_backend(cfg, b, model_dir), gait, cfg.dynamics)
-        c = compare_records(traj, read_run(ros_runs[b]["bag"]))
-        ros_runs[b]["vs_in_process"] = {"rms": c["rms"], "in_process_cpu_s": traj.info["cpu_s"]}
-        say(f"[{b}] ROS vs in process: RMS y_t {c['rms']['y_t'] * 1e6:.4f} um, x_t {c['rms']['x_t'] * 1e6:.4f} um")
+        for mode, run in ros_runs[b]["modes"].items():
+            c = compare_records(traj, read_run(run["bag"]))
+            run["vs_in_process"] = {"rms": c["rms"], "in_process_cpu_s": traj.info["cpu_s"],
+                                    "in_process_wall_s": traj.info["wall_s"]}
+            say(f"[{b}, {mode}] ROS vs in process: RMS y_t {c['rms']['y_t'] * 1e6:.4f} um, "
+                f"x_t {c['rms']['x_t'] * 1e6:.4f} um")
+        ros_runs[b]["vs_in_process"] = ros_runs[b]["modes"][modes[0]]["vs_in_process"]
     ref = ros_runs.get("ef", {}).get("bag")
     others = [ros_runs[b]["bag"] for b in backends if b != "ef"]
     comparison = compare(ref, others, out) if ref and others else {}
     result = {"out": str(out), "model_dir": str(model_dir), "domain_id": domain, "runs": ros_runs,
+              "modes": list(modes), "warnings": [w for r in ros_runs.values() for w in r["warnings"]],
               "comparison": comparison, "surrogate": {k: rep.get(k) for k in ("holdout", "wall_s", "reused")},
               "wall_s": time.monotonic() - t0}
     (out / "demo.json").write_text(json.dumps(result, indent=2, default=float))
@@ -264,19 +307,19 @@ def _setup_line(cfg: Config) -> str:
 
 def report_markdown(res: dict[str, Any], cfg: Config) -> str:
     cmp_runs = {Path(r["bag"]).name: r for r in res.get("comparison", {}).get("runs", [])}
-    ef = res["runs"].get("ef", {})
+    runs = res["runs"]
+    modes = list(res.get("modes") or MODES)
     lines = ["# knee_contact: EF versus surrogates over ROS 2", "",
-             f"{_setup_line(cfg)}, {cfg.dynamics.method} integrator, rtol {cfg.dynamics.rtol:g}. "
-             "Every force evaluation of each run went over the ComputeLoads service; the bags were written "
-             "by recorder_node.", "",
-             "| backend | RMS x_t (um) | RMS y_t (um) | RMS F_x (N) | RMS F_y (N) | max F_y (N) | "
-             "CPU dynamics_node (s) | CPU in process (s) | EF/backend CPU, in process |",
-             "|---|---|---|---|---|---|---|---|---|"]
-    ef_cpu = ef.get("vs_in_process", {}).get("in_process_cpu_s")
-    for b, r in res["runs"].items():
+             f"{_setup_line(cfg)}, {cfg.dynamics.method} integrator, rtol {cfg.dynamics.rtol:g}. Each backend ran "
+             f"over ROS in {len(modes)} contact mode(s): " + "; ".join(
+                 {"model": "`model` (dynamics_node checked the contact node's published model and evaluated it "
+                           "in its own process)",
+                  "service": "`service` (every force evaluation was one ComputeLoads request)"}[m] for m in modes)
+             + f". The bags were written by recorder_node; the accuracy is that of the `{modes[0]}` runs.", "",
+             "| backend | RMS x_t (um) | RMS y_t (um) | RMS F_x (N) | RMS F_y (N) | max F_y (N) |",
+             "|---|---|---|---|---|---|"]
+    for b in runs:
         c = cmp_runs.get(b)
-        inproc = r.get("vs_in_process", {}).get("in_process_cpu_s")
-        ratio = f"{ef_cpu / inproc:.0f}x" if ef_cpu and inproc and b != "ef" else "-"
         if c:
             rms, mx = c["rms"], c["max"]
             acc = (f"{rms['x_t'] * 1e6:.2f} | {rms['y_t'] * 1e6:.3f} | {rms['fx']:.3f} | {rms['fy']:.3f} | "
@@ -285,16 +328,42 @@ def report_markdown(res: dict[str, Any], cfg: Config) -> str:
             acc = "reference | reference | reference | reference | reference"
         else:  # without an EF run there is nothing to measure a surrogate against
             acc = "- | - | - | - | -"
-        lines.append(f"| {b} | {acc} | {r['cpu_s']:.3f} | {inproc:.3f} | {ratio} |")
-    lines += ["", "Messages (published = recorded, checked):", ""]
-    for b, r in res["runs"].items():
-        lines.append(f"- {b}: {r['recorded']} ({r['service_calls']} service calls); ROS vs in process RMS "
-                     f"y_t {r['vs_in_process']['rms']['y_t'] * 1e6:.4f} um")
-    if "ef" not in res["runs"]:
+        lines.append(f"| {b} | {acc} |")
+
+    def cell(wall: float | None, cpu: float | None) -> str:
+        return "-" if wall is None or cpu is None else f"{wall:.3f} / {cpu:.3f}"
+
+    lines += ["", "Integration of one cycle, wall / CPU (s), and the EF/backend wall ratio in each setting:", "",
+              "| backend | in process | " + " | ".join(f"ROS, `{m}` mode" for m in modes) + " |",
+              "|---|---|" + "---|" * len(modes)]
+    walls: dict[str, dict[str, float]] = {}
+    for b, r in runs.items():
+        v = r["modes"][modes[0]]["vs_in_process"]
+        walls[b] = {"in process": v["in_process_wall_s"]}
+        row = [cell(v["in_process_wall_s"], v["in_process_cpu_s"])]
+        for m in modes:
+            run = r["modes"][m]
+            walls[b][m] = run["integration_wall_s"]
+            calls = f" ({run['service_calls']} calls)" if run.get("service_calls") else ""
+            row.append(cell(run["integration_wall_s"], run["cpu_s"]) + calls)
+        lines.append(f"| {b} | " + " | ".join(row) + " |")
+    if "ef" in walls:
+        for b in runs:
+            if b != "ef":
+                ratios = [f"{walls['ef'][k] / walls[b][k]:.0f}x" if walls[b][k] else "-"
+                          for k in ("in process", *modes)]
+                lines.append(f"| EF / {b} | " + " | ".join(ratios) + " |")
+    lines += ["", "Messages (published = recorded, checked for every run):", ""]
+    for b, r in runs.items():
+        for m, run in r["modes"].items():
+            lines.append(f"- {b}, `{m}`: {run['recorded']} ({run['service_calls']} service calls); ROS vs in "
+                         f"process RMS y_t {run['vs_in_process']['rms']['y_t'] * 1e6:.4f} um")
+    if res.get("warnings"):
+        lines += ["", "Warnings (the data were verified complete; the demo did not fail on them):", ""]
+        lines += [f"- {w}" for w in res["warnings"]]
+    if "ef" not in runs:
         lines += ["", "EF was not run (--backends), so the surrogates' errors are not measured."]
     if res.get("comparison"):
         lines += ["", "![comparison](comparison.png)"]
     lines.append("")
     return "\n".join(lines)
-
-
