@@ -1,11 +1,13 @@
 #!/usr/bin/env python3
 """Load benchmark: one contact_node per backend, N concurrent client processes.
 
-Each client sends ``--requests`` batches of poses, waits for each answer (time-out
+Each client (knee_contact.ros.client.LoadsClient) sends ``--requests`` batches of poses,
+re-sends one left unanswered (after 0.25 s, then twice as long each time, for up to
 ``--timeout``), and checks every answer against the same backend in its own process
 (bitwise: the same code on the same inputs). Prints JSON per backend and N: requests
-sent, answered, wrong (must be 0), lost (unanswered, must be 0), refused, latency median
-and p99, poses per second, and the contact node's peak RSS (VmHWM).
+sent, answered, wrong (must be 0), lost (never answered, must be 0), retried (requests
+sent again), refused, latency median and p99, poses per second, the contact node's peak
+RSS (VmHWM) and the responses it logged as not delivered (dropped by the middleware).
 Run: .venv/bin/python bench/load.py [--clients 1,4,16] [--model DIR]
 """
 
@@ -25,42 +27,41 @@ from pathlib import Path
 def worker(service: str, backend: str, model: str, requests: int, batch: int, seed: int, timeout: float) -> None:
     import numpy as np
     import rclpy
-    from rclpy.executors import SingleThreadedExecutor
 
     from knee_contact.config import load_config
+    from knee_contact.ros.client import LoadsClient, ServiceError
     from knee_contact.service import OUTPUTS, LoadService
     from knee_contact_interfaces.srv import ComputeLoads
 
     ref = LoadService(load_config(), backend, model or None)
     rclpy.init()
     node = rclpy.create_node(f"load_client_{seed}")
-    ex = SingleThreadedExecutor()
-    ex.add_node(node)
-    from knee_contact.ros.common import SERVICE_QOS
-
-    cli = node.create_client(ComputeLoads, service, qos_profile=SERVICE_QOS)
-    if not cli.wait_for_service(timeout_sec=60):
+    # The package's client: an unanswered request is sent again after 0.25 s, then after
+    # twice as long each time (at most 10 s), for up to ``timeout`` in all.
+    client = LoadsClient(node, service, timeout_s=min(10.0, timeout), retry_s=timeout)
+    if not client.wait(60):
         print(json.dumps({"error": "service not found"}))
         return
+    from knee_contact.ros.convert import float_array
+
     rng = np.random.default_rng(seed)
-    out = {"sent": 0, "answered": 0, "wrong": 0, "lost": 0, "refused": 0, "latency_s": [], "poses": 0}
+    out = {"sent": 0, "answered": 0, "wrong": 0, "lost": 0, "refused": 0, "retried": 0, "latency_s": [],
+           "poses": 0}
     for _ in range(requests):
         x = rng.uniform(-5e-3, 2e-3, batch)
         z = np.radians(rng.uniform(0, 60, batch))
         y = np.full(batch, 0.0199) + rng.uniform(-1e-4, 1e-4, batch)
+        req = ComputeLoads.Request()
+        req.x_t, req.y_t, req.z_r = float_array(x), float_array(y), float_array(z)
         t0 = time.perf_counter()
-        fut = cli.call_async(ComputeLoads.Request(x_t=x, y_t=y, z_r=z))
         out["sent"] += 1
-        deadline = time.monotonic() + timeout
-        while not fut.done() and time.monotonic() < deadline:
-            ex.spin_once(timeout_sec=max(0.0, deadline - time.monotonic()))
-        if not fut.done():
-            cli.remove_pending_request(fut)
-            out["lost"] += 1
+        try:
+            r = client.call(req)
+        except ServiceError:
+            out["lost"] += 1  # never answered within ``timeout``, re-sends included
             continue
         out["latency_s"].append(time.perf_counter() - t0)
         out["answered"] += 1
-        r = fut.result()
         expect = ref.compute(x, y, z)
         if r.success != expect.success:
             out["wrong"] += 1
@@ -70,6 +71,7 @@ def worker(service: str, backend: str, model: str, requests: int, batch: int, se
             out["wrong"] += 1
         else:
             out["poses"] += batch
+    out["retried"] = client.retries
     node.destroy_node()
     rclpy.try_shutdown()
     print(json.dumps(out))
@@ -129,13 +131,14 @@ def main() -> None:
                     wall = time.perf_counter() - t0
                     lat = sorted(x for o in outs for x in o.get("latency_s", []))
                     tot = {k: sum(o.get(k, 0) for o in outs) for k in ("sent", "answered", "wrong", "lost",
-                                                                       "refused", "poses")}
+                                                                       "retried", "refused", "poses")}
                     results.append({
                         "backend": backend, "clients": n, "batch": batch, **tot,
                         "latency_median_ms": statistics.median(lat) * 1e3 if lat else None,
                         "latency_p99_ms": lat[min(len(lat) - 1, int(0.99 * len(lat)))] * 1e3 if lat else None,
                         "poses_per_s": tot["poses"] / wall, "wall_s": wall,
                         "contact_node_peak_rss_mb": peak_rss_mb(node.proc.pid),
+                        "dropped_responses_logged": node.log.read_text(errors="replace").count("not delivered"),
                         "errors": [o["error"] for o in outs if "error" in o]})
             finally:
                 node.stop()
