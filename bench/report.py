@@ -81,12 +81,18 @@ def benchmarks_table(ef: Sequence[dict], sur: Sequence[dict], sim: Sequence[dict
                   " / ".join(runs(sim, f"{b}_speedup", ".0f", suffix="x") for b in ("kriging", "polyfourier")),
                   ">= 100x"]]
     if ros:
-        rows += [["`bench/ros.py`", "`kriging_ros_wall_s` (surrogate cycle, forces over the service)",
-                  runs(ros, "kriging_ros_wall_s", ".2f", suffix=" s"), "<= 10 s"],
-                 ["", "`service_round_trip_median_ms` (one pose, Kriging)",
-                  runs(ros, "service_round_trip_median_ms", ".2f", suffix=" ms"), ""],
-                 ["", "`ef_ros_over_in_process` (EF cycle over ROS / in process, wall)",
-                  runs(ros, "ef_ros_over_in_process", ".2f", suffix="x"), "<= 1.5x"]]
+        rows += [["`bench/ros.py`", "`model.kriging.wall_s` / `in_process.kriging.wall_s` (Kriging cycle, "
+                  "model mode)", runs(ros, "ratios.model_kriging_over_in_process", ".2f", suffix="x"), "<= 2x"],
+                 ["", "`model.ef.wall_s` / `model.kriging.wall_s` (EF/Kriging over ROS, model mode)",
+                  runs(ros, "ratios.model_ef_over_kriging", ".0f", suffix="x"), ">= 100x"],
+                 ["", "`service.ef.wall_s` / `in_process.ef.wall_s` (EF cycle, service mode)",
+                  runs(ros, "ratios.service_ef_over_in_process", ".2f", suffix="x"), "<= 1.5x"],
+                 ["", "`service.kriging.wall_s` (Kriging cycle, one request per evaluation)",
+                  runs(ros, "service.kriging.wall_s", ".2f", suffix=" s"), "<= 10 s"],
+                 ["", "`round_trip_median_ms` (one pose, Kriging)",
+                  runs(ros, "round_trip_median_ms", ".2f", suffix=" ms"), ""],
+                 ["", "`batch.5000.poses_per_s` / `in_process_batch_poses_per_s` (Kriging)",
+                  runs(ros, "ratios.batch_5000_over_in_process", ".2f", suffix="x"), ">= 0.8x"]]
     n = max(len(ef), len(sur), len(sim), len(ros))
     return table(["benchmark", "figure", f"measured ({n} run{'s' if n != 1 else ''})", "bar"], rows)
 
