@@ -146,6 +146,30 @@ def demo_table(demo: dict) -> str:
                   "CPU of one cycle, in process (s)", "EF / backend CPU"], rows)
 
 
+def demo_modes_table(demo: dict) -> str:
+    """The demo's integration wall / CPU per backend in process and in each contact mode."""
+    all_runs = demo.get("runs", {})
+    modes = demo.get("modes") or ["model", "service"]
+    names = {"ef": "EF", "kriging": "Kriging", "polyfourier": "poly-Fourier"}
+    rows, walls = [], {}
+    for b, r in all_runs.items():
+        w = {"in process": get(r, "vs_in_process.in_process_wall_s")}
+        row = [f"{fmt(w['in process'], '.3g')} / {fmt(get(r, 'vs_in_process.in_process_cpu_s'), '.3g')}"]
+        for m in modes:
+            w[m] = get(r, f"modes.{m}.integration_wall_s")
+            calls = get(r, f"modes.{m}.service_calls")
+            row.append(f"{fmt(w[m], '.3g')} / {fmt(get(r, f'modes.{m}.cpu_s'), '.3g')}"
+                       + (f" ({calls} calls)" if calls else ""))
+        walls[b] = w
+        rows.append([names.get(b, b), *row])
+    for b in all_runs:
+        if b != "ef" and "ef" in walls:
+            rows.append([f"EF / {names.get(b, b)}", *(
+                f"{walls['ef'][k] / walls[b][k]:.0f}x" if walls["ef"][k] and walls[b][k] else MISSING
+                for k in ("in process", *modes))])
+    return table(["integration wall / CPU (s)", "in process", *(f"ROS, {m} mode" for m in modes)], rows)
+
+
 def read_json(path: str | Path) -> dict:
     text = Path(path).read_text()
     try:
@@ -187,6 +211,7 @@ def main(argv: list[str] | None = None) -> int:
     sections: list[tuple[str, Callable[[], str]]] = []
     if args.demo:
         sections.append((f"Demo (`bench/report.py --demo {args.demo}`)", lambda: demo_table(read_json(args.demo))))
+        sections.append(("Demo, contact modes", lambda: demo_modes_table(read_json(args.demo))))
     if data["build"]:
         sections.append(("Surrogate build (`knee-contact build-surrogate --json`)", lambda: build_table(data["build"])))
     if args.load:
