@@ -67,6 +67,9 @@ surrogate:
     period: 2.0             # in scaled inputs (one period over the range), if not fitted
     fit_frequency: true     # choose each field's harmonic frequencies by leave-one-out error
     ridge: 1.0e-12
+    transition: auto        # auto: per field, also fit two pieces joined smoothly across a transition
+                            # line found by leave-one-out, kept if its leave-one-out error is lower; none
+    piece_degree: 5         # polynomial degree of each piece
 
 dynamics:
   # One gait cycle of the femoral component on the fixed insert (DESIGN.md section 5):

@@ -231,9 +231,14 @@ class PolyFourierConfig:
     period: float = 2.0
     fit_frequency: bool = True
     ridge: float = 1e-12
+    # Two polynomial pieces joined by a smooth step across a transition line, chosen per
+    # field by leave-one-out against the single global form ("auto"), or never ("none").
+    transition: Literal["auto", "none"] = "auto"
+    piece_degree: int = 5
 
     def validate(self, path: str = "surrogate.polyfourier") -> None:
         _require(0 <= self.poly_degree <= 8, f"{path}.poly_degree", self.poly_degree, "an integer in 0..8")
+        _require(1 <= self.piece_degree <= 8, f"{path}.piece_degree", self.piece_degree, "an integer in 1..8")
         _require(0 <= self.harmonics <= 8, f"{path}.harmonics", self.harmonics, "an integer in 0..8")
         _require(self.period > 0, f"{path}.period", self.period, "a positive period")
         _require(0 <= self.ridge < 1, f"{path}.ridge", self.ridge, "a value in [0, 1)")

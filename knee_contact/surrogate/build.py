@@ -202,6 +202,7 @@ def build_surrogate(cfg: Config, out: Path, *, rebuild: bool = False, progress: 
                       "n_range": [float(values["n"].min()), float(values["n"].max())],
                       "fy_range": [float(fy_s.min()), float(fy_s.max())]},
         "loo": loo,
+        "polyfourier_forms": {name: polyfourier_form(fams["polyfourier"][name], domain) for name in FIELDS},
         "holdout": holdout,
         "domain": {"x": list(domain.x), "z_r": list(domain.z_r)},
     }
@@ -221,6 +222,21 @@ def build_surrogate(cfg: Config, out: Path, *, rebuild: bool = False, progress: 
                      **{f"field.{k}": v for k, v in values.items()}, "field.x": px, "field.z_r": pz}
     save_model(out, meta, fams, sample_arrays)
     return {**report, "reused": False, "model_dir": str(out)}
+
+
+def polyfourier_form(model: PolyFourier, domain: Domain) -> dict[str, Any]:
+    """Which form a poly-Fourier field took, its transition line in pose units if blended
+    (flexion at the domain's middle x_t, slope d flexion / d x_t, width of the step)."""
+    d = model.describe()
+    out: dict[str, Any] = {"form": d["form"], "loo_rms": d["loo_rms"]}
+    if d["form"] == "blended":
+        c, s0, delta = (float(v) for v in model.blend)
+        hx, hz = 0.5 * (domain.x[1] - domain.x[0]), 0.5 * (domain.z_r[1] - domain.z_r[0])
+        cx, cz = 0.5 * (domain.x[0] + domain.x[1]), 0.5 * (domain.z_r[0] + domain.z_r[1])
+        out["transition"] = {"at_x_mm": cx * 1e3, "flexion_deg": math.degrees(cz + hz * s0),
+                             "slope_deg_per_mm": math.degrees(c * hz / hx) * 1e-3,
+                             "width_deg": math.degrees(delta * hz), "scaled": [c, s0, delta]}
+    return out
 
 
 def validate_holdout(cfg: Config, surrogates: dict[str, SurrogateContact], workers: int,
@@ -267,4 +283,4 @@ def _versions() -> dict[str, str]:
             "python": platform.python_version()}
 
 
-__all__ = ["build_surrogate", "design", "model_config_hash", "validate_holdout"]
+__all__ = ["build_surrogate", "design", "model_config_hash", "polyfourier_form", "validate_holdout"]

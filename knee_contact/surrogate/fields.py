@@ -233,6 +233,20 @@ class PolyFourier:
     exact leave-one-out error (PRESS) of the linear least-squares fit (a grid search over
     w in [0.5, 10] per input, refined by Nelder-Mead): the coefficients stay linear, the
     frequencies are the only nonlinear parameters. Without it, ``w = 2 pi / period``.
+
+    **Blended form** (``transition: auto``). A J-curve of several radii makes a field's
+    curvature jump along a line in (u, v) where contact passes from one arc to the next (a
+    line, not a fixed flexion, because the insert's dish tilts the contact normal with x_t).
+    No smooth global basis follows such a kink to a micrometre, so each field is also fitted
+    as two polynomial pieces of degree ``piece_degree`` joined by a smooth step::
+
+        y = (1 - w) P_1(u, v) + w P_2(u, v),   w = (1 + tanh((v - c u - s_0) / delta)) / 2
+
+    C-infinity everywhere, the two pieces themselves away from the line. The line (slope
+    ``c``, offset ``s_0``) and width ``delta`` come from the data: a grid search of the
+    exact leave-one-out error of the (linear) fit over them, refined by Nelder-Mead. The
+    field keeps the blended form only if its leave-one-out error is below the global
+    form's, so a smooth field (a single-radius implant) stays global.
     """
 
     kind = "polyfourier"
@@ -244,10 +258,27 @@ class PolyFourier:
 
         w = 2 * math.pi / self.options.period
         self.omega = np.array([w, w])
+        self.piece_exps = monomial_exponents(self.options.piece_degree)
+        self.form = "global"
+        self.blend = np.zeros(3)  # (c, s_0, delta) of the blended form
+        self.loo_rms = {"global": math.nan, "blended": math.nan}
 
     def basis(self, x: np.ndarray, omega: np.ndarray | None = None) -> np.ndarray:
-        """Basis matrix (n, p) at scaled inputs x (n, 2)."""
-        cols = [_monomials(x, self.exps)]
+        """Basis matrix (n, p) at scaled inputs x (n, 2), of this field's form."""
+        if self.form == "blended":
+            return self.blended_basis(x, self.blend)
+        return self.global_basis(x, omega)
+
+    def blended_basis(self, x: np.ndarray, blend: np.ndarray, mono: np.ndarray | None = None) -> np.ndarray:
+        """[(1 - w) B, w B] (n, 2 p) with B the piece monomials and w the smooth step."""
+        b = _monomials(x, self.piece_exps) if mono is None else mono
+        w = _step(x, blend)[0][:, None]
+        return np.concatenate([(1.0 - w) * b, w * b], axis=1)
+
+    def global_basis(self, x: np.ndarray, omega: np.ndarray | None = None,
+                     mono: np.ndarray | None = None) -> np.ndarray:
+        """Polynomial-plus-harmonics basis (n, p) of the global form."""
+        cols = [_monomials(x, self.exps) if mono is None else mono]
         wu, wv = self.omega if omega is None else omega
         for h in range(1, self.options.harmonics + 1):
             cu, su = np.cos(h * wu * x[:, 0]), np.sin(h * wu * x[:, 0])
@@ -256,6 +287,12 @@ class PolyFourier:
         return np.concatenate(cols, axis=1)
 
     def basis_gradient(self, x: np.ndarray, axis: int) -> np.ndarray:
+        if self.form == "blended":
+            b = _monomials(x, self.piece_exps)
+            db = _monomials_grad(x, self.piece_exps, axis)
+            w, dw = _step(x, self.blend)
+            w, dw = w[:, None], dw[axis][:, None]
+            return np.concatenate([(1.0 - w) * db - dw * b, w * db + dw * b], axis=1)
         cols = [_monomials_grad(x, self.exps, axis)]
         wu, wv = self.omega
         for h in range(1, self.options.harmonics + 1):
@@ -281,37 +318,98 @@ class PolyFourier:
             raise SurrogateError(f"polyfourier with {n_terms} terms needs more points, got {len(x)}")
         self.mean, self.std = float(y.mean()), float(y.std()) or 1.0
         yn = (y - self.mean) / self.std
+        self.form = "global"
         if self.options.fit_frequency and self.options.harmonics > 0:
             self.omega = self._best_frequency(x, yn)
-        self.coef, self._hat_diag, r = self._solve(self.basis(x), yn)
+        self.coef, self._hat_diag, r = self._solve(self.global_basis(x), yn)
         self._resid = r * self.std
+        self.loo_rms = {"global": self._loo_rms(), "blended": math.nan}
+        if self.options.transition == "auto":
+            blend = self._best_blend(x, yn)
+            if blend is not None:
+                coef, hat, r = self._solve(self.blended_basis(x, blend), yn)
+                loo = r / (1.0 - hat) * self.std
+                self.loo_rms["blended"] = float(np.sqrt(np.mean(loo**2)))
+                if self.loo_rms["blended"] < self.loo_rms["global"]:
+                    self.form, self.blend = "blended", blend
+                    self.coef, self._hat_diag, self._resid = coef, hat, r * self.std
         return self
+
+    def _loo_rms(self) -> float:
+        return float(np.sqrt(np.mean(self.leave_one_out() ** 2)))
+
+    def _blend_press(self, x: np.ndarray, yn: np.ndarray, blend: np.ndarray, mono: np.ndarray) -> float:
+        c, s0, delta = blend
+        if not (abs(c) <= 2.0 and abs(s0) <= 0.95 and 0.02 <= delta <= 0.5):
+            return math.inf
+        # Each piece needs points of its own on its side of the line, or the fit is
+        # a near-singular extrapolation whatever its leave-one-out score.
+        side = x[:, 1] - c * x[:, 0] > s0
+        if min(side.sum(), (~side).sum()) <= len(self.piece_exps):
+            return math.inf
+        try:
+            _, hat, r = self._solve(self.blended_basis(x, blend, mono), yn)
+        except (linalg.LinAlgError, ValueError):
+            return math.inf
+        return float(np.mean((r / np.maximum(1.0 - hat, 1e-9)) ** 2))
+
+    def _best_blend(self, x: np.ndarray, yn: np.ndarray) -> np.ndarray | None:
+        """(c, s_0, delta) of least leave-one-out error; None if no line leaves both
+        pieces enough points. A grid over the three, then Nelder-Mead from the best grid
+        point of each width (the error has several local minima in the width)."""
+        mono = _monomials(x, self.piece_exps)
+        widths = (0.03, 0.08, 0.2)
+        best_per_width = []
+        for d in widths:
+            scores = [(self._blend_press(x, yn, np.array([c, s0, d]), mono), c, s0)
+                      for c in np.linspace(-1.0, 1.0, 21) for s0 in np.linspace(-0.9, 0.9, 19)]
+            score, c, s0 = min(scores)
+            if math.isfinite(score):
+                best_per_width.append((score, np.array([c, s0, d])))
+        if not best_per_width:
+            return None
+
+        def obj(p: np.ndarray) -> float:
+            return self._blend_press(x, yn, np.array([p[0], p[1], math.exp(p[2])]), mono)
+
+        best_score, best = min(best_per_width, key=lambda t: t[0])
+        for _, start in best_per_width:
+            res = optimize.minimize(obj, np.array([start[0], start[1], math.log(start[2])]), method="Nelder-Mead",
+                                    options={"xatol": 1e-4, "fatol": 1e-12, "maxiter": 200})
+            if res.fun < best_score:
+                best_score, best = res.fun, np.array([res.x[0], res.x[1], math.exp(res.x[2])])
+        return best
 
     def _solve(self, a: np.ndarray, yn: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """Ridge-regularised least squares: coefficients, hat-matrix diagonal, residuals."""
         ata = a.T @ a
         lam = self.options.ridge * np.trace(ata) / a.shape[1]
-        m = ata + lam * np.eye(a.shape[1])
-        coef = linalg.solve(m, a.T @ yn, assume_a="pos")
-        hat = np.einsum("ij,ji->i", a, linalg.solve(m, a.T, assume_a="pos"))
+        ata[np.diag_indices_from(ata)] += lam
+        # Cholesky once; the hat diagonal is the column norms of L^-1 A^T (a search calls
+        # this thousands of times, so one triangular solve instead of a second full one).
+        low = linalg.cholesky(ata, lower=True, check_finite=False)
+        lat = linalg.solve_triangular(low, a.T, lower=True, check_finite=False)
+        coef = linalg.solve_triangular(low, lat @ yn, lower=True, trans="T", check_finite=False)
+        hat = np.einsum("ij,ij->j", lat, lat)
         return coef, hat, a @ coef - yn
 
-    def _press(self, x: np.ndarray, yn: np.ndarray, omega: np.ndarray) -> float:
+    def _press(self, x: np.ndarray, yn: np.ndarray, omega: np.ndarray, mono: np.ndarray | None = None) -> float:
         if np.any(omega < 0.5) or np.any(omega > 10.0):
             return math.inf
         try:
-            _, hat, r = self._solve(self.basis(x, omega), yn)
+            _, hat, r = self._solve(self.global_basis(x, omega, mono), yn)
         except (linalg.LinAlgError, ValueError):
             return math.inf
         return float(np.mean((r / np.maximum(1.0 - hat, 1e-9)) ** 2))
 
     def _best_frequency(self, x: np.ndarray, yn: np.ndarray) -> np.ndarray:
         grid = np.linspace(0.5, 10.0, 20)
-        scores = [(self._press(x, yn, np.array([wu, wv])), wu, wv) for wu in grid for wv in grid]
+        mono = _monomials(x, self.exps)  # the same at every frequency
+        scores = [(self._press(x, yn, np.array([wu, wv]), mono), wu, wv) for wu in grid for wv in grid]
         _, wu, wv = min(scores)
-        res = optimize.minimize(lambda w: self._press(x, yn, w), np.array([wu, wv]), method="Nelder-Mead",
+        res = optimize.minimize(lambda w: self._press(x, yn, w, mono), np.array([wu, wv]), method="Nelder-Mead",
                                 options={"xatol": 1e-4, "fatol": 1e-12, "maxiter": 400})
-        return np.asarray(res.x if res.fun <= self._press(x, yn, np.array([wu, wv])) else [wu, wv], float)
+        return np.asarray(res.x if res.fun <= self._press(x, yn, np.array([wu, wv]), mono) else [wu, wv], float)
 
     def predict(self, x: np.ndarray) -> np.ndarray:
         x = np.atleast_2d(np.asarray(x, float))
@@ -325,9 +423,20 @@ class PolyFourier:
         """Leave-one-out residuals (m,), exact for least squares: r_i / (1 - H_ii)."""
         return self._resid / (1.0 - self._hat_diag)
 
+    def describe(self) -> dict[str, object]:
+        """The form this field took and the leave-one-out RMS of each form tried."""
+        out: dict[str, object] = {"form": self.form, "loo_rms": dict(self.loo_rms)}
+        if self.form == "blended":
+            c, s0, delta = (float(v) for v in self.blend)
+            out["transition"] = {"slope": c, "offset": s0, "width": delta}
+        return out
+
     def to_arrays(self, prefix: str) -> dict[str, np.ndarray]:
-        return {f"{prefix}coef": self.coef, f"{prefix}scale": np.array([self.mean, self.std]),
-                f"{prefix}omega": self.omega}
+        out = {f"{prefix}coef": self.coef, f"{prefix}scale": np.array([self.mean, self.std]),
+               f"{prefix}omega": self.omega}
+        if self.form == "blended":  # its presence marks the blended form
+            out[f"{prefix}blend"] = self.blend
+        return out
 
     @classmethod
     def from_arrays(cls, arrays: dict[str, np.ndarray], prefix: str, options: PolyFourierOptions) -> PolyFourier:
@@ -335,10 +444,23 @@ class PolyFourier:
         p.coef = arrays[prefix + "coef"]
         p.omega = arrays[prefix + "omega"]
         _check_shape(p.omega, (2,), prefix + "omega")
+        if prefix + "blend" in arrays:
+            p.form, p.blend = "blended", arrays[prefix + "blend"]
+            _check_shape(p.blend, (3,), prefix + "blend")
+            if not p.blend[2] > 0:
+                raise SurrogateError(f"model array '{prefix}blend' has width {p.blend[2]}, expected > 0")
         n_terms = p.basis(np.zeros((1, 2))).shape[1]
         _check_shape(p.coef, (n_terms,), prefix + "coef")
         p.mean, p.std = (float(v) for v in arrays[prefix + "scale"])
         return p
+
+
+def _step(x: np.ndarray, blend: np.ndarray) -> tuple[np.ndarray, tuple[np.ndarray, np.ndarray]]:
+    """Smooth step w = (1 + tanh((v - c u - s_0) / delta)) / 2 (n,) and (dw/du, dw/dv)."""
+    c, s0, delta = blend
+    t = np.tanh((x[:, 1] - c * x[:, 0] - s0) / delta)
+    dv = 0.5 * (1.0 - t * t) / delta
+    return 0.5 * (1.0 + t), (-c * dv, dv)
 
 
 def _check_shape(a: np.ndarray, shape: tuple[int, ...], name: str) -> None:

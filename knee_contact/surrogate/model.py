@@ -43,7 +43,7 @@ import numpy as np
 from ..config import KrigingConfig, PolyFourierConfig
 from ..ef import ContactLoads
 from ..errors import KneeContactError
-from .fields import Kriging, PolyFourier, SurrogateError
+from .fields import Kriging, PolyFourier, SurrogateError, monomial_exponents
 
 FORMAT = "knee_contact.surrogate"
 VERSION = 1
@@ -262,59 +262,99 @@ def _du_coefficients(beta: np.ndarray, exps: np.ndarray) -> np.ndarray:
 
 
 class _PolyFourierStack:
-    """All fields' poly-Fourier models evaluated together (each has its own frequencies)."""
+    """All fields' poly-Fourier models evaluated together (each has its own frequencies).
+
+    Every field is written on one monomial set (the larger of the global and the piece
+    degree) as ``A + w B`` plus its harmonics: a global field has B = 0 (and w unused), a
+    blended one ``A = P_1``, ``B = P_2 - P_1`` and no harmonics, which is
+    ``(1 - w) P_1 + w P_2`` rearranged.
+    """
 
     def __init__(self, models: list[PolyFourier]):
         self.models = models
         p0 = models[0]
-        self.np_poly = len(p0.exps)
-        self.exps = p0.exps
+        nf = len(models)
         self.harmonics = p0.options.harmonics
-        self.coef = np.stack([m.coef for m in models], axis=1)  # (p, f)
-        self.poly = np.ascontiguousarray(self.coef[: self.np_poly])
+        deg = max(p0.options.poly_degree, p0.options.piece_degree)
+        self.exps = monomial_exponents(deg)
+        e = self.exps
+        self.eu, self.ev = e[:, 0], e[:, 1]
+        self.deg = deg
+        self.exps_list = [(int(i), int(j)) for i, j in e]
+        index = {t: k for k, t in enumerate(self.exps_list)}
+        p = len(e)
+        a_coef = np.zeros((p, nf))
+        b_coef = np.zeros((p, nf))
+        self.harm = np.zeros((self.harmonics, 8, nf))
+        self.blend = np.tile([0.0, 0.0, 1.0], (nf, 1))  # (c, s_0, delta) per field
+        self.blended = [m.form == "blended" for m in models]
+        for f, m in enumerate(models):
+            if m.form == "blended":
+                rows = [index[(int(i), int(j))] for i, j in m.piece_exps]
+                half = len(rows)
+                a_coef[rows, f] = m.coef[:half]
+                b_coef[rows, f] = m.coef[half:] - m.coef[:half]
+                self.blend[f] = m.blend
+            else:
+                rows = [index[(int(i), int(j))] for i, j in m.exps]
+                a_coef[rows, f] = m.coef[: len(rows)]
+                if self.harmonics:
+                    self.harm[:, :, f] = m.coef[len(rows):].reshape(self.harmonics, 8)
+        self.w = np.concatenate([a_coef, b_coef], axis=1)  # (p, 2 f)
         self.omega = np.stack([m.omega for m in models])  # (f, 2)
         self.mean = np.array([m.mean for m in models])
         self.std = np.array([m.std for m in models])
-        e = self.exps
-        self.eu, self.ev = e[:, 0], e[:, 1]
-        self.deg = int(e.sum(axis=1).max()) if len(e) else 0
-        self.exps_list = [(int(i), int(j)) for i, j in e]
-        # Harmonic coefficients per field: (H, 8, f), and per field as scalars for single().
-        self.harm = self.coef[self.np_poly:].reshape(self.harmonics, 8, -1) if self.harmonics else None
-        # single(): trend weights for [value, d/du] in physical units (mean on the constant
-        # term), harmonic coefficients scaled by std, per field as plain floats.
-        trend = np.concatenate([self.poly, _du_coefficients(self.poly, e)], axis=1)
-        trend *= np.concatenate([self.std, self.std])
-        trend[self.exps_list.index((0, 0)), : len(models)] += self.mean
-        self.trend_t = np.ascontiguousarray(trend.T)
-        self.harm_list = [[(h * self.omega[f, 0], h * self.omega[f, 1],
-                            *(self.std[f] * self.harm[h - 1][:, f]).tolist())
-                           for h in range(1, self.harmonics + 1)] for f in range(len(models))]
+        self._nf = nf
+        # single(): weights for [A, dA/du, B, dB/du] in physical units (mean on A's
+        # constant term); the step and harmonic parameters per field as plain floats.
+        std = self.std
+        tab = np.concatenate([a_coef * std, _du_coefficients(a_coef, e) * std,
+                              b_coef * std, _du_coefficients(b_coef, e) * std], axis=1)
+        tab[self.exps_list.index((0, 0)), :nf] += self.mean
+        self.tab_t = np.ascontiguousarray(tab.T)
+        self.blend_list = [(f, *map(float, self.blend[f])) for f in range(nf) if self.blended[f]]
+        self.harm_list = [(f, [(h * self.omega[f, 0], h * self.omega[f, 1],
+                                *(std[f] * self.harm[h - 1][:, f]).tolist())
+                               for h in range(1, self.harmonics + 1)])
+                          for f in range(nf) if not self.blended[f] and self.harmonics]
 
     def __call__(self, u: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         uu, vv = u[:, 0:1], u[:, 1:2]
+        nf = self._nf
         mono, dmono = _trend(u, self.eu, self.ev, self.deg)
-        val = mono @ self.poly
-        dval = dmono @ self.poly
+        mv, dmv = mono @ self.w, dmono @ self.w
+        c, s0, delta = self.blend.T
+        t = np.tanh((vv - c * uu - s0) / delta)  # (n, f)
+        w = 0.5 * (1.0 + t)
+        dw = (-0.5 * c / delta) * (1.0 - t * t)
+        bv = mv[:, nf:]
+        val = mv[:, :nf] + w * bv
+        dval = dmv[:, :nf] + w * dmv[:, nf:] + dw * bv
         for h in range(1, self.harmonics + 1):
             wu, wv = h * self.omega[:, 0], h * self.omega[:, 1]  # (f,)
             au, av = uu * wu, vv * wv  # (n, f)
             cu, su, cv, sv = np.cos(au), np.sin(au), np.cos(av), np.sin(av)
-            c = self.harm[h - 1]  # (8, f)
-            val = val + (cu * c[0] + su * c[1] + cv * c[2] + sv * c[3]
-                         + cu * cv * c[4] + cu * sv * c[5] + su * cv * c[6] + su * sv * c[7])
-            dval = dval + wu * (-su * c[0] + cu * c[1] - su * cv * c[4] - su * sv * c[5]
-                                + cu * cv * c[6] + cu * sv * c[7])
+            k = self.harm[h - 1]  # (8, f)
+            val = val + (cu * k[0] + su * k[1] + cv * k[2] + sv * k[3]
+                         + cu * cv * k[4] + cu * sv * k[5] + su * cv * k[6] + su * sv * k[7])
+            dval = dval + wu * (-su * k[0] + cu * k[1] - su * cv * k[4] - su * sv * k[5]
+                                + cu * cv * k[6] + cu * sv * k[7])
         return self.mean + self.std * val, self.std * dval
 
     def single(self, u: float, v: float) -> tuple[list[float], list[float]]:
-        """Fields and d/du (physical units) at one scaled input: the trend as one product,
-        the harmonics in scalar arithmetic."""
-        t = np.dot(self.trend_t, np.array(_scalar_monomials(u, v, self.exps_list, self.deg))).tolist()
-        nf = len(self.mean)
-        val, dval = t[:nf], t[nf:]
+        """Fields and d/du (physical units) at one scaled input: the polynomials as one
+        product, the steps and harmonics in scalar arithmetic."""
+        t = np.dot(self.tab_t, np.array(_scalar_monomials(u, v, self.exps_list, self.deg))).tolist()
+        nf = self._nf
+        val, dval = t[:nf], t[nf:2 * nf]
+        for f, c, s0, delta in self.blend_list:
+            th = math.tanh((v - c * u - s0) / delta)
+            w = 0.5 * (1.0 + th)
+            bv = t[2 * nf + f]
+            val[f] += w * bv
+            dval[f] += w * t[3 * nf + f] - 0.5 * c / delta * (1.0 - th * th) * bv
         cos, sin = math.cos, math.sin
-        for f, terms in enumerate(self.harm_list):
+        for f, terms in self.harm_list:
             for wu, wv, c0, c1, c2, c3, c4, c5, c6, c7 in terms:
                 cu, su, cv, sv = cos(wu * u), sin(wu * u), cos(wv * v), sin(wv * v)
                 p = c0 + c4 * cv + c5 * sv
@@ -506,7 +546,10 @@ def load_surrogate(model_dir: str | Path, family: str) -> SurrogateContact:
                 p = sur["polyfourier"]
                 opts2 = PolyFourierConfig(poly_degree=int(p["poly_degree"]), harmonics=int(p["harmonics"]),
                                           period=float(p["period"]), ridge=float(p["ridge"]),
-                                          fit_frequency=bool(p["fit_frequency"]))
+                                          fit_frequency=bool(p["fit_frequency"]),
+                                          # absent in models built before the blended form
+                                          transition=str(p.get("transition", "none")),  # type: ignore[arg-type]
+                                          piece_degree=int(p.get("piece_degree", 5)))
                 fields[name] = PolyFourier.from_arrays(arrays, f"{name}.", opts2)
     except SurrogateError:
         raise
