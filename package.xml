@@ -25,6 +25,7 @@
   <exec_depend>python3-yaml</exec_depend>
   <exec_depend>python3-matplotlib</exec_depend>
   <exec_depend>python3-tqdm</exec_depend>
+  <exec_depend>python3-threadpoolctl</exec_depend>
   <!-- Not in rosdep: trimesh, embreex, rosbags, mcap, mcap-ros2-support.
        `pip install -r requirements.txt` brings them (README, "In a ROS 2 install"). -->
 

@@ -29,7 +29,7 @@ from ..config import Config
 from ..ef import EFModel, ef_model_from_config
 from ..errors import KneeContactError
 from ..fsutil import ensure_writable_dir
-from .fields import Kriging, PolyFourier, SurrogateError
+from .fields import Kriging, PolyFourier, SurrogateError, single_threaded_blas
 from .hertz import fit_hertz
 from .model import D_REF, FAMILIES, FIELDS, Domain, SurrogateContact, read_metadata, save_model
 
@@ -99,13 +99,15 @@ def fit_fields(u: np.ndarray, values: dict[str, np.ndarray], cfg: Config) -> dic
     """Fit every field with both families at scaled inputs u (m, 2)."""
     fams: dict[str, dict[str, Any]] = {f: {} for f in FAMILIES}
     kopt = cfg.surrogate.kriging
-    for group in kopt.shared_length_scales:
-        for name, model in zip(group, Kriging.fit_shared(u, [values[g] for g in group], kopt), strict=True):
-            fams["kriging"][name] = model
-    for name in FIELDS:
-        if name not in fams["kriging"]:
-            fams["kriging"][name] = Kriging(kopt).fit(u, values[name])
-        fams["polyfourier"][name] = PolyFourier(cfg.surrogate.polyfourier).fit(u, values[name])
+    with single_threaded_blas():
+        for group in kopt.shared_length_scales:
+            for name, model in zip(group, Kriging.fit_shared(u, [values[g] for g in group], kopt), strict=True):
+                fams["kriging"][name] = model
+        for name in FIELDS:
+            if name not in fams["kriging"]:
+                fams["kriging"][name] = Kriging(kopt).fit(u, values[name])
+    pf = PolyFourier.fit_many(u, [values[name] for name in FIELDS], cfg.surrogate.polyfourier)
+    fams["polyfourier"] = dict(zip(FIELDS, pf, strict=True))
     return {fam: {name: fams[fam][name] for name in FIELDS} for fam in FAMILIES}
 
 
@@ -230,12 +232,13 @@ def polyfourier_form(model: PolyFourier, domain: Domain) -> dict[str, Any]:
     d = model.describe()
     out: dict[str, Any] = {"form": d["form"], "loo_rms": d["loo_rms"]}
     if d["form"] == "blended":
-        c, s0, delta = (float(v) for v in model.blend)
+        c, s0, delta, d1, d2 = (float(v) for v in model.blend)
         hx, hz = 0.5 * (domain.x[1] - domain.x[0]), 0.5 * (domain.z_r[1] - domain.z_r[0])
         cx, cz = 0.5 * (domain.x[0] + domain.x[1]), 0.5 * (domain.z_r[0] + domain.z_r[1])
         out["transition"] = {"at_x_mm": cx * 1e3, "flexion_deg": math.degrees(cz + hz * s0),
                              "slope_deg_per_mm": math.degrees(c * hz / hx) * 1e-3,
-                             "width_deg": math.degrees(delta * hz), "scaled": [c, s0, delta]}
+                             "width_deg": math.degrees(delta * hz), "piece_degrees": [int(d1), int(d2)],
+                             "scaled": [c, s0, delta]}
     return out
 
 

@@ -21,6 +21,7 @@ import math
 
 import numpy as np
 from scipy import linalg, optimize
+from threadpoolctl import threadpool_limits
 
 from ..config import KrigingConfig as KrigingOptions
 from ..config import PolyFourierConfig as PolyFourierOptions
@@ -29,6 +30,13 @@ from ..errors import ConfigError, KneeContactError
 
 class SurrogateError(KneeContactError):
     """A surrogate cannot be fitted, or a model file is invalid."""
+
+
+def single_threaded_blas() -> threadpool_limits:
+    """Context: BLAS on one thread. The fits are thousands of small products and solves
+    (150 x 42); OpenBLAS's threads cost more than they save there, and on a loaded
+    2-core machine the poly-Fourier fit took 32 s with them against 1.4 s without."""
+    return threadpool_limits(limits=1, user_api="blas")
 
 
 def monomial_exponents(degree: int, dim: int = 2) -> np.ndarray:
@@ -260,7 +268,7 @@ class PolyFourier:
         self.omega = np.array([w, w])
         self.piece_exps = monomial_exponents(self.options.piece_degree)
         self.form = "global"
-        self.blend = np.zeros(3)  # (c, s_0, delta) of the blended form
+        self.blend = np.zeros(5)  # (c, s_0, delta, degree of piece 1, of piece 2) of the blended form
         self.loo_rms = {"global": math.nan, "blended": math.nan}
 
     def basis(self, x: np.ndarray, omega: np.ndarray | None = None) -> np.ndarray:
@@ -272,8 +280,9 @@ class PolyFourier:
     def blended_basis(self, x: np.ndarray, blend: np.ndarray, mono: np.ndarray | None = None) -> np.ndarray:
         """[(1 - w) B, w B] (n, 2 p) with B the piece monomials and w the smooth step."""
         b = _monomials(x, self.piece_exps) if mono is None else mono
+        t1, t2 = _terms(blend[3]), _terms(blend[4])
         w = _step(x, blend)[0][:, None]
-        return np.concatenate([(1.0 - w) * b, w * b], axis=1)
+        return np.concatenate([(1.0 - w) * b[:, :t1], w * b[:, :t2]], axis=1)
 
     def global_basis(self, x: np.ndarray, omega: np.ndarray | None = None,
                      mono: np.ndarray | None = None) -> np.ndarray:
@@ -290,9 +299,10 @@ class PolyFourier:
         if self.form == "blended":
             b = _monomials(x, self.piece_exps)
             db = _monomials_grad(x, self.piece_exps, axis)
+            t1, t2 = _terms(self.blend[3]), _terms(self.blend[4])
             w, dw = _step(x, self.blend)
             w, dw = w[:, None], dw[axis][:, None]
-            return np.concatenate([(1.0 - w) * db - dw * b, w * db + dw * b], axis=1)
+            return np.concatenate([(1.0 - w) * db[:, :t1] - dw * b[:, :t1], w * db[:, :t2] + dw * b[:, :t2]], axis=1)
         cols = [_monomials_grad(x, self.exps, axis)]
         wu, wv = self.omega
         for h in range(1, self.options.harmonics + 1):
@@ -309,76 +319,120 @@ class PolyFourier:
         return np.concatenate(cols, axis=1)
 
     def fit(self, x: np.ndarray, y: np.ndarray) -> PolyFourier:
+        return PolyFourier.fit_many(x, [y], self.options, [self])[0]
+
+    @classmethod
+    def fit_many(cls, x: np.ndarray, ys: list[np.ndarray], options: PolyFourierOptions | None = None,
+                 models: list[PolyFourier] | None = None) -> list[PolyFourier]:
+        """Fit several outputs at the same points, each with its own form and parameters.
+        The blended form's grid search is shared: at one line and width all outputs have
+        the same basis and hat matrix, so one factorisation scores them all."""
         x = np.asarray(x, float)
-        y = np.asarray(y, float)
+        models = models or [cls(options) for _ in ys]
+        with single_threaded_blas():
+            yns = [m._fit_global(x, np.asarray(y, float)) for m, y in zip(models, ys, strict=True)]
+            if models[0].options.transition == "auto":
+                mono = _monomials(x, models[0].piece_exps)
+                grid = models[0]._blend_grid(x, np.stack(yns, axis=1), mono)
+                for j, (m, yn) in enumerate(zip(models, yns, strict=True)):
+                    m._fit_blend(x, yn, mono, [(score[j], line) for score, line in grid])
+        return models
+
+    def _fit_global(self, x: np.ndarray, y: np.ndarray) -> np.ndarray:
+        """Fit the global form; returns the standardised outputs."""
         if x.ndim != 2 or y.shape != (len(x),) or not (np.all(np.isfinite(x)) and np.all(np.isfinite(y))):
             raise SurrogateError("polyfourier fit needs finite x (m, 2) and y (m,)")
+        self.form = "global"
         n_terms = self.basis(x[:1]).shape[1]
         if len(x) <= n_terms:
             raise SurrogateError(f"polyfourier with {n_terms} terms needs more points, got {len(x)}")
         self.mean, self.std = float(y.mean()), float(y.std()) or 1.0
         yn = (y - self.mean) / self.std
-        self.form = "global"
         if self.options.fit_frequency and self.options.harmonics > 0:
             self.omega = self._best_frequency(x, yn)
         self.coef, self._hat_diag, r = self._solve(self.global_basis(x), yn)
         self._resid = r * self.std
         self.loo_rms = {"global": self._loo_rms(), "blended": math.nan}
-        if self.options.transition == "auto":
-            blend = self._best_blend(x, yn)
-            if blend is not None:
-                coef, hat, r = self._solve(self.blended_basis(x, blend), yn)
-                loo = r / (1.0 - hat) * self.std
-                self.loo_rms["blended"] = float(np.sqrt(np.mean(loo**2)))
-                if self.loo_rms["blended"] < self.loo_rms["global"]:
-                    self.form, self.blend = "blended", blend
-                    self.coef, self._hat_diag, self._resid = coef, hat, r * self.std
-        return self
+        return yn
+
+    def _fit_blend(self, x: np.ndarray, yn: np.ndarray, mono: np.ndarray,
+                   grid: list[tuple[float, np.ndarray]]) -> None:
+        """Refine the best grid lines, and keep the blended form if its leave-one-out error
+        is below the global form's."""
+        blend = self._best_blend(x, yn, mono, grid)
+        if blend is None:
+            return
+        coef, hat, r = self._solve(self.blended_basis(x, blend, mono), yn)
+        loo = r / (1.0 - hat) * self.std
+        self.loo_rms["blended"] = float(np.sqrt(np.mean(loo**2)))
+        if self.loo_rms["blended"] < self.loo_rms["global"]:
+            self.form, self.blend = "blended", blend
+            self.coef, self._hat_diag, self._resid = coef, hat, r * self.std
 
     def _loo_rms(self) -> float:
         return float(np.sqrt(np.mean(self.leave_one_out() ** 2)))
 
-    def _blend_press(self, x: np.ndarray, yn: np.ndarray, blend: np.ndarray, mono: np.ndarray) -> float:
-        c, s0, delta = blend
+    def _blend_at(self, x: np.ndarray, line: np.ndarray) -> np.ndarray | None:
+        """The blended form's parameters for a line (c, s_0, delta): each piece's degree is
+        the highest, up to piece_degree, with at most half as many terms as the piece has
+        points on its side of the line. A piece with fewer points is free in the corners of
+        the domain where it has none, which the leave-one-out error cannot see."""
+        c, s0, delta = line
         if not (abs(c) <= 2.0 and abs(s0) <= 0.95 and 0.02 <= delta <= 0.5):
-            return math.inf
-        # Each piece needs points of its own on its side of the line, or the fit is
-        # a near-singular extrapolation whatever its leave-one-out score.
-        side = x[:, 1] - c * x[:, 0] > s0
-        if min(side.sum(), (~side).sum()) <= len(self.piece_exps):
-            return math.inf
+            return None
+        above = int(np.count_nonzero(x[:, 1] - c * x[:, 0] > s0))
+        degrees = [_piece_degree(n, self.options.piece_degree) for n in (len(x) - above, above)]
+        if min(degrees) < 1:
+            return None
+        return np.array([c, s0, delta, *degrees], float)
+
+    def _blend_press(self, x: np.ndarray, yn: np.ndarray, line: np.ndarray, mono: np.ndarray) -> np.ndarray:
+        """Mean squared leave-one-out error, per column of yn (scalar for one column)."""
+        blend = self._blend_at(x, line)
+        bad = np.full(yn.shape[1:], math.inf)
+        if blend is None:
+            return bad
         try:
             _, hat, r = self._solve(self.blended_basis(x, blend, mono), yn)
         except (linalg.LinAlgError, ValueError):
-            return math.inf
-        return float(np.mean((r / np.maximum(1.0 - hat, 1e-9)) ** 2))
+            return bad
+        loo = r / np.maximum(1.0 - hat, 1e-9).reshape((-1,) + (1,) * (yn.ndim - 1))
+        return np.mean(loo**2, axis=0)
 
-    def _best_blend(self, x: np.ndarray, yn: np.ndarray) -> np.ndarray | None:
-        """(c, s_0, delta) of least leave-one-out error; None if no line leaves both
-        pieces enough points. A grid over the three, then Nelder-Mead from the best grid
-        point of each width (the error has several local minima in the width)."""
-        mono = _monomials(x, self.piece_exps)
-        widths = (0.03, 0.08, 0.2)
-        best_per_width = []
-        for d in widths:
-            scores = [(self._blend_press(x, yn, np.array([c, s0, d]), mono), c, s0)
-                      for c in np.linspace(-1.0, 1.0, 21) for s0 in np.linspace(-0.9, 0.9, 19)]
-            score, c, s0 = min(scores)
-            if math.isfinite(score):
-                best_per_width.append((score, np.array([c, s0, d])))
-        if not best_per_width:
+    # The grid of the line (slope c, offset s_0) and the step's width delta; the error has
+    # several local minima in the width, so each width's best line is refined.
+    _WIDTHS = (0.03, 0.08, 0.2)
+
+    def _blend_grid(self, x: np.ndarray, yn: np.ndarray, mono: np.ndarray) -> list[tuple[np.ndarray, np.ndarray]]:
+        """(leave-one-out error per column of yn, line) over the grid."""
+        return [(self._blend_press(x, yn, line, mono), line)
+                for d in self._WIDTHS for c in np.linspace(-1.0, 1.0, 21) for s0 in np.linspace(-0.9, 0.9, 19)
+                for line in [np.array([c, s0, d])]]
+
+    def _best_blend(self, x: np.ndarray, yn: np.ndarray, mono: np.ndarray,
+                    grid: list[tuple[float, np.ndarray]]) -> np.ndarray | None:
+        """Blend parameters of least leave-one-out error: Nelder-Mead from the best grid
+        line of each width. None if no line leaves both pieces enough points."""
+        starts = []
+        for d in self._WIDTHS:
+            cand = [(float(score), line) for score, line in grid if line[2] == d and math.isfinite(score)]
+            if cand:
+                starts.append(min(cand, key=lambda t: t[0]))
+        if not starts:
             return None
 
-        def obj(p: np.ndarray) -> float:
-            return self._blend_press(x, yn, np.array([p[0], p[1], math.exp(p[2])]), mono)
+        def obj(p: np.ndarray) -> float:  # log: a relative tolerance on the error
+            e = float(self._blend_press(x, yn, np.array([p[0], p[1], math.exp(p[2])]), mono))
+            return math.log(e) if 0 < e < math.inf else (math.inf if e > 0 else -1e300)
 
-        best_score, best = min(best_per_width, key=lambda t: t[0])
-        for _, start in best_per_width:
+        best_score, best = min(starts, key=lambda t: t[0])
+        best_score = math.log(best_score) if best_score > 0 else -1e300
+        for _, start in starts:
             res = optimize.minimize(obj, np.array([start[0], start[1], math.log(start[2])]), method="Nelder-Mead",
-                                    options={"xatol": 1e-4, "fatol": 1e-12, "maxiter": 200})
+                                    options={"xatol": 1e-3, "fatol": 1e-4, "maxiter": 200})
             if res.fun < best_score:
                 best_score, best = res.fun, np.array([res.x[0], res.x[1], math.exp(res.x[2])])
-        return best
+        return self._blend_at(x, best)
 
     def _solve(self, a: np.ndarray, yn: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """Ridge-regularised least squares: coefficients, hat-matrix diagonal, residuals."""
@@ -427,8 +481,8 @@ class PolyFourier:
         """The form this field took and the leave-one-out RMS of each form tried."""
         out: dict[str, object] = {"form": self.form, "loo_rms": dict(self.loo_rms)}
         if self.form == "blended":
-            c, s0, delta = (float(v) for v in self.blend)
-            out["transition"] = {"slope": c, "offset": s0, "width": delta}
+            c, s0, delta, d1, d2 = (float(v) for v in self.blend)
+            out["transition"] = {"slope": c, "offset": s0, "width": delta, "piece_degrees": [int(d1), int(d2)]}
         return out
 
     def to_arrays(self, prefix: str) -> dict[str, np.ndarray]:
@@ -446,18 +500,31 @@ class PolyFourier:
         _check_shape(p.omega, (2,), prefix + "omega")
         if prefix + "blend" in arrays:
             p.form, p.blend = "blended", arrays[prefix + "blend"]
-            _check_shape(p.blend, (3,), prefix + "blend")
-            if not p.blend[2] > 0:
-                raise SurrogateError(f"model array '{prefix}blend' has width {p.blend[2]}, expected > 0")
+            _check_shape(p.blend, (5,), prefix + "blend")
+            degrees_ok = all(d == int(d) and 1 <= d <= options.piece_degree for d in p.blend[3:])
+            if not (p.blend[2] > 0 and degrees_ok):
+                raise SurrogateError(f"model array '{prefix}blend' = {p.blend.tolist()}: expected a width > 0 "
+                                     f"and piece degrees in 1..{options.piece_degree}")
         n_terms = p.basis(np.zeros((1, 2))).shape[1]
         _check_shape(p.coef, (n_terms,), prefix + "coef")
         p.mean, p.std = (float(v) for v in arrays[prefix + "scale"])
         return p
 
 
+def _terms(degree: float) -> int:
+    """Monomials of total degree <= degree in two inputs (the first columns of a graded basis)."""
+    d = int(degree)
+    return (d + 1) * (d + 2) // 2
+
+
+def _piece_degree(points: int, max_degree: int) -> int:
+    """Highest degree <= max_degree with at least two points per term; 0 if none."""
+    return max((d for d in range(1, max_degree + 1) if 2 * _terms(d) <= points), default=0)
+
+
 def _step(x: np.ndarray, blend: np.ndarray) -> tuple[np.ndarray, tuple[np.ndarray, np.ndarray]]:
     """Smooth step w = (1 + tanh((v - c u - s_0) / delta)) / 2 (n,) and (dw/du, dw/dv)."""
-    c, s0, delta = blend
+    c, s0, delta = blend[:3]
     t = np.tanh((x[:, 1] - c * x[:, 0] - s0) / delta)
     dv = 0.5 * (1.0 - t * t) / delta
     return 0.5 * (1.0 + t), (-c * dv, dv)

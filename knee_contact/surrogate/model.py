@@ -290,11 +290,11 @@ class _PolyFourierStack:
         self.blended = [m.form == "blended" for m in models]
         for f, m in enumerate(models):
             if m.form == "blended":
-                rows = [index[(int(i), int(j))] for i, j in m.piece_exps]
-                half = len(rows)
-                a_coef[rows, f] = m.coef[:half]
-                b_coef[rows, f] = m.coef[half:] - m.coef[:half]
-                self.blend[f] = m.blend
+                r1, r2 = ([index[(int(i), int(j))] for i, j in monomial_exponents(int(d))] for d in m.blend[3:])
+                a_coef[r1, f] = m.coef[: len(r1)]
+                b_coef[r2, f] = m.coef[len(r1):]
+                b_coef[r1, f] -= m.coef[: len(r1)]
+                self.blend[f] = m.blend[:3]
             else:
                 rows = [index[(int(i), int(j))] for i, j in m.exps]
                 a_coef[rows, f] = m.coef[: len(rows)]

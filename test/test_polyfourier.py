@@ -1,0 +1,150 @@
+"""Poly-Fourier fields: the blended (two-piece) form, its fast evaluation paths, and
+whole builds on a multi-radius and a single-radius J-curve."""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import pytest
+from scipy.stats import qmc
+
+from knee_contact.config import PolyFourierConfig, load_config
+from knee_contact.surrogate import FIELDS, PolyFourier, SurrogateContact, load_surrogate
+from knee_contact.surrogate.build import build_surrogate, validate_holdout
+from knee_contact.surrogate.model import Domain
+
+
+def _lhs(n: int, seed: int = 3) -> np.ndarray:
+    return qmc.LatinHypercube(d=2, rng=np.random.default_rng(seed)).random(n) * 2 - 1
+
+
+def _kinked(x: np.ndarray, c: float = 0.2, s0: float = -0.3) -> np.ndarray:
+    """Smooth trend plus a curvature jump along v - c u = s0 (C1, as at a change of radius)."""
+    s = x[:, 1] - c * x[:, 0] - s0
+    return 0.3 * x[:, 0] ** 2 - 0.2 * x[:, 1] + 2.0 * np.maximum(s, 0.0) ** 2
+
+
+# ----------------------------------------------------------------------- the field
+def test_blended_form_finds_a_curvature_jump_and_a_smooth_field_stays_global():
+    x = _lhs(120)
+    pf = PolyFourier(PolyFourierConfig()).fit(x, _kinked(x))
+    assert pf.form == "blended"
+    c, s0 = pf.blend[:2]
+    assert c == pytest.approx(0.2, abs=0.05) and s0 == pytest.approx(-0.3, abs=0.05)
+    test = np.random.default_rng(5).uniform(-1, 1, (400, 2))
+    err = pf.predict(test) - _kinked(test)
+    glob = PolyFourier(PolyFourierConfig(transition="none")).fit(x, _kinked(x))
+    err_g = glob.predict(test) - _kinked(test)
+    assert np.sqrt(np.mean(err**2)) < 0.2 * np.sqrt(np.mean(err_g**2))
+    assert pf.loo_rms["blended"] < pf.loo_rms["global"]
+    # A field in the global basis: the pieces cannot do better, the field stays global.
+    y = 0.5 * x[:, 0] * x[:, 1] + np.sin(2.5 * x[:, 1])
+    smooth = PolyFourier(PolyFourierConfig()).fit(x, y)
+    assert smooth.form == "global" and smooth.describe()["form"] == "global"
+
+
+def test_blended_gradient_matches_finite_differences():
+    x = _lhs(120)
+    pf = PolyFourier(PolyFourierConfig()).fit(x, _kinked(x))
+    assert pf.form == "blended"
+    p = np.random.default_rng(1).uniform(-0.9, 0.9, (30, 2))
+    g = pf.predict_gradient(p)
+    for a in range(2):
+        e = np.zeros(2)
+        e[a] = 1e-5
+        fd = (pf.predict(p + e) - pf.predict(p - e)) / 2e-5
+        assert np.allclose(g[:, a], fd, rtol=1e-5, atol=1e-6)
+
+
+def test_blended_field_round_trips_through_arrays():
+    x = _lhs(120)
+    opts = PolyFourierConfig()
+    pf = PolyFourier(opts).fit(x, _kinked(x))
+    back = PolyFourier.from_arrays(pf.to_arrays("f."), "f.", opts)
+    assert back.form == "blended"
+    test = np.random.default_rng(2).uniform(-1, 1, (50, 2))
+    assert np.array_equal(back.predict(test), pf.predict(test))
+
+
+def test_fast_paths_equal_the_fields_predict():
+    """_PolyFourierStack (batch and single pose) against each field's own predict and
+    predict_gradient, with blended and global fields in one stack."""
+    x = _lhs(120)
+    targets = {"log_f": 7.0 + 0.1 * _kinked(x), "n": 2.0 + 0.01 * np.sin(2 * x[:, 0]) * x[:, 1],
+               "y_max": 0.02 + 1e-4 * _kinked(x, 0.1, -0.5), "ratio": 0.05 * x[:, 0] + 0.01 * np.cos(3 * x[:, 1]),
+               "arm": 1e-3 * x[:, 1] + 2e-4 * x[:, 0] * x[:, 1]}
+    fields = {n: PolyFourier(PolyFourierConfig()).fit(x, targets[n]) for n in FIELDS}
+    forms = {fields[n].form for n in FIELDS}
+    assert forms == {"global", "blended"}
+    sur = SurrogateContact("polyfourier", Domain(x=(-6e-3, 3e-3), z_r=(-0.03, 1.08)), fields)
+    test = np.random.default_rng(8).uniform(-1.2, 1.2, (60, 2))  # also a little outside
+    vals, dvals = sur._stack(test)
+    for i, n in enumerate(FIELDS):
+        ref = fields[n].predict(test)
+        dref = fields[n].predict_gradient(test)[:, 0]
+        scale = np.max(np.abs(ref))
+        assert np.max(np.abs(vals[:, i] - ref)) <= 1e-12 * scale, n
+        assert np.max(np.abs(dvals[:, i] - dref)) <= 1e-12 * max(np.max(np.abs(dref)), scale), n
+        for k, (u, v) in enumerate(test):
+            one, done = sur._stack.single(float(u), float(v))
+            assert abs(one[i] - ref[k]) <= 1e-12 * scale, n
+            assert abs(done[i] - dref[k]) <= 1e-12 * max(np.max(np.abs(dref)), scale), n
+
+
+# ----------------------------------------------------------------------- whole builds
+def _implant_cfg(implant: dict, **surrogate):
+    cells = [36, 24]
+    return load_config(overrides={
+        "geometry": {"implant": implant},
+        "contact": {"regions": {
+            "medial": {"x_mm": [-26.0, 26.0], "z_mm": [-34.0, -8.0], "cells": cells},
+            "lateral": {"x_mm": [-26.0, 26.0], "z_mm": [8.0, 34.0], "cells": cells}}},
+        "surrogate": {"points": 90, "loads_n": [10.0, 1010.0, 2010.0, 3010.0], "holdout_poses": 40,
+                      "workers": 2, "kriging": {"starts": 1}, **surrogate},
+    })
+
+
+def _holdout_both_forms(cfg, out, rep):
+    """Hold-out F_y error of the model as built and of the same samples fitted with the
+    global form only (transition: none), at the same EF hold-out poses."""
+    auto = load_surrogate(out, "polyfourier")
+    z = np.load(out / "samples.npz", allow_pickle=False)
+    u = auto.domain.scale(z["field.x"], z["field.z_r"])
+    opts = PolyFourierConfig(transition="none")
+    glob = SurrogateContact("polyfourier", auto.domain,
+                            {n: PolyFourier(opts).fit(u, z[f"field.{n}"]) for n in FIELDS})
+    h = validate_holdout(cfg, {"auto": auto, "global": glob}, 2, False)
+    assert h["auto"]["fy_rel_rms"] == pytest.approx(rep["holdout"]["polyfourier"]["fy_rel_rms"], rel=1e-9)
+    return h["auto"]["fy_rel_rms"], h["global"]["fy_rel_rms"]
+
+
+def test_multi_radius_j_curve_gets_blended_fields_at_its_transition(tmp_path):
+    """A J-curve of 36 mm then 22 mm radius from 25 deg: the fields' curvature jumps where
+    the contact crosses that point, at flexion 25 deg + asin(x_t / (R_dish - R_posterior))
+    (the dish tilts the contact normal with x_t). The fit must find that line itself."""
+    imp = {"distal_radius_mm": 36.0, "posterior_radius_mm": 22.0, "transition_flexion_deg": 25.0}
+    cfg = _implant_cfg(imp)
+    rep = build_surrogate(cfg, tmp_path / "m", progress=False)
+    forms = rep["polyfourier_forms"]
+    assert forms["y_max"]["form"] == "blended"
+    assert forms["y_max"]["loo_rms"]["blended"] < 0.3 * forms["y_max"]["loo_rms"]["global"]
+    r_gap = cfg.geometry.implant.insert_sagittal_radius_mm - imp["posterior_radius_mm"]
+    blended = [f["transition"] for f in forms.values() if f["form"] == "blended"]
+    for tr in blended:
+        expect = imp["transition_flexion_deg"] + math.degrees(math.asin(tr["at_x_mm"] / r_gap))
+        assert tr["flexion_deg"] == pytest.approx(expect, abs=1.5)
+    slope = float(np.median([tr["slope_deg_per_mm"] for tr in blended]))
+    assert slope == pytest.approx(math.degrees(1.0 / r_gap), rel=0.25)
+    auto, glob = _holdout_both_forms(cfg, tmp_path / "m", rep)
+    assert auto < 0.02 and auto < 0.5 * glob
+
+
+def test_single_radius_j_curve_keeps_its_accuracy(tmp_path):
+    """The distal arc alone over the sampled flexion (transition beyond it): every field is
+    smooth, and the model as built is as accurate as the global form alone."""
+    cfg = _implant_cfg({"transition_flexion_deg": 110.0})
+    rep = build_surrogate(cfg, tmp_path / "m", progress=False)
+    auto, glob = _holdout_both_forms(cfg, tmp_path / "m", rep)
+    assert auto < 0.02
+    assert auto <= 1.1 * glob
