@@ -148,3 +148,28 @@ def test_single_radius_j_curve_keeps_its_accuracy(tmp_path):
     auto, glob = _holdout_both_forms(cfg, tmp_path / "m", rep)
     assert auto < 0.02
     assert auto <= 1.1 * glob
+
+
+@pytest.mark.parametrize("transition", ["auto", "none"])
+def test_model_files_load_blended_and_pre_blend_fields(tmp_path, transition):
+    """Fields written with save_model load back with identical predictions; with
+    transition none, model.json's polyfourier section lacks the keys added with the
+    blended form, as in a model built before it, and still loads."""
+    from knee_contact.surrogate.model import save_model
+
+    x = _lhs(120)
+    opts = PolyFourierConfig(transition=transition)
+    fields = {n: PolyFourier(opts).fit(x, _kinked(x, 0.1 * i, -0.4 + 0.1 * i) + i) for i, n in enumerate(FIELDS)}
+    assert {f.form for f in fields.values()} == ({"blended"} if transition == "auto" else {"global"})
+    section = {"poly_degree": 3, "harmonics": 1, "period": 2.0, "ridge": 1e-12, "fit_frequency": True}
+    if transition == "auto":
+        section.update(transition="auto", piece_degree=opts.piece_degree)
+    domain = Domain(x=(-6e-3, 3e-3), z_r=(-0.03, 1.08))
+    meta = {"config_hash": "test", "config": {"surrogate": {"polyfourier": section}},
+            "domain": {"x": list(domain.x), "z_r": list(domain.z_r)}}
+    save_model(tmp_path, meta, {"polyfourier": fields}, {"x": np.zeros(1)})
+    back = load_surrogate(tmp_path, "polyfourier")
+    test = np.random.default_rng(4).uniform(-1, 1, (40, 2))
+    for n in FIELDS:
+        assert back.fields[n].form == fields[n].form
+        assert np.array_equal(back.fields[n].predict(test), fields[n].predict(test))
