@@ -21,6 +21,7 @@ import math
 
 import numpy as np
 from scipy import linalg, optimize
+from threadpoolctl import threadpool_limits
 
 from ..config import KrigingConfig as KrigingOptions
 from ..config import PolyFourierConfig as PolyFourierOptions
@@ -29,6 +30,13 @@ from ..errors import ConfigError, KneeContactError
 
 class SurrogateError(KneeContactError):
     """A surrogate cannot be fitted, or a model file is invalid."""
+
+
+def single_threaded_blas() -> threadpool_limits:
+    """Context: BLAS on one thread. The fits are thousands of small products and solves
+    (150 x 42); OpenBLAS's threads cost more than they save there, and on a loaded
+    2-core machine the poly-Fourier fit took 32 s with them against 1.4 s without."""
+    return threadpool_limits(limits=1, user_api="blas")
 
 
 def monomial_exponents(degree: int, dim: int = 2) -> np.ndarray:
@@ -233,6 +241,20 @@ class PolyFourier:
     exact leave-one-out error (PRESS) of the linear least-squares fit (a grid search over
     w in [0.5, 10] per input, refined by Nelder-Mead): the coefficients stay linear, the
     frequencies are the only nonlinear parameters. Without it, ``w = 2 pi / period``.
+
+    **Blended form** (``transition: auto``). A J-curve of several radii makes a field's
+    curvature jump along a line in (u, v) where contact passes from one arc to the next (a
+    line, not a fixed flexion, because the insert's dish tilts the contact normal with x_t).
+    No smooth global basis follows such a kink to a micrometre, so each field is also fitted
+    as two polynomial pieces of degree ``piece_degree`` joined by a smooth step::
+
+        y = (1 - w) P_1(u, v) + w P_2(u, v),   w = (1 + tanh((v - c u - s_0) / delta)) / 2
+
+    C-infinity everywhere, the two pieces themselves away from the line. The line (slope
+    ``c``, offset ``s_0``) and width ``delta`` come from the data: a grid search of the
+    exact leave-one-out error of the (linear) fit over them, refined by Nelder-Mead. The
+    field keeps the blended form only if its leave-one-out error is below the global
+    form's, so a smooth field (a single-radius implant) stays global.
     """
 
     kind = "polyfourier"
@@ -244,10 +266,28 @@ class PolyFourier:
 
         w = 2 * math.pi / self.options.period
         self.omega = np.array([w, w])
+        self.piece_exps = monomial_exponents(self.options.piece_degree)
+        self.form = "global"
+        self.blend = np.zeros(5)  # (c, s_0, delta, degree of piece 1, of piece 2) of the blended form
+        self.loo_rms = {"global": math.nan, "blended": math.nan}
 
     def basis(self, x: np.ndarray, omega: np.ndarray | None = None) -> np.ndarray:
-        """Basis matrix (n, p) at scaled inputs x (n, 2)."""
-        cols = [_monomials(x, self.exps)]
+        """Basis matrix (n, p) at scaled inputs x (n, 2), of this field's form."""
+        if self.form == "blended":
+            return self.blended_basis(x, self.blend)
+        return self.global_basis(x, omega)
+
+    def blended_basis(self, x: np.ndarray, blend: np.ndarray, mono: np.ndarray | None = None) -> np.ndarray:
+        """[(1 - w) B, w B] (n, 2 p) with B the piece monomials and w the smooth step."""
+        b = _monomials(x, self.piece_exps) if mono is None else mono
+        t1, t2 = _terms(blend[3]), _terms(blend[4])
+        w = _step(x, blend)[0][:, None]
+        return np.concatenate([(1.0 - w) * b[:, :t1], w * b[:, :t2]], axis=1)
+
+    def global_basis(self, x: np.ndarray, omega: np.ndarray | None = None,
+                     mono: np.ndarray | None = None) -> np.ndarray:
+        """Polynomial-plus-harmonics basis (n, p) of the global form."""
+        cols = [_monomials(x, self.exps) if mono is None else mono]
         wu, wv = self.omega if omega is None else omega
         for h in range(1, self.options.harmonics + 1):
             cu, su = np.cos(h * wu * x[:, 0]), np.sin(h * wu * x[:, 0])
@@ -256,6 +296,13 @@ class PolyFourier:
         return np.concatenate(cols, axis=1)
 
     def basis_gradient(self, x: np.ndarray, axis: int) -> np.ndarray:
+        if self.form == "blended":
+            b = _monomials(x, self.piece_exps)
+            db = _monomials_grad(x, self.piece_exps, axis)
+            t1, t2 = _terms(self.blend[3]), _terms(self.blend[4])
+            w, dw = _step(x, self.blend)
+            w, dw = w[:, None], dw[axis][:, None]
+            return np.concatenate([(1.0 - w) * db[:, :t1] - dw * b[:, :t1], w * db[:, :t2] + dw * b[:, :t2]], axis=1)
         cols = [_monomials_grad(x, self.exps, axis)]
         wu, wv = self.omega
         for h in range(1, self.options.harmonics + 1):
@@ -272,10 +319,30 @@ class PolyFourier:
         return np.concatenate(cols, axis=1)
 
     def fit(self, x: np.ndarray, y: np.ndarray) -> PolyFourier:
+        return PolyFourier.fit_many(x, [y], self.options, [self])[0]
+
+    @classmethod
+    def fit_many(cls, x: np.ndarray, ys: list[np.ndarray], options: PolyFourierOptions | None = None,
+                 models: list[PolyFourier] | None = None) -> list[PolyFourier]:
+        """Fit several outputs at the same points, each with its own form and parameters.
+        The blended form's grid search is shared: at one line and width all outputs have
+        the same basis and hat matrix, so one factorisation scores them all."""
         x = np.asarray(x, float)
-        y = np.asarray(y, float)
+        models = models or [cls(options) for _ in ys]
+        with single_threaded_blas():
+            yns = [m._fit_global(x, np.asarray(y, float)) for m, y in zip(models, ys, strict=True)]
+            if models[0].options.transition == "auto":
+                mono = _monomials(x, models[0].piece_exps)
+                grid = models[0]._blend_grid(x, np.stack(yns, axis=1), mono)
+                for j, (m, yn) in enumerate(zip(models, yns, strict=True)):
+                    m._fit_blend(x, yn, mono, [(score[j], line) for score, line in grid])
+        return models
+
+    def _fit_global(self, x: np.ndarray, y: np.ndarray) -> np.ndarray:
+        """Fit the global form; returns the standardised outputs."""
         if x.ndim != 2 or y.shape != (len(x),) or not (np.all(np.isfinite(x)) and np.all(np.isfinite(y))):
             raise SurrogateError("polyfourier fit needs finite x (m, 2) and y (m,)")
+        self.form = "global"
         n_terms = self.basis(x[:1]).shape[1]
         if len(x) <= n_terms:
             raise SurrogateError(f"polyfourier with {n_terms} terms needs more points, got {len(x)}")
@@ -283,35 +350,120 @@ class PolyFourier:
         yn = (y - self.mean) / self.std
         if self.options.fit_frequency and self.options.harmonics > 0:
             self.omega = self._best_frequency(x, yn)
-        self.coef, self._hat_diag, r = self._solve(self.basis(x), yn)
+        self.coef, self._hat_diag, r = self._solve(self.global_basis(x), yn)
         self._resid = r * self.std
-        return self
+        self.loo_rms = {"global": self._loo_rms(), "blended": math.nan}
+        return yn
+
+    def _fit_blend(self, x: np.ndarray, yn: np.ndarray, mono: np.ndarray,
+                   grid: list[tuple[float, np.ndarray]]) -> None:
+        """Refine the best grid lines, and keep the blended form if its leave-one-out error
+        is below the global form's."""
+        blend = self._best_blend(x, yn, mono, grid)
+        if blend is None:
+            return
+        coef, hat, r = self._solve(self.blended_basis(x, blend, mono), yn)
+        loo = r / (1.0 - hat) * self.std
+        self.loo_rms["blended"] = float(np.sqrt(np.mean(loo**2)))
+        if self.loo_rms["blended"] < self.loo_rms["global"]:
+            self.form, self.blend = "blended", blend
+            self.coef, self._hat_diag, self._resid = coef, hat, r * self.std
+
+    def _loo_rms(self) -> float:
+        return float(np.sqrt(np.mean(self.leave_one_out() ** 2)))
+
+    def _blend_at(self, x: np.ndarray, line: np.ndarray) -> np.ndarray | None:
+        """The blended form's parameters for a line (c, s_0, delta): each piece's degree is
+        the highest, up to piece_degree, with at most half as many terms as the piece has
+        points on its side of the line. A piece with fewer points is free in the corners of
+        the domain where it has none, which the leave-one-out error cannot see."""
+        c, s0, delta = line
+        if not (abs(c) <= 2.0 and abs(s0) <= 0.95 and 0.02 <= delta <= 0.5):
+            return None
+        above = int(np.count_nonzero(x[:, 1] - c * x[:, 0] > s0))
+        degrees = [_piece_degree(n, self.options.piece_degree) for n in (len(x) - above, above)]
+        if min(degrees) < 1:
+            return None
+        return np.array([c, s0, delta, *degrees], float)
+
+    def _blend_press(self, x: np.ndarray, yn: np.ndarray, line: np.ndarray, mono: np.ndarray) -> np.ndarray:
+        """Mean squared leave-one-out error, per column of yn (scalar for one column)."""
+        blend = self._blend_at(x, line)
+        bad = np.full(yn.shape[1:], math.inf)
+        if blend is None:
+            return bad
+        try:
+            _, hat, r = self._solve(self.blended_basis(x, blend, mono), yn)
+        except (linalg.LinAlgError, ValueError):
+            return bad
+        loo = r / np.maximum(1.0 - hat, 1e-9).reshape((-1,) + (1,) * (yn.ndim - 1))
+        return np.mean(loo**2, axis=0)
+
+    # The grid of the line (slope c, offset s_0) and the step's width delta; the error has
+    # several local minima in the width, so each width's best line is refined.
+    _WIDTHS = (0.03, 0.08, 0.2)
+
+    def _blend_grid(self, x: np.ndarray, yn: np.ndarray, mono: np.ndarray) -> list[tuple[np.ndarray, np.ndarray]]:
+        """(leave-one-out error per column of yn, line) over the grid."""
+        return [(self._blend_press(x, yn, line, mono), line)
+                for d in self._WIDTHS for c in np.linspace(-1.0, 1.0, 21) for s0 in np.linspace(-0.9, 0.9, 19)
+                for line in [np.array([c, s0, d])]]
+
+    def _best_blend(self, x: np.ndarray, yn: np.ndarray, mono: np.ndarray,
+                    grid: list[tuple[float, np.ndarray]]) -> np.ndarray | None:
+        """Blend parameters of least leave-one-out error: Nelder-Mead from the best grid
+        line of each width. None if no line leaves both pieces enough points."""
+        starts = []
+        for d in self._WIDTHS:
+            cand = [(float(score), line) for score, line in grid if line[2] == d and math.isfinite(score)]
+            if cand:
+                starts.append(min(cand, key=lambda t: t[0]))
+        if not starts:
+            return None
+
+        def obj(p: np.ndarray) -> float:  # log: a relative tolerance on the error
+            e = float(self._blend_press(x, yn, np.array([p[0], p[1], math.exp(p[2])]), mono))
+            return math.log(e) if 0 < e < math.inf else (math.inf if e > 0 else -1e300)
+
+        best_score, best = min(starts, key=lambda t: t[0])
+        best_score = math.log(best_score) if best_score > 0 else -1e300
+        for _, start in starts:
+            res = optimize.minimize(obj, np.array([start[0], start[1], math.log(start[2])]), method="Nelder-Mead",
+                                    options={"xatol": 1e-3, "fatol": 1e-4, "maxiter": 200})
+            if res.fun < best_score:
+                best_score, best = res.fun, np.array([res.x[0], res.x[1], math.exp(res.x[2])])
+        return self._blend_at(x, best)
 
     def _solve(self, a: np.ndarray, yn: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """Ridge-regularised least squares: coefficients, hat-matrix diagonal, residuals."""
         ata = a.T @ a
         lam = self.options.ridge * np.trace(ata) / a.shape[1]
-        m = ata + lam * np.eye(a.shape[1])
-        coef = linalg.solve(m, a.T @ yn, assume_a="pos")
-        hat = np.einsum("ij,ji->i", a, linalg.solve(m, a.T, assume_a="pos"))
+        ata[np.diag_indices_from(ata)] += lam
+        # Cholesky once; the hat diagonal is the column norms of L^-1 A^T (a search calls
+        # this thousands of times, so one triangular solve instead of a second full one).
+        low = linalg.cholesky(ata, lower=True, check_finite=False)
+        lat = linalg.solve_triangular(low, a.T, lower=True, check_finite=False)
+        coef = linalg.solve_triangular(low, lat @ yn, lower=True, trans="T", check_finite=False)
+        hat = np.einsum("ij,ij->j", lat, lat)
         return coef, hat, a @ coef - yn
 
-    def _press(self, x: np.ndarray, yn: np.ndarray, omega: np.ndarray) -> float:
+    def _press(self, x: np.ndarray, yn: np.ndarray, omega: np.ndarray, mono: np.ndarray | None = None) -> float:
         if np.any(omega < 0.5) or np.any(omega > 10.0):
             return math.inf
         try:
-            _, hat, r = self._solve(self.basis(x, omega), yn)
+            _, hat, r = self._solve(self.global_basis(x, omega, mono), yn)
         except (linalg.LinAlgError, ValueError):
             return math.inf
         return float(np.mean((r / np.maximum(1.0 - hat, 1e-9)) ** 2))
 
     def _best_frequency(self, x: np.ndarray, yn: np.ndarray) -> np.ndarray:
         grid = np.linspace(0.5, 10.0, 20)
-        scores = [(self._press(x, yn, np.array([wu, wv])), wu, wv) for wu in grid for wv in grid]
+        mono = _monomials(x, self.exps)  # the same at every frequency
+        scores = [(self._press(x, yn, np.array([wu, wv]), mono), wu, wv) for wu in grid for wv in grid]
         _, wu, wv = min(scores)
-        res = optimize.minimize(lambda w: self._press(x, yn, w), np.array([wu, wv]), method="Nelder-Mead",
+        res = optimize.minimize(lambda w: self._press(x, yn, w, mono), np.array([wu, wv]), method="Nelder-Mead",
                                 options={"xatol": 1e-4, "fatol": 1e-12, "maxiter": 400})
-        return np.asarray(res.x if res.fun <= self._press(x, yn, np.array([wu, wv])) else [wu, wv], float)
+        return np.asarray(res.x if res.fun <= self._press(x, yn, np.array([wu, wv]), mono) else [wu, wv], float)
 
     def predict(self, x: np.ndarray) -> np.ndarray:
         x = np.atleast_2d(np.asarray(x, float))
@@ -325,9 +477,20 @@ class PolyFourier:
         """Leave-one-out residuals (m,), exact for least squares: r_i / (1 - H_ii)."""
         return self._resid / (1.0 - self._hat_diag)
 
+    def describe(self) -> dict[str, object]:
+        """The form this field took and the leave-one-out RMS of each form tried."""
+        out: dict[str, object] = {"form": self.form, "loo_rms": dict(self.loo_rms)}
+        if self.form == "blended":
+            c, s0, delta, d1, d2 = (float(v) for v in self.blend)
+            out["transition"] = {"slope": c, "offset": s0, "width": delta, "piece_degrees": [int(d1), int(d2)]}
+        return out
+
     def to_arrays(self, prefix: str) -> dict[str, np.ndarray]:
-        return {f"{prefix}coef": self.coef, f"{prefix}scale": np.array([self.mean, self.std]),
-                f"{prefix}omega": self.omega}
+        out = {f"{prefix}coef": self.coef, f"{prefix}scale": np.array([self.mean, self.std]),
+               f"{prefix}omega": self.omega}
+        if self.form == "blended":  # its presence marks the blended form
+            out[f"{prefix}blend"] = self.blend
+        return out
 
     @classmethod
     def from_arrays(cls, arrays: dict[str, np.ndarray], prefix: str, options: PolyFourierOptions) -> PolyFourier:
@@ -335,10 +498,36 @@ class PolyFourier:
         p.coef = arrays[prefix + "coef"]
         p.omega = arrays[prefix + "omega"]
         _check_shape(p.omega, (2,), prefix + "omega")
+        if prefix + "blend" in arrays:
+            p.form, p.blend = "blended", arrays[prefix + "blend"]
+            _check_shape(p.blend, (5,), prefix + "blend")
+            degrees_ok = all(d == int(d) and 1 <= d <= options.piece_degree for d in p.blend[3:])
+            if not (p.blend[2] > 0 and degrees_ok):
+                raise SurrogateError(f"model array '{prefix}blend' = {p.blend.tolist()}: expected a width > 0 "
+                                     f"and piece degrees in 1..{options.piece_degree}")
         n_terms = p.basis(np.zeros((1, 2))).shape[1]
         _check_shape(p.coef, (n_terms,), prefix + "coef")
         p.mean, p.std = (float(v) for v in arrays[prefix + "scale"])
         return p
+
+
+def _terms(degree: float) -> int:
+    """Monomials of total degree <= degree in two inputs (the first columns of a graded basis)."""
+    d = int(degree)
+    return (d + 1) * (d + 2) // 2
+
+
+def _piece_degree(points: int, max_degree: int) -> int:
+    """Highest degree <= max_degree with at least two points per term; 0 if none."""
+    return max((d for d in range(1, max_degree + 1) if 2 * _terms(d) <= points), default=0)
+
+
+def _step(x: np.ndarray, blend: np.ndarray) -> tuple[np.ndarray, tuple[np.ndarray, np.ndarray]]:
+    """Smooth step w = (1 + tanh((v - c u - s_0) / delta)) / 2 (n,) and (dw/du, dw/dv)."""
+    c, s0, delta = blend[:3]
+    t = np.tanh((x[:, 1] - c * x[:, 0] - s0) / delta)
+    dv = 0.5 * (1.0 - t * t) / delta
+    return 0.5 * (1.0 + t), (-c * dv, dv)
 
 
 def _check_shape(a: np.ndarray, shape: tuple[int, ...], name: str) -> None:
