@@ -268,11 +268,6 @@ def _concentrated_objective(x: np.ndarray, y: np.ndarray, log_theta: np.ndarray,
     return math.log(sigma2) + np.linalg.slogdet(r)[1] / m
 
 
-@pytest.mark.xfail(strict=True, reason=(
-    "known defect in fields.py (not this test's to fix): L-BFGS-B with finite-difference gradients stops "
-    "early ('relative reduction of f'), e.g. at log theta (-0.64, -0.89), objective -10.249, while "
-    "Nelder-Mead from there reaches (-0.85, -0.96), -10.324; strict, so a fix turns this into a failure "
-    "until the marker is removed"))
 def test_kriging_mle_is_at_a_likelihood_optimum():
     x = _lhs(50, seed=4)
     ys = [np.sin(2.5 * x[:, 0]) + 0.3 * np.cos(3 * x[:, 1]), np.exp(0.5 * x[:, 0]) * x[:, 1] ** 2]

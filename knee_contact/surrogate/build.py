@@ -175,7 +175,8 @@ def build_surrogate(cfg: Config, out: Path, *, rebuild: bool = False, progress: 
     loo = {fam: {} for fam in FAMILIES}
     for fam in FAMILIES:
         for name in FIELDS:
-            r = fams[fam][name].leave_one_out()
+            with single_threaded_blas():  # thousands of small solves: threads only contend
+                r = fams[fam][name].leave_one_out()
             spread = float(np.std(values[name])) or 1.0
             loo[fam][name] = {"rms": float(np.sqrt(np.nanmean(r**2))), "max": float(np.nanmax(np.abs(r))),
                               "rms_over_std": float(np.sqrt(np.nanmean(r**2)) / spread)}

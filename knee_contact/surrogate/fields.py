@@ -136,7 +136,12 @@ class Kriging:
             res = optimize.minimize(objective, s, method="L-BFGS-B", bounds=[(lo, hi)] * dim)
             if best is None or res.fun < best.fun:
                 best = res
-        return best
+        # L-BFGS-B on finite-difference gradients of this flat, noisy objective can stop on
+        # "relative reduction of f" short of the optimum (seen: -10.249 where -10.324 was
+        # there): polish the best point with a derivative-free simplex.
+        polished = optimize.minimize(objective, best.x, method="Nelder-Mead", bounds=[(lo, hi)] * dim,
+                                     options={"xatol": 1e-6, "fatol": 1e-10, "maxiter": 400 * dim})
+        return polished if polished.fun < best.fun else best
 
     def fit(self, x: np.ndarray, y: np.ndarray) -> Kriging:
         self._prepare(x, y)
