@@ -180,48 +180,61 @@ class DynamicsNode(Node):
         self.destroy_subscription(sub)
         return got[0] if got else None
 
+    def _model_backend(self, stop: StopFlag, workdir: str, extra: dict):
+        """The backend built from contact_node's published model, or an exit status."""
+        log = self.get_logger()
+        executor = SingleThreadedExecutor()
+        executor.add_node(self)
+        t0 = time.perf_counter()
+        msg = self._model(stop, executor)
+        if msg is None:
+            log.fatal(f"no contact model on {self.model_topic} after {self.startup:g} s: is contact_node "
+                      "running (same ROS_DOMAIN_ID) with a backend it could load?")
+            return 3
+        try:
+            bundle = model_bundle(msg)
+            backend = build_backend(bundle, self.cfg, workdir)
+        except KneeContactError as e:
+            log.fatal(f"contact model on {self.model_topic} refused, not integrating: {e}")
+            return 2
+        extra.update(model_topic=self.model_topic, model_sha256=bundle.sha256, model_bytes=bundle.size,
+                     model_setup_s=time.perf_counter() - t0)
+        log.info(f"integrating one {self.gait.period:g} s cycle with the {bundle.backend} model from "
+                 f"{self.model_topic} (sha256 {bundle.sha256[:12]}), in process")
+        return backend
+
+    def _service_backend(self, stop: StopFlag):
+        """A backend that asks contact_node's service for every evaluation, or an exit status."""
+        log = self.get_logger()
+        backend = ServiceBackend(self, self.service_name, self.timeout, stop, self.cfg.ros.max_batch,
+                                 self.retry_s, self.cfg.contact.pose_limits.si()[1][1])
+        if not backend.wait(self.startup):
+            log.fatal(f"contact service {self.service_name} not available after {self.startup:g} s: "
+                      "is contact_node running (same ROS_DOMAIN_ID)?")
+            return 3
+        label, model_dir = self._contact_params(backend)
+        backend.name = label
+        if model_dir:
+            try:
+                from ..surrogate.model import read_metadata
+
+                backend.model_hash = read_metadata(model_dir)["files"].get(label, {}).get("sha256", "")
+            except KneeContactError:
+                pass
+        log.info(f"integrating one {self.gait.period:g} s cycle with {label} loads from {self.service_name}")
+        return backend
+
     def run(self, stop: StopFlag) -> int:
+        with tempfile.TemporaryDirectory(prefix="knee_contact_model_") as workdir:
+            return self._run(stop, workdir)
+
+    def _run(self, stop: StopFlag, workdir: str) -> int:
         log = self.get_logger()
         extra: dict = {"contact_mode": self.mode}
-        workdir = None
-        if self.mode == "model":
-            executor = SingleThreadedExecutor()
-            executor.add_node(self)
-            t0 = time.perf_counter()
-            msg = self._model(stop, executor)
-            if msg is None:
-                log.fatal(f"no contact model on {self.model_topic} after {self.startup:g} s: is contact_node "
-                          "running (same ROS_DOMAIN_ID) with a backend it could load?")
-                return 3
-            try:
-                bundle = model_bundle(msg)
-                workdir = tempfile.TemporaryDirectory(prefix="knee_contact_model_")
-                backend = build_backend(bundle, self.cfg, workdir.name)
-            except KneeContactError as e:
-                log.fatal(f"contact model on {self.model_topic} refused, not integrating: {e}")
-                return 2
-            label = bundle.backend
-            extra.update(model_topic=self.model_topic, model_sha256=bundle.sha256, model_bytes=bundle.size,
-                         model_setup_s=time.perf_counter() - t0)
-            log.info(f"integrating one {self.gait.period:g} s cycle with the {label} model from "
-                     f"{self.model_topic} (sha256 {bundle.sha256[:12]}), in process")
-        else:
-            backend = ServiceBackend(self, self.service_name, self.timeout, stop, self.cfg.ros.max_batch,
-                                     self.retry_s, self.cfg.contact.pose_limits.si()[1][1])
-            if not backend.wait(self.startup):
-                log.fatal(f"contact service {self.service_name} not available after {self.startup:g} s: "
-                          "is contact_node running (same ROS_DOMAIN_ID)?")
-                return 3
-            label, model_dir = self._contact_params(backend)
-            backend.name = label
-            if model_dir:
-                try:
-                    from ..surrogate.model import read_metadata
-
-                    backend.model_hash = read_metadata(model_dir)["files"].get(label, {}).get("sha256", "")
-                except KneeContactError:
-                    pass
-            log.info(f"integrating one {self.gait.period:g} s cycle with {label} loads from {self.service_name}")
+        backend = (self._model_backend(stop, workdir, extra) if self.mode == "model"
+                   else self._service_backend(stop))
+        if isinstance(backend, int):
+            return backend
         try:
             traj = GaitSimulation(backend, self.gait, self.cfg.dynamics).run()
         except ServiceError as e:
@@ -230,9 +243,6 @@ class DynamicsNode(Node):
         except DynamicsError as e:
             log.fatal(f"integration failed: {e}")
             return 4
-        finally:
-            if workdir is not None:
-                workdir.cleanup()
         calls = getattr(backend, "calls", 0)
         extra.update(service_calls=calls, service_retries=getattr(backend, "retries", 0))
         log.info(f"cycle done: {traj.info['cpu_s']:.3f} s CPU, {traj.info['wall_s']:.3f} s wall, "
