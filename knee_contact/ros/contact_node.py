@@ -74,13 +74,14 @@ class ContactNode(Node):
             answered = 0
             while (taken := w.take()) is not None:
                 req, header = taken
-                why = w.send(self._on_request(req, ComputeLoads.Response()), header)
+                try:
+                    why = w.send(self._on_request(req, ComputeLoads.Response()), header)
+                except Exception as e:  # the middleware refused it: log, keep serving
+                    why = f"{type(e).__name__}: {e}"
                 if why:
                     self.dropped += 1
-                    rid = header.request_id
                     self.get_logger().error(
-                        f"response to request {rid.sequence_number} of client "
-                        f"{bytes(rid.writer_guid).hex()[:16]} not delivered: {why} "
+                        f"response to request {header.request_id.sequence_number} not delivered: {why} "
                         f"({self.dropped} dropped so far); the client must send it again")
                 answered += 1
             busy += answered
