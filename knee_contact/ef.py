@@ -201,6 +201,9 @@ class EFModel:
         penetration is taken at the cell edge (centroid value + half-width x slope).
         """
         delta, (c, s, _, _, qx, qy, r, r0, r1, _) = self._radial(x, y, zr)
+        # Where a table cell spans the end of the surface (rho = 0 on one side) the
+        # interpolated profile is no surface: such elements are out of contact, as in loads().
+        delta = np.where((r0 > 0) & (r1 > 0), delta, -r)
         if self.cell_x:
             j0 = int(np.argmax(delta))
             cand = np.flatnonzero(delta > delta[j0] + 2 * self._margin)
@@ -226,6 +229,10 @@ class EFModel:
         self.check_pose(x, y, zr)
         delta, (c, s, dx, dy, qx, qy, r, r0, r1, i0) = self._radial(x, y, zr)
         idx = np.flatnonzero(delta > self._margin)
+        # A table cell that spans the end of the surface (rho = 0 on one side) ramps from
+        # no surface to the surface within 0.05 deg: that ramp is no surface either, and its
+        # slope (rho_phi ~ 1e3 r) would give a penetration of metres. Out of contact.
+        idx = idx[(r0[idx] > 0) & (r1[idx] > 0)]
         if idx.size == 0:
             return self._empty(jacobian)
         dl, rr = delta[idx], r[idx]

@@ -1,8 +1,9 @@
 """Static analysis: the y_t at which the EF axial force equals an applied load.
 
 For fixed x_t and z_r, F_y(y_t) is zero above the contact onset y_c and grows
-monotonically below it. The onset is found by Newton iteration on the largest radial
-penetration; each load is then bracketed in the penetration ``delta = y_c - y_t`` and
+monotonically below it. The onset is bracketed on the largest radial penetration (Newton
+steps supply the points, a scan from the upper pose limit backs them up) and narrowed
+inside its bracket; each load is then bracketed in the penetration ``delta = y_c - y_t`` and
 solved with Brent's method on ``sqrt(F_y) - sqrt(load)``, which is close to linear in
 delta for Hertz-like contact (F ~ delta^1.5 to delta^2), so few evaluations suffice.
 """
@@ -17,6 +18,9 @@ from scipy.optimize import brentq
 
 from .ef import EFModel, LayerExhaustedError
 from .errors import StaticAnalysisError
+
+# Largest step of F_y across the load (relative) accepted as the solution of a static analysis.
+JUMP_TOLERANCE = 0.02
 
 
 @dataclass(frozen=True)
@@ -37,21 +41,97 @@ class StaticResult:
 
 
 def contact_onset(model: EFModel, x: float, zr: float, y0: float | None = None,
-                  tol: float = 1e-10, max_iter: int = 50) -> tuple[float, int]:
-    """The y_t (m) at which the femur first touches the insert, and evaluations used."""
+                  tol: float = 1e-10, newton_iter: int = 12) -> tuple[float, int]:
+    """The y_t (m) at which the femur first touches the insert, and evaluations used.
+
+    g(y) = the largest penetration (negative: the gap) is negative far above the insert
+    and positive once the femur is in it. Newton steps on g (fast where g is smooth) only
+    supply points; the onset is then the sign change of g bracketed between the highest
+    point found in contact and a point above it clear of the insert (at worst the upper
+    pose limit), narrowed by Illinois regula falsi. If Newton found no point in contact, a downward
+    scan from the upper pose limit finds one: it cannot fail where the femur reaches the
+    insert within ``contact.pose_limits``. The y_t returned is the bracket's clear end, so
+    F_y there is 0, and F_y > 0 within ``tol`` below it.
+    """
     lo, hi = model.limits[1][1]
-    y = 0.5 * (lo + hi) if y0 is None else y0
-    model.check_pose(x, y, zr)
-    for it in range(1, max_iter + 1):
-        dmax, slope = model.max_radial_penetration(x, y, zr)
+    model.check_pose(x, hi, zr)
+    evals = [0]
+
+    def g(y: float) -> tuple[float, float]:
+        evals[0] += 1
+        return model.max_radial_penetration(x, y, zr)
+
+    g_hi = g(hi)[0]
+    if g_hi >= 0:
+        raise StaticAnalysisError(f"contact onset at x_t={x:.6g} m, z_r={zr:.6g} rad: the femur is in the insert "
+                                  f"even at the upper pose limit y_t={hi:.6g} m (contact.pose_limits.y_mm)")
+    seen: list[tuple[float, float]] = [(hi, g_hi)]
+    y = min(max(0.5 * (lo + hi) if y0 is None else y0, lo), hi)
+    for _ in range(newton_iter):
+        dmax, slope = g(y)
+        seen.append((y, dmax))
         # slope = d delta / d y_t, about -1 where the femur faces the insert; a
         # shallower value means the argmax sits on a flank: take a plain step then.
         step = dmax / max(-slope, 0.3)
-        y = min(max(y + step, lo), hi)
         if abs(step) < tol:
-            return y, it
-    raise StaticAnalysisError(f"contact onset at x_t={x:.6g} m, z_r={zr:.6g} rad did not converge "
-                              f"in {max_iter} iterations (does the femur face the insert?)")
+            break
+        y = min(max(y + step, lo), hi)
+    inside = [p for p in seen if p[1] > 0]
+    if not inside:
+        # Converged from above, as Newton usually does on a convex profile: one probe below.
+        y_c = min(seen, key=lambda p: abs(p[1]))[0]
+        probe = y_c - 1e3 * tol
+        if probe >= lo:
+            gp = g(probe)[0]
+            seen.append((probe, gp))
+            if gp > 0:
+                inside = [(probe, gp)]
+    if not inside:
+        inside = _scan_for_contact(g, lo, hi, seen)
+        if not inside:
+            raise StaticAnalysisError(
+                f"contact onset at x_t={x:.6g} m, z_r={zr:.6g} rad: the femur does not reach the insert for any "
+                f"y_t in contact.pose_limits.y_mm [{lo * 1e3:g}, {hi * 1e3:g}] mm (does the femur face the insert?)")
+    y_in, g_in = max(inside)
+    y_out, g_out = min((p for p in seen if p[1] <= 0 and p[0] > y_in), key=lambda p: p[0])
+    # Illinois regula falsi on the bracket: superlinear where g is smooth, and every step
+    # stays inside the bracket, which shrinks to ``tol`` whatever g does.
+    # Done when the bracket is narrower than tol, or when the clear end is within tol of
+    # contact by Newton's measure (the criterion of the Newton steps above).
+    side = 0
+    for _ in range(200):
+        if y_out - y_in <= tol or -g_out <= 0.3 * tol:
+            break
+        y = y_out - g_out * (y_out - y_in) / (g_out - g_in)
+        if not y_in < y < y_out:
+            y = 0.5 * (y_in + y_out)
+        gy = g(y)[0]
+        if gy > 0:
+            y_in, g_in = y, gy
+            g_out = 0.5 * g_out if side == -1 else g_out
+            side = -1
+        else:
+            y_out, g_out = y, gy
+            g_in = 0.5 * g_in if side == 1 else g_in
+            side = 1
+    return y_out, evals[0]
+
+
+def _scan_for_contact(g, lo: float, hi: float, seen: list[tuple[float, float]],
+                      step: float = 5e-4) -> list[tuple[float, float]]:
+    """Walk down from the upper pose limit until the femur is in the insert.
+
+    The region in contact spans at least the femur's thickness along y_t (centimetres),
+    so a 0.5 mm step cannot jump over it.
+    """
+    y = hi - step
+    while y >= lo:
+        gy = g(y)[0]
+        seen.append((y, gy))
+        if gy > 0:
+            return [(y, gy)]
+        y -= step
+    return []
 
 
 def static_analysis(model: EFModel, x: float, zr: float, loads: Sequence[float],
@@ -102,6 +182,13 @@ def static_analysis(model: EFModel, x: float, zr: float, loads: Sequence[float],
         else:
             delta = brentq(lambda dd, sl=sl: math.sqrt(fy_at(dd)) - sl, d_lo, d_hi, xtol=xtol, rtol=1e-12)
         out = model.loads(x, yc - delta, zr, detail=False)
+        if abs(out.fy - load) > JUMP_TOLERANCE * load:
+            # Brent converges to a sign change, and on a faceted mesh F_y steps a little where
+            # the tangent plane of a penetrating element turns at a facet edge (0.2 % of 10 N
+            # measured): the result is the crossing, with its own F_y. A large step is no mesh.
+            raise StaticAnalysisError(
+                f"applied load {load:g} N at x_t={x:.6g} m, z_r={zr:.6g} rad: F_y jumps past it at "
+                f"y_t={yc - delta:.9g} m ({out.fy:.6g} N there); is the femoral mesh smooth where it touches?")
         evals += counter[0] + 1
         results[load] = StaticResult(x=x, z_r=zr, load=load, y=yc - delta, fx=out.fx, fy=out.fy,
                                      mz=out.mz, evaluations=evals)

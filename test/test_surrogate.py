@@ -326,3 +326,31 @@ def test_cli_build_and_surrogate_loads(cli, tmp_path):
     r = cli("loads", "--backend", "kriging", "--model", str(tmp_path), "--x-mm", "0", "--y-mm", "19.9",
             "--flexion-deg", "30")
     assert r.code == 2 and "no model.json" in r.err and "Traceback" not in r.err
+
+
+# ----------------------------------------------------------------------- a user implant
+def test_doe_on_a_user_implant_no_one_tuned_to(tmp_path):
+    """An elliptical femur as a coarse STL (onset moves ~10 mm over flexion): every static
+    analysis of the design converges, and each is the inverse of the EF force."""
+    from synthetic_implant import write_elliptical_implant
+
+    from knee_contact.ef import ef_model_from_config
+    from knee_contact.static import contact_onset
+
+    fem, tib = write_elliptical_implant(tmp_path / "implant")
+    over = {**SMALL, "geometry": {"femoral_mesh": str(fem), "tibial_mesh": str(tib)},
+            "surrogate": {**SMALL["surrogate"], "holdout_poses": 0}}
+    cfg = load_config(overrides=over)
+    rep = build_surrogate(cfg, tmp_path / "m", progress=False)
+    assert rep["failed_fits"] == [] and rep["fitted_points"] == 40 and rep["static_analyses"] == 160
+    s = np.load(tmp_path / "m" / "samples.npz", allow_pickle=False)
+    assert np.ptp(s["field.y_max"]) > 5e-3  # the premise: onset far from constant over flexion
+    assert s["fy"] == pytest.approx(s["load"], rel=1e-6)
+    model = ef_model_from_config(cfg)
+    for x, zr in s["design"]:
+        ys = s["y"][(s["x"] == x) & (s["z_r"] == zr)]
+        assert np.all(np.diff(ys) < 0)  # deeper for every heavier load
+        yc, _ = contact_onset(model, float(x), float(zr))
+        assert model.loads(float(x), yc, float(zr)).fy == 0.0
+        assert 0.0 < model.loads(float(x), yc - 1e-6, float(zr)).fy < s["load"][0]
+        assert ys[0] < yc

@@ -199,6 +199,7 @@ def build_surrogate(cfg: Config, out: Path, *, rebuild: bool = False, progress: 
         "workers": workers,
         "hertz_fit": {"rel_rms_residual_median": float(np.median(residuals)),
                       "rel_rms_residual_max": float(residuals.max()),
+                      "onset_at_lightest_load": int(sum(p[3].onset_at_lightest_load for p in point_fits)),
                       "n_range": [float(values["n"].min()), float(values["n"].max())],
                       "fy_range": [float(fy_s.min()), float(fy_s.max())]},
         "loo": loo,

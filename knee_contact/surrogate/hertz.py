@@ -30,6 +30,7 @@ class HertzFit:
     rel_rms_residual: float  # RMS residual / RMS load
     ok: bool
     message: str
+    onset_at_lightest_load: bool = False  # y_max held at the lightest load's y (its bound)
 
     def predict(self, y: np.ndarray) -> np.ndarray:
         d = np.maximum(self.y_max - np.asarray(y, float), 0.0)
@@ -79,8 +80,12 @@ def fit_hertz(y: np.ndarray, f: np.ndarray, max_rel_rms: float = 0.05) -> HertzF
     problems = []
     if not res.success:
         problems.append(f"optimizer: {res.message}")
-    if np.any(res.active_mask != 0):
+    # y_max at its lower bound is the physical limit (contact at the lightest load's y: on a
+    # faceted mesh the first micrometres carry less than the curve through the heavier loads
+    # says); the residual below judges that fit. A bound of n or the 2 mm span is a failure.
+    pinned = bool(res.active_mask[0] == -1)
+    if res.active_mask[0] == 1 or np.any(res.active_mask[1:] != 0):
         problems.append("a parameter is at its bound")
     if rel > max_rel_rms:
         problems.append(f"relative RMS residual {rel:.3g} > {max_rel_rms}")
-    return HertzFit(ym, k, n, rms, rel, not problems, "; ".join(problems) or "ok")
+    return HertzFit(ym, k, n, rms, rel, not problems, "; ".join(problems) or "ok", pinned)
