@@ -13,7 +13,8 @@ BACKENDS = ("ef", "kriging", "polyfourier")
 
 
 def make_backend(cfg: Config, name: str, model_dir: str | Path | None = None) -> ForceBackend:
-    """The EF model of ``cfg``, or a surrogate family loaded from ``model_dir``."""
+    """The EF model of ``cfg``, or a surrogate family loaded from ``model_dir``, which must
+    have been built for ``cfg`` (else :class:`~knee_contact.errors.ModelMismatchError`)."""
     if name == "ef":
         from .ef import ef_model_from_config
 
@@ -23,7 +24,7 @@ def make_backend(cfg: Config, name: str, model_dir: str | Path | None = None) ->
             raise KneeContactError(f"backend '{name}' needs a surrogate model directory (build-surrogate --out DIR)")
         from .surrogate import load_surrogate
 
-        return SurrogateBackend(load_surrogate(model_dir, name))
+        return SurrogateBackend(load_surrogate(model_dir, name, cfg), cfg.contact.pose_limits.si())
     raise KneeContactError(f"unknown backend '{name}': expected one of {', '.join(BACKENDS)}")
 
 

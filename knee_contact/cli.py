@@ -204,7 +204,8 @@ def _surrogate_loads(args: argparse.Namespace, x: float, y: float, zr: float) ->
 
     if not args.model:
         raise KneeContactError(f"--backend {args.backend} needs --model DIR (make one with build-surrogate)")
-    sur = load_surrogate(args.model, args.backend)
+    sur = load_surrogate(args.model, args.backend, _load(args))  # refuses a model built for another config
+    sur.check_pose(x, y, zr)
     t0 = time.perf_counter()
     b = sur.evaluate(np.array([x]), np.array([y]), np.array([zr]))
     wall = time.perf_counter() - t0
@@ -212,12 +213,31 @@ def _surrogate_loads(args: argparse.Namespace, x: float, y: float, zr: float) ->
     keys = ("fx", "fy", "mz", "dfx_dx", "dfx_dy", "dfy_dx", "dfy_dy")
     obj = {"backend": args.backend, "model": str(args.model), "pose": {"x_t": x, "y_t": y, "z_r": zr},
            **{k: float(getattr(b, k)[0]) for k in keys}, "in_domain": bool(b.in_domain[0]),
+           "domain": {"x": list(sur.domain.x), "z_r": list(sur.domain.z_r), "fy_max": sur.domain.fy_max,
+                      "fy_limit": sur.domain.fy_limit},
            "fields": fields, "eval_wall_s": wall}
     lines = [_pose_line(args.backend, args),
              f"  F_x = {obj['fx']:10.3f} N   F_y = {obj['fy']:10.3f} N   M_z = {obj['mz']:9.4f} N*m",
              f"  k = {fields['k']:.4g} N/m^n, n = {fields['n']:.4f}, y_max = {fields['y_max'] * 1e3:.5f} mm, "
-             f"ratio = {fields['ratio']:.5f}" + ("" if obj["in_domain"] else "   (OUTSIDE the sampled domain)")]
+             f"ratio = {fields['ratio']:.5f}"]
+    if not obj["in_domain"]:
+        lines.append("  OUTSIDE the sampled domain: " + _outside_reason(sur.domain, x, zr, obj["fy"]))
     return obj, lines
+
+
+def _outside_reason(domain, x: float, zr: float, fy: float) -> str:
+    import numpy as np
+
+    from .surrogate.model import LOAD_MARGIN
+
+    why = []
+    if not bool(domain.contains(np.array([x]), np.array([zr]))[0]):
+        why.append(f"the pose is outside the design box x_t [{domain.x[0] * 1e3:g}, {domain.x[1] * 1e3:g}] mm, "
+                   f"flexion [{math.degrees(domain.z_r[0]):g}, {math.degrees(domain.z_r[1]):g}] deg")
+    if fy > domain.fy_limit:
+        why.append(f"F_y is above the sampled load range (at most {domain.fy_limit:.6g} N: the heaviest sample "
+                   f"{domain.fy_max:.6g} N plus {LOAD_MARGIN:.0%})")
+    return "; ".join(why) + " -- the answer is an extrapolation"
 
 
 def _pose_line(name: str, args: argparse.Namespace) -> str:

@@ -27,7 +27,7 @@ from typing import Any, Literal, get_args, get_origin
 
 import yaml
 
-from .errors import ConfigError
+from .errors import ConfigError, GeometryError, ModelMismatchError
 
 PACKAGE = "knee_contact"
 
@@ -314,6 +314,14 @@ class RosConfig:
         _require(self.service_retry_s >= 0, f"{path}.service_retry_s", self.service_retry_s, "a time >= 0")
 
 
+# The sections that determine a surrogate model, and the keys of them that do not: the number
+# of worker processes, the hold-out validation (a report, not the model) and the pose limits
+# (which poses a consumer accepts, checked by every consumer against its own configuration).
+MODEL_SECTIONS = ("geometry", "contact", "surrogate")
+NOT_DETERMINING: dict[str, tuple[str, ...]] = {"contact": ("pose_limits",),
+                                                "surrogate": ("workers", "holdout_poses", "holdout_seed")}
+
+
 @dataclass(frozen=True)
 class Config:
     geometry: GeometryConfig = field(default_factory=GeometryConfig)
@@ -336,12 +344,94 @@ class Config:
             d = {k: d[k] for k in sections}
         return hashlib.sha256(json.dumps(d, sort_keys=True).encode()).hexdigest()
 
+    def determining(self, sections: tuple[str, ...] = MODEL_SECTIONS) -> dict[str, Any]:
+        """What determines a model built from ``sections``, as plain data.
+
+        A mesh file stands for its bytes (SHA-256 and size), not its path: a moved copy is the
+        same implant and an edited file another one; the parametric implant's keys go unused
+        then and are left out. Keys that change how a model is built or checked but not what
+        it computes (:data:`NOT_DETERMINING`) are left out too.
+        """
+        d = self.to_dict()
+        out: dict[str, Any] = {}
+        for sec in sections:
+            if sec not in d:
+                raise ConfigError(f"unknown config section '{sec}' (expected one of: {', '.join(d)})")
+            part = {k: v for k, v in d[sec].items() if k not in NOT_DETERMINING.get(sec, ())}
+            if sec == "geometry" and self.geometry.femoral_mesh is not None:
+                part.pop("implant", None)
+                for key, role in (("femoral_mesh", "femoral"), ("tibial_mesh", "tibial")):
+                    part[key] = _file_digest(self.resolve_path(part[key]), role)
+            out[sec] = part
+        return out
+
+    def model_binding(self, sections: tuple[str, ...] = MODEL_SECTIONS) -> dict[str, Any]:
+        """The record a model keeps of the configuration it was built for: ``hash`` over
+        ``sections`` (one hash per section), and ``determined_by`` (:meth:`determining`)."""
+        det = self.determining(sections)
+        per = {sec: _digest(v) for sec, v in det.items()}
+        return {"hash": _digest(per), "sections": per, "determined_by": det}
+
+    def model_hash(self, sections: tuple[str, ...] = MODEL_SECTIONS) -> str:
+        """SHA-256 of what determines a model built from ``sections`` (mesh files by content)."""
+        return self.model_binding(sections)["hash"]
+
     def resolve_path(self, p: str) -> Path:
         """A path from the config, relative to the user file that gave it."""
         path = Path(os.path.expanduser(p))
         if not path.is_absolute() and self.source:
             path = Path(self.source).parent / path
         return path
+
+
+# ----------------------------------------------------------------------------- model binding
+def _digest(obj: Any) -> str:
+    return hashlib.sha256(json.dumps(obj, sort_keys=True).encode()).hexdigest()
+
+
+def _file_digest(path: Path, role: str) -> dict[str, Any]:
+    try:
+        data = path.read_bytes()
+    except FileNotFoundError:
+        raise GeometryError(f"{role} mesh '{path}' does not exist") from None
+    except OSError as e:
+        raise GeometryError(f"{role} mesh '{path}' cannot be read: {e.strerror or e}") from None
+    return {"sha256": hashlib.sha256(data).hexdigest(), "bytes": len(data)}
+
+
+def check_model_binding(recorded: Any, cfg: Config, what: str) -> None:
+    """Refuse a model built for another configuration than ``cfg``.
+
+    ``recorded`` is the model's :meth:`Config.model_binding` record; ``what`` names the model
+    in the message (e.g. ``"surrogate model 'out/model'"``). Raises
+    :class:`~knee_contact.errors.ModelMismatchError` with one line naming both hashes and
+    the first section (and key) that differs.
+    """
+    if not (isinstance(recorded, dict) and isinstance(recorded.get("hash"), str)
+            and isinstance(recorded.get("sections"), dict)):
+        raise ModelMismatchError(f"{what} records no configuration hash: rebuild it with build-surrogate")
+    sections = tuple(recorded["sections"])
+    mine = cfg.model_binding(sections)
+    if mine["hash"] == recorded["hash"]:
+        return
+    differ = [sec for sec in sections if recorded["sections"].get(sec) != mine["sections"][sec]] or list(sections)
+    theirs = (recorded.get("determined_by") or {}).get(differ[0])
+    key = _first_difference(theirs, mine["determined_by"][differ[0]], differ[0]) if theirs is not None else ""
+    raise ModelMismatchError(
+        f"{what} was built for another configuration: model hash {recorded['hash'][:12]}, this configuration's "
+        f"{mine['hash'][:12]}; {', '.join(differ)} differ{'s' if len(differ) == 1 else ''}"
+        f"{f' (first at {key})' if key else ''}; rebuild it with build-surrogate, or use the configuration "
+        f"it was built for")
+
+
+def _first_difference(a: Any, b: Any, path: str) -> str:
+    """Dotted path of the first key where two plain trees differ ('' if unknown)."""
+    if isinstance(a, dict) and isinstance(b, dict):
+        for k in sorted(set(a) | set(b)):
+            if a.get(k) != b.get(k):
+                return _first_difference(a.get(k), b.get(k), f"{path}.{k}")
+        return ""
+    return path
 
 
 # ----------------------------------------------------------------------------- loading

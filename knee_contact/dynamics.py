@@ -44,6 +44,10 @@ class ForceBackend(Protocol):
         """The y_t (m) at which F_y equals ``load`` (N) at x_t, z_r: a start for equilibria."""
         ...
 
+    def in_domain(self, x: np.ndarray, zr: np.ndarray, fy: np.ndarray) -> np.ndarray:
+        """Per output pose (with its F_y), whether the backend's answer is inside its valid domain."""
+        ...
+
 
 class EFBackend:
     """The EF model as a dynamics backend (analytic Jacobian)."""
@@ -63,20 +67,37 @@ class EFBackend:
 
         return static_analysis(self.model, x, zr, [load])[0].y
 
-    def in_domain(self, x: np.ndarray, zr: np.ndarray) -> np.ndarray:
+    def in_domain(self, x: np.ndarray, zr: np.ndarray, fy: np.ndarray) -> np.ndarray:
         return np.ones(np.shape(x), bool)
 
 
 class SurrogateBackend:
-    """A fitted surrogate as a dynamics backend."""
+    """A fitted surrogate as a dynamics backend; with ``pose_limits`` (contact.pose_limits.si())
+    a pose outside them is refused, as the EF model refuses it."""
 
-    def __init__(self, surrogate):
+    def __init__(self, surrogate, pose_limits=None):
         self.s = surrogate
         self.name = surrogate.family
         self.model_hash = surrogate.model_hash
+        self.model_binding = surrogate.binding_hash
+        self._force = surrogate.force
+        if pose_limits is None:
+            self.force = surrogate.force  # no limits: the surrogate's own hot path
+        else:
+            (_, (self._x0, self._x1), _), (_, (self._y0, self._y1), _), (_, (self._z0, self._z1), _) = pose_limits
+            self._limits = pose_limits
 
     def force(self, x: float, y: float, zr: float):
-        return self.s.force(x, y, zr)
+        # Six float comparisons (~0.1 us against the surrogate's ~10 us): NaN fails them too.
+        if self._x0 <= x <= self._x1 and self._y0 <= y <= self._y1 and self._z0 <= zr <= self._z1:
+            return self._force(x, y, zr)
+        from .errors import ContactError
+
+        for (name, (lo, hi), unit), v in zip(self._limits, (x, y, zr), strict=True):
+            if not lo <= v <= hi:
+                raise ContactError(f"pose {name} = {v:.6g} {unit} is outside contact.pose_limits "
+                                   f"[{lo:.6g}, {hi:.6g}] {unit}")
+        raise ContactError(f"pose ({x}, {y}, {zr}) is outside contact.pose_limits")
 
     def static_y(self, x: float, zr: float, load: float) -> float:
         """Inverse of F_y = k (y_max - y)^n."""
@@ -87,8 +108,9 @@ class SurrogateBackend:
         b = self.s.evaluate(x, y, zr)
         return np.stack([b.fx, b.fy, b.mz], axis=1)
 
-    def in_domain(self, x: np.ndarray, zr: np.ndarray) -> np.ndarray:
-        return self.s.domain.contains(np.asarray(x), np.asarray(zr))
+    def in_domain(self, x: np.ndarray, zr: np.ndarray, fy: np.ndarray) -> np.ndarray:
+        """Inside the design box and within the sampled load range (Domain.in_domain)."""
+        return self.s.domain.in_domain(np.asarray(x), np.asarray(zr), np.asarray(fy))
 
 
 @dataclass
@@ -208,10 +230,11 @@ class GaitSimulation:
         forces = self._output_forces(x, y, zr)
         afx, afy = g.applied(t_out)
         cpu, wall = time.process_time() - cpu0, time.perf_counter() - wall0
-        inside = self.backend.in_domain(x, zr)
+        inside = self.backend.in_domain(x, zr, forces[:, 1])
         info = {
             "backend": self.backend.name,
             "model_hash": getattr(self.backend, "model_hash", ""),
+            "model_binding": getattr(self.backend, "model_binding", ""),
             "cpu_s": cpu, "wall_s": wall,
             "force_evaluations": self.evaluations,
             "integration_evaluations": integ_evals,

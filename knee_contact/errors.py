@@ -26,3 +26,7 @@ class ContactError(KneeContactError):
 
 class StaticAnalysisError(KneeContactError):
     """A static analysis cannot find the requested equilibrium."""
+
+
+class ModelMismatchError(KneeContactError):
+    """A model (surrogate files, or a published EF model) was built for another configuration."""

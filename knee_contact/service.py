@@ -51,8 +51,9 @@ class LoadService:
                     raise KneeContactError(f"backend '{backend}' needs the model_dir parameter")
                 from .surrogate import load_surrogate
 
-                self.surrogate = load_surrogate(model_dir, backend)
-                self.description = f"{backend} surrogate from {model_dir} (sha256 {self.surrogate.model_hash[:12]})"
+                self.surrogate = load_surrogate(model_dir, backend, cfg)
+                self.description = (f"{backend} surrogate from {model_dir} (sha256 {self.surrogate.model_hash[:12]}, "
+                                    f"built for configuration {self.surrogate.binding_hash[:12]})")
             else:
                 raise KneeContactError(f"unknown backend '{backend}': expected one of {', '.join(BACKENDS)}")
         except KneeContactError as e:
@@ -95,7 +96,7 @@ class LoadService:
             if not np.all(np.isfinite(vals)):
                 return Answer(False, "pose 0 is far outside the surrogate's domain: its loads are not finite")
             arrays = {k: vals[i:i + 1] for i, k in enumerate(OUTPUTS)}  # force()'s order
-            return Answer(True, "", arrays, self.surrogate.domain.contains(x, z))
+            return Answer(True, "", arrays, self.surrogate.domain.in_domain(x, z, arrays["fy"]))
         if self.surrogate is not None:
             b = self.surrogate.evaluate(x, y, z)
             arrays = {k: np.asarray(getattr(b, k), float) for k in OUTPUTS}

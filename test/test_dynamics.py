@@ -30,7 +30,7 @@ class SpringBackend:
     def static_y(self, x, zr, load):
         return self.y0 - load / self.k
 
-    def in_domain(self, x, zr):
+    def in_domain(self, x, zr, fy):
         return np.ones(np.shape(x), bool)
 
 

@@ -26,6 +26,7 @@ from knee_contact.geometry import load_mesh
 from knee_contact.service import LoadService
 from knee_contact.surrogate import load_surrogate
 from knee_contact.surrogate.build import build_surrogate
+from knee_contact.surrogate.model import content_hash
 
 FUZZ = settings(derandomize=True, deadline=None, max_examples=120,
                 suppress_health_check=[HealthCheck.too_slow, HealthCheck.function_scoped_fixture])
@@ -169,6 +170,8 @@ def test_fuzzed_model_directories(tmp_path_factory, model_dir, action, name, see
     elif action == "json":
         keys = list(meta)
         meta[keys[int(rng.integers(0, len(keys)))]] = [None, "x", -1, {"a": 1}][int(rng.integers(0, 4))]
+        if rng.integers(0, 2):
+            meta["content_hash"] = content_hash(meta)  # half of them re-sealed: the layout checks hold
         (m / "model.json").write_text(json.dumps(meta))
     elif action in ("shape", "pickle") and name.endswith(".npz"):
         arrays = dict(np.load(target))
@@ -181,6 +184,7 @@ def test_fuzzed_model_directories(tmp_path_factory, model_dir, action, name, see
         np.savez(target, **arrays)
         fam = name.removesuffix(".npz")
         meta["files"][fam]["sha256"] = hashlib.sha256(target.read_bytes()).hexdigest()  # a careful attacker
+        meta["content_hash"] = content_hash(meta)  # who re-records the content hash too
         (m / "model.json").write_text(json.dumps(meta))
     elif action == "hash":
         target.write_bytes(target.read_bytes() + b"\0")
@@ -215,9 +219,13 @@ def test_the_pickle_payload_is_real(tmp_path):
 # --------------------------------------------------------------------------- service requests
 @pytest.fixture(scope="module")
 def services(model_dir):
-    cfg = load_config(overrides={"ros": {"max_batch": 64}})
-    return [LoadService(cfg, "ef"), LoadService(cfg, "kriging", model_dir), LoadService(cfg, "polyfourier",
-                                                                                          model_dir)]
+    from test_surrogate import SMALL
+
+    cfg = load_config(overrides={**SMALL, "ros": {"max_batch": 64}})  # the model's configuration
+    services = [LoadService(cfg, "ef"), LoadService(cfg, "kriging", model_dir),
+                LoadService(cfg, "polyfourier", model_dir)]
+    assert all(s.ok for s in services), [s.error for s in services]
+    return services
 
 
 num = st.one_of(st.floats(allow_nan=True, allow_infinity=True), st.floats(-0.05, 0.1))

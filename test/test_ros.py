@@ -168,6 +168,39 @@ def test_bad_requests_are_refused_and_the_node_keeps_serving(ros, env, tmp_path,
         assert p.stop() == 0
 
 
+def test_nodes_refuse_a_model_built_for_another_configuration(ros, env, tmp_path, small):
+    import yaml
+
+    _, cfg_file, model = small
+    other = tmp_path / "other.yaml"
+    other.write_text(yaml.safe_dump({**SMALL, "contact": {**SMALL["contact"], "elastic_modulus_pa": 600e6}}))
+    svc = "/test_mismatch/compute_loads"
+    p = node("contact_node", env, tmp_path / "c.log", "backend:=kriging", f"model_dir:={model}",
+             f"config_file:={other}", f"service:={svc}")
+    try:
+        p.wait_for("every request will be refused")
+        r = call(ros, svc, [0.0], [0.0199], [0.5])
+        assert not r.success and "was built for another configuration" in r.message
+        assert "contact differs (first at contact.elastic_modulus_pa)" in r.message and "\n" not in r.message
+        assert p.p.poll() is None
+    finally:
+        assert p.stop() == 0
+    # A contact node with the model's configuration, a dynamics node with another: it refuses
+    # to integrate (exit 2, one fatal line) instead of labelling the run with a foreign model.
+    svc = "/test_mismatch2/compute_loads"
+    c = node("contact_node", env, tmp_path / "c2.log", "backend:=kriging", f"model_dir:={model}",
+             f"config_file:={cfg_file}", f"service:={svc}")
+    try:
+        c.wait_for("serving")
+        d = node("dynamics_node", env, tmp_path / "d.log", f"service:={svc}", f"config_file:={other}")
+        assert d.p.wait(timeout=60) == 2, d.text()
+        d.stop()
+        fatal = [line for line in d.text().splitlines() if "FATAL" in line]
+        assert len(fatal) == 1 and "was built for another configuration" in fatal[0], d.text()
+    finally:
+        assert c.stop() == 0
+
+
 def test_unknown_backend_answers_false_and_keeps_running(ros, env, tmp_path):
     svc = "/test_unknown/compute_loads"
     p = node("contact_node", env, tmp_path / "c.log", "backend:=spline", f"service:={svc}")

@@ -149,7 +149,10 @@ def test_build_reports_analyses_fits_and_holdout(small_model):
     samples = np.load(out / "samples.npz", allow_pickle=False)
     assert samples["fy"] == pytest.approx(samples["load"], rel=1e-6)
     meta = json.loads((out / "model.json").read_text())
-    assert meta["config_hash"] and meta["versions"]["numpy"] == np.__version__
+    assert meta["binding"]["hash"] == load_config(overrides=SMALL).model_hash()
+    assert set(meta["binding"]["sections"]) == {"geometry", "contact", "surrogate"}
+    assert meta["versions"]["numpy"] == np.__version__
+    assert meta["domain"]["fy_max"] == pytest.approx(3010.0, rel=1e-6)  # the heaviest sampled load
 
 
 def test_build_reuses_a_matching_directory_and_rebuilds_on_change(small_model, tmp_path):
@@ -237,12 +240,17 @@ def test_tampered_array_is_refused(small_model, tmp_path):
         load_surrogate(m, "kriging")
 
 
-def _rehash(m, family: str) -> None:
-    """Record the SHA-256 of an edited array file in model.json, as a careful attacker would."""
+def _rehash(m, family: str | None = None, meta: dict | None = None) -> None:
+    """Record the SHA-256 of an edited array file, and the content hash of an edited
+    model.json, as a careful attacker would."""
     import hashlib
 
-    meta = json.loads((m / "model.json").read_text())
-    meta["files"][family]["sha256"] = hashlib.sha256((m / f"{family}.npz").read_bytes()).hexdigest()
+    from knee_contact.surrogate.model import content_hash
+
+    meta = meta if meta is not None else json.loads((m / "model.json").read_text())
+    if family:
+        meta["files"][family]["sha256"] = hashlib.sha256((m / f"{family}.npz").read_bytes()).hexdigest()
+    meta["content_hash"] = content_hash(meta)
     (m / "model.json").write_text(json.dumps(meta))
 
 
@@ -266,20 +274,89 @@ def test_pickle_inside_npz_is_refused_even_with_a_matching_hash(small_model, tmp
         load_surrogate(m, "kriging")
 
 
-@pytest.mark.parametrize("edit,match", [
-    (lambda d: d.update(version=99), "format version 99"),
-    (lambda d: d.update(format="other"), "is not a knee_contact.surrogate file"),
-    (lambda d: d.pop("domain"), "lacks 'domain'"),
-    (lambda d: d["domain"].update(x=[0.01, -0.01]), "malformed"),
+@pytest.mark.parametrize("edit,match,reseal", [
+    (lambda d: d.update(version=99), "format version 99", False),
+    (lambda d: d.update(version=1), "format version 1, this knee_contact reads version 2: rebuild it with "
+                                    "build-surrogate", False),
+    (lambda d: d.update(format="other"), "is not a knee_contact.surrogate file", False),
+    (lambda d: d.pop("domain"), "does not match its content hash", False),
+    (lambda d: d["domain"].update(x=[0.01, -0.01]), "does not match its content hash", False),
+    # With the content hash re-recorded (a careful attacker), the layout checks still hold.
+    (lambda d: d.pop("domain"), "lacks 'domain'", True),
+    (lambda d: d["domain"].update(x=[0.01, -0.01]), "malformed", True),
+    (lambda d: d["domain"].update(fy_max=-1.0), "malformed", True),
 ])
-def test_bad_metadata_is_refused(small_model, tmp_path, edit, match):
+def test_bad_metadata_is_refused(small_model, tmp_path, edit, match, reseal):
     _, out, _ = small_model
     m = _copy(out, tmp_path)
     meta = json.loads((m / "model.json").read_text())
     edit(meta)
-    (m / "model.json").write_text(json.dumps(meta))
+    if reseal:
+        _rehash(m, meta=meta)
+    else:
+        (m / "model.json").write_text(json.dumps(meta))
     with pytest.raises(SurrogateError, match=match):
         load_surrogate(m, "kriging")
+
+
+def test_an_edited_domain_is_refused_on_load(small_model, tmp_path):
+    """The domain scales the inputs: widened, it would give wrong forces silently."""
+    _, out, _ = small_model
+    m = _copy(out, tmp_path)
+    meta = json.loads((m / "model.json").read_text())
+    meta["domain"]["x"] = [2 * v for v in meta["domain"]["x"]]
+    (m / "model.json").write_text(json.dumps(meta, indent=2, sort_keys=True))
+    with pytest.raises(SurrogateError, match=r"model\.json does not match its content hash"):
+        load_surrogate(m, "kriging")
+
+
+def test_arrays_of_another_model_are_refused(small_model, tmp_path):
+    """Arrays replaced by another model's (whose SHA-256 is then recorded in 'files'): the
+    content hash over model.json catches what the per-file hash alone would not."""
+    import hashlib
+
+    cfg, out, _ = small_model
+    other = tmp_path / "other"
+    build_surrogate(load_config(overrides={**SMALL, "surrogate": {**SMALL["surrogate"], "points": 30,
+                                                                  "holdout_poses": 0}}), other, progress=False)
+    m = _copy(out, tmp_path)
+    (m / "kriging.npz").write_bytes((other / "kriging.npz").read_bytes())
+    with pytest.raises(SurrogateError, match="does not match the SHA-256"):
+        load_surrogate(m, "kriging")
+    meta = json.loads((m / "model.json").read_text())
+    meta["files"]["kriging"]["sha256"] = hashlib.sha256((m / "kriging.npz").read_bytes()).hexdigest()
+    (m / "model.json").write_text(json.dumps(meta))
+    with pytest.raises(SurrogateError, match="does not match its content hash"):
+        load_surrogate(m, "kriging", cfg)
+    # samples.npz is covered too, though a backend never reads it.
+    m2 = _copy(out, tmp_path / "b")
+    (m2 / "samples.npz").write_bytes((other / "samples.npz").read_bytes())
+    with pytest.raises(SurrogateError, match=r"samples\.npz does not match the SHA-256"):
+        load_surrogate(m2, "polyfourier")
+
+
+def test_a_model_refuses_a_configuration_it_was_not_built_for(small_model):
+    from knee_contact.errors import ModelMismatchError
+
+    cfg, out, _ = small_model
+    built = cfg.model_hash()
+    assert load_surrogate(out, "kriging", cfg).binding_hash == built
+    # Neither the workers, the hold-out nor the pose limits change what a model computes.
+    same = load_config(overrides={**SMALL, "surrogate": {**SMALL["surrogate"], "workers": 1, "holdout_poses": 3},
+                                  "contact": {**SMALL["contact"], "pose_limits": {"y_mm": [-10.0, 60.0]}}})
+    assert load_surrogate(out, "polyfourier", same).binding_hash == built
+    for over, section, key in [
+        ({"contact": {**SMALL["contact"], "elastic_modulus_pa": 500e6}}, "contact", "contact.elastic_modulus_pa"),
+        ({"geometry": {"implant": {"posterior_radius_mm": 21.0}}}, "geometry", "geometry.implant.posterior_radius_mm"),
+        ({"surrogate": {**SMALL["surrogate"], "seed": 1}}, "surrogate", "surrogate.seed"),
+    ]:
+        other = load_config(overrides={**SMALL, **over})
+        for family in ("kriging", "polyfourier"):
+            with pytest.raises(ModelMismatchError) as e:
+                load_surrogate(out, family, other)
+            msg = str(e.value)
+            assert "\n" not in msg and built[:12] in msg and other.model_hash()[:12] in msg
+            assert f"; {section} differs (first at {key});" in msg, msg
 
 
 def test_wrong_shape_with_a_matching_hash_is_refused(small_model, tmp_path):
@@ -316,16 +393,105 @@ def test_cli_build_and_surrogate_loads(cli, tmp_path):
     assert r.code == 0, r.err
     rep = r.json()
     assert rep["static_analyses"] == 160 and "kriging" in rep["holdout"] and rep["wall_s"] > 0
-    r = cli("loads", "--backend", "kriging", "--model", str(tmp_path / "m"), "--x-mm", "0", "--y-mm", "19.9",
+    m = str(tmp_path / "m")
+    r = cli("loads", "--backend", "kriging", "--model", m, "--config", str(cfg), "--x-mm", "0", "--y-mm", "19.9",
             "--flexion-deg", "30", "--json")
     assert r.code == 0, r.err
     d = r.json()
     assert {"fx", "fy", "mz", "dfy_dy", "in_domain"} <= set(d) and d["fy"] > 0 and d["in_domain"]
+    # The issue's query: a model built for one implant, asked with another configuration
+    # (here none: the defaults' finer grid), is refused in one line naming both hashes.
+    other = tmp_path / "other.yaml"
+    other.write_text(yaml.safe_dump({**SMALL, "geometry": {"implant": {"distal_radius_mm": 45.0}}}))
+    for extra in ([], ["--config", str(other)]):
+        r = cli("loads", "--backend", "kriging", "--model", m, *extra, "--x-mm", "0", "--y-mm", "19.9",
+                "--flexion-deg", "30", "--json")
+        assert r.code == 2 and r.out == "" and r.err.count("\n") == 1, (r.code, r.err)
+        assert r.err.startswith("knee-contact: error: surrogate model")
+        assert "was built for another configuration" in r.err
+        built = json.loads((tmp_path / "m" / "model.json").read_text())["binding"]["hash"]
+        assert built[:12] in r.err
+    assert "geometry differs (first at geometry.implant.distal_radius_mm)" in r.err
+    # 19 mm below the onset the Hertzian form answers tens of MN: a number, but not in domain.
+    y_deep = d["fields"]["y_max"] - 0.019
+    r = cli("loads", "--backend", "kriging", "--model", m, "--config", str(cfg), "--x-mm", "0",
+            "--y-mm", str(y_deep * 1e3), "--flexion-deg", "30", "--json")
+    assert r.code == 0, r.err
+    deep = r.json()
+    assert deep["fy"] > 1e6 and deep["in_domain"] is False and deep["fy"] > deep["domain"]["fy_limit"]
+    r = cli("loads", "--backend", "kriging", "--model", m, "--config", str(cfg), "--x-mm", "0",
+            "--y-mm", str(y_deep * 1e3), "--flexion-deg", "30")
+    assert r.code == 0 and "OUTSIDE the sampled domain: F_y is above the sampled load range" in r.out
+    # Outside contact.pose_limits: refused for a surrogate as for the EF.
+    r = cli("loads", "--backend", "polyfourier", "--model", m, "--config", str(cfg), "--x-mm", "0",
+            "--y-mm", "120", "--flexion-deg", "30")
+    assert r.code == 2 and "outside contact.pose_limits" in r.err and r.err.count("\n") == 1
+    # An edited domain in model.json: one line, exit 2.
+    meta = json.loads((tmp_path / "m" / "model.json").read_text())
+    meta["domain"]["z_r"] = [0.0, 2.0]
+    (tmp_path / "m" / "model.json").write_text(json.dumps(meta))
+    r = cli("loads", "--backend", "kriging", "--model", m, "--config", str(cfg), "--x-mm", "0", "--y-mm", "19.9",
+            "--flexion-deg", "30")
+    assert r.code == 2 and "does not match its content hash" in r.err and r.err.count("\n") == 1
     r = cli("loads", "--backend", "polyfourier", "--x-mm", "0", "--y-mm", "19.9", "--flexion-deg", "30")
     assert r.code == 2 and "needs --model" in r.err
     r = cli("loads", "--backend", "kriging", "--model", str(tmp_path), "--x-mm", "0", "--y-mm", "19.9",
             "--flexion-deg", "30")
     assert r.code == 2 and "no model.json" in r.err and "Traceback" not in r.err
+
+
+# ----------------------------------------------------------------------- consumers
+def test_service_refuses_a_mismatched_model_and_flags_extrapolation(small_model):
+    from knee_contact.service import LoadService
+
+    cfg, out, _ = small_model
+    other = load_config(overrides={**SMALL, "contact": {**SMALL["contact"], "layer_thickness_mm": 7.0}})
+    bad = LoadService(other, "kriging", out)
+    assert not bad.ok and "was built for another configuration" in bad.error and "contact differs" in bad.error
+    ans = bad.compute([0.0], [0.0199], [0.5])
+    assert not ans.success and ans.message == bad.error
+    svc = LoadService(cfg, "kriging", out)
+    assert svc.ok, svc.error
+    s = load_surrogate(out, "kriging", cfg)
+    x, zr = np.array([0.0, 0.0, 0.0]), np.radians([30.0, 30.0, 70.0])
+    ymax = s.field_values(x, zr)["y_max"]
+    y = ymax - np.array([1e-4, 0.019, 1e-4])  # in domain; 19 mm deep; flexion above the box
+    batch = svc.compute(x, y, zr)
+    assert batch.success and batch.in_domain.tolist() == [True, False, False]
+    assert batch.arrays["fy"][1] > 1e6 > 3310.0 * 1.1  # tens of MN, beyond the sampled 3010 N + 10 %
+    singles = [svc.compute(x[i:i + 1], y[i:i + 1], zr[i:i + 1]) for i in range(3)]
+    assert [bool(a.in_domain[0]) for a in singles] == [True, False, False]  # the one-pose path agrees
+    r = svc.compute([0.0], [0.2], [0.5])
+    assert not r.success and "outside contact.pose_limits" in r.message
+
+
+def test_dynamics_reports_the_fraction_out_of_the_load_range(small_model, tmp_path):
+    from knee_contact.backends import make_backend, run_gait
+    from knee_contact.dynamics import simulate
+    from knee_contact.errors import KneeContactError, ModelMismatchError
+    from knee_contact.gait import load_gait
+
+    cfg, out, _ = small_model
+    backend = make_backend(cfg, "kriging", out)
+    normal = simulate(backend, run_gait(cfg), cfg.dynamics)
+    assert normal.info["in_domain"] is True and normal.info["in_domain_fraction"] == 1.0
+    assert normal.info["model_binding"] == cfg.model_hash()
+    # A stance peak of 4 kN: the pose stays in the box, the force leaves the sampled range.
+    g = tmp_path / "heavy.csv"
+    g.write_text("percent,flexion_deg,axial_n,ap_n\n" + "".join(
+        f"{p},{20 + 10 * math.sin(p / 100 * 2 * math.pi):.6f},{800 + 3200 * math.sin(p / 100 * math.pi) ** 2:.6f},0\n"
+        for p in range(0, 101, 5)))
+    heavy = simulate(backend, load_gait(g, 1.0), cfg.dynamics)
+    over = heavy.fy > 1.1 * 3010.0
+    assert 0 < over.mean() < 1
+    assert heavy.info["in_domain"] is False
+    assert heavy.info["in_domain_fraction"] == pytest.approx(1.0 - over.mean())
+    with pytest.raises(ModelMismatchError):
+        make_backend(load_config(), "polyfourier", out)
+    # Poses outside contact.pose_limits are refused in process for a surrogate, as for the EF.
+    tight = load_config(overrides={**SMALL, "contact": {**SMALL["contact"], "pose_limits": {"y_mm": [-10.0, 19.0]}}})
+    with pytest.raises(KneeContactError, match=r"outside contact\.pose_limits"):
+        simulate(make_backend(tight, "kriging", out), run_gait(tight), tight.dynamics)
 
 
 # ----------------------------------------------------------------------- a user implant

@@ -62,6 +62,7 @@ class ServiceBackend:
         self.executor.add_node(node)
         self.name = "service"
         self.model_hash = ""
+        self.model_binding = ""
         self.calls = 0
         self._in_domain: np.ndarray | None = None
         self._one = ComputeLoads.Request(x_t=[0.0], y_t=[0.0], z_r=[0.0])
@@ -128,7 +129,7 @@ class ServiceBackend:
         self._in_domain = np.concatenate(flags)
         return np.concatenate(out)
 
-    def in_domain(self, x: np.ndarray, zr: np.ndarray) -> np.ndarray:
+    def in_domain(self, x: np.ndarray, zr: np.ndarray, fy: np.ndarray | None = None) -> np.ndarray:
         if self._in_domain is not None and len(self._in_domain) == len(x):
             return self._in_domain
         return np.ones(len(x), bool)
@@ -197,10 +198,20 @@ class DynamicsNode(Node):
         label, model_dir = self._contact_params(backend)
         backend.name = label
         if model_dir:
-            try:
-                from ..surrogate.model import read_metadata
+            from ..config import check_model_binding
+            from ..errors import ModelMismatchError
+            from ..surrogate.model import read_metadata
 
-                backend.model_hash = read_metadata(model_dir)["files"].get(label, {}).get("sha256", "")
+            try:
+                meta = read_metadata(model_dir)
+                # The contact node checked the model against its configuration; this node
+                # integrates with its own, which must be the same one.
+                check_model_binding(meta["binding"], self.cfg, f"surrogate model '{model_dir}' of {self.contact_node}")
+                backend.model_hash = meta["files"].get(label, {}).get("sha256", "")
+                backend.model_binding = meta["binding"]["hash"]
+            except ModelMismatchError as e:
+                log.fatal(str(e))
+                return 2
             except KneeContactError:
                 pass
         log.info(f"integrating one {self.gait.period:g} s cycle with {label} loads from {self.service_name}")

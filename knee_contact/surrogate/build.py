@@ -39,8 +39,14 @@ _worker_model: EFModel | None = None
 
 
 def model_config_hash(cfg: Config) -> str:
-    """Hash of what determines a surrogate: geometry, contact and surrogate settings."""
-    return cfg.hash(CONFIG_SECTIONS)
+    """Hash of what determines a surrogate: geometry (mesh files by their bytes), contact and
+    the surrogate's design and fits (:meth:`Config.model_hash`)."""
+    return cfg.model_hash(CONFIG_SECTIONS)
+
+
+def _validation(cfg: Config) -> dict[str, int]:
+    """The hold-out settings: not part of the model, but of the report a reuse returns."""
+    return {"holdout_poses": cfg.surrogate.holdout_poses, "holdout_seed": cfg.surrogate.holdout_seed}
 
 
 def _init_worker(cfg: Config) -> None:
@@ -113,13 +119,14 @@ def build_surrogate(cfg: Config, out: Path, *, rebuild: bool = False, progress: 
                     log: Callable[[str], None] = lambda s: None) -> dict[str, Any]:
     """Build (or reuse) the surrogate model directory ``out``; returns the report."""
     out = Path(out)
-    chash = model_config_hash(cfg)
+    binding = cfg.model_binding(CONFIG_SECTIONS)
     if (out / "model.json").is_file() and not rebuild:
         try:
             meta = read_metadata(out)
-        except SurrogateError:
+        except SurrogateError as e:
+            log(f"{e}: rebuilding")
             meta = {}
-        if meta.get("config_hash") == chash:
+        if meta.get("binding", {}).get("hash") == binding["hash"] and meta.get("validation") == _validation(cfg):
             return {**meta.get("report", {}), "reused": True, "model_dir": str(out)}
         if meta:
             log(f"config changed since {out} was built: rebuilding")
@@ -156,7 +163,8 @@ def build_surrogate(cfg: Config, out: Path, *, rebuild: bool = False, progress: 
         raise SurrogateError(f"only {n_ok} of {len(pts)} design points gave a Hertz fit; first failure: "
                              f"{failed[0]['reason'] if failed else '?'}")
     domain = Domain(x=(s.x_range_mm[0] * 1e-3, s.x_range_mm[1] * 1e-3),
-                    z_r=(math.radians(s.flexion_range_deg[0]), math.radians(s.flexion_range_deg[1])))
+                    z_r=(math.radians(s.flexion_range_deg[0]), math.radians(s.flexion_range_deg[1])),
+                    fy_max=float(samples[:, 5].max()))
     px = np.array([p[1] for p in point_fits])
     pz = np.array([p[2] for p in point_fits])
     values = {"log_f": np.array([math.log(p[3].k) + p[3].n * math.log(D_REF) for p in point_fits]),
@@ -204,12 +212,14 @@ def build_surrogate(cfg: Config, out: Path, *, rebuild: bool = False, progress: 
                       "fy_range": [float(fy_s.min()), float(fy_s.max())]},
         "loo": loo,
         "holdout": holdout,
-        "domain": {"x": list(domain.x), "z_r": list(domain.z_r)},
+        "domain": {"x": list(domain.x), "z_r": list(domain.z_r), "fy_max": domain.fy_max,
+                   "fy_limit": domain.fy_limit},
     }
     meta = {
-        "config_hash": chash,
+        "binding": binding,
+        "validation": _validation(cfg),
         "config": {k: cfg.to_dict()[k] for k in CONFIG_SECTIONS},
-        "domain": {"x": list(domain.x), "z_r": list(domain.z_r)},
+        "domain": {"x": list(domain.x), "z_r": list(domain.z_r), "fy_max": domain.fy_max},
         "fields": list(FIELDS),
         "kriging_theta": {n: fams["kriging"][n].theta.tolist() for n in FIELDS},
         "report": report,

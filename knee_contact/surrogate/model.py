@@ -24,9 +24,11 @@ Loads at poses (x, y, z_r), vectorised: ``F_y = k d^n`` with ``d = y_max - y`` (
 d <= 0), ``F_x = ratio F_y``, ``M_z = arm F_y``, with the analytic partial derivatives
 with respect to x_t and y_t, and a flag per pose for (x_t, z_r) outside the sampled box.
 
-Model directory: ``model.json`` (metadata: format, version, config hash, domain, fit
-diagnostics, library versions, SHA-256 of each array file) and ``<family>.npz`` files of
-plain float arrays, read with ``allow_pickle=False``.
+Model directory: ``model.json`` (metadata: format, version, the binding to the configuration
+it was built for, domain, fit diagnostics, library versions, SHA-256 of each array file, and
+one content hash over all of it) and ``<family>.npz`` files of plain float arrays, read with
+``allow_pickle=False``. :func:`load_surrogate` checks the content hash, every file's SHA-256
+and, given the configuration in use, the binding.
 """
 
 from __future__ import annotations
@@ -40,24 +42,38 @@ from typing import Any
 
 import numpy as np
 
-from ..config import KrigingConfig, PolyFourierConfig
+from ..config import Config, KrigingConfig, PolyFourierConfig, check_model_binding
 from ..ef import ContactLoads
-from ..errors import KneeContactError
+from ..errors import ContactError, KneeContactError
 from .fields import Kriging, PolyFourier, SurrogateError
 
 FORMAT = "knee_contact.surrogate"
-VERSION = 1
+VERSION = 2  # 2: binding to the determining configuration, content hash, sampled load range
 FIELDS = ("log_f", "n", "y_max", "ratio", "arm")
 D_REF = 1e-4  # m, reference penetration of the log_f field
 FAMILIES = ("kriging", "polyfourier")
+# An answer is in the sampled domain when F_y is at most this much above the heaviest load
+# of the design (the static analyses' largest F_y); beyond it the Hertzian form extrapolates.
+LOAD_MARGIN = 0.10
 
 
 @dataclass(frozen=True)
 class Domain:
-    """Sampled box of the design: x_t (m) and z_r (rad)."""
+    """Sampled domain of the design: the box x_t (m) x z_r (rad), and the largest F_y (N)
+    of its static analyses (``fy_max``; 0 < F_y <= fy_max was sampled)."""
 
     x: tuple[float, float]
     z_r: tuple[float, float]
+    fy_max: float = math.inf
+
+    @property
+    def fy_limit(self) -> float:
+        """The largest F_y (N) an answer may have to be in the domain: fy_max plus LOAD_MARGIN."""
+        return (1.0 + LOAD_MARGIN) * self.fy_max
+
+    def in_domain(self, x: np.ndarray, zr: np.ndarray, fy: np.ndarray) -> np.ndarray:
+        """Inside the design box and within the sampled load range (with its margin)."""
+        return self.contains(x, zr) & (np.asarray(fy) <= self.fy_limit)
 
     def scale(self, x: np.ndarray, zr: np.ndarray) -> np.ndarray:
         """Inputs mapped to [-1, 1]^2, shape (n, 2)."""
@@ -328,13 +344,17 @@ class SurrogateContact:
     """Hertzian-form contact loads from fitted fields (one family)."""
 
     def __init__(self, family: str, domain: Domain, fields: dict[str, Kriging | PolyFourier],
-                 model_hash: str = ""):
+                 model_hash: str = "", content_hash: str = "", binding_hash: str = "",
+                 pose_limits: tuple | None = None):
         if family not in FAMILIES:
             raise SurrogateError(f"surrogate family '{family}': expected one of {', '.join(FAMILIES)}")
         self.family = family
         self.domain = domain
         self.fields = fields
-        self.model_hash = model_hash
+        self.model_hash = model_hash  # SHA-256 of this family's array file
+        self.content_hash = content_hash  # of model.json, which holds every file's SHA-256
+        self.binding_hash = binding_hash  # Config.model_hash of the configuration it was built for
+        self.pose_limits = pose_limits  # contact.pose_limits.si() of the configuration in use
         models = [fields[f] for f in FIELDS]
         self._stack = _KrigingStack(models) if family == "kriging" else _PolyFourierStack(models)  # type: ignore[arg-type]
         self._dudx = domain.dudx
@@ -373,7 +393,7 @@ class SurrogateContact:
         return BatchLoads(fx=ratio * fy, fy=fy, mz=arm * fy,
                           dfx_dx=dratio * fy + ratio * dfy_dx, dfx_dy=ratio * dfy_dy,
                           dfy_dx=dfy_dx, dfy_dy=dfy_dy,
-                          in_domain=self.domain.contains(x, zr))
+                          in_domain=self.domain.in_domain(x, zr, fy))
 
     def force(self, x: float, y: float, zr: float) -> tuple[float, float, float, float, float, float, float]:
         """(F_x, F_y, M_z, dF_x/dx, dF_x/dy, dF_y/dx, dF_y/dy) at one pose (the dynamics' hot path).
@@ -393,13 +413,20 @@ class SurrogateContact:
         dfy_dx = fy * (dlogf + lr * dn) + dfy_dd * dymax
         return (ratio * fy, fy, arm * fy, dratio * fy + ratio * dfy_dx, -ratio * dfy_dd, dfy_dx, -dfy_dd)
 
+    def check_pose(self, x: float, y: float, zr: float) -> None:
+        """Refuse NaN, infinite and (given the configuration's limits) out-of-limit poses."""
+        for i, (name, v) in enumerate((("x_t", x), ("y_t", y), ("z_r", zr))):
+            if not math.isfinite(v):
+                raise ContactError(f"pose {name} = {v} is not a finite number")
+            if self.pose_limits is not None:
+                _, (lo, hi), unit = self.pose_limits[i]
+                if not lo <= v <= hi:
+                    raise ContactError(f"pose {name} = {v:.6g} {unit} is outside contact.pose_limits "
+                                       f"[{lo:.6g}, {hi:.6g}] {unit}")
+
     def loads(self, x: float, y: float, zr: float, jacobian: bool = False, detail: bool = True) -> ContactLoads:
         """Single-pose loads with the same interface as the EF model's."""
-        for name, v in (("x_t", x), ("y_t", y), ("z_r", zr)):
-            if not math.isfinite(v):
-                from ..errors import ContactError
-
-                raise ContactError(f"pose {name} = {v} is not a finite number")
+        self.check_pose(x, y, zr)
         b = self.evaluate(np.array([x]), np.array([y]), np.array([zr]))
         jac = dict(dfx_dx=float(b.dfx_dx[0]), dfx_dy=float(b.dfx_dy[0]),
                    dfy_dx=float(b.dfy_dx[0]), dfy_dy=float(b.dfy_dy[0])) if jacobian else {}
@@ -411,6 +438,13 @@ class SurrogateContact:
 # ----------------------------------------------------------------------------- files
 def _sha256(path: Path) -> str:
     return hashlib.sha256(path.read_bytes()).hexdigest()
+
+
+def content_hash(meta: dict[str, Any]) -> str:
+    """SHA-256 of model.json's canonical JSON without its own ``content_hash``. model.json
+    lists every array file's SHA-256, so this one hash covers the whole model."""
+    body = {k: v for k, v in meta.items() if k != "content_hash"}
+    return hashlib.sha256(json.dumps(body, sort_keys=True).encode()).hexdigest()
 
 
 def save_model(out: Path, meta: dict[str, Any], families: dict[str, dict[str, Kriging | PolyFourier]],
@@ -429,12 +463,14 @@ def save_model(out: Path, meta: dict[str, Any], families: dict[str, dict[str, Kr
     np.savez(path, **{k: np.asarray(v, dtype=np.float64) for k, v in samples.items()})
     files["samples"] = {"file": path.name, "sha256": _sha256(path)}
     meta = {**meta, "format": FORMAT, "version": VERSION, "files": files}
+    meta["content_hash"] = content_hash(meta)
     tmp = out / "model.json.tmp"
     tmp.write_text(json.dumps(meta, indent=2, sort_keys=True))
     tmp.replace(out / "model.json")
 
 
 def read_metadata(model_dir: Path) -> dict[str, Any]:
+    """model.json of a model directory, checked: format, version, content hash, layout."""
     path = Path(model_dir) / "model.json"
     if not path.is_file():
         raise SurrogateError(f"'{model_dir}' is not a surrogate model directory (no model.json)")
@@ -445,12 +481,16 @@ def read_metadata(model_dir: Path) -> dict[str, Any]:
     if not isinstance(meta, dict) or meta.get("format") != FORMAT:
         raise SurrogateError(f"{path} is not a {FORMAT} file")
     if meta.get("version") != VERSION:
-        raise SurrogateError(f"{path} has format version {meta.get('version')!r}, this knee_contact reads {VERSION}")
-    for key in ("domain", "files", "config_hash", "config"):
+        raise SurrogateError(f"{path} has format version {meta.get('version')!r}, this knee_contact reads "
+                             f"version {VERSION}: rebuild it with build-surrogate")
+    if meta.get("content_hash") != content_hash(meta):
+        raise SurrogateError(f"{path} does not match its content hash (edited or corrupted): rebuild it "
+                             f"with build-surrogate")
+    for key in ("domain", "files", "binding", "config"):
         if key not in meta:
             raise SurrogateError(f"{path} lacks '{key}'")
     # The shapes every reader relies on; anything else is a damaged or edited file.
-    expect = {"domain": dict, "files": dict, "config_hash": str, "config": dict}
+    expect = {"domain": dict, "files": dict, "binding": dict, "config": dict}
     for key, tp in expect.items():
         if not isinstance(meta[key], tp):
             raise SurrogateError(f"{path}: '{key}' is a {type(meta[key]).__name__}, expected a {tp.__name__}")
@@ -460,14 +500,7 @@ def read_metadata(model_dir: Path) -> dict[str, Any]:
 
 
 def _read_npz(model_dir: Path, meta: dict[str, Any], name: str) -> dict[str, np.ndarray]:
-    entry = meta["files"].get(name)
-    if not isinstance(entry, dict) or not isinstance(entry.get("file"), str):
-        raise SurrogateError(f"model.json in '{model_dir}' lists no '{name}' file")
-    path = Path(model_dir) / Path(entry["file"]).name
-    if not path.is_file():
-        raise SurrogateError(f"model file {path} is missing")
-    if _sha256(path) != entry.get("sha256"):
-        raise SurrogateError(f"model file {path} does not match the SHA-256 in model.json (changed or corrupted)")
+    path = _checked_file(model_dir, meta, name)
     try:
         with np.load(path, allow_pickle=False) as z:
             arrays = {k: z[k] for k in z.files}
@@ -479,18 +512,45 @@ def _read_npz(model_dir: Path, meta: dict[str, Any], name: str) -> dict[str, np.
     return arrays
 
 
-def load_surrogate(model_dir: str | Path, family: str) -> SurrogateContact:
-    """Load and validate one family's surrogate from a model directory."""
+def _checked_file(model_dir: Path, meta: dict[str, Any], name: str) -> Path:
+    entry = meta["files"].get(name)
+    if not isinstance(entry, dict) or not isinstance(entry.get("file"), str):
+        raise SurrogateError(f"model.json in '{model_dir}' lists no '{name}' file")
+    path = Path(model_dir) / Path(entry["file"]).name
+    if not path.is_file():
+        raise SurrogateError(f"model file {path} is missing")
+    if _sha256(path) != entry.get("sha256"):
+        raise SurrogateError(f"model file {path} does not match the SHA-256 in model.json (changed or corrupted)")
+    return path
+
+
+def load_surrogate(model_dir: str | Path, family: str, cfg: Config | None = None) -> SurrogateContact:
+    """Load and validate one family's surrogate from a model directory.
+
+    Every check is here: model.json's format, version and content hash, the SHA-256 of every
+    file it lists, the arrays' types, shapes and finiteness, and -- given ``cfg``, the
+    configuration in use -- that the model was built for it (:func:`check_model_binding`:
+    geometry with the mesh files' bytes, contact, surrogate design). With ``cfg`` the
+    surrogate's :meth:`SurrogateContact.loads` also refuses poses outside its pose limits.
+    """
     model_dir = Path(model_dir)
     if family not in FAMILIES:
         raise SurrogateError(f"surrogate family '{family}': expected one of {', '.join(FAMILIES)}")
     meta = read_metadata(model_dir)
+    if cfg is not None:
+        check_model_binding(meta["binding"], cfg, f"surrogate model '{model_dir}'")
+    for name in meta["files"]:
+        if name != family:
+            _checked_file(model_dir, meta, name)
     arrays = _read_npz(model_dir, meta, family)
     try:
         dom = meta["domain"]
-        domain = Domain(x=tuple(map(float, dom["x"])), z_r=tuple(map(float, dom["z_r"])))  # type: ignore[arg-type]
+        domain = Domain(x=tuple(map(float, dom["x"])), z_r=tuple(map(float, dom["z_r"])),  # type: ignore[arg-type]
+                        fy_max=float(dom["fy_max"]))
         if not (domain.x[0] < domain.x[1] and domain.z_r[0] < domain.z_r[1]):
             raise ValueError("empty domain")
+        if not (math.isfinite(domain.fy_max) and domain.fy_max > 0):
+            raise ValueError(f"domain fy_max {domain.fy_max!r}: expected a finite force > 0 N")
         sur = meta["config"]["surrogate"]
         fields: dict[str, Kriging | PolyFourier] = {}
         for name in FIELDS:
@@ -508,8 +568,11 @@ def load_surrogate(model_dir: str | Path, family: str) -> SurrogateContact:
                                           period=float(p["period"]), ridge=float(p["ridge"]),
                                           fit_frequency=bool(p["fit_frequency"]))
                 fields[name] = PolyFourier.from_arrays(arrays, f"{name}.", opts2)
+        binding_hash = str(meta["binding"]["hash"])
     except SurrogateError:
         raise
     except (KeyError, TypeError, ValueError, AttributeError, KneeContactError) as e:
         raise SurrogateError(f"model in '{model_dir}' is malformed: {type(e).__name__}: {e}") from None
-    return SurrogateContact(family, domain, fields, model_hash=meta["files"][family]["sha256"])
+    return SurrogateContact(family, domain, fields, model_hash=meta["files"][family]["sha256"],
+                            content_hash=meta["content_hash"], binding_hash=binding_hash,
+                            pose_limits=cfg.contact.pose_limits.si() if cfg is not None else None)
