@@ -54,3 +54,36 @@ def test_bad_config_is_refused_with_the_key(tmp_path, text, match):
 def test_missing_config_file(tmp_path):
     with pytest.raises(ConfigError, match="cannot read config file"):
         load_config(tmp_path / "none.yaml")
+
+
+def test_model_hash_follows_the_mesh_files_bytes_not_their_paths(tmp_path):
+    import shutil
+
+    from knee_contact.config import check_model_binding
+    from knee_contact.errors import GeometryError, ModelMismatchError
+    from knee_contact.geometry import export_meshes, load_implant
+
+    a = tmp_path / "a"
+    export_meshes(load_implant(load_config().geometry), a)
+    shutil.copytree(a, tmp_path / "b")
+
+    def cfg(d):
+        f = tmp_path / f"{d}.yaml"
+        f.write_text(f"geometry:\n  femoral_mesh: {d}/femoral_component.stl\n  tibial_mesh: {d}/tibial_insert.stl\n")
+        return load_config(f)
+
+    built = cfg("a").model_binding()
+    assert cfg("b").model_hash() == built["hash"]  # a moved copy is the same implant
+    assert built["determined_by"]["geometry"]["femoral_mesh"]["bytes"] == (a / "femoral_component.stl").stat().st_size
+    assert "implant" not in built["determined_by"]["geometry"]  # unused with meshes
+    check_model_binding(built, cfg("b"), "model 'x'")
+    data = bytearray((tmp_path / "b" / "femoral_component.stl").read_bytes())
+    data[-10] ^= 1  # one bit of one vertex
+    (tmp_path / "b" / "femoral_component.stl").write_bytes(bytes(data))
+    with pytest.raises(ModelMismatchError, match=r"geometry differs \(first at geometry\.femoral_mesh\.sha256\)"):
+        check_model_binding(built, cfg("b"), "model 'x'")
+    with pytest.raises(ModelMismatchError, match="records no configuration hash"):
+        check_model_binding({"hash": 3}, cfg("a"), "model 'x'")
+    (tmp_path / "b" / "tibial_insert.stl").unlink()
+    with pytest.raises(GeometryError, match=r"tibial mesh .* does not exist"):
+        cfg("b").model_hash()
