@@ -399,17 +399,22 @@ def _file_digest(path: Path, role: str) -> dict[str, Any]:
     return {"sha256": hashlib.sha256(data).hexdigest(), "bytes": len(data)}
 
 
-def check_model_binding(recorded: Any, cfg: Config, what: str) -> None:
+REBUILD_HINT = "rebuild it with build-surrogate, or use the configuration it was built for"
+
+
+def check_model_binding(recorded: Any, cfg: Config, what: str, hint: str = REBUILD_HINT) -> None:
     """Refuse a model built for another configuration than ``cfg``.
 
-    ``recorded`` is the model's :meth:`Config.model_binding` record; ``what`` names the model
-    in the message (e.g. ``"surrogate model 'out/model'"``). Raises
+    ``recorded`` is the model's :meth:`Config.model_binding` record (any sections: a
+    surrogate's are :data:`MODEL_SECTIONS`, an EF model's would be geometry and contact);
+    ``what`` names the model in the message (e.g. ``"surrogate model 'out/model'"``) and
+    ``hint`` ends it. Raises
     :class:`~knee_contact.errors.ModelMismatchError` with one line naming both hashes and
     the first section (and key) that differs.
     """
     if not (isinstance(recorded, dict) and isinstance(recorded.get("hash"), str)
             and isinstance(recorded.get("sections"), dict)):
-        raise ModelMismatchError(f"{what} records no configuration hash: rebuild it with build-surrogate")
+        raise ModelMismatchError(f"{what} records no configuration hash: {hint}")
     sections = tuple(recorded["sections"])
     mine = cfg.model_binding(sections)
     if mine["hash"] == recorded["hash"]:
@@ -420,8 +425,7 @@ def check_model_binding(recorded: Any, cfg: Config, what: str) -> None:
     raise ModelMismatchError(
         f"{what} was built for another configuration: model hash {recorded['hash'][:12]}, this configuration's "
         f"{mine['hash'][:12]}; {', '.join(differ)} differ{'s' if len(differ) == 1 else ''}"
-        f"{f' (first at {key})' if key else ''}; rebuild it with build-surrogate, or use the configuration "
-        f"it was built for")
+        f"{f' (first at {key})' if key else ''}; {hint}")
 
 
 def _first_difference(a: Any, b: Any, path: str) -> str:
