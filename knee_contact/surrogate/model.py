@@ -22,7 +22,9 @@ k = exp(log_f) / d_ref^n is recovered exactly: the Hertzian form is unchanged.
 
 Loads at poses (x, y, z_r), vectorised: ``F_y = k d^n`` with ``d = y_max - y`` (0 when
 d <= 0), ``F_x = ratio F_y``, ``M_z = arm F_y``, with the analytic partial derivatives
-with respect to x_t and y_t, and a flag per pose for (x_t, z_r) outside the sampled box.
+with respect to x_t and y_t, and a flag per pose, ``in_domain``: (x_t, z_r) inside the
+sampled box and F_y within the sampled load range (plus LOAD_MARGIN); elsewhere the answer
+is an extrapolation.
 
 Model directory: ``model.json`` (metadata: format, version, the binding to the configuration
 it was built for, domain, fit diagnostics, library versions, SHA-256 of each array file, and
