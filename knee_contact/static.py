@@ -61,11 +61,14 @@ def contact_onset(model: EFModel, x: float, zr: float, y0: float | None = None,
         evals[0] += 1
         return model.max_radial_penetration(x, y, zr)
 
-    g_hi = g(hi)[0]
-    if g_hi >= 0:
-        raise StaticAnalysisError(f"contact onset at x_t={x:.6g} m, z_r={zr:.6g} rad: the femur is in the insert "
-                                  f"even at the upper pose limit y_t={hi:.6g} m (contact.pose_limits.y_mm)")
-    seen: list[tuple[float, float]] = [(hi, g_hi)]
+    def clear_at_top() -> None:
+        g_hi = g(hi)[0]
+        if g_hi >= 0:
+            raise StaticAnalysisError(f"contact onset at x_t={x:.6g} m, z_r={zr:.6g} rad: the femur is in the "
+                                      f"insert even at the upper pose limit y_t={hi:.6g} m (contact.pose_limits.y_mm)")
+        seen.append((hi, g_hi))
+
+    seen: list[tuple[float, float]] = []
     y = min(max(0.5 * (lo + hi) if y0 is None else y0, lo), hi)
     for _ in range(newton_iter):
         dmax, slope = g(y)
@@ -87,12 +90,15 @@ def contact_onset(model: EFModel, x: float, zr: float, y0: float | None = None,
             if gp > 0:
                 inside = [(probe, gp)]
     if not inside:
+        clear_at_top()
         inside = _scan_for_contact(g, lo, hi, seen)
         if not inside:
             raise StaticAnalysisError(
                 f"contact onset at x_t={x:.6g} m, z_r={zr:.6g} rad: the femur does not reach the insert for any "
                 f"y_t in contact.pose_limits.y_mm [{lo * 1e3:g}, {hi * 1e3:g}] mm (does the femur face the insert?)")
     y_in, g_in = max(inside)
+    if not any(p[1] <= 0 and p[0] > y_in for p in seen):
+        clear_at_top()  # the upper pose limit closes the bracket
     y_out, g_out = min((p for p in seen if p[1] <= 0 and p[0] > y_in), key=lambda p: p[0])
     # Illinois regula falsi on the bracket: superlinear where g is smooth, and every step
     # stays inside the bracket, which shrinks to ``tol`` whatever g does.
