@@ -4,10 +4,11 @@ A contact node publishes the bundle of what it serves (latched, as ``robot_state
 publishes ``robot_description``); a client checks it and builds the same backend in its
 own process, so that an integrator's thousands of force evaluations cost no round trip.
 
-The bundle holds the backend name, the server's effective configuration (JSON), the hash
-of what determines the model (:func:`determining_hash`) and the model's files:
+The bundle holds the backend name, the server's effective configuration and its model
+binding (:meth:`Config.model_binding`: what determines the model, mesh files by their
+bytes) as JSON, the binding's hash, and the model's files:
 
-- a surrogate: ``model.json`` and ``<family>.npz`` of its model directory;
+- a surrogate: ``model.json`` and every file it lists (both families' arrays, the samples);
 - the EF model: the user's mesh files, if any (the built-in implant is the configuration).
 
 :func:`verify` recomputes every SHA-256, :func:`build_backend` also refuses a bundle made
@@ -18,13 +19,14 @@ answers bit-identical to the server's.
 
 from __future__ import annotations
 
+import dataclasses
 import hashlib
 import json
 import tempfile
 from dataclasses import dataclass
 from pathlib import Path
 
-from .config import Config, load_config
+from .config import MODEL_SECTIONS, Config, check_model_binding, load_config
 from .errors import KneeContactError
 
 MESH_KEYS = ("femoral_mesh", "tibial_mesh")
@@ -61,27 +63,7 @@ def _sha(data: bytes) -> str:
 
 def determining_sections(backend: str) -> tuple[str, ...]:
     """Configuration sections that determine a backend's answers."""
-    return ("geometry", "contact") if backend == "ef" else ("geometry", "contact", "surrogate")
-
-
-def determining_dict(cfg: Config, backend: str) -> dict:
-    """The sections that determine ``backend``, each user mesh's path replaced by the
-    SHA-256 of its bytes (the same mesh elsewhere is the same model)."""
-    d = cfg.to_dict()
-    d = {k: d[k] for k in determining_sections(backend)}
-    for key in MESH_KEYS:
-        p = d["geometry"].get(key)
-        if p:
-            try:
-                d["geometry"][key] = "sha256:" + _sha(cfg.resolve_path(p).read_bytes())
-            except OSError as e:
-                raise ModelBundleError(f"cannot read geometry.{key} {p}: {e.strerror or e}") from None
-    return d
-
-
-def determining_hash(cfg: Config, backend: str) -> str:
-    """SHA-256 of :func:`determining_dict`."""
-    return _sha(json.dumps(determining_dict(cfg, backend), sort_keys=True).encode())
+    return ("geometry", "contact") if backend == "ef" else MODEL_SECTIONS
 
 
 def digest(backend: str, config_json: str, config_hash: str, files: tuple[ModelFile, ...]) -> str:
@@ -113,16 +95,25 @@ def make_bundle(cfg: Config, backend: str, model_dir: str | Path | None = None) 
             raise ModelBundleError(f"backend '{backend}' needs a surrogate model directory")
         model_dir = Path(model_dir)
         meta = read_metadata(model_dir)
-        entry = meta["files"].get(backend)
-        if not isinstance(entry, dict) or not isinstance(entry.get("file"), str):
+        if backend not in meta["files"]:
             raise ModelBundleError(f"model.json in '{model_dir}' lists no '{backend}' file")
-        for name in ("model.json", Path(entry["file"]).name):
+        # Every file model.json lists: load_surrogate checks them all against it.
+        names = ["model.json", *sorted({Path(e["file"]).name for e in meta["files"].values()})]
+        for name in names:
             data = (model_dir / name).read_bytes()
             files.append(ModelFile(name, data, _sha(data)))
-    cfg_json = json.dumps(cfg.to_dict())  # key order kept: the EF sums its regions in that order
-    chash = determining_hash(cfg, backend)
+    binding = cfg.model_binding(determining_sections(backend))
+    # Key order kept: the EF sums its regions in that order.
+    cfg_json = json.dumps({"config": cfg.to_dict(), "binding": binding})
     ft = tuple(files)
-    return ModelBundle(backend, cfg_json, chash, ft, digest(backend, cfg_json, chash, ft))
+    return ModelBundle(backend, cfg_json, binding["hash"], ft, digest(backend, cfg_json, binding["hash"], ft))
+
+
+def with_file_data(b: ModelBundle, i: int, data: bytes) -> ModelBundle:
+    """``b`` with file ``i``'s bytes replaced and its recorded SHA-256 kept (a damaged copy)."""
+    files = list(b.files)
+    files[i] = dataclasses.replace(files[i], data=data)
+    return dataclasses.replace(b, files=tuple(files))
 
 
 def verify(b: ModelBundle) -> None:
@@ -143,22 +134,10 @@ def verify(b: ModelBundle) -> None:
                                "damaged in transit")
 
 
-def _differing_section(b: ModelBundle, theirs: dict, mine: dict) -> str:
-    """The first determining section in which the bundle's configuration differs from ours."""
-    theirs = {k: dict(v) if isinstance(v, dict) else v for k, v in theirs.items()}
-    shas = {f.name.split(".")[0]: f.sha256 for f in b.files}
-    for key in MESH_KEYS:
-        if isinstance(theirs.get("geometry"), dict) and theirs["geometry"].get(key) and key in shas:
-            theirs["geometry"][key] = "sha256:" + shas[key]
-    for s in mine:
-        if theirs.get(s) != mine[s]:
-            return s
-    return "geometry"  # the mesh bytes of a surrogate's configuration, which it does not carry
-
-
 def build_backend(b: ModelBundle, cfg: Config, workdir: str | Path | None = None):
     """Check ``b`` and build its backend in this process, for a client configured with
-    ``cfg``: refused unless the bundle's determining hash equals the client's own.
+    ``cfg``: refused (ModelMismatchError, one line naming both hashes and the section that
+    differs) unless the bundle's binding hash equals the client's own.
 
     The model is built from the bundle's bytes alone (files written to ``workdir``, a
     temporary directory by default), never from the client's files. Returns a dynamics
@@ -167,18 +146,15 @@ def build_backend(b: ModelBundle, cfg: Config, workdir: str | Path | None = None
     from .backends import make_backend
 
     verify(b)
-    mine_d = determining_dict(cfg, b.backend)
-    mine = _sha(json.dumps(mine_d, sort_keys=True).encode())
     try:
-        theirs = json.loads(b.config_json)
-    except json.JSONDecodeError as e:
-        raise ModelBundleError(f"model bundle configuration is not JSON: {e}") from None
-    if not isinstance(theirs, dict):
-        raise ModelBundleError("model bundle configuration is not a mapping")
-    if mine != b.config_hash:
-        section = _differing_section(b, theirs, mine_d)
-        raise ModelBundleError(f"model for another configuration: its hash is {b.config_hash[:12]}, this "
-                               f"node's is {mine[:12]} ({section} differs)")
+        payload = json.loads(b.config_json)
+        theirs, binding = payload["config"], payload["binding"]
+        if not isinstance(theirs, dict) or binding.get("hash") != b.config_hash:
+            raise ValueError("its configuration or binding does not match its hash")
+    except (json.JSONDecodeError, KeyError, TypeError, AttributeError, ValueError) as e:
+        raise ModelBundleError(f"model bundle configuration is malformed: {e}") from None
+    check_model_binding(binding, cfg, f"the {b.backend} model of the contact node",
+                        hint="start both nodes with the same configuration")
     d = Path(workdir) if workdir is not None else Path(tempfile.mkdtemp(prefix="knee_contact_model_"))
     d.mkdir(parents=True, exist_ok=True)
     for f in b.files:
@@ -193,7 +169,7 @@ def build_backend(b: ModelBundle, cfg: Config, workdir: str | Path | None = None
                     raise ModelBundleError(f"model bundle lacks the file of geometry.{key}")
                 theirs["geometry"][key] = str(d / match[0])
         built = load_config(overrides=theirs)
-        if determining_hash(built, "ef") != b.config_hash:
+        if built.model_hash(determining_sections("ef")) != b.config_hash:
             raise ModelBundleError("model bundle's configuration does not give its own hash")
         return make_backend(built, "ef")
     return make_backend(cfg, b.backend, d)

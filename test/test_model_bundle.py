@@ -10,8 +10,9 @@ import yaml
 
 from knee_contact.backends import make_backend
 from knee_contact.config import load_config
+from knee_contact.errors import ModelMismatchError
 from knee_contact.geometry import export_meshes, load_implant
-from knee_contact.model_bundle import ModelBundleError, build_backend, determining_hash, make_bundle, verify
+from knee_contact.model_bundle import ModelBundleError, build_backend, make_bundle, verify, with_file_data
 from knee_contact.surrogate.build import build_surrogate
 
 SMALL = {
@@ -65,10 +66,11 @@ def test_bundle_of_user_meshes_carries_their_bytes(tmp_path):
         (moved / p.name).write_bytes(p.read_bytes())
     cfg_moved = load_config(overrides={**SMALL, "geometry": {"femoral_mesh": str(moved / fem.name),
                                                              "tibial_mesh": str(moved / tib.name)}})
-    assert determining_hash(cfg_moved, "ef") == determining_hash(cfg, "ef")
+    ef = ("geometry", "contact")
+    assert cfg_moved.model_hash(ef) == cfg.model_hash(ef) == b.config_hash
     (moved / tib.name).write_bytes(tib.read_bytes()[:-50] + b"\0" * 50)
-    assert determining_hash(cfg_moved, "ef") != determining_hash(cfg, "ef")
-    with pytest.raises(ModelBundleError, match=r"\(geometry differs\)"):
+    assert cfg_moved.model_hash(ef) != cfg.model_hash(ef)
+    with pytest.raises(ModelMismatchError, match=r"geometry differs \(first at geometry.tibial_mesh"):
         build_backend(b, cfg_moved, tmp_path / "w2")
 
 
@@ -76,14 +78,13 @@ def test_damaged_bundles_are_refused(small, tmp_path):
     cfg, model = small
     b = make_bundle(cfg, "kriging", model)
     f0 = b.files[1]
-    truncated = dataclasses.replace(b, files=(b.files[0], dataclasses.replace(f0, data=f0.data[:-100])))
+    truncated = with_file_data(b, 1, f0.data[:-100])
     with pytest.raises(ModelBundleError, match=r"npz' \(\d+ bytes\) has SHA-256 .* truncated or corrupted"):
         verify(truncated)
     flipped = bytearray(f0.data)
     flipped[len(flipped) // 2] ^= 1
     with pytest.raises(ModelBundleError, match="truncated or corrupted"):
-        build_backend(dataclasses.replace(b, files=(b.files[0], dataclasses.replace(f0, data=bytes(flipped)))),
-                      cfg, tmp_path / "a")
+        build_backend(with_file_data(b, 1, bytes(flipped)), cfg, tmp_path / "a")
     # Consistent file hashes, but the bundle's own digest does not cover what it holds.
     renamed = dataclasses.replace(b, backend="polyfourier")
     with pytest.raises(ModelBundleError, match="damaged in transit"):
@@ -96,16 +97,16 @@ def test_bundle_for_another_configuration_is_refused_naming_hashes_and_section(s
     cfg, model = small
     b = make_bundle(cfg, "kriging", model)
     other = load_config(overrides={**SMALL, "contact": {**SMALL["contact"], "elastic_modulus_pa": 600e6}})
-    with pytest.raises(ModelBundleError) as e:
+    with pytest.raises(ModelMismatchError) as e:
         build_backend(b, other, tmp_path / "w")
     msg = str(e.value)
-    assert b.config_hash[:12] in msg and determining_hash(other, "kriging")[:12] in msg
-    assert "(contact differs)" in msg and "\n" not in msg
+    assert b.config_hash[:12] in msg and other.model_hash()[:12] in msg
+    assert "contact differs (first at contact.elastic_modulus_pa)" in msg and "\n" not in msg
     # What does not determine the model (dynamics, ros) may differ.
     client = load_config(overrides={**SMALL, "dynamics": {"mass_kg": 7.0}, "ros": {"max_batch": 10}})
     build_backend(b, client, tmp_path / "ok")
     # An EF bundle ignores the surrogate's design; a surrogate's does not.
     design = load_config(overrides={**SMALL, "surrogate": {**SMALL["surrogate"], "points": 31}})
     build_backend(make_bundle(cfg, "ef"), design, tmp_path / "ef")
-    with pytest.raises(ModelBundleError, match=r"\(surrogate differs\)"):
+    with pytest.raises(ModelMismatchError, match=r"surrogate differs \(first at surrogate.points\)"):
         build_backend(b, design, tmp_path / "s")

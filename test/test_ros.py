@@ -168,6 +168,39 @@ def test_bad_requests_are_refused_and_the_node_keeps_serving(ros, env, tmp_path,
         assert p.stop() == 0
 
 
+def test_nodes_refuse_a_model_built_for_another_configuration(ros, env, tmp_path, small):
+    import yaml
+
+    _, cfg_file, model = small
+    other = tmp_path / "other.yaml"
+    other.write_text(yaml.safe_dump({**SMALL, "contact": {**SMALL["contact"], "elastic_modulus_pa": 600e6}}))
+    svc = "/test_mismatch/compute_loads"
+    p = node("contact_node", env, tmp_path / "c.log", "backend:=kriging", f"model_dir:={model}",
+             f"config_file:={other}", f"service:={svc}")
+    try:
+        p.wait_for("every request will be refused")
+        r = call(ros, svc, [0.0], [0.0199], [0.5])
+        assert not r.success and "was built for another configuration" in r.message
+        assert "contact differs (first at contact.elastic_modulus_pa)" in r.message and "\n" not in r.message
+        assert p.p.poll() is None
+    finally:
+        assert p.stop() == 0
+    # A contact node with the model's configuration, a dynamics node with another: it refuses
+    # to integrate (exit 2, one fatal line) instead of labelling the run with a foreign model.
+    svc = "/test_mismatch2/compute_loads"
+    c = node("contact_node", env, tmp_path / "c2.log", "backend:=kriging", f"model_dir:={model}",
+             f"config_file:={cfg_file}", f"service:={svc}")
+    try:
+        c.wait_for("serving")
+        d = node("dynamics_node", env, tmp_path / "d.log", f"service:={svc}", f"config_file:={other}")
+        assert d.p.wait(timeout=60) == 2, d.text()
+        d.stop()
+        fatal = [line for line in d.text().splitlines() if "FATAL" in line]
+        assert len(fatal) == 1 and "was built for another configuration" in fatal[0], d.text()
+    finally:
+        assert c.stop() == 0
+
+
 def test_unknown_backend_answers_false_and_keeps_running(ros, env, tmp_path):
     svc = "/test_unknown/compute_loads"
     p = node("contact_node", env, tmp_path / "c.log", "backend:=spline", f"service:={svc}")
@@ -574,9 +607,7 @@ def test_model_from_the_topic_answers_bit_identically_to_the_service(ros, env, s
 def test_dynamics_node_refuses_a_bad_model_and_never_integrates(ros, env, small, tmp_path):
     """A model whose file does not match its hash, a truncated one, and a sound one made for
     another configuration: one log line each, a non-zero exit, no integration."""
-    import dataclasses
-
-    from knee_contact.model_bundle import make_bundle
+    from knee_contact.model_bundle import make_bundle, with_file_data
     from knee_contact.ros.common import LATCHED
     from knee_contact.ros.convert import model_message
     from knee_contact_interfaces.msg import ContactModel
@@ -588,11 +619,9 @@ def test_dynamics_node_refuses_a_bad_model_and_never_integrates(ros, env, small,
     flipped[100] ^= 0xFF
     other = load_config(cfg_file, overrides={"contact": {"layer_thickness_mm": 7.0}})
     cases = {
-        "tampered": (dataclasses.replace(good, files=(good.files[0], dataclasses.replace(npz, data=bytes(flipped)))),
-                     "truncated or corrupted"),
-        "truncated": (dataclasses.replace(good, files=(good.files[0], dataclasses.replace(npz, data=npz.data[:999]))),
-                      "(999 bytes) has SHA-256"),
-        "other_config": (make_bundle(other, "kriging", model), "model for another configuration"),
+        "tampered": (with_file_data(good, 1, bytes(flipped)), "truncated or corrupted"),
+        "truncated": (with_file_data(good, 1, npz.data[:999]), "(999 bytes) has SHA-256"),
+        "other_config": (make_bundle(other, "kriging", model), "was built for another configuration"),
     }
     n, _ = ros
     for name, (bundle, why) in cases.items():
