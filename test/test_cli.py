@@ -108,9 +108,10 @@ def test_demo_report_names_what_was_run(tmp_path):
     from knee_contact.config import load_config
     from knee_contact.ros.orchestrate import report_markdown
 
-    run = {"cpu_s": 0.5, "recorded": {"/knee/joint_states": 11}, "service_calls": 40,
-           "vs_in_process": {"rms": {"y_t": 0.0}, "in_process_cpu_s": 0.02}}
-    res = {"runs": {"kriging": dict(run, bag=str(tmp_path / "kriging"))}, "comparison": {}}
+    mode = {"cpu_s": 0.5, "integration_wall_s": 0.6, "recorded": {"/knee/joint_states": 11}, "service_calls": 40,
+            "vs_in_process": {"rms": {"y_t": 0.0}, "in_process_cpu_s": 0.02, "in_process_wall_s": 0.03}}
+    run = dict(mode, bag=str(tmp_path / "kriging"), modes={"service": mode}, warnings=[])
+    res = {"runs": {"kriging": run}, "modes": ["service"], "comparison": {}}
     assert "Default implant" not in report_markdown(res, load_config())
     text = report_markdown(res, load_config())
     assert "built-in parametric implant and the built-in ISO 14243-1-like gait (default configuration)" in text

@@ -165,8 +165,8 @@ def test_model_files_load_blended_and_pre_blend_fields(tmp_path, transition):
     if transition == "auto":
         section.update(transition="auto", piece_degree=opts.piece_degree)
     domain = Domain(x=(-6e-3, 3e-3), z_r=(-0.03, 1.08))
-    meta = {"config_hash": "test", "config": {"surrogate": {"polyfourier": section}},
-            "domain": {"x": list(domain.x), "z_r": list(domain.z_r)}}
+    meta = {"binding": load_config().model_binding(), "config": {"surrogate": {"polyfourier": section}},
+            "domain": {"x": list(domain.x), "z_r": list(domain.z_r), "fy_max": 3010.0}}
     save_model(tmp_path, meta, {"polyfourier": fields}, {"x": np.zeros(1)})
     back = load_surrogate(tmp_path, "polyfourier")
     test = np.random.default_rng(4).uniform(-1, 1, (40, 2))
