@@ -19,7 +19,6 @@ answers bit-identical to the server's.
 
 from __future__ import annotations
 
-import dataclasses
 import hashlib
 import json
 import tempfile
@@ -107,13 +106,6 @@ def make_bundle(cfg: Config, backend: str, model_dir: str | Path | None = None) 
     cfg_json = json.dumps({"config": cfg.to_dict(), "binding": binding})
     ft = tuple(files)
     return ModelBundle(backend, cfg_json, binding["hash"], ft, digest(backend, cfg_json, binding["hash"], ft))
-
-
-def with_file_data(b: ModelBundle, i: int, data: bytes) -> ModelBundle:
-    """``b`` with file ``i``'s bytes replaced and its recorded SHA-256 kept (a damaged copy)."""
-    files = list(b.files)
-    files[i] = dataclasses.replace(files[i], data=data)
-    return dataclasses.replace(b, files=tuple(files))
 
 
 def verify(b: ModelBundle) -> None:

@@ -54,3 +54,12 @@ def cli(tmp_path):
         return CliResult(proc)
 
     return run
+
+
+def with_file_data(bundle, i: int, data: bytes):
+    """A model bundle with file ``i``'s bytes replaced and its recorded SHA-256 kept (damaged)."""
+    import dataclasses
+
+    files = list(bundle.files)
+    files[i] = dataclasses.replace(files[i], data=data)
+    return dataclasses.replace(bundle, files=tuple(files))

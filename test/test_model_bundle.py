@@ -7,12 +7,13 @@ import dataclasses
 import numpy as np
 import pytest
 import yaml
+from conftest import with_file_data
 
 from knee_contact.backends import make_backend
 from knee_contact.config import load_config
 from knee_contact.errors import ModelMismatchError
 from knee_contact.geometry import export_meshes, load_implant
-from knee_contact.model_bundle import ModelBundleError, build_backend, make_bundle, verify, with_file_data
+from knee_contact.model_bundle import ModelBundleError, build_backend, make_bundle, verify
 from knee_contact.surrogate.build import build_surrogate
 
 SMALL = {

@@ -607,7 +607,9 @@ def test_model_from_the_topic_answers_bit_identically_to_the_service(ros, env, s
 def test_dynamics_node_refuses_a_bad_model_and_never_integrates(ros, env, small, tmp_path):
     """A model whose file does not match its hash, a truncated one, and a sound one made for
     another configuration: one log line each, a non-zero exit, no integration."""
-    from knee_contact.model_bundle import make_bundle, with_file_data
+    from conftest import with_file_data
+
+    from knee_contact.model_bundle import make_bundle
     from knee_contact.ros.common import LATCHED
     from knee_contact.ros.convert import model_message
     from knee_contact_interfaces.msg import ContactModel
