@@ -30,10 +30,20 @@ def hog(stop_at: float) -> None:
         x = (x * 1103515245 + 12345) % 2147483648
 
 
-def leftover_nodes() -> list[str]:
+def leftover_nodes(root: Path) -> list[str]:
+    """Node processes of these demos still running: their ROS_LOG_DIR lies under ``root``
+    (other knee_contact runs on the machine are not counted)."""
     out = subprocess.run(["pgrep", "-af", r"knee_contact[.]ros[.](contact|dynamics|recorder|replay)_node"],
                          capture_output=True, text=True)
-    return [line for line in out.stdout.splitlines() if line.strip()]
+    left = []
+    for line in out.stdout.splitlines():
+        try:
+            env = Path(f"/proc/{line.split()[0]}/environ").read_bytes().split(b"\0")
+        except OSError:
+            continue  # exited meanwhile
+        if any(e.startswith(b"ROS_LOG_DIR=" + str(root).encode()) for e in env):
+            left.append(line)
+    return left
 
 
 def main() -> None:
@@ -79,7 +89,7 @@ def main() -> None:
                     if "still shutting down" in log.read_text(errors="replace"):
                         res["warnings"].append(f"run {i}: {log.name} holds a stack dump (slow shutdown)")
                 time.sleep(1.0)
-                left = leftover_nodes()
+                left = leftover_nodes(tmp)
                 if left:
                     res["leftover"].append({"run": i, "processes": left})
                 print(f"demo {i + 1}/{args.runs}: {'ok' if code == 0 else f'FAILED ({code})'} "
