@@ -7,6 +7,7 @@ request is decided here, so it is tested without a ROS graph.
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -34,6 +35,7 @@ class LoadService:
     def __init__(self, cfg: Config, backend: str, model_dir: str | Path | None = None,
                  max_batch: int | None = None):
         self.cfg = cfg
+        self._limits = cfg.contact.pose_limits.si()
         self.backend_name = backend
         self.max_batch = int(max_batch or cfg.ros.max_batch)
         self.error = ""
@@ -73,7 +75,7 @@ class LoadService:
             return "empty request: send at least one pose"
         if count > self.max_batch:
             return f"{count} poses exceed the maximum batch of {self.max_batch} (ros.max_batch)"
-        for (name, (lo, hi), unit), a in zip(self.cfg.contact.pose_limits.si(), (x, y, z), strict=True):
+        for (name, (lo, hi), unit), a in zip(self._limits, (x, y, z), strict=True):
             bad = np.flatnonzero(~np.isfinite(a))
             if bad.size:
                 return f"{name}[{bad[0]}] = {a[bad[0]]} is not a finite number"
@@ -83,6 +85,29 @@ class LoadService:
                         f"[{lo:.6g}, {hi:.6g}] {unit}")
         return ""
 
+    def one(self, x: float, y: float, z: float) -> tuple[str, tuple[float, ...], bool]:
+        """One pose, the dynamics' case, in scalar arithmetic (the same checks and formulas
+        as :meth:`compute`, without numpy's per-call overhead): (why refused or '', the
+        OUTPUTS in order, in_domain)."""
+        if self.error:
+            return self.error, (), False
+        for (name, (lo, hi), unit), v in zip(self._limits, (x, y, z), strict=True):
+            if not math.isfinite(v):
+                return f"{name}[0] = {v} is not a finite number", (), False
+            if v < lo or v > hi:
+                return (f"{name}[0] = {v:.6g} {unit} is outside contact.pose_limits [{lo:.6g}, {hi:.6g}] "
+                        f"{unit}"), (), False
+        if self.surrogate is not None:
+            vals = self.surrogate.force(x, y, z)  # OUTPUTS' order
+            if not all(map(math.isfinite, vals)):
+                return "pose 0 is far outside the surrogate's domain: its loads are not finite", (), False
+            return "", vals, bool(self.surrogate.domain.in_domain(x, z, vals[1]))
+        try:
+            o = self.model.loads(x, y, z, jacobian=True, detail=False)
+        except KneeContactError as e:
+            return f"pose 0: {e}", (), False
+        return "", (o.fx, o.fy, o.mz, o.dfx_dx, o.dfx_dy, o.dfy_dx, o.dfy_dy), True
+
     def compute(self, x, y, z) -> Answer:
         if self.error:
             return Answer(False, self.error)
@@ -91,12 +116,12 @@ class LoadService:
         if problem:
             return Answer(False, problem)
         if self.surrogate is not None and len(x) == 1:
-            # One pose, the dynamics' case: the scalar path (same formulas, ~10x faster).
-            vals = np.array(self.surrogate.force(float(x[0]), float(y[0]), float(z[0])), float)
-            if not np.all(np.isfinite(vals)):
-                return Answer(False, "pose 0 is far outside the surrogate's domain: its loads are not finite")
-            arrays = {k: vals[i:i + 1] for i, k in enumerate(OUTPUTS)}  # force()'s order
-            return Answer(True, "", arrays, self.surrogate.domain.in_domain(x, z, arrays["fy"]))
+            # One pose: the scalar path (same formulas, ~10x faster).
+            why, vals, inside = self.one(float(x[0]), float(y[0]), float(z[0]))
+            if why:
+                return Answer(False, why)
+            arrays = {k: np.array([v]) for k, v in zip(OUTPUTS, vals, strict=True)}
+            return Answer(True, "", arrays, np.array([inside]))
         if self.surrogate is not None:
             b = self.surrogate.evaluate(x, y, z)
             arrays = {k: np.asarray(getattr(b, k), float) for k in OUTPUTS}

@@ -13,6 +13,7 @@ which a client builds the same backend in its own process (knee_contact.model_bu
 
 from __future__ import annotations
 
+import array
 import sys
 
 import numpy as np
@@ -93,6 +94,8 @@ class ContactNode(Node):
     def _on_request(self, req: ComputeLoads.Request, resp: ComputeLoads.Response) -> ComputeLoads.Response:
         self.requests += 1
         try:
+            if len(req.x_t) == len(req.y_t) == len(req.z_r) == 1:
+                return self._one(req, resp)
             ans = self.loads.compute(np.asarray(req.x_t), np.asarray(req.y_t), np.asarray(req.z_r))
         except Exception as e:  # a bug must not take the service down: answer and log it
             self.get_logger().error(f"request {self.requests} failed: {type(e).__name__}: {e}")
@@ -105,6 +108,19 @@ class ContactNode(Node):
             resp.in_domain = ans.in_domain.tolist()
         else:
             self.get_logger().warning(f"request {self.requests} refused: {ans.message}")
+        return resp
+
+    def _one(self, req: ComputeLoads.Request, resp: ComputeLoads.Response) -> ComputeLoads.Response:
+        """A one-pose request (the dynamics' case) without numpy: the same answer as compute()."""
+        why, vals, inside = self.loads.one(req.x_t[0], req.y_t[0], req.z_r[0])
+        if why:
+            resp.success, resp.message = False, why
+            self.get_logger().warning(f"request {self.requests} refused: {why}")
+            return resp
+        resp.success = True
+        resp.fx, resp.fy, resp.mz, resp.dfx_dx, resp.dfx_dy, resp.dfy_dx, resp.dfy_dy = (
+            array.array("d", (v,)) for v in vals)
+        resp.in_domain = [inside]
         return resp
 
 
