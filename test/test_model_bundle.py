@@ -111,3 +111,27 @@ def test_bundle_for_another_configuration_is_refused_naming_hashes_and_section(s
     build_backend(make_bundle(cfg, "ef"), design, tmp_path / "ef")
     with pytest.raises(ModelMismatchError, match=r"surrogate differs \(first at surrogate.points\)"):
         build_backend(b, design, tmp_path / "s")
+
+
+@pytest.mark.parametrize("backend", ["ef", "kriging", "polyfourier"])
+def test_one_pose_path_answers_as_the_batch_path(small, backend):
+    """LoadService.one (the node's one-pose path) gives compute()'s answer and refusals."""
+    import math
+
+    from knee_contact.service import OUTPUTS, LoadService
+
+    cfg, model = small
+    svc = LoadService(cfg, backend, model)
+    x, y, z = poses(40, seed=5)
+    cases = [*zip(x, y, z, strict=True), (math.nan, 0.02, 0.5), (0.0, math.inf, 0.5), (0.2, 0.02, 0.5),
+             (0.0, 0.0, 0.5)]
+    for p in cases:
+        why, vals, inside = svc.one(*p)
+        ans = svc.compute(*([v] for v in p))
+        assert (why == "") == ans.success and (why == ans.message or ans.success), (p, why, ans.message)
+        if ans.success:
+            assert vals == tuple(float(ans.arrays[k][0]) for k in OUTPUTS) and inside == bool(ans.in_domain[0])
+            if svc.surrogate is not None:  # compute() takes one() for one pose: check it on evaluate()
+                b = svc.surrogate.evaluate(*([v] for v in p))
+                assert np.allclose(vals, [float(getattr(b, k)[0]) for k in OUTPUTS], rtol=1e-9, atol=1e-9)
+                assert inside == bool(b.in_domain[0])
