@@ -11,8 +11,10 @@ runs dynamics_node against it ``--repeat`` times in each mode:
 and the same cycle in this process. Wall times are the integration's own (dynamics_node's
 figure; the model's set-up, discovery included, is reported apart as ``model_setup_s``).
 Against the Kriging node it also measures the one-pose round trip and the throughput of
-sequential batches of 1, 64, 1000 and 5000 poses, beside the same batches in process
-(LoadService.compute: the node's own validation and evaluation). Prints one JSON object,
+batches of 1, 64, 1000 and 5000 poses, sent one after the other (``poses_per_s``) and with
+two in flight (``pipelined_poses_per_s``: the node computes one while the next crosses),
+beside the same batches in process (LoadService.compute: the node's own validation and
+evaluation), alternating with them. Prints one JSON object,
 medians of ``--repeat`` (SI units), and the ratios the bars are stated in.
 Run: .venv/bin/python bench/ros.py [--model DIR] [--repeat N]
 """
@@ -53,6 +55,8 @@ def client_figures(service: str, cfg, model: Path, repeat: int) -> dict:
     import rclpy
 
     from knee_contact.ros.client import LoadsClient
+    from knee_contact.ros.convert import float_array
+    from knee_contact_interfaces.srv import ComputeLoads
 
     rclpy.init()
     node = rclpy.create_node("bench_client")
@@ -71,18 +75,26 @@ def client_figures(service: str, cfg, model: Path, repeat: int) -> dict:
         for b in BATCHES:
             x, y, z = batch_poses(b, b)
             reps = max(5, min(200, 20000 // b))
-            ros_rates, local_rates = [], []
+            ros_rates, piped_rates, local_rates = [], [], []
+            req = ComputeLoads.Request()
+            req.x_t, req.y_t, req.z_r = float_array(x), float_array(y), float_array(z)
             for _ in range(repeat):
                 t0 = time.perf_counter()
                 for _ in range(reps):
                     client.loads(x, y, z)
                 ros_rates.append(reps * b / (time.perf_counter() - t0))
                 t0 = time.perf_counter()
+                for r in client.stream([req] * reps, depth=2):
+                    assert r.success and len(r.fy) == b
+                    np.frombuffer(r.fy)  # as loads() hands them over
+                piped_rates.append(reps * b / (time.perf_counter() - t0))
+                t0 = time.perf_counter()
                 for _ in range(reps):
                     ans = local.compute(x, y, z)
                 local_rates.append(reps * b / (time.perf_counter() - t0))
                 assert ans.success, ans.message
             out["batch"][str(b)] = {"poses_per_s": statistics.median(ros_rates),
+                                    "pipelined_poses_per_s": statistics.median(piped_rates),
                                     "in_process_poses_per_s": statistics.median(local_rates)}
         out["in_process_batch_poses_per_s"] = out["batch"]["5000"]["in_process_poses_per_s"]
         return out
@@ -145,6 +157,8 @@ def main() -> None:
         "service_ef_over_kriging": sv["ef"]["wall_s"] / sv["kriging"]["wall_s"],
         "in_process_ef_over_kriging": ip["ef"]["wall_s"] / ip["kriging"]["wall_s"],
         "batch_5000_over_in_process": out["batch"]["5000"]["poses_per_s"] / out["in_process_batch_poses_per_s"],
+        "batch_5000_pipelined_over_in_process": (out["batch"]["5000"]["pipelined_poses_per_s"]
+                                                 / out["in_process_batch_poses_per_s"]),
     }
     out.update(repeat=args.repeat, domain_id=domain)
     print(json.dumps(out, indent=2))

@@ -600,6 +600,18 @@ def test_model_from_the_topic_answers_bit_identically_to_the_service(ros, env, s
         batch = (local.force_batch(x, y, z) if hasattr(local, "force_batch")
                  else np.array([local.force(*q)[:3] for q in zip(x, y, z, strict=True)]))
         assert np.array_equal(np.stack([r.fx, r.fy, r.mz], axis=1), batch)
+        # The package's client, one request after another and streamed (two in flight):
+        # every answer in order, the same as the batch's.
+        from knee_contact.ros.client import LoadsClient
+
+        client = LoadsClient(ros[0], svc, timeout_s=30.0, retry_s=30.0)
+        parts = [(x[i:i + 50], y[i:i + 50], z[i:i + 50]) for i in range(0, 200, 50)]
+        got = [client.loads(*q)["fy"] for q in parts]
+        reqs = [ComputeLoads.Request(x_t=a.tolist(), y_t=b.tolist(), z_r=c.tolist()) for a, b, c in parts]
+        streamed = [np.asarray(s.fy) for s in client.stream(reqs, depth=2)]
+        assert np.array_equal(np.concatenate(got), batch[:, 1]) and np.array_equal(np.concatenate(streamed),
+                                                                                   batch[:, 1])
+        ros[0].destroy_client(client.client)
     finally:
         assert p.stop() == 0
 

@@ -19,7 +19,7 @@ earlier attempt is taken as well (each answer matches its own request's sequence
 from __future__ import annotations
 
 import time
-from collections.abc import Callable
+from collections.abc import Callable, Iterable, Iterator
 
 import numpy as np
 from rclpy.executors import SingleThreadedExecutor
@@ -39,7 +39,8 @@ class ServiceError(KneeContactError):
 
 
 class LoadsClient:
-    """ComputeLoads requests from ``node``, spun on a private single-threaded executor."""
+    """ComputeLoads requests from ``node``: lean waits on its client, or spins of the node's
+    executor (a private single-threaded one if it has none) where rclpy lacks them."""
 
     def __init__(self, node: Node, service: str, timeout_s: float = 10.0, retry_s: float = 0.0,
                  first_timeout_s: float = 0.25, stopped: Callable[[], bool] | None = None,
@@ -51,8 +52,12 @@ class LoadsClient:
         self.first_timeout_s = min(float(first_timeout_s), self.timeout_s)
         self.stopped = stopped or (lambda: False)
         self.client = node.create_client(ComputeLoads, service, qos_profile=SERVICE_QOS)
-        self.executor = SingleThreadedExecutor()
-        self.executor.add_node(node)
+        # The node's own executor if it has one (adding a node to another executor would take
+        # it from the one its owner spins), else a private one.
+        self.executor = node.executor
+        if self.executor is None:
+            self.executor = SingleThreadedExecutor()
+            self.executor.add_node(node)
         # Lean waits on this one client (knee_contact.ros.lean), else the executor's.
         self._lean = lean.ClientWait(self.client, node.context) if use_lean and lean.available() else None
         self.calls = 0  # answered requests
@@ -110,6 +115,38 @@ class LoadsClient:
             if done is not None or left <= 0 or self.stopped():
                 return None if done is None else done.result()
             spin(timeout_sec=left)
+
+    def stream(self, requests: Iterable[ComputeLoads.Request], depth: int = 2,
+               timeout_s: float | None = None) -> Iterator[ComputeLoads.Response]:
+        """Answers to ``requests`` in order, with up to ``depth`` of them in flight: the
+        service computes one batch while the next crosses the transport. Needs the lean
+        path; no re-sending (a request unanswered within ``timeout_s`` raises ServiceError)."""
+        if not self._lean:
+            for req in requests:
+                yield self.call(req)
+            return
+        timeout_s = self.timeout_s if timeout_s is None else timeout_s
+        it = iter(requests)
+        order: list[int] = []
+        done: dict[int, ComputeLoads.Response] = {}
+        for req in it:
+            order.append(self._lean.send(req))
+            if len(order) >= depth:
+                break
+        while order:
+            deadline = time.monotonic() + timeout_s
+            while order[0] not in done:
+                got = self._lean.take_numbered(set(order) - set(done), max(0.0, min(0.1, deadline - time.monotonic())))
+                if got is not None:
+                    done[got[0]] = got[1]
+                elif time.monotonic() > deadline or self.stopped():
+                    raise ServiceError(f"contact service {self.service} did not answer a streamed request "
+                                       f"within {timeout_s:g} s")
+            self.calls += 1
+            yield done.pop(order.pop(0))
+            nxt = next(it, None)
+            if nxt is not None:
+                order.append(self._lean.send(nxt))
 
     def loads(self, x, y, z) -> dict[str, np.ndarray]:
         """Loads at poses x_t, y_t (m), z_r (rad): arrays (n,) per output and ``in_domain``.

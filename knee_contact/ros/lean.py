@@ -43,6 +43,11 @@ class ClientWait:
     def take(self, wanted: set[int], timeout_s: float) -> Any | None:
         """The first response to one of ``wanted`` within ``timeout_s``, else None.
         Responses to other requests (abandoned earlier ones) are dropped."""
+        got = self.take_numbered(wanted, timeout_s)
+        return None if got is None else got[1]
+
+    def take_numbered(self, wanted: set[int], timeout_s: float) -> tuple[int, Any] | None:
+        """(sequence number, response) of the first response to one of ``wanted``."""
         ws, h = self.ws, self.h
         ws.clear_entities()
         ws.add_client(h)
@@ -51,8 +56,9 @@ class ClientWait:
             header, resp = h.take_response(self.response_type)
             if header is None:
                 return None
-            if header.request_id.sequence_number in wanted:
-                return resp
+            seq = header.request_id.sequence_number
+            if seq in wanted:
+                return seq, resp
 
 
 class ServiceWait:
