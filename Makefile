@@ -30,7 +30,9 @@ $(PY):
 # index marker, package.xml and lib/knee_contact/<node> land in the venv.
 $(STAMP): $(PY) $(SOURCES)
 	ROS_SETUP_VERIFY=0 tools/ros_setup.sh $(VENV)
-	$(PY) -m pip install --quiet --disable-pip-version-check ".[test]"
+	$(PY) -m pip install --quiet --disable-pip-version-check ".[test,opensim]" || { \
+	  echo "note: opensim (the OpenSim test's reader) does not install on this Python; installing without it" >&2; \
+	  $(PY) -m pip install --quiet --disable-pip-version-check ".[test]"; }
 	@touch $@
 
 clean:

@@ -31,7 +31,9 @@ setup(
     packages=find_packages(exclude=["test", "test.*", "bench"]),
     python_requires=">=3.10",
     install_requires=_requirements(),
-    extras_require={"test": ["pytest>=7", "hypothesis>=6", "ruff>=0.17,<0.18"]},
+    # opensim: only the OpenSim round-trip test reads the exported files with it (wheels for
+    # CPython 3.11-3.13 on Linux x86_64; make test installs it where it installs).
+    extras_require={"test": ["pytest>=7", "hypothesis>=6", "ruff>=0.17,<0.18"], "opensim": ["opensim>=4.6"]},
     # pip ignores setup.cfg's install_scripts, so what `ros2 run` looks for (the ament
     # index marker, package.xml, config) is installed as data files.
     data_files=[

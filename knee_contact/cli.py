@@ -29,6 +29,7 @@ examples:
   knee-contact demo                        # everything, over ROS 2 nodes (make demo)
   knee-contact replay runs/ef --rate 1 --wait-subscribers 1 --wait-topics /knee/joint_states
   knee-contact export-geometry --out implant/
+  knee-contact export-sto runs/ef --out runs/ef-opensim   # OpenSim .sto/.mot/ExternalLoads XML
   knee-contact config                      # the effective configuration, as YAML
 
 Poses: x_t (AP, +anterior) and y_t (SI, +superior) of the femoral origin in the
@@ -123,6 +124,19 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--out", required=True, metavar="DIR", help="output directory")
     _common(p)
     p.set_defaults(func=cmd_export)
+
+    p = sub.add_parser("export-sto", help="write a run as OpenSim files (coordinates .sto, external loads .mot/.xml)",
+                       description="Write the run's coordinates as an OpenSim storage file (coordinates.sto: "
+                                   "flexion in degrees, translations in metres) and its contact load as OpenSim "
+                                   "external loads (contact_loads.mot and contact_loads.xml: the insert's load on "
+                                   "the femur and its reaction, in the insert frame, at the femoral origin).")
+    p.add_argument("bag", metavar="BAG")
+    p.add_argument("--out", required=True, metavar="DIR", help="output directory (created; no file is overwritten)")
+    p.add_argument("--femur-body", default="femur_r", help="OpenSim body of the femoral component (default femur_r)")
+    p.add_argument("--tibia-body", default="tibia_r",
+                   help="OpenSim body of the insert, whose frame is the insert frame (default tibia_r)")
+    _common(p)
+    p.set_defaults(func=cmd_export_sto)
 
     p = sub.add_parser("demo", help="the EF-versus-surrogate comparison over ROS 2 (run by `make demo`)",
                        description="Build or reuse the surrogate; for EF and each surrogate start "
@@ -372,6 +386,13 @@ def cmd_export(args: argparse.Namespace) -> None:
         raise KneeContactError(f"cannot write to '{out}': {e.strerror or e}") from None
     obj = {"implant": implant.name, "files": [str(p) for p in paths]}
     _emit(args, obj, "\n".join(f"wrote {p}" for p in paths))
+
+
+def cmd_export_sto(args: argparse.Namespace) -> None:
+    from .opensim_io import export_opensim
+
+    res = export_opensim(args.bag, args.out, args.femur_body, args.tibia_body)
+    _emit(args, res, f"{res['rows']} rows of {res['bag']}:\n" + "\n".join(f"wrote {p}" for p in res["files"].values()))
 
 
 def cmd_demo(args: argparse.Namespace) -> None:

@@ -1,0 +1,138 @@
+"""OpenSim files of a run: coordinates (.sto) and contact loads (.mot + ExternalLoads XML).
+
+``export_opensim(bag, out)`` reads a knee_contact bag and writes three files to ``out``:
+
+``coordinates.sto``
+    OpenSim storage (STOFileAdapter format, ``inDegrees=yes``): ``time`` (s),
+    ``knee_flexion`` = z_r in degrees (+ = flexion), ``knee_tx`` = x_t and ``knee_ty`` = y_t
+    in metres, and their speeds ``*_u`` (deg/s, m/s).
+``contact_loads.mot``
+    The contact load as two ExternalForce data sets: the insert's load on the femoral
+    component (``insert_on_femur_*``) and its reaction on the insert (``femur_on_insert_*``).
+    Force (N) and torque (N*m) are expressed in the insert frame (x anterior, y superior,
+    z lateral) and applied at the femoral origin, ``(x_t, y_t, 0)`` in that frame; the
+    torque is then the bag's M_z about the femoral origin, so force, point and torque
+    together are the exact resultant.
+``contact_loads.xml``
+    OpenSim ``ExternalLoads`` that reads ``contact_loads.mot``: ``insert_on_femur`` applied
+    to ``femur_body``, ``femur_on_insert`` applied to ``tibia_body``, both expressed in
+    ``tibia_body`` (the insert is rigidly fixed to the tibia; its frame is the insert frame).
+
+Numbers are written with 17 significant digits, so the files carry the bag's values exactly
+(degrees are ``math.degrees`` of the bag's radians). Nothing is overwritten.
+"""
+
+from __future__ import annotations
+
+import math
+from pathlib import Path
+from typing import Any
+from xml.sax.saxutils import escape
+
+import numpy as np
+
+from .bag import read_run
+from .errors import KneeContactError
+
+COORDINATES = "coordinates.sto"
+LOADS = "contact_loads.mot"
+LOADS_XML = "contact_loads.xml"
+COORD_COLUMNS = ("knee_flexion", "knee_tx", "knee_ty", "knee_flexion_u", "knee_tx_u", "knee_ty_u")
+FORCES = ("insert_on_femur", "femur_on_insert")
+
+
+class ExportError(KneeContactError):
+    """An OpenSim export cannot be written."""
+
+
+def _table(name: str, in_degrees: bool, columns: list[str], data: np.ndarray) -> str:
+    """STOFileAdapter text: a name line, key=value header, endheader, tab-separated rows."""
+    head = [name, "version=1", f"nRows={data.shape[0]}", f"nColumns={data.shape[1]}",
+            f"inDegrees={'yes' if in_degrees else 'no'}", "endheader", "\t".join(columns)]
+    rows = ["\t".join(f"{v:.17g}" for v in row) for row in data]
+    return "\n".join(head + rows) + "\n"
+
+
+def coordinates_table(t: np.ndarray, x: np.ndarray, y: np.ndarray, zr: np.ndarray, vx: np.ndarray,
+                      vy: np.ndarray, vz: np.ndarray) -> str:
+    deg = np.array([math.degrees(v) for v in zr])
+    deg_u = np.array([math.degrees(v) for v in vz])
+    data = np.column_stack([t, deg, x, y, deg_u, vx, vy])
+    return _table("knee_contact_coordinates", True, ["time", *COORD_COLUMNS], data)
+
+
+def loads_columns() -> list[str]:
+    cols = ["time"]
+    for f in FORCES:
+        cols += [f"{f}_force_v{a}" for a in "xyz"] + [f"{f}_force_p{a}" for a in "xyz"] \
+            + [f"{f}_torque_{a}" for a in "xyz"]
+    return cols
+
+
+def loads_table(t: np.ndarray, x: np.ndarray, y: np.ndarray, fx: np.ndarray, fy: np.ndarray,
+                mz: np.ndarray) -> str:
+    z = np.zeros_like(t)
+    on_femur = [fx, fy, z, x, y, z, z, z, mz]
+    # Newton's third law, at the same point: the insert receives -F and -M_z.
+    on_insert = [-fx, -fy, z, x, y, z, z, z, -mz]
+    data = np.column_stack([t, *on_femur, *on_insert])
+    return _table("knee_contact_loads", False, loads_columns(), data)
+
+
+def external_loads_xml(femur_body: str, tibia_body: str, datafile: str = LOADS) -> str:
+    def force(name: str, body: str) -> str:
+        return f"""\
+			<ExternalForce name="{name}">
+				<applied_to_body>{escape(body)}</applied_to_body>
+				<force_expressed_in_body>{escape(tibia_body)}</force_expressed_in_body>
+				<point_expressed_in_body>{escape(tibia_body)}</point_expressed_in_body>
+				<force_identifier>{name}_force_v</force_identifier>
+				<point_identifier>{name}_force_p</point_identifier>
+				<torque_identifier>{name}_torque_</torque_identifier>
+				<data_source_name>Unassigned</data_source_name>
+			</ExternalForce>
+"""
+
+    return f"""\
+<?xml version="1.0" encoding="UTF-8" ?>
+<OpenSimDocument Version="40000">
+	<ExternalLoads name="knee_contact_loads">
+		<objects>
+{force(FORCES[0], femur_body)}{force(FORCES[1], tibia_body)}\
+		</objects>
+		<groups />
+		<datafile>{escape(datafile)}</datafile>
+	</ExternalLoads>
+</OpenSimDocument>
+"""
+
+
+def _check_body(name: str, what: str) -> str:
+    if not name or any(c.isspace() for c in name) or any(c in name for c in "<>&\"'/"):
+        raise ExportError(f"{what} {name!r}: expected an OpenSim body name (no spaces, no / < > & or quotes)")
+    return name
+
+
+def export_opensim(bag: str | Path, out: str | Path, femur_body: str = "femur_r",
+                   tibia_body: str = "tibia_r") -> dict[str, Any]:
+    """Write coordinates.sto, contact_loads.mot and contact_loads.xml of ``bag`` into ``out``."""
+    _check_body(femur_body, "--femur-body")
+    _check_body(tibia_body, "--tibia-body")
+    out = Path(out)
+    paths = {k: out / k for k in (COORDINATES, LOADS, LOADS_XML)}
+    existing = [str(p) for p in paths.values() if p.exists()]
+    if existing:
+        raise ExportError(f"{', '.join(existing)} already exist(s); choose a new --out (nothing is overwritten)")
+    run = read_run(bag)
+    texts = {COORDINATES: coordinates_table(run.t, run.x, run.y, run.z_r, run.vx, run.vy, run.vz),
+             LOADS: loads_table(run.t, run.x, run.y, run.fx, run.fy, run.mz),
+             LOADS_XML: external_loads_xml(femur_body, tibia_body)}
+    try:
+        out.mkdir(parents=True, exist_ok=True)
+        for k, text in texts.items():
+            with open(paths[k], "x") as fh:  # "x": never overwrite, even in a race
+                fh.write(text)
+    except OSError as e:
+        raise ExportError(f"cannot write to '{out}': {e.strerror or e}") from None
+    return {"bag": str(bag), "backend": run.info.get("backend"), "rows": len(run.t),
+            "files": {k: str(p) for k, p in paths.items()}, "femur_body": femur_body, "tibia_body": tibia_body}
