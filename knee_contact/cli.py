@@ -353,7 +353,7 @@ def cmd_simulate(args: argparse.Namespace) -> None:
 def cmd_compare(args: argparse.Namespace) -> None:
     from .compare import compare
 
-    res = compare(args.ref_bag, args.bags, args.out)
+    res = compare(args.ref_bag, args.bags, args.out, cfg=_load(args) if args.config else None)
     lines = [f"reference {res['reference']} ({res['reference_backend']}, {res['reference_cpu_s']:.3f} s CPU)",
              f"  {'backend':>12} {'RMS x_t um':>11} {'RMS y_t um':>11} {'RMS F_x N':>10} {'RMS F_y N':>10} "
              f"{'CPU ratio':>10}"]
@@ -362,6 +362,9 @@ def cmd_compare(args: argparse.Namespace) -> None:
         lines.append(f"  {r['backend']:>12} {r['rms']['x_t'] * 1e6:11.3f} {r['rms']['y_t'] * 1e6:11.3f} "
                      f"{r['rms']['fx']:10.3f} {r['rms']['fy']:10.3f} {ratio:>10}")
     lines.append(f"  figure: {res['figure']}")
+    figs = res.get("contact_figures") or {}
+    if figs:
+        lines.append(f"  contact: {figs['pressure_maps']}, {figs['contact_paths']}")
     _emit(args, res, "\n".join(lines))
 
 

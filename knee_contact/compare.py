@@ -16,6 +16,8 @@ from typing import Any
 import numpy as np
 
 from .bag import BagError, read_run
+from .config import Config
+from .contact_maps import contact_figures
 from .dynamics import Trajectory
 
 KEYS = ("x_t", "y_t", "fx", "fy")
@@ -40,8 +42,14 @@ def compare_records(ref: Trajectory, run: Trajectory) -> dict[str, Any]:
 
 
 def compare(ref_bag: str | Path, bags: list[str | Path], out: str | Path | None = None,
-            figure: bool = True) -> dict[str, Any]:
-    """Compare each bag with ``ref_bag``; writes comparison.json/.png to ``out`` if given."""
+            figure: bool = True, cfg: Config | None = None) -> dict[str, Any]:
+    """Compare each bag with ``ref_bag``; writes comparison.json/.png to ``out`` if given.
+
+    With ``figure`` also the contact pictures (:mod:`knee_contact.contact_maps`):
+    pressure_maps.png, contact_paths.png and contact_figures.json, from the EF model of the
+    configuration recorded in the reference bag (``cfg``: where its relative paths resolve,
+    and the configuration of a bag that records none).
+    """
     ref = read_run(ref_bag)
     runs = []
     records = []
@@ -61,6 +69,7 @@ def compare(ref_bag: str | Path, bags: list[str | Path], out: str | Path | None 
             (out / "comparison.json").write_text(json.dumps(result, indent=2))
             if figure:
                 plot(ref, records, out / "comparison.png")
+                result["contact_figures"] = contact_figures(ref, records, out, cfg)
         except OSError as e:
             raise BagError(f"cannot write the comparison to '{out}': {e.strerror or e}") from None
         result["figure"] = str(out / "comparison.png") if figure else None

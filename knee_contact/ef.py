@@ -226,50 +226,10 @@ class EFModel:
     def loads(self, x: float, y: float, zr: float, jacobian: bool = False,
               detail: bool = True) -> ContactLoads:
         """EF loads at the pose (x_t m, y_t m, z_r rad)."""
-        self.check_pose(x, y, zr)
-        delta, (c, s, dx, dy, qx, qy, r, r0, r1, i0) = self._radial(x, y, zr)
-        idx = np.flatnonzero(delta > self._margin)
-        # A table cell that spans the end of the surface (rho = 0 on one side) ramps from
-        # no surface to the surface within 0.05 deg: that ramp is no surface either, and its
-        # slope (rho_phi ~ 1e3 r) would give a penetration of metres. Out of contact.
-        idx = idx[(r0[idx] > 0) & (r1[idx] > 0)]
-        if idx.size == 0:
+        e = self._elements(x, y, zr)
+        if e is None:
             return self._empty(jacobian)
-        dl, rr = delta[idx], r[idx]
-        erx, ery = qx[idx] / rr, qy[idx] / rr
-        rho_phi_r = (r1[idx] - r0[idx]) * (self._inv_dphi / rr)
-        # Femoral surface gradient m in the femoral frame, then in the insert frame.
-        mfx = erx + rho_phi_r * ery
-        mfy = ery - rho_phi_r * erx
-        mx = c * mfx - s * mfy
-        my = s * mfx + c * mfy
-        mz = -self._rho_z[i0[idx]]
-        nrm = self.grid.normals[idx]
-        nx, ny, nz = nrm[:, 0], nrm[:, 1], nrm[:, 2]
-        denom = -(mx * nx + my * ny + mz * nz)
-        # A grazing ray (denom -> 0) is where the surfaces are far from parallel: the
-        # tangent-plane distance is meaningless there, so it is bounded.
-        denom = np.maximum(denom, 0.2)
-        d = dl / denom
-        h = self.h
-        if self.cell_x:
-            # Penetration linear across the cell along x: d0 +- hw at the cell's edges.
-            hw = np.abs(mx + my * self._slope[idx]) / denom * self._half_dx[idx]
-            d_hi = d + hw
-            keep = np.flatnonzero(d_hi > 0)
-            if keep.size == 0:
-                return self._empty(jacobian)
-            idx, d, hw, d_hi = idx[keep], d[keep], hw[keep], d_hi[keep]
-            mx, my, nx, ny, denom = mx[keep], my[keep], nx[keep], ny[keep], denom[keep]
-        dmax = float((d_hi if self.cell_x else d).max())
-        if dmax >= h:
-            raise LayerExhaustedError(
-                f"penetration {dmax * 1e3:.3f} mm reaches the layer thickness "
-                f"{h * 1e3:.3f} mm at pose x_t={x:.6g} m, y_t={y:.6g} m, z_r={zr:.6g} rad")
-        if self.cell_x:
-            p, dp, frac = self._cell_average(d, hw, d_hi)
-        else:
-            p, dp, frac = self._pressure(d), self._dpressure(d), 1.0
+        idx, p, dp, frac, dmax, mx, my, nx, ny, denom, dx, dy = e
         a = self.grid.areas[idx]
         f = p * a
         a = a * frac
@@ -296,6 +256,70 @@ class EFModel:
         return ContactLoads(fx=fx, fy=fy, mz=mzz, contact_area=float(a.sum()),
                             peak_pressure=float(p.max()), max_penetration=dmax,
                             elements_in_contact=int(idx.size), regions=regions, **jac)
+
+    def _elements(self, x: float, y: float, zr: float):
+        """The elements in contact at the pose and what loads() sums over them (None: no contact)."""
+        self.check_pose(x, y, zr)
+        delta, (c, s, dx, dy, qx, qy, r, r0, r1, i0) = self._radial(x, y, zr)
+        idx = np.flatnonzero(delta > self._margin)
+        # A table cell that spans the end of the surface (rho = 0 on one side) ramps from
+        # no surface to the surface within 0.05 deg: that ramp is no surface either, and its
+        # slope (rho_phi ~ 1e3 r) would give a penetration of metres. Out of contact.
+        idx = idx[(r0[idx] > 0) & (r1[idx] > 0)]
+        if idx.size == 0:
+            return None
+        dl, rr = delta[idx], r[idx]
+        erx, ery = qx[idx] / rr, qy[idx] / rr
+        rho_phi_r = (r1[idx] - r0[idx]) * (self._inv_dphi / rr)
+        # Femoral surface gradient m in the femoral frame, then in the insert frame.
+        mfx = erx + rho_phi_r * ery
+        mfy = ery - rho_phi_r * erx
+        mx = c * mfx - s * mfy
+        my = s * mfx + c * mfy
+        mz = -self._rho_z[i0[idx]]
+        nrm = self.grid.normals[idx]
+        nx, ny, nz = nrm[:, 0], nrm[:, 1], nrm[:, 2]
+        denom = -(mx * nx + my * ny + mz * nz)
+        # A grazing ray (denom -> 0) is where the surfaces are far from parallel: the
+        # tangent-plane distance is meaningless there, so it is bounded.
+        denom = np.maximum(denom, 0.2)
+        d = dl / denom
+        h = self.h
+        if self.cell_x:
+            # Penetration linear across the cell along x: d0 +- hw at the cell's edges.
+            hw = np.abs(mx + my * self._slope[idx]) / denom * self._half_dx[idx]
+            d_hi = d + hw
+            keep = np.flatnonzero(d_hi > 0)
+            if keep.size == 0:
+                return None
+            idx, d, hw, d_hi = idx[keep], d[keep], hw[keep], d_hi[keep]
+            mx, my, nx, ny, denom = mx[keep], my[keep], nx[keep], ny[keep], denom[keep]
+        dmax = float((d_hi if self.cell_x else d).max())
+        if dmax >= h:
+            raise LayerExhaustedError(
+                f"penetration {dmax * 1e3:.3f} mm reaches the layer thickness "
+                f"{h * 1e3:.3f} mm at pose x_t={x:.6g} m, y_t={y:.6g} m, z_r={zr:.6g} rad")
+        if self.cell_x:
+            p, dp, frac = self._cell_average(d, hw, d_hi)
+        else:
+            p, dp, frac = self._pressure(d), self._dpressure(d), 1.0
+        return idx, p, dp, frac, dmax, mx, my, nx, ny, denom, dx, dy
+
+    def pressures(self, x: float, y: float, zr: float) -> tuple[np.ndarray, np.ndarray]:
+        """Per-element pressure (Pa) and contact fraction at the pose, zero out of contact.
+
+        The pressure is what :meth:`loads` integrates (the cell mean with the cell_x
+        quadrature), so its maximum is ``loads(...).peak_pressure`` and ``sum(p * areas)``
+        over the elements' normals gives the loads. For figures; not used in the hot path.
+        """
+        p_all = np.zeros(self.n_elements)
+        frac_all = np.zeros(self.n_elements)
+        e = self._elements(x, y, zr)
+        if e is not None:
+            idx, p, _, frac = e[:4]
+            p_all[idx] = p
+            frac_all[idx] = frac
+        return p_all, frac_all
 
     def _pressure(self, d: np.ndarray) -> np.ndarray:
         if self.linear:

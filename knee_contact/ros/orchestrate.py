@@ -281,14 +281,21 @@ def run_demo(cfg: Config, cfg_file: str | None, out: Path | None, model_dir: Pat
         ros_runs[b]["vs_in_process"] = ros_runs[b]["modes"][modes[0]]["vs_in_process"]
     ref = ros_runs.get("ef", {}).get("bag")
     others = [ros_runs[b]["bag"] for b in backends if b != "ef"]
-    comparison = compare(ref, others, out) if ref and others else {}
+    comparison = compare(ref, others, out, cfg=cfg) if ref and others else {}
+    if not comparison:  # one backend only: its contact pictures all the same
+        from ..contact_maps import contact_figures
+
+        first = [read_run(ros_runs[b]["bag"]) for b in backends]
+        contact_figures(first[0], first[1:], out, cfg)
     result = {"out": str(out), "model_dir": str(model_dir), "domain_id": domain, "runs": ros_runs,
               "modes": list(modes), "warnings": [w for r in ros_runs.values() for w in r["warnings"]],
               "comparison": comparison, "surrogate": {k: rep.get(k) for k in ("holdout", "wall_s", "reused")},
               "wall_s": time.monotonic() - t0}
     (out / "demo.json").write_text(json.dumps(result, indent=2, default=float))
     (out / "report.md").write_text(report_markdown(result, cfg))
-    say(f"wrote {out / 'report.md'}, {out / 'comparison.png'} ({result['wall_s']:.0f} s in all)")
+    figs = ", ".join(str(out / f) for f in ("comparison.png", "pressure_maps.png", "contact_paths.png")
+                     if (out / f).is_file())
+    say(f"wrote {out / 'report.md'}, {figs} ({result['wall_s']:.0f} s in all)")
     return result
 
 
@@ -365,5 +372,7 @@ def report_markdown(res: dict[str, Any], cfg: Config) -> str:
         lines += ["", "EF was not run (--backends), so the surrogates' errors are not measured."]
     if res.get("comparison"):
         lines += ["", "![comparison](comparison.png)"]
+        if res["comparison"].get("contact_figures"):
+            lines += ["", "![pressure maps](pressure_maps.png)", "", "![contact paths](contact_paths.png)"]
     lines.append("")
     return "\n".join(lines)
