@@ -97,6 +97,8 @@ def build_parser() -> argparse.ArgumentParser:
                         "the jump (default: dynamics.gait_close, none)")
     p.add_argument("--out", required=True, metavar="BAG",
                    help="bag directory to create (must not exist; missing parent directories are created)")
+    p.add_argument("--no-progress", action="store_true",
+                   help="no progress bar on stderr (shown only on a terminal, never with --json)")
     _common(p)
     p.set_defaults(func=cmd_simulate)
 
@@ -287,8 +289,7 @@ def cmd_build_surrogate(args: argparse.Namespace) -> None:
             raise KneeContactError(f"--workers {args.workers}: expected 0 (all cores) or a positive count")
         cfg = dataclasses.replace(cfg, surrogate=dataclasses.replace(cfg.surrogate, workers=args.workers))
     log = (lambda m: None) if args.json else (lambda m: print(m, file=sys.stderr))
-    rep = build_surrogate(cfg, Path(args.out), rebuild=args.rebuild,
-                          progress=not args.no_progress and sys.stderr.isatty(), log=log)
+    rep = build_surrogate(cfg, Path(args.out), rebuild=args.rebuild, progress=_progress(args), log=log)
     lines = [f"surrogate model in {rep['model_dir']}" + (" (reused: config unchanged)" if rep["reused"] else "")]
     if rep.get("static_analyses"):
         lines.append(f"  {rep['static_analyses']} static analyses, {len(rep['failed_fits'])} failed fits, "
@@ -299,6 +300,11 @@ def cmd_build_surrogate(args: argparse.Namespace) -> None:
                 lines.append(f"  hold-out {fam:>11}: F_y rel RMS {h['fy_rel_rms'] * 100:.2f} %, "
                              f"F_x rel RMS {h['fx_rel_rms'] * 100:.2f} %")
     _emit(args, rep, "\n".join(lines))
+
+
+def _progress(args: argparse.Namespace) -> bool:
+    """Progress bars on stderr: only on a terminal, never in --json runs (or logs, pipes)."""
+    return not args.no_progress and not args.json and sys.stderr.isatty()
 
 
 def cmd_static(args: argparse.Namespace) -> None:
@@ -325,7 +331,8 @@ def cmd_simulate(args: argparse.Namespace) -> None:
 
     from .backends import make_backend, run_gait
     from .bag import check_new_bag, write_trajectory
-    from .dynamics import simulate
+    from .dynamics import GaitSimulation
+    from .progress import CycleProgress
 
     cfg = _load(args)
     if args.gait_close:
@@ -336,7 +343,9 @@ def cmd_simulate(args: argparse.Namespace) -> None:
     gait = run_gait(cfg, args.gait)
     if gait.note:
         print(f"knee-contact: note: {gait.note}", file=sys.stderr)
-    traj = simulate(backend, gait, cfg.dynamics)
+    sim = GaitSimulation(backend, gait, cfg.dynamics)
+    with CycleProgress(sim, gait.period, _progress(args), desc=f"{args.backend} cycle"):
+        traj = sim.run()
     info = {**traj.info, "config": cfg.to_dict(), "config_hash": cfg.hash(), "model_dir": args.model}
     counts = write_trajectory(out, traj, info)
     keys = ("backend", "cpu_s", "wall_s", "force_evaluations", "rhs_calls", "jacobian_calls", "solver",
