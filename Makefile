@@ -7,7 +7,7 @@ VENV   ?= .venv
 PY     := $(VENV)/bin/python
 STAMP  := $(VENV)/.knee_contact-installed
 SOURCES := setup.py setup.cfg package.xml requirements.txt pyproject.toml tools/ros_setup.sh \
-           $(shell find knee_contact config resource scripts knee_contact_interfaces tools/cmake \
+           $(shell find knee_contact config resource scripts knee_contact_interfaces tools/cmake tools/tf2_msgs \
                         -type f -not -name '*.pyc' 2>/dev/null)
 
 .PHONY: demo test lint bench clean

@@ -5,14 +5,22 @@ Default implant, gait and dynamics settings. Builds (or reuses, with --model) th
 surrogate, then runs each backend --repeat times (EF fewer, it is slow) and reports the
 median CPU time of a cycle, the speed-ups measured here, and each surrogate run's RMS
 differences to the EF run. Prints JSON. Run: .venv/bin/python bench/simulate.py
+
+Markers on and off, in the same run: the EF runs alternate between a bare cycle and a cycle
+followed by its 3D scene (/tf, /knee/markers) written to a bag, as ``knee-contact simulate``
+does. ``ef_cpu_s_markers_off``/``_on`` are the median cycle CPU of each half (the scene is
+made after the integration, so they differ by noise only), ``scene_cpu_s`` the median CPU of
+making and writing the scene, ``ef_bag_mb`` the bag's size.
 """
 
 from __future__ import annotations
 
 import argparse
 import json
+import shutil
 import statistics
 import tempfile
+import time
 from pathlib import Path
 
 import numpy as np
@@ -21,6 +29,29 @@ from knee_contact.backends import make_backend, run_gait
 from knee_contact.config import load_config
 from knee_contact.dynamics import simulate
 from knee_contact.surrogate.build import build_surrogate
+
+
+def markers_on_off(backend, gait, cfg, n: int, tmp: Path) -> dict:
+    """Cycle CPU with the 3D scene made after each run and without, interleaved."""
+    from knee_contact.bag import write_trajectory
+    from knee_contact.scene import scene_messages
+
+    off, on, scene = [], [], []
+    for k in range(2 * n):
+        traj = simulate(backend, gait, cfg.dynamics)
+        if k % 2 == 0:
+            off.append(traj.info["cpu_s"])
+            continue
+        on.append(traj.info["cpu_s"])
+        c0 = time.process_time()
+        bag = tmp / f"ef_scene_{k}"
+        write_trajectory(bag, traj, traj.info, scene_messages(traj, cfg))
+        scene.append(time.process_time() - c0)
+        size = sum(f.stat().st_size for f in bag.iterdir())
+        shutil.rmtree(bag)
+    return {"ef_cpu_s_markers_off": statistics.median(off), "ef_cpu_s_markers_on": statistics.median(on),
+            "markers_cycle_cpu_change": statistics.median(on) / statistics.median(off) - 1.0,
+            "scene_cpu_s": statistics.median(scene), "ef_bag_mb": size / 1e6, "markers_runs_each": n}
 
 
 def main() -> None:
@@ -44,6 +75,8 @@ def main() -> None:
                 cpu.append(traj.info["cpu_s"])
             runs[name] = traj
             out[f"{name}_cpu_s"] = statistics.median(cpu)
+            if name == "ef":
+                out.update(markers_on_off(backend, gait, cfg, n, Path(tmp)))
             out[f"{name}_force_evaluations"] = traj.info["force_evaluations"]
             out[f"{name}_rhs_calls"] = traj.info["rhs_calls"]
         ef = runs["ef"]

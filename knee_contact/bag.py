@@ -173,6 +173,16 @@ class RunBagWriter:
             raise BagError(f"cannot write bag '{self.path}': {e.strerror or e}") from None
         self.counts[topic] += 1
 
+    def write_message(self, topic: str, msgtype: str, t_ns: int, msg: Any) -> None:
+        """Serialise a typestore message on any topic (its connection added on first use)."""
+        ts = typestore()
+        if topic not in self._conns:
+            assert self._writer is not None
+            self._conns[topic] = self._writer.add_connection(topic, msgtype, typestore=ts,
+                                                             offered_qos_profiles=[reliable_qos()])
+            self.counts.setdefault(topic, 0)
+        self.write_raw(topic, t_ns, bytes(ts.serialize_cdr(msg, msgtype)))
+
     def write_sample(self, s: Sample) -> None:
         ts = typestore()
         t_ns = round(s.t * 1e9)
@@ -225,15 +235,28 @@ def _json_default(o: Any) -> Any:
     raise TypeError(f"not JSON serialisable: {type(o).__name__}")
 
 
-def write_trajectory(path: str | Path, traj: Trajectory, info: dict[str, Any]) -> dict[str, int]:
-    """Write a :class:`~knee_contact.dynamics.Trajectory` and its run info; message counts."""
+def write_trajectory(path: str | Path, traj: Trajectory, info: dict[str, Any],
+                     extra: list[tuple[str, str, int, Any]] | None = None) -> dict[str, int]:
+    """Write a :class:`~knee_contact.dynamics.Trajectory` and its run info; message counts.
+
+    ``extra``: more messages, (topic, msgtype, t_ns, typestore message) in time order (the
+    3D scene of :mod:`knee_contact.scene`), interleaved with the samples by time.
+    """
+    extra = extra or []
+    k = 0
     with RunBagWriter(path) as w:
         w.write_info(info)
         for i in range(len(traj.t)):
+            t_ns = round(float(traj.t[i]) * 1e9)
+            while k < len(extra) and extra[k][2] <= t_ns:
+                w.write_message(*extra[k])
+                k += 1
             w.write_sample(Sample(float(traj.t[i]), float(traj.x[i]), float(traj.y[i]), float(traj.z_r[i]),
                                   float(traj.vx[i]), float(traj.vy[i]), float(traj.vz[i]), float(traj.fx[i]),
                                   float(traj.fy[i]), float(traj.mz[i]), float(traj.applied_fx[i]),
                                   float(traj.applied_fy[i])))
+        for e in extra[k:]:
+            w.write_message(*e)
     return dict(w.counts)
 
 

@@ -99,6 +99,10 @@ def build_parser() -> argparse.ArgumentParser:
                    help="bag directory to create (must not exist; missing parent directories are created)")
     p.add_argument("--no-progress", action="store_true",
                    help="no progress bar on stderr (shown only on a terminal, never with --json)")
+    p.add_argument("--markers-hz", type=float, default=50.0, metavar="HZ",
+                   help="rate of the EF pressure markers on /knee/markers (default 50; the meshes are sent "
+                        "once, /tf with every sample)")
+    p.add_argument("--no-scene", action="store_true", help="record no /tf and no /knee/markers")
     _common(p)
     p.set_defaults(func=cmd_simulate)
 
@@ -338,6 +342,8 @@ def cmd_simulate(args: argparse.Namespace) -> None:
     if args.gait_close:
         cfg = dataclasses.replace(cfg, dynamics=dataclasses.replace(cfg.dynamics, gait_close=args.gait_close))
     out = Path(args.out)
+    if not (math.isfinite(args.markers_hz) and args.markers_hz >= 0):
+        raise KneeContactError(f"--markers-hz {args.markers_hz}: expected a rate >= 0 Hz (0: no pressure markers)")
     check_new_bag(out, make_parents=True)  # before the run, not after it
     backend = make_backend(cfg, args.backend, args.model)
     gait = run_gait(cfg, args.gait)
@@ -347,7 +353,12 @@ def cmd_simulate(args: argparse.Namespace) -> None:
     with CycleProgress(sim, gait.period, _progress(args), desc=f"{args.backend} cycle"):
         traj = sim.run()
     info = {**traj.info, "config": cfg.to_dict(), "config_hash": cfg.hash(), "model_dir": args.model}
-    counts = write_trajectory(out, traj, info)
+    scene = None
+    if not args.no_scene:  # after the integration, from its output: the run is unchanged
+        from .scene import scene_messages
+
+        scene = scene_messages(traj, cfg, args.markers_hz)
+    counts = write_trajectory(out, traj, info, scene)
     keys = ("backend", "cpu_s", "wall_s", "force_evaluations", "rhs_calls", "jacobian_calls", "solver",
             "solver_status", "solver_message", "samples", "in_domain", "in_domain_fraction", "model_hash")
     obj = {**{k: traj.info.get(k) for k in keys}, "bag": str(out), "messages": counts, "gait_note": gait.note,
@@ -437,7 +448,9 @@ def cmd_replay(args: argparse.Namespace) -> None:
     res = replay(args.bag, args.rate, args.wait_subscribers, parse_topics(args.wait_topics),
                  cfg.ros.startup_timeout_s)
     text = (f"replayed {res['bag']}: " + ", ".join(f"{t} {n}" for t, n in res["published"].items())
-            + ("" if res["acknowledged"] else " (not every message was acknowledged)"))
+            + ("" if res["acknowledged"] else " (not every message was acknowledged)")
+            + "".join(f"; not replayed: {t} ({m} is not available in this ROS 2 environment)"
+                      for t, m in res.get("skipped", {}).items()))
     _emit(args, res, text)
 
 

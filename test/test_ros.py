@@ -300,6 +300,8 @@ def test_full_run_over_ros_is_recorded_and_matches_in_process(env, tmp_path, sma
     for name, n in rec.info["published"].items():
         if name != "/clock":
             assert rec.counts[name] == n == 1001
+    # The recorder added the run's 3D scene: /tf per sample, the meshes (no pressure: Kriging).
+    assert rec.counts["/tf"] == 1001 and rec.counts["/knee/markers"] == 1
     backend = make_backend(cfg, "kriging", model)
     traj = simulate(backend, run_gait(cfg), cfg.dynamics)
     if mode == "model":
@@ -401,6 +403,44 @@ def test_replay_republishes_the_bag(ros, env, tmp_path):
             n.destroy_subscription(sub)
     assert np.array_equal(got_js, tr.y) and np.array_equal(got_cw, tr.fy)
     assert len(got_aw) == 201 and json.loads(got_info[0])["backend"] == "test"
+
+
+def test_replay_republishes_tf_and_markers(ros, env, tmp_path):
+    """A bag's 3D scene goes out as it was recorded: /tf per sample, the meshes on /knee/markers."""
+    from tf2_msgs.msg import TFMessage
+    from visualization_msgs.msg import MarkerArray
+
+    from knee_contact.bag import write_trajectory
+    from knee_contact.dynamics import Trajectory
+    from knee_contact.geometry import load_implant
+    from knee_contact.ros.common import RELIABLE_ALL
+    from knee_contact.scene import FRAME_FEMUR, NS_FEMUR, TOPIC_MARKERS, TOPIC_TF, scene_messages
+
+    t = np.linspace(0, 0.2, 201)
+    tr = Trajectory(t, 1e-3 * t, 0.02 - 1e-4 * t, 0.5 * t, t * 0, t * 0, t * 0 + 0.5, 10 * t, 1000 * t,
+                    t * 0, t * 0, -1000 * t, {"backend": "test"})
+    cfg = load_config()
+    write_trajectory(tmp_path / "bag", tr, tr.info, scene_messages(tr, cfg))
+    n, ex = ros
+    got_tf, got_mk = [], []
+    s1 = n.create_subscription(TFMessage, TOPIC_TF, lambda m: got_tf.append(m.transforms[0]), RELIABLE_ALL)
+    s2 = n.create_subscription(MarkerArray, TOPIC_MARKERS, lambda m: got_mk.append(m), RELIABLE_ALL)
+    p = Proc([sys.executable, "-m", "knee_contact.cli", "replay", str(tmp_path / "bag"), "--rate", "0", "--json",
+              "--wait-topics", f"{TOPIC_TF},{TOPIC_MARKERS}"], env, tmp_path / "replay.log")
+    try:
+        deadline = time.monotonic() + 90
+        while (len(got_tf) < 201 or not got_mk) and time.monotonic() < deadline:
+            ex.spin_once(timeout_sec=0.05)
+        assert p.p.wait(timeout=60) == 0, p.text()
+    finally:
+        p.stop()
+        n.destroy_subscription(s1)
+        n.destroy_subscription(s2)
+    assert [m.child_frame_id for m in got_tf] == [FRAME_FEMUR] * 201
+    assert np.array_equal([m.transform.translation.y for m in got_tf], tr.y)
+    femur = next(m for m in got_mk[0].markers if m.ns == NS_FEMUR)
+    assert len(femur.points) == 3 * len(load_implant(cfg.geometry).meshes()[0].faces)
+    assert femur.header.frame_id == FRAME_FEMUR
 
 
 def test_replay_waits_for_any_topic_or_the_named_ones(ros, env, tmp_path, cli):

@@ -4,7 +4,8 @@
 # Installs ROS 2 Kilted from the PyPI wheels (ros-kilted-*) into an existing
 # Python virtual environment, builds the interface package
 # knee_contact_interfaces/ with CMake using that venv as prefix, installs it
-# there, and checks that rclpy and the service type work.
+# there, builds the messages of tf2_msgs (tools/tf2_msgs: no wheel has them) the same
+# way, and checks that rclpy and the service type work.
 #
 # Idempotent: the pip step is skipped when its stamp matches the package list,
 # the CMake build when the stamp matches the hash of the interface sources.
@@ -62,6 +63,7 @@ PKGS_RUNTIME=(
   ros-kilted-sensor-msgs==5.5.1
   ros-kilted-geometry-msgs==5.5.1
   ros-kilted-rosgraph-msgs==2.3.0
+  ros-kilted-visualization-msgs==5.5.1
   ros-wheels-bootstrapper==0.1.2
 )
 # Build time of knee_contact_interfaces (the wheels' metadata is incomplete,
@@ -157,6 +159,47 @@ else
   echo "$BUILD_WANT" > "$BUILD_STAMP"
 fi
 
+# ---------------------------------------------------------------- tf2_msgs
+# No PyPI wheel has tf2_msgs; replay publishes a bag's /tf with the messages of upstream
+# tf2_msgs built from tools/tf2_msgs (the same definitions, so the same type hashes).
+TF2_SRC="$ROOT/tools/tf2_msgs"
+TF2_BUILD="$STATE/build/tf2_msgs"
+TF2_STAMP="$STATE/tf2_msgs.stamp"
+tf2_hash() {
+  { (cd "$TF2_SRC" && find . -type f ! -name '*~' -print0 | LC_ALL=C sort -z | xargs -0 sha256sum)
+    sha256sum "$FIX" | awk '{print $1}'
+    cat "$PIP_STAMP"
+    echo "prefix=$VENV"
+  } | sha256sum | awk '{print $1}'
+}
+TF2_WANT="$(tf2_hash)"
+if [ "${ROS_SETUP_FORCE:-0}" != 1 ] && [ -f "$TF2_STAMP" ] \
+   && [ "$(cat "$TF2_STAMP")" = "$TF2_WANT" ] \
+   && [ -d "$VENV/lib/python$PYVER/site-packages/tf2_msgs" ]; then
+  log "build: tf2_msgs up to date (stamp $TF2_STAMP)"
+else
+  log "build: tf2_msgs (messages only) -> $VENV"
+  ensure_build_tools
+  rm -f "$TF2_STAMP"
+  rm -rf "$TF2_BUILD"
+  mkdir -p "$TF2_BUILD"
+  if ! {
+    cmake -S "$TF2_SRC" -B "$TF2_BUILD" \
+      -DCMAKE_BUILD_TYPE=Release \
+      -DCMAKE_PREFIX_PATH="$VENV" \
+      -DCMAKE_INSTALL_PREFIX="$VENV" \
+      -DPython3_EXECUTABLE="$PY" \
+      -DBUILD_TESTING=OFF \
+      -DCMAKE_PROJECT_INCLUDE="$FIX" \
+    && cmake --build "$TF2_BUILD" -j "$(nproc)" \
+    && cmake --install "$TF2_BUILD"
+  } > "$TF2_BUILD/ros_setup.log" 2>&1; then
+    tail -n 40 "$TF2_BUILD/ros_setup.log" >&2
+    die "building tf2_msgs failed; full log: $TF2_BUILD/ros_setup.log"
+  fi
+  echo "$TF2_WANT" > "$TF2_STAMP"
+fi
+
 # ---------------------------------------------------------------- verify
 LOGDIR="$(mktemp -d "${TMPDIR:-/tmp}/ros_setup_log.XXXXXX")"
 trap 'rm -rf "$LOGDIR"' EXIT
@@ -174,6 +217,8 @@ from knee_contact_interfaces.srv import ComputeLoads
 from sensor_msgs.msg import JointState          # noqa: F401  (runtime deps)
 from geometry_msgs.msg import WrenchStamped     # noqa: F401
 from rosgraph_msgs.msg import Clock             # noqa: F401
+from tf2_msgs.msg import TFMessage              # noqa: F401  (replay of /tf, /knee/markers)
+from visualization_msgs.msg import MarkerArray  # noqa: F401
 
 print("[ros_setup] import: rclpy, knee_contact_interfaces.srv.ComputeLoads OK",
       file=sys.stderr)

@@ -4,7 +4,10 @@ Parameters: ``output_bag`` (a new directory), ``exit_when_complete`` (finish onc
 run info has arrived and every sample it announces has been recorded),
 ``complete_timeout_s`` (how long to wait for missing samples after the run info),
 ``flush_period_s`` (how often what was received is put on disk; 0, the default, after
-every message; after a SIGKILL, ``knee-contact bag-recover BAG`` rebuilds a complete bag).
+every message; after a SIGKILL, ``knee-contact bag-recover BAG`` rebuilds a complete bag),
+``scene`` (default true: once the run is complete, add its 3D scene, ``/tf`` and
+``/knee/markers`` of :mod:`knee_contact.scene`, made from the recorded joint states and the
+run info's configuration) and ``marker_rate_hz`` (the pressure markers' rate, default 50).
 Subscriptions are reliable with the whole history kept. SIGINT or SIGTERM finalise the
 bag and exit 0; the bag then holds every message received before the signal.
 """
@@ -35,6 +38,10 @@ class RecorderNode(Node):
         self.exit_when_complete = self.declare_parameter("exit_when_complete", True).value
         self.complete_timeout = self.declare_parameter("complete_timeout_s", 30.0).value
         self.flush_period = self.declare_parameter("flush_period_s", 0.0).value
+        self.scene = self.declare_parameter("scene", True).value
+        self.marker_rate = float(self.declare_parameter("marker_rate_hz", 50.0).value)
+        self.poses: list[tuple[float, float, float, float]] = []  # (t, x_t, y_t, z_r) for the scene
+        self.info: dict = {}
         if not path:
             raise KneeContactError("parameter output_bag is required (a new bag directory)")
         self.writer = RunBagWriter(path).__enter__()
@@ -52,11 +59,14 @@ class RecorderNode(Node):
         t = stamp_ns(msg)
         self.last_ns = max(self.last_ns, t)
         self.writer.write_raw(topic, t, serialize_message(msg))
+        if topic == TOPIC_JOINTS and len(msg.position) == 3:
+            self.poses.append((t * 1e-9, *map(float, msg.position)))
 
     def _info(self, msg: String) -> None:
         self.writer.write_raw(TOPIC_INFO, self.last_ns, serialize_message(msg))
         try:
             info = json.loads(msg.data)
+            self.info = info if isinstance(info, dict) else {}
             self.writer.set_info_text(msg.data)  # the same place as in-process bags
             self.expected = {k: int(v) for k, v in info.get("published", {}).items() if k != "/clock"}
         except (json.JSONDecodeError, AttributeError, TypeError, ValueError):
@@ -68,6 +78,30 @@ class RecorderNode(Node):
         if self.expected is None:
             return False
         return all(self.writer.counts.get(k, 0) >= v for k, v in self.expected.items())
+
+    def write_scene(self) -> None:
+        """/tf and /knee/markers of the complete run (after it: the run is unchanged by them)."""
+        import numpy as np
+
+        from ..contact_maps import config_of_run
+        from ..dynamics import Trajectory
+        from ..scene import scene_messages
+
+        if not self.poses:
+            return
+        t, x, y, zr = np.array(sorted(self.poses)).T
+        zero = np.zeros_like(t)
+        traj = Trajectory(t, x, y, zr, *([zero] * 8), info=self.info)
+        t0 = time.monotonic()
+        try:
+            msgs = scene_messages(traj, config_of_run(traj), self.marker_rate)
+            for m in msgs:
+                self.writer.write_message(*m)
+        except KneeContactError as e:  # the run's own data are in the bag; the scene is extra
+            self.get_logger().error(f"no 3D scene in the bag: {e}")
+            return
+        self.get_logger().info(f"scene written: {len(msgs)} /tf and /knee/markers messages in "
+                               f"{time.monotonic() - t0:.1f} s")
 
     def finish(self) -> dict[str, int]:
         counts = dict(self.writer.counts)
@@ -99,6 +133,8 @@ class RecorderNode(Node):
                 next_flush = time.monotonic() + self.flush_period
             if self.exit_when_complete and self.expected is not None:
                 if self.complete():
+                    if self.scene:
+                        self.write_scene()
                     break
                 if time.monotonic() - self.info_time > self.complete_timeout:
                     self.get_logger().error(f"missing samples after {self.complete_timeout:g} s: recorded "

@@ -70,16 +70,29 @@ class ReplayNode(Node):
         if wait_subscribers < 0:
             raise KneeContactError(f"--wait-subscribers {wait_subscribers}: expected 0 or a positive count")
         self.bag, self.rate, self.timeout = bag, rate, timeout
-        self.messages = list(iter_raw(bag))
+        # In time order: a recorder adds the 3D scene after the run's samples.
+        self.messages = sorted(iter_raw(bag), key=lambda m: m[1])
         if not self.messages:
             raise KneeContactError(f"bag '{bag}' holds no messages")
         self.pubs = {}
+        self.skipped: dict[str, str] = {}  # topic -> a type this ROS 2 environment lacks
         for topic, _, _, msgtype in self.messages:
-            if topic not in self.pubs:
+            if topic not in self.pubs and topic not in self.skipped:
                 qos = LATCHED if topic.endswith("run_info") else RELIABLE_ALL
-                self.pubs[topic] = self.create_publisher(message_class(msgtype), topic, qos)
+                try:
+                    cls = message_class(msgtype)
+                except KneeContactError as e:
+                    # E.g. /tf without a tf2_msgs package: the rest of the bag still replays.
+                    self.skipped[topic] = msgtype
+                    self.get_logger().warning(f"not replaying {topic}: {e}")
+                    continue
+                self.pubs[topic] = self.create_publisher(cls, topic, qos)
         self.clock = self.create_publisher(Clock, "/clock", RELIABLE_ALL)
         known = {**self.pubs, "/clock": self.clock}
+        missing = [t for t in wait_topics if t in self.skipped]
+        if missing:
+            raise KneeContactError(f"--wait-topics: '{missing[0]}' cannot be replayed here: its type "
+                                   f"{self.skipped[missing[0]]} is not available in this ROS 2 environment")
         unknown = [t for t in wait_topics if t not in known]
         if unknown:
             raise KneeContactError(f"--wait-topics: '{unknown[0]}' is not a topic of bag '{bag}' "
@@ -115,6 +128,8 @@ class ReplayNode(Node):
         for topic, t_ns, data, _ in self.messages:
             if stop.stopped:
                 break
+            if topic in self.skipped:
+                continue
             if self.rate > 0:
                 delay = t0 + (t_ns - t0_bag) * 1e-9 / self.rate - time.monotonic()
                 if delay > 0:
@@ -128,7 +143,8 @@ class ReplayNode(Node):
         acked = all(p.wait_for_all_acked(rclpy.duration.Duration(seconds=self.timeout))
                     for p in (*self.pubs.values(), self.clock))
         log.info(f"replayed {self.bag}: {counts}")
-        return {"bag": str(self.bag), "published": counts, "waited_for": waited, "acknowledged": acked,
+        return {"bag": str(self.bag), "published": counts, "skipped": dict(self.skipped),
+                "waited_for": waited, "acknowledged": acked,
                 "wall_s": time.monotonic() - t0, "interrupted": stop.stopped}
 
 

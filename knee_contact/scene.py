@@ -1,0 +1,183 @@
+"""A run's 3D scene for Foxglove and RViz: ``/tf`` and ``/knee/markers``, as rosbags messages.
+
+Made after the integration, from the output trajectory (the integration never sees it):
+
+=====================  ================================  ==========================================
+topic                  type                              content
+=====================  ================================  ==========================================
+``/tf``                tf2_msgs/msg/TFMessage            ``tibia`` (the insert frame) ->
+                                                         ``femoral_component``: rotation z_r about z,
+                                                         translation (x_t, y_t, 0); one per sample
+``/knee/markers``      visualization_msgs/msg/MarkerArray  at t = 0: both components' meshes as
+                                                         TRIANGLE_LIST markers (self-contained: no
+                                                         mesh file on the viewer's machine), the
+                                                         femoral one in ``femoral_component`` with
+                                                         ``frame_locked`` (it moves with /tf); for an
+                                                         EF run, then at ``rate_hz``: the insert's
+                                                         contact patch coloured by EF pressure
+=====================  ================================  ==========================================
+
+Marker namespaces: ``femoral_component`` and ``tibial_insert`` (id 0, the meshes, in the
+exported STL's triangles: 3 points per triangle, metres), ``contact_pressure`` (id 0: the EF
+grid's cells in contact, two triangles each, 0.05 mm above the insert surface, one colour
+per cell from the ``inferno`` map over 0 .. the run's peak pressure; DELETE while nothing is
+in contact). The meshes are sent once, at t = 0, with an infinite lifetime.
+"""
+
+from __future__ import annotations
+
+import math
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from .bag import FRAME, typestore
+from .config import Config
+from .dynamics import Trajectory
+
+TOPIC_TF = "/tf"
+TOPIC_MARKERS = "/knee/markers"
+FRAME_FEMUR = "femoral_component"
+SCENE_TYPES = {TOPIC_TF: "tf2_msgs/msg/TFMessage", TOPIC_MARKERS: "visualization_msgs/msg/MarkerArray"}
+MARKER_RATE_HZ = 50.0
+NS_FEMUR, NS_INSERT, NS_PRESSURE = "femoral_component", "tibial_insert", "contact_pressure"
+FEMUR_RGBA = (0.80, 0.80, 0.85, 1.0)
+INSERT_RGBA = (0.95, 0.95, 0.90, 0.6)
+LIFT = 5e-5  # m: the pressure patch lies this far above the insert surface (no z-fighting)
+TRIANGLE_LIST, ADD, DELETE = 11, 0, 2
+
+
+def _t(t: float):
+    ts = typestore()
+    sec = math.floor(t)
+    return ts.types["builtin_interfaces/msg/Time"](sec=int(sec), nanosec=round((t - sec) * 1e9) % 1_000_000_000)
+
+
+def _header(t: float, frame: str):
+    return typestore().types["std_msgs/msg/Header"](stamp=_t(t), frame_id=frame)
+
+
+def transform_message(t: float, x: float, y: float, zr: float):
+    """TFMessage with tibia -> femoral_component at pose (x_t, y_t, z_r)."""
+    ty = typestore().types
+    tf = ty["geometry_msgs/msg/TransformStamped"](
+        header=_header(t, FRAME), child_frame_id=FRAME_FEMUR,
+        transform=ty["geometry_msgs/msg/Transform"](
+            translation=ty["geometry_msgs/msg/Vector3"](x=x, y=y, z=0.0),
+            rotation=ty["geometry_msgs/msg/Quaternion"](x=0.0, y=0.0, z=math.sin(zr / 2), w=math.cos(zr / 2))))
+    return ty["tf2_msgs/msg/TFMessage"](transforms=[tf])
+
+
+def marker(t: float, frame: str, ns: str, points: np.ndarray, rgba: tuple[float, ...] = (1, 1, 1, 1),
+           colors: np.ndarray | None = None, action: int = ADD):
+    """A TRIANGLE_LIST marker (points (3k, 3) m; optional per-point colours (3k, 4))."""
+    ty = typestore().types
+    P, C = ty["geometry_msgs/msg/Point"], ty["std_msgs/msg/ColorRGBA"]
+    pts = [P(x=a, y=b, z=c) for a, b, c in np.asarray(points, float).tolist()]
+    cols = [] if colors is None else [C(r=r, g=g, b=b, a=a) for r, g, b, a in np.asarray(colors, float).tolist()]
+    return ty["visualization_msgs/msg/Marker"](
+        header=_header(t, frame), ns=ns, id=0, type=TRIANGLE_LIST, action=action,
+        pose=ty["geometry_msgs/msg/Pose"](position=P(x=0.0, y=0.0, z=0.0),
+                                          orientation=ty["geometry_msgs/msg/Quaternion"](x=0.0, y=0.0, z=0.0, w=1.0)),
+        scale=ty["geometry_msgs/msg/Vector3"](x=1.0, y=1.0, z=1.0),
+        color=C(**dict(zip("rgba", map(float, rgba), strict=True))),
+        lifetime=ty["builtin_interfaces/msg/Duration"](sec=0, nanosec=0), frame_locked=frame != FRAME,
+        points=pts, colors=cols, texture_resource="",
+        texture=ty["sensor_msgs/msg/CompressedImage"](header=_header(0.0, ""), format="",
+                                                       data=np.zeros(0, np.uint8)),
+        uv_coordinates=[], text="", mesh_resource="",
+        mesh_file=ty["visualization_msgs/msg/MeshFile"](filename="", data=np.zeros(0, np.uint8)),
+        mesh_use_embedded_materials=False)
+
+
+def marker_array(markers: list):
+    return typestore().types["visualization_msgs/msg/MarkerArray"](markers=markers)
+
+
+def triangles(mesh) -> np.ndarray:
+    """(3 * faces, 3) points of a trimesh mesh, three per triangle (a TRIANGLE_LIST)."""
+    return np.asarray(mesh.vertices, float)[np.asarray(mesh.faces)].reshape(-1, 3)
+
+
+class PressurePatch:
+    """Coloured triangles of the EF grid cells in contact, on the insert surface."""
+
+    def __init__(self, model, insert):
+        self.model = model
+        self.corners = []  # per region: (nx + 1, nz + 1, 3) cell corners on the insert surface
+        for reg in model.contact.regions.values():
+            (x0, x1), (z0, z1), (nx, nz) = reg.x_mm, reg.z_mm, reg.cells
+            xe, ze = np.linspace(x0, x1, nx + 1) * 1e-3, np.linspace(z0, z1, nz + 1) * 1e-3
+            xx, zz = np.meshgrid(xe, ze, indexing="ij")
+            y, _ = insert.project(xx.ravel(), zz.ravel())
+            # A corner off the insert (a region touching its edge) gets the highest corner's height.
+            y = np.where(np.isfinite(y), y, np.nanmax(y) if np.any(np.isfinite(y)) else 0.0)
+            self.corners.append(np.stack([xx, y.reshape(xx.shape) + LIFT, zz], axis=-1))
+
+    def pressures(self, x: float, y: float, zr: float) -> np.ndarray:
+        return self.model.pressures(x, y, zr)[0]
+
+    def triangles(self, p: np.ndarray, p_max: float) -> tuple[np.ndarray, np.ndarray]:
+        """(points (6k, 3), colours (6k, 4)) of the k cells with pressure > 0."""
+        import matplotlib
+
+        cmap = matplotlib.colormaps["inferno"]
+        pts, cols = [], []
+        start = 0
+        for reg, c in zip(self.model.contact.regions.values(), self.corners, strict=True):
+            nx, nz = reg.cells
+            pr = p[start:start + nx * nz].reshape(nx, nz)
+            start += nx * nz
+            ix, iz = np.nonzero(pr > 0)
+            if ix.size == 0:
+                continue
+            a, b, cc, d = c[ix, iz], c[ix + 1, iz], c[ix + 1, iz + 1], c[ix, iz + 1]
+            # Two triangles per cell, wound counter-clockwise seen from above (+y).
+            tri = np.stack([a, d, cc, a, cc, b], axis=1).reshape(-1, 3)
+            rgba = cmap(np.clip(pr[ix, iz] / (p_max or 1.0), 0.0, 1.0))
+            pts.append(tri)
+            cols.append(np.repeat(rgba, 6, axis=0))
+        if not pts:
+            return np.zeros((0, 3)), np.zeros((0, 4))
+        return np.concatenate(pts), np.concatenate(cols)
+
+
+def scene_messages(traj: Trajectory, cfg: Config, rate_hz: float = MARKER_RATE_HZ,
+                   pressure: bool | None = None) -> list[tuple[str, str, int, Any]]:
+    """(topic, msgtype, t_ns, message) of /tf (every sample) and /knee/markers, in time order.
+
+    ``pressure``: colour the insert by EF pressure (default: for EF runs only).
+    """
+    from .geometry import load_implant
+
+    if pressure is None:
+        pressure = traj.info.get("backend") == "ef"
+    implant = load_implant(cfg.geometry, Path(cfg.source).parent if cfg.source else None)
+    femur_mesh, insert_mesh = implant.meshes()
+    t0 = float(traj.t[0])
+    out: list[tuple[str, int, Any]] = [
+        (TOPIC_MARKERS, round(t0 * 1e9), marker_array([
+            marker(t0, FRAME_FEMUR, NS_FEMUR, triangles(femur_mesh), FEMUR_RGBA),
+            marker(t0, FRAME, NS_INSERT, triangles(insert_mesh), INSERT_RGBA)]))]
+    for i in range(len(traj.t)):
+        t = float(traj.t[i])
+        out.append((TOPIC_TF, round(t * 1e9), transform_message(t, float(traj.x[i]), float(traj.y[i]),
+                                                                float(traj.z_r[i]))))
+    if pressure and rate_hz > 0:
+        from .ef import ef_model_from_config
+
+        patch = PressurePatch(ef_model_from_config(cfg), implant.insert)
+        period = float(traj.t[-1] - traj.t[0])
+        times = t0 + np.arange(0.0, period + 1e-9, 1.0 / rate_hz)
+        idx = np.unique(np.abs(traj.t[None, :] - times[:, None]).argmin(axis=1))
+        ps = [patch.pressures(float(traj.x[i]), float(traj.y[i]), float(traj.z_r[i])) for i in idx]
+        p_max = max(float(p.max()) for p in ps)
+        for i, p in zip(idx, ps, strict=True):
+            t = float(traj.t[i])
+            pts, cols = patch.triangles(p, p_max)
+            m = (marker(t, FRAME, NS_PRESSURE, pts, colors=cols) if len(pts)
+                 else marker(t, FRAME, NS_PRESSURE, pts, action=DELETE))
+            out.append((TOPIC_MARKERS, round(t * 1e9), marker_array([m])))
+    out.sort(key=lambda m: m[1])  # stable: the meshes stay first at t0
+    return [(topic, SCENE_TYPES[topic], t_ns, msg) for topic, t_ns, msg in out]
