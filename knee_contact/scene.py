@@ -7,7 +7,9 @@ topic                  type                              content
 =====================  ================================  ==========================================
 ``/tf``                tf2_msgs/msg/TFMessage            ``tibia`` (the insert frame) ->
                                                          ``femoral_component``: rotation z_r about z,
-                                                         translation (x_t, y_t, 0); one per sample
+                                                         translation (x_t, y_t, 0); one per sample,
+                                                         with ``world`` -> ``tibia`` (+90 deg about
+                                                         x: superior is up in a viewer)
 ``/knee/markers``      visualization_msgs/msg/MarkerArray  at t = 0: both components' meshes as
                                                          TRIANGLE_LIST markers (self-contained: no
                                                          mesh file on the viewer's machine), the
@@ -39,6 +41,7 @@ from .dynamics import Trajectory
 TOPIC_TF = "/tf"
 TOPIC_MARKERS = "/knee/markers"
 FRAME_FEMUR = "femoral_component"
+FRAME_WORLD = "world"
 SCENE_TYPES = {TOPIC_TF: "tf2_msgs/msg/TFMessage", TOPIC_MARKERS: "visualization_msgs/msg/MarkerArray"}
 MARKER_RATE_HZ = 50.0
 NS_FEMUR, NS_INSERT, NS_PRESSURE = "femoral_component", "tibial_insert", "contact_pressure"
@@ -58,15 +61,26 @@ def _header(t: float, frame: str):
     return typestore().types["std_msgs/msg/Header"](stamp=_t(t), frame_id=frame)
 
 
-def transform_message(t: float, x: float, y: float, zr: float):
-    """TFMessage with tibia -> femoral_component at pose (x_t, y_t, z_r)."""
+def _transform(t: float, parent: str, child: str, xyz: tuple[float, float, float],
+               quat: tuple[float, float, float, float]):
     ty = typestore().types
-    tf = ty["geometry_msgs/msg/TransformStamped"](
-        header=_header(t, FRAME), child_frame_id=FRAME_FEMUR,
+    return ty["geometry_msgs/msg/TransformStamped"](
+        header=_header(t, parent), child_frame_id=child,
         transform=ty["geometry_msgs/msg/Transform"](
-            translation=ty["geometry_msgs/msg/Vector3"](x=x, y=y, z=0.0),
-            rotation=ty["geometry_msgs/msg/Quaternion"](x=0.0, y=0.0, z=math.sin(zr / 2), w=math.cos(zr / 2))))
-    return ty["tf2_msgs/msg/TFMessage"](transforms=[tf])
+            translation=ty["geometry_msgs/msg/Vector3"](**dict(zip("xyz", xyz, strict=True))),
+            rotation=ty["geometry_msgs/msg/Quaternion"](**dict(zip("xyzw", quat, strict=True)))))
+
+
+def transform_message(t: float, x: float, y: float, zr: float):
+    """TFMessage: tibia -> femoral_component at pose (x_t, y_t, z_r), and world -> tibia.
+
+    ``world`` is the insert frame turned +90 deg about x, so that superior (+y) is a
+    viewer's up (+z): 3D viewers orbit about +z.
+    """
+    h = math.sqrt(0.5)
+    return typestore().types["tf2_msgs/msg/TFMessage"](transforms=[
+        _transform(t, FRAME, FRAME_FEMUR, (x, y, 0.0), (0.0, 0.0, math.sin(zr / 2), math.cos(zr / 2))),
+        _transform(t, FRAME_WORLD, FRAME, (0.0, 0.0, 0.0), (h, 0.0, 0.0, h))])
 
 
 def marker(t: float, frame: str, ns: str, points: np.ndarray, rgba: tuple[float, ...] = (1, 1, 1, 1),

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import json
 import math
+import os
 import platform
 import subprocess
 import sys
@@ -17,6 +18,7 @@ from knee_contact.bag import read_run
 
 def _opensim():
     """The opensim module; skip only where OpenSim publishes no wheel (it cannot install)."""
+    saved = dict(os.environ)
     try:
         import opensim
     except ImportError as e:
@@ -28,6 +30,11 @@ def _opensim():
                         f"pip install '.[opensim]' (make test does)")
         pytest.skip(f"no OpenSim 4.6 wheel for Python {platform.python_version()} on {platform.system()} "
                     f"{platform.machine()}: the OpenSim round trip cannot run here")
+    finally:
+        # opensim's __init__ sets LD_LIBRARY_PATH = PATH on Linux: the ROS nodes that later tests
+        # start would then miss the venv's ROS libraries. Its own libraries are loaded by now.
+        os.environ.clear()
+        os.environ.update(saved)
     return opensim
 
 

@@ -86,8 +86,11 @@ def test_tf_carries_the_pose_of_every_sample(bags):
     assert len(tfs) == len(run.t)
     p = np.array([0.01, -0.02, 0.005])  # a femoral point
     for k in (0, len(run.t) // 2, len(run.t) - 1):
-        (tf,) = tfs[k][2].transforms
+        tf, world = tfs[k][2].transforms
         assert tf.header.frame_id == "tibia" and tf.child_frame_id == FRAME_FEMUR
+        assert world.header.frame_id == "world" and world.child_frame_id == "tibia"
+        w = world.transform.rotation  # world: +90 deg about x, superior (+y) up (+z)
+        assert (w.x, w.y, w.z, w.w) == pytest.approx((math.sqrt(0.5), 0, 0, math.sqrt(0.5)), abs=1e-15)
         assert tfs[k][1] == round(run.t[k] * 1e9)
         q, tr = tf.transform.rotation, tf.transform.translation
         # Rotate p by the quaternion (v' = v + 2w (u x v) + 2 u x (u x v)) and translate.
@@ -164,7 +167,7 @@ def test_foxglove_layout_shows_what_the_bag_holds(bags):
     layout = json.loads((Path(__file__).resolve().parents[1] / "docs" / "foxglove_layout.json").read_text())
     panels = layout["configById"]
     three_d = [c for k, c in panels.items() if k.startswith("3D!")]
-    assert len(three_d) == 1 and three_d[0]["followTf"] == "tibia"
+    assert len(three_d) == 1 and three_d[0]["followTf"] == "world"
     assert three_d[0]["topics"][TOPIC_MARKERS]["visible"] is True
 
     def leaves(node):

@@ -163,7 +163,8 @@ def run_backend(backend: str, cfg_file: str, model_dir: Path, bags: Path, logs: 
             t1 = time.monotonic()
             tag = backend if mode == modes[0] else f"{backend}_{mode}"
             bag = bags / tag
-            recorder = start_node("recorder_node", f"{tag} recorder_node", {"output_bag": str(bag)}, env,
+            recorder = start_node("recorder_node", f"{tag} recorder_node",
+                                  {"output_bag": str(bag), "config_file": cfg_file}, env,
                                   logs / f"{tag}_recorder_node.log")
             nodes.append(recorder)
             # Started together (their imports overlap); dynamics_node itself waits for the

@@ -7,7 +7,8 @@ run info has arrived and every sample it announces has been recorded),
 every message; after a SIGKILL, ``knee-contact bag-recover BAG`` rebuilds a complete bag),
 ``scene`` (default true: once the run is complete, add its 3D scene, ``/tf`` and
 ``/knee/markers`` of :mod:`knee_contact.scene`, made from the recorded joint states and the
-run info's configuration) and ``marker_rate_hz`` (the pressure markers' rate, default 50).
+run info's configuration; ``config_file``, if given, says where its relative mesh paths
+resolve) and ``marker_rate_hz`` (the pressure markers' rate, default 50).
 Subscriptions are reliable with the whole history kept. SIGINT or SIGTERM finalise the
 bag and exit 0; the bag then holds every message received before the signal.
 """
@@ -40,6 +41,7 @@ class RecorderNode(Node):
         self.flush_period = self.declare_parameter("flush_period_s", 0.0).value
         self.scene = self.declare_parameter("scene", True).value
         self.marker_rate = float(self.declare_parameter("marker_rate_hz", 50.0).value)
+        self.config_file = self.declare_parameter("config_file", "").value
         self.poses: list[tuple[float, float, float, float]] = []  # (t, x_t, y_t, z_r) for the scene
         self.info: dict = {}
         if not path:
@@ -83,6 +85,7 @@ class RecorderNode(Node):
         """/tf and /knee/markers of the complete run (after it: the run is unchanged by them)."""
         import numpy as np
 
+        from ..config import load_config
         from ..contact_maps import config_of_run
         from ..dynamics import Trajectory
         from ..scene import scene_messages
@@ -94,7 +97,8 @@ class RecorderNode(Node):
         traj = Trajectory(t, x, y, zr, *([zero] * 8), info=self.info)
         t0 = time.monotonic()
         try:
-            msgs = scene_messages(traj, config_of_run(traj), self.marker_rate)
+            base = load_config(self.config_file) if self.config_file else None
+            msgs = scene_messages(traj, config_of_run(traj, base), self.marker_rate)
             for m in msgs:
                 self.writer.write_message(*m)
         except KneeContactError as e:  # the run's own data are in the bag; the scene is extra
