@@ -35,6 +35,7 @@ def _opensim():
         # start would then miss the venv's ROS libraries. Its own libraries are loaded by now.
         os.environ.clear()
         os.environ.update(saved)
+    opensim.Logger.removeFileSink()  # no opensim.log in the working directory
     return opensim
 
 
