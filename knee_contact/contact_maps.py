@@ -29,6 +29,7 @@ import numpy as np
 from .config import Config, load_config
 from .dynamics import Trajectory
 from .ef import EFModel
+from .errors import ContactError
 
 PHASES = (0.0, 15.0, 30.0, 50.0, 65.0)  # % of the cycle, beside the peak-load instant
 MPA = 1e-6
@@ -178,7 +179,7 @@ def cop_tracks(model: EFModel, run: Trajectory, samples: int = 201) -> dict[str,
     """Each region's centre of pressure over the cycle (EF pressure at the run's poses).
 
     Evaluated at ``samples`` instants evenly spread over the run; a region out of contact
-    has NaN there. Returns ``phase`` (%) and per region ``x``, ``z`` (m).
+    (or a pose the EF model refuses) has NaN there. Returns ``phase`` (%) and per region ``x``, ``z`` (m).
     """
     idx = np.unique(np.linspace(0, len(run.t) - 1, min(samples, len(run.t))).round().astype(int))
     period = run.t[-1] - run.t[0] or 1.0
@@ -186,7 +187,11 @@ def cop_tracks(model: EFModel, run: Trajectory, samples: int = 201) -> dict[str,
     xs = {n: np.full(len(idx), np.nan) for n in names}
     zs = {n: np.full(len(idx), np.nan) for n in names}
     for j, i in enumerate(idx):
-        for m in region_maps(model, float(run.x[i]), float(run.y[i]), float(run.z_r[i])):
+        try:
+            maps = region_maps(model, float(run.x[i]), float(run.y[i]), float(run.z_r[i]))
+        except ContactError:  # a surrogate's pose the EF cannot carry (layer exhausted): a gap
+            continue
+        for m in maps:
             if m.cop is not None:
                 xs[m.name][j], zs[m.name][j] = m.cop
     return {"phase": (run.t[idx] - run.t[0]) / period * 100, "index": idx,
