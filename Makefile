@@ -7,7 +7,7 @@ VENV   ?= .venv
 PY     := $(VENV)/bin/python
 STAMP  := $(VENV)/.knee_contact-installed
 SOURCES := setup.py setup.cfg package.xml requirements.txt pyproject.toml tools/ros_setup.sh \
-           $(shell find knee_contact config resource scripts knee_contact_interfaces tools/cmake \
+           $(shell find knee_contact config resource scripts knee_contact_interfaces tools/cmake tools/tf2_msgs \
                         -type f -not -name '*.pyc' 2>/dev/null)
 
 .PHONY: demo test lint bench clean
@@ -30,7 +30,9 @@ $(PY):
 # index marker, package.xml and lib/knee_contact/<node> land in the venv.
 $(STAMP): $(PY) $(SOURCES)
 	ROS_SETUP_VERIFY=0 tools/ros_setup.sh $(VENV)
-	$(PY) -m pip install --quiet --disable-pip-version-check ".[test]"
+	$(PY) -m pip install --quiet --disable-pip-version-check ".[test,opensim]" || { \
+	  echo "note: opensim (the OpenSim test's reader) does not install on this Python; installing without it" >&2; \
+	  $(PY) -m pip install --quiet --disable-pip-version-check ".[test]"; }
 	@touch $@
 
 clean:

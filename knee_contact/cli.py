@@ -29,6 +29,7 @@ examples:
   knee-contact demo                        # everything, over ROS 2 nodes (make demo)
   knee-contact replay runs/ef --rate 1 --wait-subscribers 1 --wait-topics /knee/joint_states
   knee-contact export-geometry --out implant/
+  knee-contact export-sto runs/ef --out runs/ef-opensim   # OpenSim .sto/.mot/ExternalLoads XML
   knee-contact config                      # the effective configuration, as YAML
 
 Poses: x_t (AP, +anterior) and y_t (SI, +superior) of the femoral origin in the
@@ -96,6 +97,12 @@ def build_parser() -> argparse.ArgumentParser:
                         "the jump (default: dynamics.gait_close, none)")
     p.add_argument("--out", required=True, metavar="BAG",
                    help="bag directory to create (must not exist; missing parent directories are created)")
+    p.add_argument("--no-progress", action="store_true",
+                   help="no progress bar on stderr (shown only on a terminal, never with --json)")
+    p.add_argument("--markers-hz", type=float, default=50.0, metavar="HZ",
+                   help="rate of the EF pressure markers on /knee/markers (default 50; the meshes are sent "
+                        "once, /tf with every sample)")
+    p.add_argument("--no-scene", action="store_true", help="record no /tf and no /knee/markers")
     _common(p)
     p.set_defaults(func=cmd_simulate)
 
@@ -123,6 +130,19 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--out", required=True, metavar="DIR", help="output directory")
     _common(p)
     p.set_defaults(func=cmd_export)
+
+    p = sub.add_parser("export-sto", help="write a run as OpenSim files (coordinates .sto, external loads .mot/.xml)",
+                       description="Write the run's coordinates as an OpenSim storage file (coordinates.sto: "
+                                   "flexion in degrees, translations in metres) and its contact load as OpenSim "
+                                   "external loads (contact_loads.mot and contact_loads.xml: the insert's load on "
+                                   "the femur and its reaction, in the insert frame, at the femoral origin).")
+    p.add_argument("bag", metavar="BAG")
+    p.add_argument("--out", required=True, metavar="DIR", help="output directory (created; no file is overwritten)")
+    p.add_argument("--femur-body", default="femur_r", help="OpenSim body of the femoral component (default femur_r)")
+    p.add_argument("--tibia-body", default="tibia_r",
+                   help="OpenSim body of the insert, whose frame is the insert frame (default tibia_r)")
+    _common(p)
+    p.set_defaults(func=cmd_export_sto)
 
     p = sub.add_parser("demo", help="the EF-versus-surrogate comparison over ROS 2 (run by `make demo`)",
                        description="Build or reuse the surrogate; for EF and each surrogate start "
@@ -273,8 +293,7 @@ def cmd_build_surrogate(args: argparse.Namespace) -> None:
             raise KneeContactError(f"--workers {args.workers}: expected 0 (all cores) or a positive count")
         cfg = dataclasses.replace(cfg, surrogate=dataclasses.replace(cfg.surrogate, workers=args.workers))
     log = (lambda m: None) if args.json else (lambda m: print(m, file=sys.stderr))
-    rep = build_surrogate(cfg, Path(args.out), rebuild=args.rebuild,
-                          progress=not args.no_progress and sys.stderr.isatty(), log=log)
+    rep = build_surrogate(cfg, Path(args.out), rebuild=args.rebuild, progress=_progress(args), log=log)
     lines = [f"surrogate model in {rep['model_dir']}" + (" (reused: config unchanged)" if rep["reused"] else "")]
     if rep.get("static_analyses"):
         lines.append(f"  {rep['static_analyses']} static analyses, {len(rep['failed_fits'])} failed fits, "
@@ -285,6 +304,11 @@ def cmd_build_surrogate(args: argparse.Namespace) -> None:
                 lines.append(f"  hold-out {fam:>11}: F_y rel RMS {h['fy_rel_rms'] * 100:.2f} %, "
                              f"F_x rel RMS {h['fx_rel_rms'] * 100:.2f} %")
     _emit(args, rep, "\n".join(lines))
+
+
+def _progress(args: argparse.Namespace) -> bool:
+    """Progress bars on stderr: only on a terminal, never in --json runs (or logs, pipes)."""
+    return not args.no_progress and not args.json and sys.stderr.isatty()
 
 
 def cmd_static(args: argparse.Namespace) -> None:
@@ -311,20 +335,30 @@ def cmd_simulate(args: argparse.Namespace) -> None:
 
     from .backends import make_backend, run_gait
     from .bag import check_new_bag, write_trajectory
-    from .dynamics import simulate
+    from .dynamics import GaitSimulation
+    from .progress import CycleProgress
 
     cfg = _load(args)
     if args.gait_close:
         cfg = dataclasses.replace(cfg, dynamics=dataclasses.replace(cfg.dynamics, gait_close=args.gait_close))
     out = Path(args.out)
+    if not (math.isfinite(args.markers_hz) and args.markers_hz >= 0):
+        raise KneeContactError(f"--markers-hz {args.markers_hz}: expected a rate >= 0 Hz (0: no pressure markers)")
     check_new_bag(out, make_parents=True)  # before the run, not after it
     backend = make_backend(cfg, args.backend, args.model)
     gait = run_gait(cfg, args.gait)
     if gait.note:
         print(f"knee-contact: note: {gait.note}", file=sys.stderr)
-    traj = simulate(backend, gait, cfg.dynamics)
+    sim = GaitSimulation(backend, gait, cfg.dynamics)
+    with CycleProgress(sim, gait.period, _progress(args), desc=f"{args.backend} cycle"):
+        traj = sim.run()
     info = {**traj.info, "config": cfg.to_dict(), "config_hash": cfg.hash(), "model_dir": args.model}
-    counts = write_trajectory(out, traj, info)
+    scene = None
+    if not args.no_scene:  # after the integration, from its output: the run is unchanged
+        from .scene import scene_messages
+
+        scene = scene_messages(traj, cfg, args.markers_hz)
+    counts = write_trajectory(out, traj, info, scene)
     keys = ("backend", "cpu_s", "wall_s", "force_evaluations", "rhs_calls", "jacobian_calls", "solver",
             "solver_status", "solver_message", "samples", "in_domain", "in_domain_fraction", "model_hash")
     obj = {**{k: traj.info.get(k) for k in keys}, "bag": str(out), "messages": counts, "gait_note": gait.note,
@@ -339,7 +373,7 @@ def cmd_simulate(args: argparse.Namespace) -> None:
 def cmd_compare(args: argparse.Namespace) -> None:
     from .compare import compare
 
-    res = compare(args.ref_bag, args.bags, args.out)
+    res = compare(args.ref_bag, args.bags, args.out, cfg=_load(args) if args.config else None)
     lines = [f"reference {res['reference']} ({res['reference_backend']}, {res['reference_cpu_s']:.3f} s CPU)",
              f"  {'backend':>12} {'RMS x_t um':>11} {'RMS y_t um':>11} {'RMS F_x N':>10} {'RMS F_y N':>10} "
              f"{'CPU ratio':>10}"]
@@ -348,6 +382,9 @@ def cmd_compare(args: argparse.Namespace) -> None:
         lines.append(f"  {r['backend']:>12} {r['rms']['x_t'] * 1e6:11.3f} {r['rms']['y_t'] * 1e6:11.3f} "
                      f"{r['rms']['fx']:10.3f} {r['rms']['fy']:10.3f} {ratio:>10}")
     lines.append(f"  figure: {res['figure']}")
+    figs = res.get("contact_figures") or {}
+    if figs:
+        lines.append(f"  contact: {figs['pressure_maps']}, {figs['contact_paths']}")
     _emit(args, res, "\n".join(lines))
 
 
@@ -372,6 +409,13 @@ def cmd_export(args: argparse.Namespace) -> None:
         raise KneeContactError(f"cannot write to '{out}': {e.strerror or e}") from None
     obj = {"implant": implant.name, "files": [str(p) for p in paths]}
     _emit(args, obj, "\n".join(f"wrote {p}" for p in paths))
+
+
+def cmd_export_sto(args: argparse.Namespace) -> None:
+    from .opensim_io import export_opensim
+
+    res = export_opensim(args.bag, args.out, args.femur_body, args.tibia_body)
+    _emit(args, res, f"{res['rows']} rows of {res['bag']}:\n" + "\n".join(f"wrote {p}" for p in res["files"].values()))
 
 
 def cmd_demo(args: argparse.Namespace) -> None:
@@ -404,7 +448,9 @@ def cmd_replay(args: argparse.Namespace) -> None:
     res = replay(args.bag, args.rate, args.wait_subscribers, parse_topics(args.wait_topics),
                  cfg.ros.startup_timeout_s)
     text = (f"replayed {res['bag']}: " + ", ".join(f"{t} {n}" for t, n in res["published"].items())
-            + ("" if res["acknowledged"] else " (not every message was acknowledged)"))
+            + ("" if res["acknowledged"] else " (not every message was acknowledged)")
+            + "".join(f"; not replayed: {t} ({m} is not available in this ROS 2 environment)"
+                      for t, m in res.get("skipped", {}).items()))
     _emit(args, res, text)
 
 
