@@ -34,7 +34,6 @@ ROOT="$(cd "$(dirname "${BASH_SOURCE[0]}")/.." && pwd)"
 SRC="$ROOT/knee_contact_interfaces"
 FIX="$ROOT/tools/cmake/drop_missing_includes.cmake"
 STATE="$VENV/.ros_setup"
-BUILD="$STATE/build/knee_contact_interfaces"
 T0=$(date +%s%N)
 
 # A sourced ROS 2 install or another bootstrapped venv must not leak in.
@@ -122,83 +121,47 @@ ensure_build_tools() {
 }
 
 # ---------------------------------------------------------------- build step
-BUILD_STAMP="$STATE/interfaces.stamp"
-src_hash() {
-  { (cd "$SRC" && find . -type f ! -name '*~' -print0 | LC_ALL=C sort -z \
-       | xargs -0 sha256sum)
-    sha256sum "$FIX" | awk '{print $1}'
-    cat "$PIP_STAMP"
-    echo "prefix=$VENV"
-  } | sha256sum | awk '{print $1}'
-}
-BUILD_WANT="$(src_hash)"
-if [ "${ROS_SETUP_FORCE:-0}" != 1 ] && [ -f "$BUILD_STAMP" ] \
-   && [ "$(cat "$BUILD_STAMP")" = "$BUILD_WANT" ] \
-   && [ -d "$VENV/lib/python$PYVER/site-packages/knee_contact_interfaces" ]; then
-  log "build: knee_contact_interfaces up to date (stamp $BUILD_STAMP)"
-else
-  log "build: knee_contact_interfaces -> $VENV"
+# build_interfaces NAME SRC: the ament_cmake interface package in SRC into the venv, skipped
+# when its stamp (sources, the CMake fix, the pip step, the prefix) is unchanged.
+build_interfaces() {
+  local name="$1" src="$2"
+  local build="$STATE/build/$name" stamp="$STATE/$name.stamp" want
+  want="$({ (cd "$src" && find . -type f ! -name '*~' -print0 | LC_ALL=C sort -z | xargs -0 sha256sum)
+            sha256sum "$FIX" | awk '{print $1}'
+            cat "$PIP_STAMP"
+            echo "prefix=$VENV"
+          } | sha256sum | awk '{print $1}')"
+  if [ "${ROS_SETUP_FORCE:-0}" != 1 ] && [ -f "$stamp" ] && [ "$(cat "$stamp")" = "$want" ] \
+     && [ -d "$VENV/lib/python$PYVER/site-packages/$name" ]; then
+    log "build: $name up to date (stamp $stamp)"
+    return
+  fi
+  log "build: $name -> $VENV"
   ensure_build_tools
-  rm -f "$BUILD_STAMP"
-  rm -rf "$BUILD"
-  mkdir -p "$BUILD"
+  rm -f "$stamp"
+  rm -rf "$build"
+  mkdir -p "$build"
   if ! {
-    cmake -S "$SRC" -B "$BUILD" \
+    cmake -S "$src" -B "$build" \
       -DCMAKE_BUILD_TYPE=Release \
       -DCMAKE_PREFIX_PATH="$VENV" \
       -DCMAKE_INSTALL_PREFIX="$VENV" \
       -DPython3_EXECUTABLE="$PY" \
       -DBUILD_TESTING=OFF \
       -DCMAKE_PROJECT_INCLUDE="$FIX" \
-    && cmake --build "$BUILD" -j "$(nproc)" \
-    && cmake --install "$BUILD"
-  } > "$BUILD/ros_setup.log" 2>&1; then
-    tail -n 40 "$BUILD/ros_setup.log" >&2
-    die "building knee_contact_interfaces failed; full log: $BUILD/ros_setup.log"
+    && cmake --build "$build" -j "$(nproc)" \
+    && cmake --install "$build"
+  } > "$build/ros_setup.log" 2>&1; then
+    tail -n 40 "$build/ros_setup.log" >&2
+    die "building $name failed; full log: $build/ros_setup.log"
   fi
-  echo "$BUILD_WANT" > "$BUILD_STAMP"
-fi
+  echo "$want" > "$stamp"
+}
 
-# ---------------------------------------------------------------- tf2_msgs
+build_interfaces knee_contact_interfaces "$SRC"
 # No PyPI wheel has tf2_msgs; replay publishes a bag's /tf with the messages of upstream
 # tf2_msgs built from tools/tf2_msgs (the same definitions, so the same type hashes).
-TF2_SRC="$ROOT/tools/tf2_msgs"
-TF2_BUILD="$STATE/build/tf2_msgs"
-TF2_STAMP="$STATE/tf2_msgs.stamp"
-tf2_hash() {
-  { (cd "$TF2_SRC" && find . -type f ! -name '*~' -print0 | LC_ALL=C sort -z | xargs -0 sha256sum)
-    sha256sum "$FIX" | awk '{print $1}'
-    cat "$PIP_STAMP"
-    echo "prefix=$VENV"
-  } | sha256sum | awk '{print $1}'
-}
-TF2_WANT="$(tf2_hash)"
-if [ "${ROS_SETUP_FORCE:-0}" != 1 ] && [ -f "$TF2_STAMP" ] \
-   && [ "$(cat "$TF2_STAMP")" = "$TF2_WANT" ] \
-   && [ -d "$VENV/lib/python$PYVER/site-packages/tf2_msgs" ]; then
-  log "build: tf2_msgs up to date (stamp $TF2_STAMP)"
-else
-  log "build: tf2_msgs (messages only) -> $VENV"
-  ensure_build_tools
-  rm -f "$TF2_STAMP"
-  rm -rf "$TF2_BUILD"
-  mkdir -p "$TF2_BUILD"
-  if ! {
-    cmake -S "$TF2_SRC" -B "$TF2_BUILD" \
-      -DCMAKE_BUILD_TYPE=Release \
-      -DCMAKE_PREFIX_PATH="$VENV" \
-      -DCMAKE_INSTALL_PREFIX="$VENV" \
-      -DPython3_EXECUTABLE="$PY" \
-      -DBUILD_TESTING=OFF \
-      -DCMAKE_PROJECT_INCLUDE="$FIX" \
-    && cmake --build "$TF2_BUILD" -j "$(nproc)" \
-    && cmake --install "$TF2_BUILD"
-  } > "$TF2_BUILD/ros_setup.log" 2>&1; then
-    tail -n 40 "$TF2_BUILD/ros_setup.log" >&2
-    die "building tf2_msgs failed; full log: $TF2_BUILD/ros_setup.log"
-  fi
-  echo "$TF2_WANT" > "$TF2_STAMP"
-fi
+build_interfaces tf2_msgs "$ROOT/tools/tf2_msgs"
 
 # ---------------------------------------------------------------- verify
 LOGDIR="$(mktemp -d "${TMPDIR:-/tmp}/ros_setup_log.XXXXXX")"
