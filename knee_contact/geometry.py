@@ -461,9 +461,7 @@ def _shell_mesh(outer: np.ndarray, inner: np.ndarray) -> trimesh.Trimesh:
     a, b, _ = outer.shape
     n = a * b
     verts = np.concatenate([outer.reshape(-1, 3), inner.reshape(-1, 3)])
-    idx = np.arange(n).reshape(a, b)
-    ring = np.concatenate([idx[0, :], idx[1:, -1], idx[-1, -2::-1], idx[-2:0:-1, 0]])
-    r0, r1 = ring, np.roll(ring, -1)
+    r0, r1 = _boundary_ring(a, b)
     out_f = _grid_faces(a, b)
     in_f = _grid_faces(a, b, n)[:, ::-1]
     directed = {(int(f[i]), int(f[(i + 1) % 3])) for f in out_f for i in range(3)}
@@ -477,14 +475,19 @@ def _shell_mesh(outer: np.ndarray, inner: np.ndarray) -> trimesh.Trimesh:
     return mesh
 
 
+def _boundary_ring(a: int, b: int) -> tuple[np.ndarray, np.ndarray]:
+    """Edges (start, end) of the boundary ring of an (a, b) vertex grid, in order around it."""
+    idx = np.arange(a * b).reshape(a, b)
+    ring = np.concatenate([idx[0, :], idx[1:, -1], idx[-1, -2::-1], idx[-2:0:-1, 0]])
+    return ring, np.roll(ring, -1)
+
+
 def _slab_mesh(top: np.ndarray, bottom: np.ndarray) -> trimesh.Trimesh:
     """Closed mesh between a top and a bottom grid of the same (a, b) shape."""
     a, b, _ = top.shape
     n = a * b
     verts = np.concatenate([top.reshape(-1, 3), bottom.reshape(-1, 3)])
-    idx = np.arange(n).reshape(a, b)
-    ring = np.concatenate([idx[0, :], idx[1:, -1], idx[-1, -2::-1], idx[-2:0:-1, 0]])
-    r0, r1 = ring, np.roll(ring, -1)
+    r0, r1 = _boundary_ring(a, b)
     top_f, bot_f = _grid_faces(a, b), _grid_faces(a, b, n)
     side_f = np.concatenate([np.stack([r0, r1, r1 + n], -1), np.stack([r0, r1 + n, r0 + n], -1)])
     tri = verts[side_f]

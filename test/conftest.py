@@ -14,6 +14,15 @@ from knee_contact.config import load_config
 from knee_contact.ef import EFModel, ef_model_from_config
 
 BIN = Path(sys.executable).parent
+# A coarse grid and a small design for the figure and scene tests: the same code paths at a
+# fraction of the cost.
+SMALL_SCENE = {
+    "contact": {"regions": {
+        "medial": {"x_mm": [-26.0, 26.0], "z_mm": [-34.0, -8.0], "cells": [52, 26]},
+        "lateral": {"x_mm": [-26.0, 26.0], "z_mm": [8.0, 34.0], "cells": [52, 26]}}},
+    "surrogate": {"points": 30, "loads_n": [10.0, 1010.0, 2010.0, 3010.0], "holdout_poses": 10,
+                  "workers": 1, "kriging": {"starts": 1}},
+}
 FUZZ_COUNTS: dict[str, int] = {}
 
 

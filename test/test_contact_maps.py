@@ -8,6 +8,7 @@ import re
 
 import numpy as np
 import pytest
+from conftest import SMALL_SCENE
 
 from knee_contact.backends import make_backend, run_gait
 from knee_contact.bag import write_trajectory
@@ -18,14 +19,7 @@ from knee_contact.dynamics import simulate
 from knee_contact.ef import ef_model_from_config
 from knee_contact.surrogate.build import build_surrogate
 
-# A coarse grid and a small design: the same code paths at a fraction of the cost.
-SMALL = {
-    "contact": {"regions": {
-        "medial": {"x_mm": [-26.0, 26.0], "z_mm": [-34.0, -8.0], "cells": [52, 26]},
-        "lateral": {"x_mm": [-26.0, 26.0], "z_mm": [8.0, 34.0], "cells": [52, 26]}}},
-    "surrogate": {"points": 30, "loads_n": [10.0, 1010.0, 2010.0, 3010.0], "holdout_poses": 10,
-                  "workers": 1, "kriging": {"starts": 1}},
-}
+SMALL = SMALL_SCENE
 
 
 @pytest.fixture(scope="module")

@@ -12,6 +12,7 @@ import numpy as np
 import pytest
 import trimesh
 import yaml
+from conftest import SMALL_SCENE
 from mcap.reader import make_reader
 from mcap_ros2.decoder import DecoderFactory
 
@@ -22,13 +23,7 @@ from knee_contact.geometry import load_implant
 from knee_contact.scene import FRAME_FEMUR, NS_FEMUR, NS_INSERT, NS_PRESSURE, TOPIC_MARKERS, TOPIC_TF, PressurePatch
 
 EXE = str(Path(sys.executable).parent / "knee-contact")
-SMALL = {
-    "contact": {"regions": {
-        "medial": {"x_mm": [-26.0, 26.0], "z_mm": [-34.0, -8.0], "cells": [52, 26]},
-        "lateral": {"x_mm": [-26.0, 26.0], "z_mm": [8.0, 34.0], "cells": [52, 26]}}},
-    "surrogate": {"points": 30, "loads_n": [10.0, 1010.0, 2010.0, 3010.0], "holdout_poses": 10,
-                  "workers": 1, "kriging": {"starts": 1}},
-}
+SMALL = SMALL_SCENE
 
 
 def _cli(*args: str) -> None:
