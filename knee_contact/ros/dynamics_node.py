@@ -115,21 +115,26 @@ class ServiceBackend:
         return np.ones(len(x), bool)
 
     def static_y(self, x: float, zr: float, load: float) -> float:
-        """y_t carrying ``load`` at (x, z_r), found by bisection over the service: a refused
-        pose (too deep for the layer) counts as carrying more than any load."""
+        """y_t carrying ``load`` at (x, z_r), over the service: Newton steps on F_y(y_t) with
+        the answer's own dF_y/dy_t, kept inside a bracket that each answer narrows (a bisection
+        step where Newton would leave it). A refused pose (too deep for the layer) counts as
+        carrying more than any load. About 10 requests where plain bisection took 60."""
         lo, hi = self.y_range  # contact.pose_limits: the contact node refuses poses outside
-        for _ in range(60):
-            mid = 0.5 * (lo + hi)
+        y = 0.5 * (lo + hi)
+        for _ in range(100):
             try:
-                fy = self.force(x, mid, zr)[1]
+                f = self.force(x, y, zr)
+                fy, dfy = f[1], f[6]
             except ServiceError as e:
                 if "refused" not in str(e):
                     raise
-                fy = math.inf
-            lo, hi = (mid, hi) if fy >= load else (lo, mid)
-            if hi - lo < 1e-10:
+                fy, dfy = math.inf, 0.0
+            lo, hi = (y, hi) if fy >= load else (lo, y)
+            if hi - lo < 1e-10 or abs(fy - load) <= 1e-9 * load:
                 break
-        return 0.5 * (lo + hi)
+            step = y - (fy - load) / dfy if dfy < 0.0 and math.isfinite(fy) else math.nan
+            y = step if lo < step < hi else 0.5 * (lo + hi)
+        return y
 
 
 class DynamicsNode(Node):
