@@ -92,7 +92,9 @@ def benchmarks_table(ef: Sequence[dict], sur: Sequence[dict], sim: Sequence[dict
                  ["", "`round_trip_median_ms` (one pose, Kriging)",
                   runs(ros, "round_trip_median_ms", ".2f", suffix=" ms"), ""],
                  ["", "`batch.5000.poses_per_s` / `in_process_batch_poses_per_s` (Kriging)",
-                  runs(ros, "ratios.batch_5000_over_in_process", ".2f", suffix="x"), ">= 0.8x"]]
+                  runs(ros, "ratios.batch_5000_over_in_process", ".2f", suffix="x"), ">= 0.8x"],
+                 ["", "the same with two batches in flight (`pipelined_poses_per_s`)",
+                  runs(ros, "ratios.batch_5000_pipelined_over_in_process", ".2f", suffix="x"), ""]]
     n = max(len(ef), len(sur), len(sim), len(ros))
     return table(["benchmark", "figure", f"measured ({n} run{'s' if n != 1 else ''})", "bar"], rows)
 
