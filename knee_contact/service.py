@@ -20,6 +20,13 @@ from .errors import KneeContactError
 OUTPUTS = ("fx", "fy", "mz", "dfx_dx", "dfx_dy", "dfy_dx", "dfy_dy")
 
 
+def _pose_problem(name: str, i: int, v: float, lo: float, hi: float, unit: str) -> str:
+    """Why pose coordinate ``name``[i] = v is refused (not finite, or outside the limits)."""
+    if not math.isfinite(v):
+        return f"{name}[{i}] = {v} is not a finite number"
+    return f"{name}[{i}] = {v:.6g} {unit} is outside contact.pose_limits [{lo:.6g}, {hi:.6g}] {unit}"
+
+
 @dataclass
 class Answer:
     success: bool
@@ -76,13 +83,12 @@ class LoadService:
         if count > self.max_batch:
             return f"{count} poses exceed the maximum batch of {self.max_batch} (ros.max_batch)"
         for (name, (lo, hi), unit), a in zip(self._limits, (x, y, z), strict=True):
+            # A non-finite value is named before one out of range, as a user fixes that first.
             bad = np.flatnonzero(~np.isfinite(a))
+            if not bad.size:
+                bad = np.flatnonzero((a < lo) | (a > hi))
             if bad.size:
-                return f"{name}[{bad[0]}] = {a[bad[0]]} is not a finite number"
-            out = np.flatnonzero((a < lo) | (a > hi))
-            if out.size:
-                return (f"{name}[{out[0]}] = {a[out[0]]:.6g} {unit} is outside contact.pose_limits "
-                        f"[{lo:.6g}, {hi:.6g}] {unit}")
+                return _pose_problem(name, int(bad[0]), float(a[bad[0]]), lo, hi, unit)
         return ""
 
     def one(self, x: float, y: float, z: float) -> tuple[str, tuple[float, ...], bool]:
@@ -92,11 +98,8 @@ class LoadService:
         if self.error:
             return self.error, (), False
         for (name, (lo, hi), unit), v in zip(self._limits, (x, y, z), strict=True):
-            if not math.isfinite(v):
-                return f"{name}[0] = {v} is not a finite number", (), False
-            if v < lo or v > hi:
-                return (f"{name}[0] = {v:.6g} {unit} is outside contact.pose_limits [{lo:.6g}, {hi:.6g}] "
-                        f"{unit}"), (), False
+            if not (lo <= v <= hi):  # NaN fails this too
+                return _pose_problem(name, 0, v, lo, hi, unit), (), False
         if self.surrogate is not None:
             vals = self.surrogate.force(x, y, z)  # OUTPUTS' order
             if not all(map(math.isfinite, vals)):
