@@ -85,6 +85,29 @@ surrogate:
                             # line found by leave-one-out, kept if its leave-one-out error is lower; none
     piece_degree: 5         # polynomial degree of each piece
 
+surrogate6:
+  # The six-DOF surrogate (build-surrogate --dof 6; docs/design.md, section 5b): per condyle,
+  # F_y = k (y_max - y_c)^n along the condyle's approach y_c, and the other wrench components
+  # through ratio and arm fields, over the condyle's position (x_c, z_c), flexion and rotation.
+  # The box covers the default 3D cycle (x_t -3.7..0.7 mm, z_t -0.55..0.05 mm, adduction
+  # -0.14..0.29 deg, rotation -4.8..1.0 deg) with a margin; outside it answers are flagged.
+  x_range_mm: [-6.0, 3.0]
+  z_range_mm: [-1.5, 1.5]
+  flexion_range_deg: [-2.0, 62.0]
+  adduction_range_deg: [-1.0, 1.0]
+  rotation_range_deg: [-7.0, 3.0]
+  loads_n: [10.0, 680.0, 1350.0, 2020.0]  # per condyle
+  points: 300               # Latin hypercube over (x_t, z_t, flexion, rotation) at adduction 0
+  seed: 2006
+  holdout_poses: 500        # random poses of the whole box (adduction too), one load per condyle
+  holdout_seed: 8
+  kriging:                  # quartic trend + Gaussian correlation; a condyle's fields share theta
+    trend_degree: 4
+    theta0: 1.0
+    theta_bounds: [1.0e-3, 1.0e3]
+    nugget: 1.0e-10
+    starts: 4
+
 dynamics:
   # One gait cycle of the femoral component on the fixed insert (docs/design.md, section 6):
   #   m x'' = F_x,contact + F_x,applied(t) - k_ap (x - x_neutral) - c_x x'

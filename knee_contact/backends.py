@@ -5,7 +5,7 @@ from __future__ import annotations
 from pathlib import Path
 
 from .config import Config
-from .dynamics import EFBackend, ForceBackend, SurrogateBackend
+from .dynamics import EFBackend, ForceBackend, SurrogateBackend, SurrogateBackend6
 from .errors import KneeContactError
 from .gait import Gait, default_gait, load_gait
 
@@ -23,7 +23,13 @@ def make_backend(cfg: Config, name: str, model_dir: str | Path | None = None) ->
         if not model_dir:
             raise KneeContactError(f"backend '{name}' needs a surrogate model directory (build-surrogate --out DIR)")
         from .surrogate import load_surrogate
+        from .surrogate.six import load_surrogate6, model_dof
 
+        if model_dof(model_dir) == 6:
+            if name != "kriging":
+                raise KneeContactError(f"backend '{name}': a six-DOF model has the kriging family only "
+                                       f"(--backend kriging)")
+            return SurrogateBackend6(load_surrogate6(model_dir, cfg), cfg.contact.pose_limits.si6())
         return SurrogateBackend(load_surrogate(model_dir, name, cfg), cfg.contact.pose_limits.si())
     raise KneeContactError(f"unknown backend '{name}': expected one of {', '.join(BACKENDS)}")
 

@@ -340,6 +340,64 @@ class SurrogateConfig:
 
 
 @dataclass(frozen=True)
+class Kriging6Config:
+    """Universal Kriging of the six-DOF fields. A condyle's fields share one set of length
+    scales, fitted by their joint likelihood (the planar ``shared_length_scales`` with one group)."""
+
+    trend_degree: int = 4
+    theta0: float = 1.0
+    theta_bounds: tuple[float, float] = (1e-3, 1e3)
+    nugget: float = 1e-10
+    starts: int = 4
+
+    def options(self) -> KrigingConfig:
+        return KrigingConfig(trend_degree=self.trend_degree, theta0=self.theta0, theta_bounds=self.theta_bounds,
+                             nugget=self.nugget, starts=self.starts, shared_length_scales=())
+
+    def validate(self, path: str = "surrogate6.kriging") -> None:
+        self.options().validate(path)
+
+
+@dataclass(frozen=True)
+class Surrogate6Config:
+    """Design and fits of the six-DOF surrogate (build-surrogate --dof 6; docs/design.md, section 5b).
+
+    The design box is over the pose (x_t, z_t, flexion, adduction, rotation); the design
+    points lie at adduction 0, since adduction enters the per-condyle fields only through
+    each condyle's reference point (its approach and position), and the hold-out samples
+    the whole box, adduction included, to check that.
+    """
+
+    x_range_mm: tuple[float, float] = (-6.0, 3.0)
+    z_range_mm: tuple[float, float] = (-1.5, 1.5)
+    flexion_range_deg: tuple[float, float] = (-2.0, 62.0)
+    adduction_range_deg: tuple[float, float] = (-1.0, 1.0)
+    rotation_range_deg: tuple[float, float] = (-7.0, 3.0)
+    loads_n: tuple[float, ...] = (10.0, 680.0, 1350.0, 2020.0)
+    points: int = 300
+    seed: int = 2006
+    holdout_poses: int = 500
+    holdout_seed: int = 8
+    kriging: Kriging6Config = field(default_factory=lambda: Kriging6Config())
+
+    def validate(self, path: str) -> None:
+        for key in ("x_range_mm", "z_range_mm", "flexion_range_deg", "adduction_range_deg", "rotation_range_deg"):
+            lo, hi = getattr(self, key)
+            _require(lo < hi, f"{path}.{key}", [lo, hi], "[lo, hi] with lo < hi")
+        for key in ("adduction_range_deg", "rotation_range_deg"):
+            lo, hi = getattr(self, key)
+            _require(-45.0 <= lo and hi <= 45.0, f"{path}.{key}", [lo, hi], "a range within [-45, 45] deg")
+        _require(len(self.loads_n) >= 3 and all(v > 0 for v in self.loads_n)
+                 and list(self.loads_n) == sorted(set(self.loads_n)),
+                 f"{path}.loads_n", list(self.loads_n), "at least 3 increasing loads > 0 N (per condyle)")
+        terms = math.comb(self.kriging.trend_degree + 4, 4)
+        _require(terms < self.points <= 20000, f"{path}.points", self.points,
+                 f"an integer in {terms + 1}..20000 (more than the 4-D Kriging trend's {terms} terms)")
+        _require(0 <= self.holdout_poses <= 100000, f"{path}.holdout_poses", self.holdout_poses,
+                 "an integer in 0..100000")
+
+
+@dataclass(frozen=True)
 class DynamicsConfig:
     """Planar gait dynamics of the femoral component (docs/design.md, section 6)."""
 
@@ -428,7 +486,10 @@ class RosConfig:
 MODEL_SECTIONS = ("geometry", "contact", "surrogate")
 NOT_DETERMINING: dict[str, tuple[str, ...]] = {"contact": ("pose_limits",),
                                                 "surrogate": ("workers", "scheduler", "holdout_poses",
-                                                              "holdout_seed")}
+                                                              "holdout_seed"),
+                                                "surrogate6": ("holdout_poses", "holdout_seed")}
+# The six-DOF surrogate's (build-surrogate --dof 6): its own design section, not the planar one.
+MODEL_SECTIONS6 = ("geometry", "contact", "surrogate6")
 
 
 @dataclass(frozen=True)
@@ -436,6 +497,7 @@ class Config:
     geometry: GeometryConfig = field(default_factory=GeometryConfig)
     contact: ContactConfig = field(default_factory=ContactConfig)
     surrogate: SurrogateConfig = field(default_factory=SurrogateConfig)
+    surrogate6: Surrogate6Config = field(default_factory=Surrogate6Config)
     dynamics: DynamicsConfig = field(default_factory=DynamicsConfig)
     ros: RosConfig = field(default_factory=RosConfig)
     source: str = field(default="", compare=False)

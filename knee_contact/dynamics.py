@@ -137,6 +137,63 @@ class SurrogateBackend:
         return self.s.domain.in_domain(np.asarray(x), np.asarray(zr), np.asarray(fy))
 
 
+class SurrogateBackend6:
+    """The six-DOF surrogate (:class:`~knee_contact.surrogate.six.Surrogate6`) as a backend:
+    ``wrench6`` for the 3D cycle, ``force`` its restriction to the plane (z_t, adduction and
+    rotation 0); with ``pose_limits`` (contact.pose_limits.si6()) a pose outside them is refused."""
+
+    def __init__(self, surrogate, pose_limits=None):
+        self.s = surrogate
+        self.name = surrogate.family
+        self.dof = 6
+        self.model_hash = surrogate.model_hash
+        self.model_binding = surrogate.binding_hash
+        self.names = surrogate.names
+        self._w6 = surrogate.wrench6
+        self._limits = pose_limits
+        self._box = [tuple(lim[1]) for lim in pose_limits] if pose_limits is not None else None
+
+    def wrench6(self, q: tuple[float, ...]) -> tuple[np.ndarray, np.ndarray]:
+        if self._box is not None:
+            for v, (lo, hi) in zip(q, self._box, strict=True):
+                if not lo <= v <= hi:  # NaN fails it too
+                    self._refuse(q)
+        return self._w6(q)
+
+    def _refuse(self, q) -> None:
+        from .errors import ContactError
+
+        for (name, (lo, hi), unit), v in zip(self._limits, q, strict=True):
+            if not lo <= v <= hi:
+                raise ContactError(f"pose {name} = {v:.6g} {unit} is outside contact.pose_limits "
+                                   f"[{lo:.6g}, {hi:.6g}] {unit}")
+
+    def wrench6_batch(self, q: np.ndarray):
+        """Totals (n, 6), per-region wrenches {name: (n, 6)} and in_domain (n,) at poses q (n, 6)."""
+        b = self.s.evaluate(q)
+        return b.total, b.regions, b.in_domain
+
+    def static_y6(self, q: tuple[float, ...], load: float) -> float:
+        return self.s.static_y6(q, load)
+
+    def force(self, x: float, y: float, zr: float):
+        w, j = self.wrench6((x, y, 0.0, zr, 0.0, 0.0))
+        return w[0], w[1], w[5], j[0, 0], j[0, 1], j[1, 0], j[1, 1]
+
+    def static_y(self, x: float, zr: float, load: float) -> float:
+        return self.static_y6((x, 0.0, 0.0, zr, 0.0, 0.0), load)
+
+    def force_batch(self, x: np.ndarray, y: np.ndarray, zr: np.ndarray) -> np.ndarray:
+        q = np.zeros((len(x), 6))
+        q[:, 0], q[:, 1], q[:, 3] = x, y, zr
+        return self.s.evaluate(q).total[:, [0, 1, 5]]
+
+    def in_domain(self, x: np.ndarray, zr: np.ndarray, fy: np.ndarray) -> np.ndarray:
+        q = np.zeros((np.size(x), 6))
+        q[:, 0], q[:, 3] = np.ravel(x), np.ravel(zr)
+        return self.s.domain.contains(q)
+
+
 @dataclass
 class Trajectory:
     """A simulated cycle on the output grid; arrays (n,) in SI units."""
@@ -472,7 +529,13 @@ class GaitSimulation6(GaitSimulation):
         wr = np.zeros((n, 6))
         regions = {nm: np.zeros((n, 6)) for nm in names}
         detail = getattr(self.backend, "wrench6_detail", None)
-        for i in range(n):
+        batch = getattr(self.backend, "wrench6_batch", None)
+        in_domain = np.ones(n, bool)
+        if batch is not None:
+            wr, regions, in_domain = batch(q)
+            if not np.all(np.isfinite(wr)):
+                raise DynamicsError(f"backend {self.backend.name} gave a non-finite load on the output grid")
+        for i in range(n if batch is None else 0):
             qq = tuple(float(v) for v in q[i])
             if detail is not None:
                 w = detail(qq)
@@ -497,7 +560,7 @@ class GaitSimulation6(GaitSimulation):
             **stats,
             "solver": dyn.method,
             "samples": n,
-            "in_domain": True, "in_domain_fraction": 1.0,
+            "in_domain": bool(np.all(in_domain)), "in_domain_fraction": float(np.mean(in_domain)),
             "initial_state": {c: float(s0[k]) for k, c in enumerate(self.free)},
             "axial_offset_m": self.z_off,
             "gait": g.source,

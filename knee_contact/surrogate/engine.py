@@ -44,20 +44,51 @@ _BUILT = 0
 
 @dataclass(frozen=True)
 class Task:
-    """Static analyses at one pose (x_t in m, z_r in rad) for the given loads (N)."""
+    """Static analyses at one pose (x_t in m, z_r in rad) for the given loads (N).
+
+    A six-DOF task also names a contact ``region`` (one condyle, analysed alone) and the
+    pose's off-plane coordinates z_t (m), adduction and rotation (rad); its rows then carry
+    that region's whole wrench. A planar task (region "") keeps the planar key and record.
+    """
 
     x: float
     z_r: float
     loads: tuple[float, ...]
+    z: float = 0.0
+    adduction: float = 0.0
+    rotation: float = 0.0
+    region: str = ""
 
     @property
-    def key(self) -> tuple[float, float, tuple[float, ...]]:
-        return (self.x, self.z_r, self.loads)
+    def key(self) -> tuple:
+        if not self.region:
+            return (self.x, self.z_r, self.loads)
+        return (self.x, self.z_r, self.loads, self.z, self.adduction, self.rotation, self.region)
+
+    def record(self) -> dict[str, Any]:
+        rec: dict[str, Any] = {"x": self.x, "z_r": self.z_r, "loads": list(self.loads)}
+        if self.region:
+            rec.update(z=self.z, adduction=self.adduction, rotation=self.rotation, region=self.region)
+        return rec
+
+    @classmethod
+    def from_record(cls, r: dict[str, Any]) -> Task:
+        return cls(float(r["x"]), float(r["z_r"]), tuple(float(v) for v in r["loads"]), float(r.get("z", 0.0)),
+                   float(r.get("adduction", 0.0)), float(r.get("rotation", 0.0)), str(r.get("region", "")))
+
+    def where(self) -> str:
+        text = f"x_t = {self.x * 1e3:.4f} mm, z_r = {self.z_r:.6f} rad"
+        if self.region:
+            text += (f", z_t = {self.z * 1e3:.4f} mm, adduction = {self.adduction:.6f} rad, "
+                     f"rotation = {self.rotation:.6f} rad, region {self.region}")
+        return text
 
 
 @dataclass
 class Result:
-    """Rows (load, y, fx, fy, mz, evaluations) per load, or the reason the analysis failed."""
+    """Rows (load, y, fx, fy, mz, evaluations) per load, or the reason the analysis failed.
+    A six-DOF task's rows: (load, y, fx, fy, fz, mx, my, mz, evaluations), its region's
+    wrench in the insert frame, the moment about the femoral origin."""
 
     rows: list[tuple[float, ...]]
     error: str = ""
@@ -65,28 +96,48 @@ class Result:
     worker: dict[str, int] = field(default_factory=dict)
 
 
-def analyse(cfg: Config, cfg_hash: str, x: float, z_r: float, loads: tuple[float, ...]) -> dict[str, Any]:
-    """The task: static analyses at one pose. Builds the EF model on a worker's first task."""
+def analyse(cfg: Config, cfg_hash: str, x: float, z_r: float, loads: tuple[float, ...], z: float = 0.0,
+            adduction: float = 0.0, rotation: float = 0.0, region: str = "") -> dict[str, Any]:
+    """The task: static analyses at one pose. Builds the EF model on a worker's first task.
+
+    With a ``region``, the EF model of that region alone carries each load along y_t at the
+    pose (x, ., z, z_r, adduction, rotation), and each row gives its whole wrench there.
+    """
     from ..static import static_analysis
 
-    model = _model(cfg, cfg_hash)
+    model = _model(cfg, cfg_hash, region)
     worker = {"pid": os.getpid(), "models_built": _BUILT}
     try:
-        res = static_analysis(model, x, z_r, list(loads))
+        if not region:
+            res = static_analysis(model, x, z_r, list(loads))
+            return {"rows": [[r.load, r.y, r.fx, r.fy, r.mz, float(r.evaluations)] for r in res], "error": "",
+                    "worker": worker}
+        res = static_analysis(model.at(z, adduction, rotation), x, z_r, list(loads))
+        rows = []
+        for r in res:
+            w = model.wrench((x, r.y, z, z_r, adduction, rotation), detail=False)
+            rows.append([r.load, r.y, *map(float, w.force), *map(float, w.moment), float(r.evaluations + 1)])
     except KneeContactError as e:
         return {"rows": [], "error": str(e), "worker": worker}
-    return {"rows": [[r.load, r.y, r.fx, r.fy, r.mz, float(r.evaluations)] for r in res], "error": "",
-            "worker": worker}
+    return {"rows": rows, "error": "", "worker": worker}
 
 
-def _model(cfg: Config, cfg_hash: str) -> Any:
-    """This process's EF model for ``cfg``, built on first use."""
+def _model(cfg: Config, cfg_hash: str, region: str = "") -> Any:
+    """This process's EF model for ``cfg`` (of one region, if named), built on first use."""
     global _BUILT
+    import dataclasses
+
     from ..ef import ef_model_from_config
 
-    model = _MODELS.get(cfg_hash)
+    key = f"{cfg_hash}:{region}"
+    model = _MODELS.get(key)
     if model is None:
-        model = _MODELS[cfg_hash] = ef_model_from_config(cfg)
+        if region:
+            regions = cfg.contact.regions
+            if region not in regions:
+                raise KneeContactError(f"contact region '{region}': expected one of {', '.join(regions)}")
+            cfg = dataclasses.replace(cfg, contact=dataclasses.replace(cfg.contact, regions={region: regions[region]}))
+        model = _MODELS[key] = ef_model_from_config(cfg)
         _BUILT += 1
     return model
 
@@ -128,7 +179,7 @@ class Journal:
         for ln in lines[1:]:
             try:
                 r = json.loads(ln)
-                key = (float(r["x"]), float(r["z_r"]), tuple(float(v) for v in r["loads"]))
+                key = Task.from_record(r).key
                 res = Result([tuple(map(float, row)) for row in r["rows"]], str(r["error"]), resumed=True)
             except (json.JSONDecodeError, UnicodeDecodeError, KeyError, TypeError, ValueError):
                 break  # a record cut short by a kill: the rest is recomputed
@@ -150,8 +201,7 @@ class Journal:
     def append(self, task: Task, res: Result) -> None:
         if self._fh is None:
             self._fh = open(self.path, "a")
-        rec = {"x": task.x, "z_r": task.z_r, "loads": list(task.loads), "rows": [list(r) for r in res.rows],
-               "error": res.error}
+        rec = {**task.record(), "rows": [list(r) for r in res.rows], "error": res.error}
         # One write per record, flushed: a killed build loses at most the line being written.
         self._fh.write(json.dumps(rec) + "\n")
         self._fh.flush()
@@ -252,7 +302,8 @@ class Engine:
             else:
                 # The key names what the task computes: the same analysis is the same task.
                 tag = hashlib.sha1(repr(t.key).encode()).hexdigest()[:16]
-                fut = self.client.submit(analyse, self.cfg, self.hash, t.x, t.z_r, t.loads, pure=False, retries=2,
+                fut = self.client.submit(analyse, self.cfg, self.hash, t.x, t.z_r, t.loads, t.z, t.adduction,
+                                         t.rotation, t.region, pure=False, retries=2,
                                          key=f"static-{self.hash[:12]}-{tag}")
                 self._pending[fut] = t
             queued.add(t.key)
@@ -276,7 +327,8 @@ class Engine:
         if self.in_process:
             if self._queue and block and not done:
                 t = self._queue.pop(0)
-                done.append((t, self._record(t, analyse(self.cfg, self.hash, t.x, t.z_r, t.loads))))
+                done.append((t, self._record(t, analyse(self.cfg, self.hash, t.x, t.z_r, t.loads, t.z, t.adduction,
+                                                        t.rotation, t.region))))
             return done
         if not self._pending:
             return done
@@ -287,8 +339,8 @@ class Engine:
             try:
                 value = fut.result()
             except Exception as e:  # KilledWorker: a task that took several workers down with it
-                raise KneeContactError(f"static analysis at x_t = {t.x * 1e3:.4f} mm, z_r = {t.z_r:.6f} rad "
-                                       f"failed on the Dask cluster: {type(e).__name__}: {e}") from None
+                raise KneeContactError(f"static analysis at {t.where()} failed on the Dask cluster: "
+                                       f"{type(e).__name__}: {e}") from None
             done.append((t, self._record(t, value)))
         return done
 

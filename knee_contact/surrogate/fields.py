@@ -69,10 +69,10 @@ class Kriging:
 
     kind = "kriging"
 
-    def __init__(self, options: KrigingOptions | None = None):
+    def __init__(self, options: KrigingOptions | None = None, dim: int = 2):
         self.options = options or KrigingOptions()
         _validate(self.options)
-        self.exps = monomial_exponents(self.options.trend_degree)
+        self.exps = monomial_exponents(self.options.trend_degree, dim)
 
     # -- fitting
     def _factor(self, log_theta: np.ndarray):
@@ -89,7 +89,7 @@ class Kriging:
         q, g = linalg.qr(ft, mode="economic")
         beta = linalg.solve_triangular(g, q.T @ yt)
         rho = yt - ft @ beta
-        sigma2 = float(rho @ rho) / len(r)
+        sigma2 = float(rho @ rho) / len(r) if rho.ndim == 1 else math.nan  # one output: its variance
         return c, beta, rho, sigma2
 
     def _objective(self, log_theta: np.ndarray) -> float:
@@ -153,10 +153,27 @@ class Kriging:
     def fit_shared(cls, x: np.ndarray, ys: list[np.ndarray], options: KrigingOptions | None = None) -> list[Kriging]:
         """Fit several outputs at the same points with one theta, maximising the sum of
         their concentrated log-likelihoods (each keeps its own trend and variance)."""
-        models = [cls(options) for _ in ys]
+        dim = np.shape(x)[1]
+        models = [cls(options, dim) for _ in ys]
         for m, y in zip(models, ys, strict=True):
             m._prepare(x, y)
-        best = models[0]._maximise_likelihood(lambda lt: sum(m._objective(lt) for m in models), x.shape[1])
+        ymat = np.stack([m._y for m in models], axis=1)
+        first = models[0]
+
+        def objective(lt: np.ndarray) -> float:
+            # One correlation matrix and factorisation for all outputs (they share x and theta):
+            # the sum of sum_k log sigma_k^2 and K log det(R)^(1/m), as the models' objectives add.
+            first._y = ymat
+            fac = first._factor(lt)
+            first._y = ymat[:, 0]
+            if fac is None:
+                return 1e300
+            c, _, rho, _ = fac
+            sigma2 = np.sum(rho * rho, axis=0) / len(c)
+            logdet = 2.0 * np.sum(np.log(np.diag(c))) / len(c)
+            return float(np.sum(np.log(np.maximum(sigma2, 1e-300))) + len(models) * logdet)
+
+        best = first._maximise_likelihood(objective, dim)
         for m in models:
             m._finish(best.x, m._objective(best.x))
         return models
@@ -224,7 +241,8 @@ class Kriging:
 
     @classmethod
     def from_arrays(cls, arrays: dict[str, np.ndarray], prefix: str, options: KrigingOptions) -> Kriging:
-        k = cls(options)
+        x = arrays[prefix + "x"]
+        k = cls(options, x.shape[1] if x.ndim == 2 else 2)
         k.x, k.theta, k.beta, k.gamma = (arrays[prefix + n] for n in ("x", "theta", "beta", "gamma"))
         exps = arrays[prefix + "exps"]
         if exps.shape != k.exps.shape or not np.array_equal(exps, k.exps):

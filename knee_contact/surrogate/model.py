@@ -536,8 +536,9 @@ def read_metadata(model_dir: Path) -> dict[str, Any]:
     for key, tp in expect.items():
         if not isinstance(meta[key], tp):
             raise SurrogateError(f"{path}: '{key}' is a {type(meta[key]).__name__}, expected a {tp.__name__}")
-    if not isinstance(meta["config"].get("surrogate"), dict):
-        raise SurrogateError(f"{path}: 'config.surrogate' is missing or not a mapping")
+    section = "surrogate6" if meta.get("dof") == 6 else "surrogate"
+    if not isinstance(meta["config"].get(section), dict):
+        raise SurrogateError(f"{path}: 'config.{section}' is missing or not a mapping")
     return meta
 
 
@@ -579,6 +580,10 @@ def load_surrogate(model_dir: str | Path, family: str, cfg: Config | None = None
     if family not in FAMILIES:
         raise SurrogateError(f"surrogate family '{family}': expected one of {', '.join(FAMILIES)}")
     meta = read_metadata(model_dir)
+    if meta.get("dof") == 6:
+        raise SurrogateError(f"surrogate model '{model_dir}' is a six-DOF model (build-surrogate --dof 6): use it "
+                             f"with six-DOF poses (simulate --dof 6, loads with --z-mm/--adduction-deg/"
+                             f"--rotation-deg)")
     if cfg is not None:
         check_model_binding(meta["binding"], cfg, f"surrogate model '{model_dir}'")
     for name in meta["files"]:

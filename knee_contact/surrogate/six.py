@@ -1,0 +1,673 @@
+"""The six-DOF surrogate: the Hertzian form per condyle, over the condyle's own pose.
+
+Each contact region (condyle) c has a reference point on the flexion axis at its centre,
+``P_c = (0, 0, z_c)`` in the femoral frame (z_c: the middle of the region's z range), which
+the pose puts at ``C_c = R(flexion, adduction, rotation) P_c + t`` in the insert frame::
+
+    C_x = x_t + z_c cos(adduction) sin(rotation)     (the condyle's AP position)
+    C_y = y_t - z_c sin(adduction)                   (its approach: the adduction lever)
+    C_z = z_t + z_c cos(adduction) cos(rotation)     (its ML position)
+
+The condyle's axial force is the paper's form along its approach,
+``F_y,c = k_c (y_max,c - C_y)^n_c``, and the rest of its wrench follows through ratio and
+arm fields, ``(F_x, F_z) = (ratio_x, ratio_z) F_y,c`` and ``M = (arm_x, arm_y, arm_z) F_y,c``
+(about the femoral origin). The fields depend on the condyle's inputs
+``s_c = (C_x, C_z - z_c, flexion, rotation)``: four dimensions, not five, because adduction
+moves a condyle (through C_c) but, over the small range a knee takes, barely changes the
+shape of its contact; the hold-out samples adduction to measure that (docs/design.md, 5b).
+
+==========  ===============================================  ==================
+field       meaning                                          transform fitted
+==========  ===============================================  ==================
+``log_f``   F_y,c at the reference penetration d_ref          log(k d_ref^n)
+``n``       exponent n                                       n
+``y_max``   contact onset of C_y (m)                         y_max
+``ratio_x`` F_x / F_y of the condyle                         ratio_x
+``ratio_z`` F_z / F_y                                        ratio_z
+``arm_x``   M_x / F_y (m), about the femoral origin          arm_x
+``arm_y``   M_y / F_y (m)                                    arm_y
+``arm_z``   M_z / F_y (m)                                    arm_z
+==========  ===============================================  ==================
+
+The wrench is the sum over the condyles, with its analytic 6 x 6 Jacobian: the fields'
+gradients (Kriging) through ds_c/dq and the approach's dC_y/dq.
+
+Why not the planar surrogate restricted: the planar family is kept as it is (its fields
+are over (x_t, flexion) of the whole joint, and its models, hashes and figures stay valid);
+the six-DOF family is per condyle, with its own design section (``surrogate6``) and model
+files, and the two share the fitting code (:class:`~knee_contact.surrogate.fields.Kriging`),
+the Hertz fit, the engine and the model-file format.
+"""
+
+from __future__ import annotations
+
+import math
+import time
+from collections.abc import Callable
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+from scipy.stats import qmc
+
+from ..config import MODEL_SECTIONS6, Config, check_model_binding
+from ..errors import ContactError, KneeContactError
+from ..fsutil import ensure_writable_dir
+from .engine import Engine, Journal, Result, Task, progress_bar
+from .fields import Kriging, SurrogateError, monomial_exponents, single_threaded_blas
+from .hertz import fit_hertz
+from .model import D_REF, LOAD_MARGIN, _checked_file, _read_npz, read_metadata, save_model
+
+FIELDS6 = ("log_f", "n", "y_max", "ratio_x", "ratio_z", "arm_x", "arm_y", "arm_z")
+INPUTS6 = ("c_x", "c_z_offset", "flexion", "rotation")
+# Pose box coordinates (x_t, z_t, flexion, adduction, rotation): indices into the pose q.
+BOX_COORDS = (0, 2, 3, 4, 5)
+BOX_NAMES = ("x_t", "z_t", "flexion", "adduction", "rotation")
+BOX_UNITS = ("m", "m", "rad", "rad", "rad")
+
+
+@dataclass(frozen=True)
+class Domain6:
+    """The sampled domain: the pose box ``lo``/``hi`` (5,) over :data:`BOX_NAMES` (SI units),
+    the heaviest load per condyle of the design (N), and each condyle's input box."""
+
+    lo: tuple[float, ...]
+    hi: tuple[float, ...]
+    fy_max: dict[str, float]
+
+    def contains(self, q: np.ndarray) -> np.ndarray:
+        """Poses q (n, 6) inside the box (n,) bool."""
+        q = np.atleast_2d(q)
+        eps = 1e-12
+        inside = np.ones(len(q), bool)
+        for k, i in enumerate(BOX_COORDS):
+            inside &= (q[:, i] >= self.lo[k] - eps) & (q[:, i] <= self.hi[k] + eps)
+        return inside
+
+    def fy_limit(self, region: str) -> float:
+        return (1.0 + LOAD_MARGIN) * self.fy_max[region]
+
+
+def condyle_inputs(q: np.ndarray, z_c: float) -> tuple[np.ndarray, np.ndarray]:
+    """Condyle inputs s (n, 4) = (C_x, C_z - z_c, flexion, rotation) and the approach C_y (n,)
+    at poses q (n, 6)."""
+    q = np.atleast_2d(np.asarray(q, float))
+    ca, sa = np.cos(q[:, 4]), np.sin(q[:, 4])
+    cr, sr = np.cos(q[:, 5]), np.sin(q[:, 5])
+    s = np.stack([q[:, 0] + z_c * ca * sr, q[:, 2] + z_c * (ca * cr - 1.0), q[:, 3], q[:, 5]], axis=1)
+    return s, q[:, 1] - z_c * sa
+
+
+def _input_jacobian(q: np.ndarray, z_c: float) -> tuple[np.ndarray, np.ndarray]:
+    """ds/dq (n, 4, 6) and dC_y/dq (n, 6) of :func:`condyle_inputs`."""
+    n = len(q)
+    ca, sa = np.cos(q[:, 4]), np.sin(q[:, 4])
+    cr, sr = np.cos(q[:, 5]), np.sin(q[:, 5])
+    ds = np.zeros((n, 4, 6))
+    ds[:, 0, 0] = 1.0
+    ds[:, 0, 4] = -z_c * sa * sr
+    ds[:, 0, 5] = z_c * ca * cr
+    ds[:, 1, 2] = 1.0
+    ds[:, 1, 4] = -z_c * sa * cr
+    ds[:, 1, 5] = -z_c * ca * sr
+    ds[:, 2, 3] = 1.0
+    ds[:, 3, 5] = 1.0
+    dy = np.zeros((n, 6))
+    dy[:, 1] = 1.0
+    dy[:, 4] = -z_c * ca
+    return ds, dy
+
+
+class _CondyleStack:
+    """One condyle's eight Kriging fields (one design, one theta) evaluated together.
+
+    Inputs are scaled as u = (s - centre) / half. With r_j = exp(-sum_d theta_d (u_d - U_jd)^2):
+    field = mean + std (f(u)^T beta + r^T gamma), and d field / du_d = std (f_d(u)^T beta
+    + 2 theta_d r^T (gamma U_d) - 2 theta_d u_d r^T gamma). The products are one matrix
+    product with pre-scaled weights over [r, monomials] (physical units, per unit of s).
+    """
+
+    def __init__(self, models: list[Kriging], centre: np.ndarray, half: np.ndarray):
+        k0 = models[0]
+        for k in models[1:]:
+            if not (np.array_equal(k.x, k0.x) and np.array_equal(k.theta, k0.theta)):
+                raise SurrogateError("a condyle's kriging fields must share their points and length scales")
+        self.centre, self.half = np.asarray(centre, float), np.asarray(half, float)
+        xt, th = k0.x, k0.theta  # (m, 4), (4,)
+        m, dim = xt.shape
+        self.theta = th
+        self.exps = k0.exps
+        self.deg = int(self.exps.sum(axis=1).max())
+        gamma = np.stack([k.gamma for k in models], axis=1)  # (m, f)
+        beta = np.stack([k.beta for k in models], axis=1)  # (p, f)
+        self.mean = np.array([k.mean for k in models])
+        self.std = np.array([k.std for k in models])
+        nf = len(models)
+        self.nf = nf
+        # Exponent of r_j as one product: features [u_1^2..u_4^2, u_1..u_4, 1].
+        self.w_exp = np.ascontiguousarray(np.hstack([np.tile(-th, (m, 1)), 2.0 * th * xt,
+                                                     -(xt**2) @ th[:, None]]))
+        p = len(self.exps)
+        ds = 1.0 / self.half  # du/ds
+        w = np.zeros((m + p, nf * (2 + dim)))
+        w[:m, :nf] = gamma
+        w[m:, :nf] = beta
+        w[:m, nf:2 * nf] = gamma
+        dcoef = _derivative_coefficients(beta, self.exps)
+        for d in range(dim):
+            cols = slice((2 + d) * nf, (3 + d) * nf)
+            w[:m, cols] = 2.0 * th[d] * gamma * xt[:, d:d + 1] * ds[d]
+            w[m:, cols] = dcoef[d] * ds[d]
+        w[:, : nf] *= self.std
+        w[:, nf:] *= np.tile(self.std, 1 + dim)
+        const = [tuple(e) for e in self.exps.tolist()].index((0,) * dim)
+        w[m + const, :nf] += self.mean
+        self.w_t = np.ascontiguousarray(w.T)
+        self.two_theta_ds = 2.0 * th * ds  # for -2 theta_d u_d S0, per unit of s
+        self.m, self.p, self.dim = m, p, dim
+        # Monomials from a power table: flat indices of u_d^e_d in the (dim, deg + 1) table.
+        self.pidx = [d * (self.deg + 1) + self.exps[:, d] for d in range(dim)]
+
+    def __call__(self, s: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """Fields (n, f) and their gradients d/ds (n, f, 4) at condyle inputs s (n, 4)."""
+        u = (np.atleast_2d(s) - self.centre) / self.half
+        n = len(u)
+        feat = np.hstack([u * u, u, np.ones((n, 1))])
+        arg = feat @ self.w_exp.T  # (n, m)
+        np.maximum(arg, -60.0, out=arg)  # exp(-60) of a weight is negligible, and keeps exp fast
+        r = np.exp(arg)
+        pw = np.ones((n, self.dim, self.deg + 1))
+        if self.deg:
+            pw[:, :, 1:] = u[:, :, None]
+            np.cumprod(pw[:, :, 1:], axis=2, out=pw[:, :, 1:])
+        pw = pw.reshape(n, -1)
+        mono = pw[:, self.pidx[0]]
+        for idx in self.pidx[1:]:
+            mono = mono * pw[:, idx]
+        t = np.hstack([r, mono]) @ self.w_t.T  # (n, f (2 + dim))
+        nf = self.nf
+        val = t[:, :nf]
+        s0 = t[:, nf:2 * nf]
+        grad = t[:, 2 * nf:].reshape(n, self.dim, nf) - (self.two_theta_ds * u)[:, :, None] * s0[:, None, :]
+        return val, grad.transpose(0, 2, 1)
+
+    def single(self, u: list[float]) -> np.ndarray:
+        """The weighted sums (f (2 + dim),) at one scaled input u (the dynamics' hot path)."""
+        u0, u1, u2, u3 = u
+        z = np.empty(self.m + self.p)
+        np.dot(self.w_exp, (u0 * u0, u1 * u1, u2 * u2, u3 * u3, u0, u1, u2, u3, 1.0), out=z[: self.m])
+        np.maximum(z[: self.m], -60.0, out=z[: self.m])
+        np.exp(z[: self.m], out=z[: self.m])
+        z[self.m:] = _scalar_monomials4(u0, u1, u2, u3, self._exps_list, self.deg)
+        return self.w_t @ z
+
+    @property
+    def _exps_list(self) -> list[tuple[int, ...]]:
+        e = getattr(self, "_el", None)
+        if e is None:
+            e = self._el = [tuple(int(v) for v in row) for row in self.exps]
+        return e
+
+
+def _scalar_monomials4(u0: float, u1: float, u2: float, u3: float, exps: list[tuple[int, ...]],
+                       deg: int) -> list[float]:
+    p0, p1, p2, p3 = [1.0], [1.0], [1.0], [1.0]
+    for _ in range(deg):
+        p0.append(p0[-1] * u0)
+        p1.append(p1[-1] * u1)
+        p2.append(p2[-1] * u2)
+        p3.append(p3[-1] * u3)
+    return [p0[a] * p1[b] * p2[c] * p3[d] for a, b, c, d in exps]
+
+
+def _derivative_coefficients(beta: np.ndarray, exps: np.ndarray) -> list[np.ndarray]:
+    """Per input d, the coefficients (p, f) of d/du_d of sum_k beta_k u^e_k on the same
+    monomials (a total-degree set is closed under differentiation)."""
+    index = {tuple(int(v) for v in e): k for k, e in enumerate(exps)}
+    out = []
+    for d in range(exps.shape[1]):
+        c = np.zeros_like(beta)
+        for k, e in enumerate(exps):
+            up = list(int(v) for v in e)
+            up[d] += 1
+            src = index.get(tuple(up))
+            if src is not None:
+                c[k] = up[d] * beta[src]
+        out.append(c)
+    return out
+
+
+@dataclass(frozen=True)
+class Wrench6Batch:
+    """Surrogate wrenches at n poses: ``total`` (n, 6) [F; M about the femoral origin],
+    ``jacobian`` (n, 6, 6), per region ``regions[name]`` (n, 6), ``in_domain`` (n,) bool."""
+
+    total: np.ndarray
+    jacobian: np.ndarray
+    regions: dict[str, np.ndarray]
+    in_domain: np.ndarray
+
+
+class Surrogate6:
+    """The six-DOF Kriging surrogate of one model directory (:func:`load_surrogate6`)."""
+
+    dof = 6
+    family = "kriging"
+
+    def __init__(self, domain: Domain6, condyles: dict[str, tuple[float, _CondyleStack]], model_hash: str = "",
+                 content_hash: str = "", binding_hash: str = "", pose_limits: tuple | None = None):
+        self.domain = domain
+        self.condyles = condyles  # name -> (z_c, stack)
+        self.names = tuple(condyles)
+        self.model_hash, self.content_hash, self.binding_hash = model_hash, content_hash, binding_hash
+        self.pose_limits = pose_limits
+        self._hot = [(nm, zc, st, st.centre.tolist(), (1.0 / st.half).tolist(), st.nf,
+                      st.two_theta_ds.tolist()) for nm, (zc, st) in condyles.items()]
+
+    # -- batches
+    def evaluate(self, q: np.ndarray) -> Wrench6Batch:
+        """Wrenches, Jacobians and per-region wrenches at poses q (n, 6)."""
+        q = np.atleast_2d(np.asarray(q, float))
+        if q.ndim != 2 or q.shape[1] != 6:
+            raise SurrogateError(f"poses need shape (n, 6), got {q.shape}")
+        n = len(q)
+        total = np.zeros((n, 6))
+        jac = np.zeros((n, 6, 6))
+        regions = {}
+        inside = self.domain.contains(q)
+        for nm, (zc, st) in self.condyles.items():
+            s, cy = condyle_inputs(q, zc)
+            val, grad = st(s)  # (n, f), (n, f, 4)
+            logf, nn, ymax = val[:, 0], val[:, 1], val[:, 2]
+            d = ymax - cy
+            touch = d > 0
+            dd = np.where(touch, d, 1.0)
+            lr = np.log(dd / D_REF)
+            with np.errstate(over="ignore"):  # only far outside the domain (flagged)
+                fy = np.where(touch, np.exp(logf + nn * lr), 0.0)
+            dfy_dd = np.where(touch, nn * fy / dd, 0.0)
+            ds, dcy = _input_jacobian(q, zc)
+            # dF/ds through log_f, n and y_max; dF/dq = dF/ds ds/dq - dF/dd dC_y/dq.
+            dfy_ds = fy[:, None] * (grad[:, 0] + lr[:, None] * grad[:, 1]) + dfy_dd[:, None] * grad[:, 2]
+            dfy_dq = np.einsum("nk,nkj->nj", dfy_ds, ds) - dfy_dd[:, None] * dcy
+            g = np.stack([val[:, 3], np.ones(n), val[:, 4], val[:, 5], val[:, 6], val[:, 7]], axis=1)  # (n, 6)
+            dg_ds = np.zeros((n, 6, 4))
+            dg_ds[:, [0, 2, 3, 4, 5]] = grad[:, 3:8]
+            w = g * fy[:, None]
+            regions[nm] = w
+            total += w
+            jac += g[:, :, None] * dfy_dq[:, None, :] + fy[:, None, None] * (dg_ds @ ds)
+            inside &= fy <= self.domain.fy_limit(nm)
+        return Wrench6Batch(total, jac, regions, inside)
+
+    # -- one pose (the dynamics' hot path)
+    def wrench6(self, q: tuple[float, ...]) -> tuple[np.ndarray, np.ndarray]:
+        """Wrench (6,) and its Jacobian (6, 6) at one pose: :meth:`evaluate` in scalar form."""
+        x, y, z, fl, a, r = q
+        ca, sa, cr, sr = math.cos(a), math.sin(a), math.cos(r), math.sin(r)
+        w = [0.0] * 6
+        jac = np.zeros((6, 6))
+        for _, zc, st, c, inv, nf, tt in self._hot:
+            s0 = x + zc * ca * sr
+            s1 = z + zc * (ca * cr - 1.0)
+            u = [(s0 - c[0]) * inv[0], (s1 - c[1]) * inv[1], (fl - c[2]) * inv[2], (r - c[3]) * inv[3]]
+            t = st.single(u).tolist()
+            logf, n, ymax = t[0], t[1], t[2]
+            d = ymax - (y - zc * sa)
+            if d <= 0.0:
+                continue
+            lr = math.log(d / D_REF)
+            fy = math.exp(logf + n * lr)
+            dfy_dd = n * fy / d
+            # Gradients d field / ds_k: t[(2 + k) nf + f] - tt_k u_k S0_f.
+            gr = [[t[(2 + k) * nf + f] - tt[k] * u[k] * t[nf + f] for k in range(4)] for f in range(nf)]
+            dfs = [fy * (gr[0][k] + lr * gr[1][k]) + dfy_dd * gr[2][k] for k in range(4)]
+            # ds/dq (only the nonzero entries), dC_y/dq.
+            d0a, d0r = -zc * sa * sr, zc * ca * cr
+            d1a, d1r = -zc * sa * cr, -zc * ca * sr
+            dfq = [dfs[0], -dfy_dd, dfs[1], dfs[2], dfs[0] * d0a + dfs[1] * d1a + dfy_dd * zc * ca,
+                   dfs[0] * d0r + dfs[1] * d1r + dfs[3]]
+            g = (t[3], 1.0, t[4], t[5], t[6], t[7])
+            grow = (gr[3], None, gr[4], gr[5], gr[6], gr[7])
+            for i in range(6):
+                gi = g[i]
+                w[i] += gi * fy
+                row = jac[i]
+                gq = grow[i]
+                if gq is None:
+                    for j in range(6):
+                        row[j] += dfq[j]
+                    continue
+                row[0] += gi * dfq[0] + fy * gq[0]
+                row[1] += gi * dfq[1]
+                row[2] += gi * dfq[2] + fy * gq[1]
+                row[3] += gi * dfq[3] + fy * gq[2]
+                row[4] += gi * dfq[4] + fy * (gq[0] * d0a + gq[1] * d1a)
+                row[5] += gi * dfq[5] + fy * (gq[0] * d0r + gq[1] * d1r + gq[3])
+        return np.array(w), jac
+
+    def static_y6(self, q: tuple[float, ...], load: float) -> float:
+        """y_t (m) at which the condyles together carry ``load`` (N) at the rest of pose q.
+
+        Newton on log F_y(y_t) = log load from just below the first contact: log F_y is
+        concave in the penetration, so the steps approach the root from one side.
+        """
+        if not (math.isfinite(load) and load > 0):
+            raise ContactError(f"applied load {load!r} N: expected a finite load > 0 N")
+        qa = np.array(q, float)[None, :]
+        onset = max(float(st(condyle_inputs(qa, zc)[0])[0][0, 2]) + zc * math.sin(q[4])
+                    for zc, st in self.condyles.values())
+        qq = list(q)
+        y = onset - 1e-6
+        for _ in range(200):
+            qq[1] = y
+            w, j = self.wrench6(tuple(qq))
+            if w[1] <= 0.0 or j[1, 1] >= 0.0:
+                y -= 1e-6
+                continue
+            step = (math.log(w[1]) - math.log(load)) * w[1] / j[1, 1]
+            y -= step
+            if abs(step) < 1e-13:
+                return y
+        raise ContactError(f"no y_t carries {load:g} N at pose {tuple(q)} with the six-DOF surrogate")
+
+    def check_pose6(self, q) -> None:
+        """Refuse NaN, infinite and (given the configuration's limits) out-of-limit poses."""
+        from ..pose import POSE6
+
+        for i, (name, v) in enumerate(zip(POSE6, q, strict=True)):
+            if not math.isfinite(v):
+                raise ContactError(f"pose {name} = {v} is not a finite number")
+            if self.pose_limits is not None:
+                _, (lo, hi), unit = self.pose_limits[i]
+                if not lo <= v <= hi:
+                    raise ContactError(f"pose {name} = {v:.6g} {unit} is outside contact.pose_limits "
+                                       f"[{lo:.6g}, {hi:.6g}] {unit}")
+
+
+# ------------------------------------------------------------------------------ design
+def pose_box(cfg: Config) -> tuple[np.ndarray, np.ndarray]:
+    """The design box over :data:`BOX_NAMES` in SI units: lo (5,), hi (5,)."""
+    s = cfg.surrogate6
+    lo = np.array([s.x_range_mm[0] * 1e-3, s.z_range_mm[0] * 1e-3, math.radians(s.flexion_range_deg[0]),
+                   math.radians(s.adduction_range_deg[0]), math.radians(s.rotation_range_deg[0])])
+    hi = np.array([s.x_range_mm[1] * 1e-3, s.z_range_mm[1] * 1e-3, math.radians(s.flexion_range_deg[1]),
+                   math.radians(s.adduction_range_deg[1]), math.radians(s.rotation_range_deg[1])])
+    return lo, hi
+
+
+def region_centres(cfg: Config) -> dict[str, float]:
+    """z_c (m) per contact region: the middle of its z range."""
+    return {nm: 0.5e-3 * (r.z_mm[0] + r.z_mm[1]) for nm, r in cfg.contact.regions.items()}
+
+
+def design6(cfg: Config) -> np.ndarray:
+    """Latin hypercube over (x_t, z_t, flexion, rotation) at adduction 0: poses (points, 6)
+    with y_t 0 (each analysis finds its own)."""
+    s = cfg.surrogate6
+    lo, hi = pose_box(cfg)
+    keep = [0, 1, 2, 4]  # x_t, z_t, flexion, rotation of the box
+    lhs = qmc.LatinHypercube(d=4, rng=np.random.default_rng(s.seed), optimization="random-cd")
+    unit = qmc.scale(lhs.random(s.points), lo[keep], hi[keep])
+    q = np.zeros((s.points, 6))
+    q[:, [0, 2, 3, 5]] = unit
+    return q
+
+
+def _tasks(q: np.ndarray, regions: list[str], loads: tuple[float, ...]) -> list[Task]:
+    return [Task(float(p[0]), float(p[3]), loads, float(p[2]), float(p[4]), float(p[5]), nm)
+            for p in q for nm in regions]
+
+
+def holdout_design6(cfg: Config) -> tuple[np.ndarray, list[Task]]:
+    """Random poses of the whole box (adduction too), a random load per condyle."""
+    s = cfg.surrogate6
+    rng = np.random.default_rng(s.holdout_seed)
+    lo, hi = pose_box(cfg)
+    q = np.zeros((s.holdout_poses, 6))
+    q[:, list(BOX_COORDS)] = rng.uniform(lo, hi, (s.holdout_poses, 5))
+    tasks = []
+    for p in q:
+        for nm in cfg.contact.regions:
+            load = float(rng.uniform(s.loads_n[0], s.loads_n[-1]))
+            tasks.append(Task(float(p[0]), float(p[3]), (load,), float(p[2]), float(p[4]), float(p[5]), nm))
+    return q, tasks
+
+
+def _condyle_values(q: np.ndarray, results: list[Result], zc: float) -> tuple[np.ndarray, dict, list, int]:
+    """Per design point of one condyle: inputs s (k, 4), field values, failures, EF rows."""
+    s_list, vals, failed, rows = [], {f: [] for f in FIELDS6}, [], 0
+    for i, (p, res) in enumerate(zip(q, results, strict=True)):
+        if res.error:
+            failed.append({"point": i, "reason": f"static analysis: {res.error}"})
+            continue
+        arr = np.array(res.rows)  # load, y, fx, fy, fz, mx, my, mz, evaluations
+        rows += len(arr)
+        fit = fit_hertz(arr[:, 1] - zc * math.sin(p[4]), arr[:, 3])
+        if not fit.ok:
+            failed.append({"point": i, "reason": f"hertz fit: {fit.message}"})
+            continue
+        fy = arr[:, 3]
+        vals["log_f"].append(math.log(fit.k) + fit.n * math.log(D_REF))
+        vals["n"].append(fit.n)
+        vals["y_max"].append(fit.y_max)
+        for name, col in (("ratio_x", 2), ("ratio_z", 4), ("arm_x", 5), ("arm_y", 6), ("arm_z", 7)):
+            vals[name].append(float(np.mean(arr[:, col] / fy)))
+        s_list.append(condyle_inputs(p, zc)[0][0])
+    return np.array(s_list), {k: np.array(v) for k, v in vals.items()}, failed, rows
+
+
+def _input_box(cfg: Config, zc: float) -> tuple[np.ndarray, np.ndarray]:
+    """Centre and half-width (4,) of a condyle's inputs over the pose box (corners and a grid
+    of adduction and rotation, as C_x and C_z are not monotonic in them)."""
+    lo, hi = pose_box(cfg)
+    g = np.linspace(0.0, 1.0, 21)
+    aa, rr = np.meshgrid(lo[3] + g * (hi[3] - lo[3]), lo[4] + g * (hi[4] - lo[4]))
+    corners = []
+    for x in (lo[0], hi[0]):
+        for z in (lo[1], hi[1]):
+            q = np.zeros((aa.size, 6))
+            q[:, 0], q[:, 2], q[:, 4], q[:, 5] = x, z, aa.ravel(), rr.ravel()
+            corners.append(condyle_inputs(q, zc)[0])
+    s = np.vstack(corners)
+    smin, smax = s.min(axis=0), s.max(axis=0)
+    smin[2], smax[2] = lo[2], hi[2]
+    return 0.5 * (smin + smax), 0.5 * (smax - smin)
+
+
+def fit_condyles(cfg: Config, q: np.ndarray, results: dict[str, list[Result]]) -> dict[str, Any]:
+    """Kriging fields per condyle from the design's results."""
+    opts = cfg.surrogate6.kriging.options()
+    out = {}
+    for nm, zc in region_centres(cfg).items():
+        s, vals, failed, rows = _condyle_values(q, results[nm], zc)
+        terms = len(monomial_exponents(opts.trend_degree, 4))
+        if len(s) <= terms:
+            raise SurrogateError(f"condyle '{nm}': only {len(s)} of {len(q)} design points gave a Hertz fit, "
+                                 f"the Kriging trend needs more than {terms}; first failure: "
+                                 f"{failed[0]['reason'] if failed else '?'}")
+        centre, half = _input_box(cfg, zc)
+        u = (s - centre) / half
+        with single_threaded_blas():
+            models = Kriging.fit_shared(u, [vals[f] for f in FIELDS6], opts)
+        fy_max = max(float(np.max(np.array(r.rows)[:, 3])) for r in results[nm] if not r.error)
+        out[nm] = {"z_c": zc, "models": models, "centre": centre, "half": half, "values": vals, "inputs": s,
+                   "failed": failed, "rows": rows, "fy_max": fy_max}
+    return out
+
+
+def surrogate_from_fits(cfg: Config, fits: dict[str, Any]) -> Surrogate6:
+    lo, hi = pose_box(cfg)
+    dom = Domain6(tuple(lo.tolist()), tuple(hi.tolist()), {nm: f["fy_max"] for nm, f in fits.items()})
+    return Surrogate6(dom, {nm: (f["z_c"], _CondyleStack(f["models"], f["centre"], f["half"]))
+                            for nm, f in fits.items()})
+
+
+def holdout_errors6(q: np.ndarray, tasks: list[Task], res: list[Result], sur: Surrogate6) -> dict[str, Any]:
+    """Per condyle: the EF's F_y at its static analysis against the surrogate's F_y there."""
+    names = list(sur.names)
+    out: dict[str, Any] = {"poses": len(q), "failed": sum(1 for r in res if r.error)}
+    for nm in names:
+        idx = [i for i, t in enumerate(tasks) if t.region == nm and not res[i].error]
+        qq = np.array([[tasks[i].x, res[i].rows[0][1], tasks[i].z, tasks[i].z_r, tasks[i].adduction,
+                        tasks[i].rotation] for i in idx])
+        ref = np.array([res[i].rows[0][2:8] for i in idx])  # fx, fy, fz, mx, my, mz
+        pred = sur.evaluate(qq).regions[nm]
+        e = pred - ref
+        rel = float(np.sqrt(np.mean(e[:, 1] ** 2)) / np.sqrt(np.mean(ref[:, 1] ** 2)))
+        out[nm] = {"fy_rel_rms": rel, "fy_rms_n": float(np.sqrt(np.mean(e[:, 1] ** 2))),
+                   "fy_max_abs_n": float(np.max(np.abs(e[:, 1]))),
+                   "fx_rms_n": float(np.sqrt(np.mean(e[:, 0] ** 2))),
+                   "fz_rms_n": float(np.sqrt(np.mean(e[:, 2] ** 2))),
+                   "moment_rms_nm": [float(v) for v in np.sqrt(np.mean(e[:, 3:] ** 2, axis=0))],
+                   "poses": len(idx)}
+    out["fy_rel_rms_max"] = max(out[nm]["fy_rel_rms"] for nm in names)
+    return out
+
+
+def build_surrogate6(cfg: Config, out: Path, *, rebuild: bool = False, progress: bool = True,
+                     log: Callable[[str], None] = lambda s: None, in_process: bool | None = None) -> dict[str, Any]:
+    """Build (or reuse) the six-DOF surrogate in ``out``; returns the report (as the planar
+    :func:`~knee_contact.surrogate.build.build_surrogate`: engine, journal, resume)."""
+    out = Path(out)
+    binding = cfg.model_binding(MODEL_SECTIONS6)
+    s = cfg.surrogate6
+    validation = {"holdout_poses": s.holdout_poses, "holdout_seed": s.holdout_seed}
+    completed_hash = None
+    if (out / "model.json").is_file():
+        try:
+            meta = read_metadata(out)
+        except SurrogateError as e:
+            log(f"{e}: rebuilding")
+            meta = {}
+        completed_hash = meta.get("binding", {}).get("hash")
+        if not rebuild and completed_hash == binding["hash"] and meta.get("validation") == validation:
+            return {**meta.get("report", {}), "reused": True, "model_dir": str(out)}
+        if meta and not rebuild:
+            log(f"config changed since {out} was built: rebuilding")
+    ensure_writable_dir(out, "the model")
+    journal = Journal.open(out, binding["hash"], fresh=rebuild, completed_hash=completed_hash)
+    engine = Engine(cfg, binding["hash"], journal, workers=cfg.surrogate.workers, scheduler=cfg.surrogate.scheduler,
+                    in_process=in_process, log=log)
+    regions = list(cfg.contact.regions)
+    t0, cpu0 = time.perf_counter(), time.process_time()
+    q = design6(cfg)
+    tasks = _tasks(q, regions, s.loads_n)
+    with engine:
+        if journal.records:
+            log(f"resuming: {len(journal.records)} analyses recorded in {journal.path}")
+        log(f"design: {len(q)} poses x {len(regions)} condyles x {len(s.loads_n)} loads = "
+            f"{len(tasks) * len(s.loads_n)} static analyses on {engine.workers} "
+            f"{'processes' if not engine.in_process else 'process (in this one)'}")
+        with progress_bar(len(tasks), "static analyses", progress) as bar:
+            results = engine.run(tasks, bar)
+        t_doe = time.perf_counter() - t0
+        hq, htasks = holdout_design6(cfg) if s.holdout_poses else (np.zeros((0, 6)), [])
+        hres: list[Result] = []
+        if htasks:
+            log(f"hold-out: {s.holdout_poses} random poses, {len(htasks)} analyses")
+            with progress_bar(len(htasks), "hold-out", progress) as bar:
+                hres = engine.run(htasks, bar)
+        engine_report = engine.describe()
+    per = {nm: [r for t, r in zip(tasks, results, strict=True) if t.region == nm] for nm in regions}
+    t1 = time.perf_counter()
+    fits = fit_condyles(cfg, q, per)
+    t_fit = time.perf_counter() - t1
+    sur = surrogate_from_fits(cfg, fits)
+    holdout = holdout_errors6(hq, htasks, hres, sur) if htasks else {}
+    computed = sum(len(t.loads) for t, r in zip(tasks, results, strict=True) if not r.resumed)
+    resumed = sum(len(t.loads) for t, r in zip(tasks, results, strict=True) if r.resumed)
+    report: dict[str, Any] = {
+        "dof": 6,
+        "design": "lhs",
+        "static_analyses": computed,
+        "resumed_analyses": resumed,
+        "design_analyses": computed + resumed,
+        "holdout_analyses": len(htasks),
+        "design_points": len(q),
+        "loads_per_point": len(s.loads_n),
+        "condyles": {nm: {"z_c_m": f["z_c"], "fitted_points": len(f["inputs"]), "failed_fits": f["failed"],
+                          "fy_max": f["fy_max"], "theta": f["models"][0].theta.tolist(),
+                          "n_range": [float(f["values"]["n"].min()), float(f["values"]["n"].max())]}
+                     for nm, f in fits.items()},
+        "wall_s": time.perf_counter() - t0,
+        "doe_wall_s": t_doe,
+        "fit_wall_s": t_fit,
+        "cpu_s_main_process": time.process_time() - cpu0,
+        "workers": engine.workers,
+        "engine": engine_report,
+        "holdout": holdout,
+        "domain": {"lo": list(sur.domain.lo), "hi": list(sur.domain.hi), "names": list(BOX_NAMES),
+                   "fy_max": sur.domain.fy_max},
+    }
+    meta = {
+        "dof": 6,
+        "binding": binding,
+        "validation": validation,
+        "config": {k: cfg.to_dict()[k] for k in MODEL_SECTIONS6},
+        "domain": {"lo": list(sur.domain.lo), "hi": list(sur.domain.hi), "fy_max": sur.domain.fy_max},
+        "condyles": {nm: {"z_c": f["z_c"], "centre": f["centre"].tolist(), "half": f["half"].tolist()}
+                     for nm, f in fits.items()},
+        "fields": list(FIELDS6),
+        "inputs": list(INPUTS6),
+        "report": report,
+        "created": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime()),
+    }
+    fams = {"kriging": {f"{nm}.{name}": m for nm, f in fits.items() for name, m in zip(FIELDS6, f["models"],
+                                                                                     strict=True)}}
+    samples = {"design": q, **{f"{nm}.inputs": f["inputs"] for nm, f in fits.items()},
+               **{f"{nm}.field.{k}": v for nm, f in fits.items() for k, v in f["values"].items()}}
+    save_model(out, meta, fams, samples)
+    return {**report, "reused": False, "model_dir": str(out)}
+
+
+def load_surrogate6(model_dir: str | Path, cfg: Config | None = None) -> Surrogate6:
+    """Load and validate a six-DOF model directory (the checks of the planar loader)."""
+    model_dir = Path(model_dir)
+    meta = read_metadata(model_dir)
+    if meta.get("dof") != 6:
+        raise SurrogateError(f"surrogate model '{model_dir}' is planar (build-surrogate --dof 3): a six-DOF use "
+                             f"needs a model built with --dof 6")
+    if cfg is not None:
+        check_model_binding(meta["binding"], cfg, f"surrogate model '{model_dir}'")
+    for name in meta["files"]:
+        if name != "kriging":
+            _checked_file(model_dir, meta, name)
+    arrays = _read_npz(model_dir, meta, "kriging")
+    try:
+        k = meta["config"]["surrogate6"]["kriging"]
+        from ..config import Kriging6Config
+
+        opts = Kriging6Config(trend_degree=int(k["trend_degree"]), theta0=float(k["theta0"]),
+                              theta_bounds=tuple(k["theta_bounds"]), nugget=float(k["nugget"]),
+                              starts=int(k["starts"])).options()
+        dom = meta["domain"]
+        domain = Domain6(tuple(map(float, dom["lo"])), tuple(map(float, dom["hi"])),
+                         {str(n): float(v) for n, v in dom["fy_max"].items()})
+        condyles = {}
+        for nm, c in meta["condyles"].items():
+            models = []
+            for name in FIELDS6:
+                pre = f"{nm}.{name}."
+                arrays[pre + "exps"] = arrays[pre + "exps"].astype(np.int64)
+                models.append(Kriging.from_arrays(arrays, pre, opts))
+            condyles[nm] = (float(c["z_c"]), _CondyleStack(models, np.array(c["centre"], float),
+                                                           np.array(c["half"], float)))
+        binding_hash = str(meta["binding"]["hash"])
+    except SurrogateError:
+        raise
+    except (KeyError, TypeError, ValueError, AttributeError, KneeContactError) as e:
+        raise SurrogateError(f"model in '{model_dir}' is malformed: {type(e).__name__}: {e}") from None
+    return Surrogate6(domain, condyles, model_hash=meta["files"]["kriging"]["sha256"],
+                      content_hash=meta["content_hash"], binding_hash=binding_hash,
+                      pose_limits=cfg.contact.pose_limits.si6() if cfg is not None else None)
+
+
+def model_dof(model_dir: str | Path) -> int:
+    """3 or 6: which surrogate a model directory holds (read from its checked model.json)."""
+    return 6 if read_metadata(Path(model_dir)).get("dof") == 6 else 3
+
+
+__all__ = ["FIELDS6", "Domain6", "Surrogate6", "Wrench6Batch", "build_surrogate6", "condyle_inputs",
+           "load_surrogate6", "model_dof"]
