@@ -97,8 +97,18 @@ surrogate6:
   adduction_range_deg: [-1.0, 1.0]
   rotation_range_deg: [-7.0, 3.0]
   loads_n: [10.0, 680.0, 1350.0, 2020.0]  # per condyle
-  points: 300               # Latin hypercube over (x_t, z_t, flexion, rotation) at adduction 0
+  points: 400               # Latin hypercube over (x_t, z_t, flexion, adduction, rotation)
   seed: 2006
+  design: lhs               # lhs: the Latin hypercube above; adaptive: per condyle, batches (below)
+  adaptive:
+    initial_points: 160     # Latin hypercube to start from, per condyle (> the trend's 126 terms)
+    batch_points: 40        # points per batch, per condyle
+    tolerance_fy_rel: 0.015 # a condyle stops when its hold-out F_y rel RMS is at most this...
+    max_analyses: 5000      # ...or when the next batch would exceed this many (both condyles)
+    candidates: 4096        # scrambled Halton candidates the batches are chosen from
+    loads_n: [10.0, 1010.0, 2020.0]  # loads per point (per condyle)
+    refit_growth: 1.5       # maximise the likelihood again when the points grew by this factor
+    compare_lhs: true       # also plain hypercubes of the same sizes, for learning_curve.png
   holdout_poses: 500        # random poses of the whole box (adduction too), one load per condyle
   holdout_seed: 8
   kriging:                  # quartic trend + Gaussian correlation; a condyle's fields share theta

@@ -98,8 +98,9 @@ def build_parser() -> argparse.ArgumentParser:
                    help="use the running Dask scheduler at ADDRESS (tcp://HOST:PORT) instead of a local cluster")
     p.add_argument("--design", choices=["lhs", "adaptive"],
                    help="Latin hypercube, or adaptive batches by Kriging variance (default: surrogate.design)")
-    p.add_argument("--dof", type=int, default=3, help="degrees of freedom of the surrogate (3: planar; 6 is not "
-                                                      "available yet)")
+    p.add_argument("--dof", type=int, choices=[3, 6], default=3,
+                   help="3: the planar surrogate (section surrogate); 6: the six-DOF surrogate per condyle "
+                        "(section surrogate6, Kriging)")
     p.add_argument("--no-progress", action="store_true", help="no progress bar on stderr")
     _common(p)
     p.set_defaults(func=cmd_build_surrogate)
@@ -240,11 +241,55 @@ def cmd_loads(args: argparse.Namespace) -> None:
     if args.backend == "ef":
         obj, lines = _ef_loads(args, (x, y, z, zr, ad, ro))
     else:
-        if (z, ad, ro) != (0.0, 0.0, 0.0):
-            raise KneeContactError(f"--backend {args.backend}: the surrogate is planar; --z-mm, --adduction-deg "
-                                   "and --rotation-deg need --backend ef")
-        obj, lines = _surrogate_loads(args, x, y, zr)
+        from .surrogate.six import model_dof
+
+        if not args.model:
+            raise KneeContactError(f"--backend {args.backend} needs --model DIR (make one with build-surrogate)")
+        if model_dof(args.model) == 6:
+            obj, lines = _surrogate6_loads(args, (x, y, z, zr, ad, ro))
+        elif (z, ad, ro) != (0.0, 0.0, 0.0):
+            raise KneeContactError(f"--backend {args.backend}: the model in {args.model} is planar; --z-mm, "
+                                   "--adduction-deg and --rotation-deg need --backend ef or a six-DOF model "
+                                   "(build-surrogate --dof 6)")
+        else:
+            obj, lines = _surrogate_loads(args, x, y, zr)
     _emit(args, obj, "\n".join(lines))
+
+
+def _surrogate6_loads(args: argparse.Namespace, q: tuple[float, ...]) -> tuple[dict[str, Any], list[str]]:
+    import numpy as np
+
+    from .pose import POSE6
+    from .surrogate.six import BOX_NAMES, BOX_UNITS, load_surrogate6
+
+    if args.backend != "kriging":
+        raise KneeContactError(f"--backend {args.backend}: a six-DOF model has the kriging family only "
+                               "(--backend kriging)")
+    sur = load_surrogate6(args.model, _load(args))  # refuses a model built for another config
+    sur.check_pose6(q)
+    t0 = time.perf_counter()
+    b = sur.evaluate(np.array([q]))
+    wall = time.perf_counter() - t0
+    f, m = b.total[0, :3], b.total[0, 3:]
+    obj = {"backend": args.backend, "model": str(args.model), "dof": 6, "pose6": dict(zip(POSE6, q, strict=True)),
+           "fx": float(f[0]), "fy": float(f[1]), "mz": float(m[2]), "force": f.tolist(), "moment": m.tolist(),
+           "jacobian": b.jacobian[0].tolist(), "in_domain": bool(b.in_domain[0]),
+           "regions": {nm: {"force": w[0, :3].tolist(), "moment": w[0, 3:].tolist()} for nm, w in b.regions.items()},
+           "domain": {"names": list(BOX_NAMES), "lo": list(sur.domain.lo), "hi": list(sur.domain.hi),
+                      "fy_max": sur.domain.fy_max}, "eval_wall_s": wall}
+    lines = [_pose_line(args.backend, args),
+             f"  F = ({f[0]:.3f}, {f[1]:.3f}, {f[2]:.3f}) N   M = ({m[0]:.4f}, {m[1]:.4f}, {m[2]:.4f}) N*m "
+             "(about the femoral origin)"]
+    for nm, w in b.regions.items():
+        lines.append(f"  {nm:>8}: F_y = {w[0, 1]:9.3f} N")
+    if not obj["in_domain"]:
+        why = [f"{n} = {v:.6g} {u} outside [{lo:.6g}, {hi:.6g}]"
+               for n, u, v, lo, hi in zip(BOX_NAMES, BOX_UNITS, (q[0], q[2], q[3], q[4], q[5]), sur.domain.lo,
+                                          sur.domain.hi, strict=True) if not lo <= v <= hi]
+        why += [f"{nm} F_y above the sampled {sur.domain.fy_limit(nm):.6g} N" for nm, w in b.regions.items()
+                if w[0, 1] > sur.domain.fy_limit(nm)]
+        lines.append("  OUTSIDE the sampled domain: " + "; ".join(why) + " -- the answer is an extrapolation")
+    return obj, lines
 
 
 def _ef_loads(args: argparse.Namespace, q: tuple[float, ...]) -> tuple[dict[str, Any], list[str]]:
@@ -341,9 +386,6 @@ def cmd_build_surrogate(args: argparse.Namespace) -> None:
 
     from .surrogate.build import build_surrogate
 
-    if args.dof != 3:
-        raise KneeContactError(f"--dof {args.dof}: only the planar surrogate (--dof 3) can be built so far; "
-                               f"a six-DOF surrogate is not available yet")
     cfg = _load(args)
     changes: dict[str, object] = {}
     if args.workers is not None:
@@ -354,13 +396,16 @@ def cmd_build_surrogate(args: argparse.Namespace) -> None:
         if not re.fullmatch(r"(tcp|tls|inproc|ws|wss)://\S+", args.scheduler):
             raise KneeContactError(f"--scheduler {args.scheduler!r}: expected an address such as tcp://HOST:PORT")
         changes["scheduler"] = args.scheduler
-    if args.design is not None:
+    if args.design is not None and args.dof == 3:
         changes["design"] = args.design
     if changes:
         sur = dataclasses.replace(cfg.surrogate, **changes)
         sur.validate("surrogate")
         cfg = dataclasses.replace(cfg, surrogate=sur)
     log = (lambda m: None) if args.json else (lambda m: print(m, file=sys.stderr))
+    if args.dof == 6:
+        _build_surrogate6(args, cfg, log)
+        return
     rep = build_surrogate(cfg, Path(args.out), rebuild=args.rebuild, progress=_progress(args), log=log)
     lines = [f"surrogate model in {rep['model_dir']}" + (" (reused: config unchanged)" if rep["reused"] else "")]
     if rep.get("design_analyses", rep.get("static_analyses")):
@@ -376,6 +421,29 @@ def cmd_build_surrogate(args: argparse.Namespace) -> None:
             if h:
                 lines.append(f"  hold-out {fam:>11}: F_y rel RMS {h['fy_rel_rms'] * 100:.2f} %, "
                              f"F_x rel RMS {h['fx_rel_rms'] * 100:.2f} %")
+    _emit(args, rep, "\n".join(lines))
+
+
+def _build_surrogate6(args: argparse.Namespace, cfg, log) -> None:
+    import dataclasses
+
+    from .surrogate.six import build_surrogate6
+
+    if args.design is not None:
+        s6 = dataclasses.replace(cfg.surrogate6, design=args.design)
+        s6.validate("surrogate6")
+        cfg = dataclasses.replace(cfg, surrogate6=s6)
+    rep = build_surrogate6(cfg, Path(args.out), rebuild=args.rebuild, progress=_progress(args), log=log)
+    reused = " (reused: config unchanged)" if rep["reused"] else ""
+    lines = [f"six-DOF surrogate model in {rep['model_dir']}{reused}",
+             f"  {rep['design']} design: {rep['static_analyses']} static analyses computed, "
+             f"{rep['resumed_analyses']} resumed, built in {rep['wall_s']:.1f} s"]
+    if rep.get("adaptive"):
+        lines.append(f"  adaptive: stopped by {rep['adaptive']['stopped_by']} after {rep['design_analyses']} "
+                     f"analyses; learning curve in {Path(rep['model_dir']) / 'learning_curve.png'}")
+    for nm, h in rep.get("holdout", {}).items():
+        if isinstance(h, dict):
+            lines.append(f"  hold-out {nm:>8}: F_y rel RMS {h['fy_rel_rms'] * 100:.2f} % over {h['poses']} poses")
     _emit(args, rep, "\n".join(lines))
 
 
@@ -426,8 +494,13 @@ def cmd_simulate(args: argparse.Namespace) -> None:
     if args.dof:
         cfg = dataclasses.replace(cfg, dynamics=dataclasses.replace(cfg.dynamics, dof=args.dof))
     if cfg.dynamics.dof == 6 and args.backend != "ef":
-        raise KneeContactError(f"--backend {args.backend}: the surrogates are planar; a six-DOF cycle (--dof 6) "
-                               "needs --backend ef")
+        from .surrogate.six import model_dof
+
+        if not args.model:
+            raise KneeContactError(f"--backend {args.backend} needs --model DIR (make one with build-surrogate)")
+        if model_dof(args.model) != 6:
+            raise KneeContactError(f"--backend {args.backend}: the model in {args.model} is planar; a six-DOF "
+                                   "cycle (--dof 6) needs --backend ef or a six-DOF model (build-surrogate --dof 6)")
     out = Path(args.out)
     if not (math.isfinite(args.markers_hz) and args.markers_hz >= 0):
         raise KneeContactError(f"--markers-hz {args.markers_hz}: expected a rate >= 0 Hz (0: no pressure markers)")

@@ -359,6 +359,40 @@ class Kriging6Config:
 
 
 @dataclass(frozen=True)
+class Adaptive6Config:
+    """Adaptive design of the six-DOF surrogate (``surrogate6.design: adaptive``), per condyle:
+    a Latin hypercube, then batches where the Kriging variance of log_f weighted by the
+    leave-one-out F_y error is largest, until the condyle's hold-out F_y error meets
+    ``tolerance_fy_rel`` or the design has spent ``max_analyses`` (both condyles together)."""
+
+    initial_points: int = 160
+    batch_points: int = 40
+    tolerance_fy_rel: float = 0.015
+    max_analyses: int = 5000
+    candidates: int = 4096
+    loads_n: tuple[float, ...] = (10.0, 1010.0, 2020.0)
+    # Full likelihood maximisation of the length scales when a condyle's points have grown by
+    # this factor since the last one (and at the end); in between, the last length scales.
+    refit_growth: float = 1.5
+    compare_lhs: bool = True
+
+    def validate(self, path: str = "surrogate6.adaptive") -> None:
+        _require(10 <= self.initial_points <= 20000, f"{path}.initial_points", self.initial_points,
+                 "an integer in 10..20000")
+        _require(1 <= self.batch_points <= 5000, f"{path}.batch_points", self.batch_points, "an integer in 1..5000")
+        _require(0 < self.tolerance_fy_rel < 1, f"{path}.tolerance_fy_rel", self.tolerance_fy_rel,
+                 "a relative error in (0, 1)")
+        _require(1 <= self.max_analyses <= 1_000_000, f"{path}.max_analyses", self.max_analyses,
+                 "an integer in 1..1000000")
+        _require(100 <= self.candidates <= 100_000, f"{path}.candidates", self.candidates,
+                 "an integer in 100..100000")
+        _require(len(self.loads_n) >= 3 and all(v > 0 for v in self.loads_n)
+                 and list(self.loads_n) == sorted(set(self.loads_n)),
+                 f"{path}.loads_n", list(self.loads_n), "at least 3 increasing loads > 0 N")
+        _require(self.refit_growth > 1.0, f"{path}.refit_growth", self.refit_growth, "a factor > 1")
+
+
+@dataclass(frozen=True)
 class Surrogate6Config:
     """Design and fits of the six-DOF surrogate (build-surrogate --dof 6; docs/design.md, section 5b).
 
@@ -374,8 +408,10 @@ class Surrogate6Config:
     adduction_range_deg: tuple[float, float] = (-1.0, 1.0)
     rotation_range_deg: tuple[float, float] = (-7.0, 3.0)
     loads_n: tuple[float, ...] = (10.0, 680.0, 1350.0, 2020.0)
-    points: int = 300
+    points: int = 400
     seed: int = 2006
+    design: Literal["lhs", "adaptive"] = "lhs"
+    adaptive: Adaptive6Config = field(default_factory=Adaptive6Config)
     holdout_poses: int = 500
     holdout_seed: int = 8
     kriging: Kriging6Config = field(default_factory=lambda: Kriging6Config())
@@ -390,11 +426,15 @@ class Surrogate6Config:
         _require(len(self.loads_n) >= 3 and all(v > 0 for v in self.loads_n)
                  and list(self.loads_n) == sorted(set(self.loads_n)),
                  f"{path}.loads_n", list(self.loads_n), "at least 3 increasing loads > 0 N (per condyle)")
-        terms = math.comb(self.kriging.trend_degree + 4, 4)
+        terms = math.comb(self.kriging.trend_degree + 5, 5)
         _require(terms < self.points <= 20000, f"{path}.points", self.points,
-                 f"an integer in {terms + 1}..20000 (more than the 4-D Kriging trend's {terms} terms)")
+                 f"an integer in {terms + 1}..20000 (more than the 5-D Kriging trend's {terms} terms)")
         _require(0 <= self.holdout_poses <= 100000, f"{path}.holdout_poses", self.holdout_poses,
                  "an integer in 0..100000")
+        _require(self.design == "lhs" or self.holdout_poses > 0, f"{path}.holdout_poses", self.holdout_poses,
+                 "at least 1 with design adaptive (its stopping rule is the hold-out error)")
+        _require(self.adaptive.initial_points > terms, f"{path}.adaptive.initial_points",
+                 self.adaptive.initial_points, f"more points than the 5-D Kriging trend's {terms} terms")
 
 
 @dataclass(frozen=True)
@@ -531,7 +571,13 @@ class Config:
             skip = NOT_DETERMINING.get(sec, ())
             if sec == "surrogate" and self.surrogate.design == "adaptive":
                 skip = ("workers", "scheduler")  # the hold-out decides where an adaptive design stops
+            if sec == "surrogate6" and self.surrogate6.design == "adaptive":
+                skip = ()
             part = {k: v for k, v in d[sec].items() if k not in skip}
+            if sec == "surrogate6" and self.surrogate6.design == "lhs":
+                part.pop("adaptive", None)  # unused by a Latin hypercube
+            elif sec == "surrogate6":
+                part["adaptive"] = {k: v for k, v in part["adaptive"].items() if k != "compare_lhs"}  # a report
             if sec == "surrogate" and self.surrogate.design == "lhs":
                 # The adaptive keys do not touch a Latin hypercube model: left out, so that an
                 # LHS model keeps the hash it had before the adaptive design existed.

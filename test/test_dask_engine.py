@@ -153,13 +153,14 @@ def test_build_on_a_separately_started_scheduler_survives_a_killed_worker(cli, t
             _kill_group(p)
 
 
-def test_unreachable_scheduler_and_six_dof_are_refused(cli, tmp_path):
+def test_unreachable_scheduler_is_refused_in_either_dof(cli, tmp_path):
     address = f"tcp://127.0.0.1:{_free_port()}"
     r = cli("build-surrogate", "--out", str(tmp_path / "m"), "--scheduler", address, "--json")
     assert r.code == 2 and len(r.err.strip().splitlines()) == 1, r.err
     assert r.err.startswith("knee-contact: error:") and address in r.err
-    r = cli("build-surrogate", "--out", str(tmp_path / "m"), "--dof", "6")
-    assert r.code == 2 and "--dof 6" in r.err and not (tmp_path / "m" / "model.json").exists()
+    r = cli("build-surrogate", "--out", str(tmp_path / "m6"), "--dof", "6", "--scheduler", address)
+    assert r.code == 2 and len(r.err.strip().splitlines()) == 1 and address in r.err, r.err
+    assert not (tmp_path / "m6" / "model.json").exists()
 
 
 def test_adaptive_build_learning_curve_and_budget(cli, tmp_path):

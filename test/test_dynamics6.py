@@ -199,10 +199,10 @@ def test_cli_simulate_six_dof_writes_a_six_joint_bag(cli, tmp_path, cycle6):
     assert (tmp_path / "cmp" / "comparison.png").stat().st_size > 10_000
 
 
-def test_cli_simulate_six_dof_refuses_a_surrogate(cli, tmp_path):
+def test_cli_simulate_six_dof_refuses_what_is_no_model(cli, tmp_path):
     r = cli("simulate", "--backend", "kriging", "--model", str(tmp_path), "--dof", "6", "--out",
             str(tmp_path / "x"))
-    assert r.code == 2 and "--dof 6" in r.err and r.err.count("\n") == 1
+    assert r.code == 2 and "model.json" in r.err and r.err.count("\n") == 1
 
 
 def test_config_refuses_rotation_limits_beyond_the_geometry(tmp_path):

@@ -60,7 +60,7 @@ from .hertz import fit_hertz
 from .model import D_REF, LOAD_MARGIN, _checked_file, _read_npz, read_metadata, save_model
 
 FIELDS6 = ("log_f", "n", "y_max", "ratio_x", "ratio_z", "arm_x", "arm_y", "arm_z")
-INPUTS6 = ("c_x", "c_z_offset", "flexion", "rotation")
+INPUTS6 = ("c_x", "c_z_offset", "flexion", "adduction", "rotation")
 # Pose box coordinates (x_t, z_t, flexion, adduction, rotation): indices into the pose q.
 BOX_COORDS = (0, 2, 3, 4, 5)
 BOX_NAMES = ("x_t", "z_t", "flexion", "adduction", "rotation")
@@ -90,21 +90,21 @@ class Domain6:
 
 
 def condyle_inputs(q: np.ndarray, z_c: float) -> tuple[np.ndarray, np.ndarray]:
-    """Condyle inputs s (n, 4) = (C_x, C_z - z_c, flexion, rotation) and the approach C_y (n,)
-    at poses q (n, 6)."""
+    """Condyle inputs s (n, 5) = (C_x, C_z - z_c, flexion, adduction, rotation) and the
+    approach C_y (n,) at poses q (n, 6)."""
     q = np.atleast_2d(np.asarray(q, float))
     ca, sa = np.cos(q[:, 4]), np.sin(q[:, 4])
     cr, sr = np.cos(q[:, 5]), np.sin(q[:, 5])
-    s = np.stack([q[:, 0] + z_c * ca * sr, q[:, 2] + z_c * (ca * cr - 1.0), q[:, 3], q[:, 5]], axis=1)
+    s = np.stack([q[:, 0] + z_c * ca * sr, q[:, 2] + z_c * (ca * cr - 1.0), q[:, 3], q[:, 4], q[:, 5]], axis=1)
     return s, q[:, 1] - z_c * sa
 
 
 def _input_jacobian(q: np.ndarray, z_c: float) -> tuple[np.ndarray, np.ndarray]:
-    """ds/dq (n, 4, 6) and dC_y/dq (n, 6) of :func:`condyle_inputs`."""
+    """ds/dq (n, 5, 6) and dC_y/dq (n, 6) of :func:`condyle_inputs`."""
     n = len(q)
     ca, sa = np.cos(q[:, 4]), np.sin(q[:, 4])
     cr, sr = np.cos(q[:, 5]), np.sin(q[:, 5])
-    ds = np.zeros((n, 4, 6))
+    ds = np.zeros((n, 5, 6))
     ds[:, 0, 0] = 1.0
     ds[:, 0, 4] = -z_c * sa * sr
     ds[:, 0, 5] = z_c * ca * cr
@@ -112,7 +112,8 @@ def _input_jacobian(q: np.ndarray, z_c: float) -> tuple[np.ndarray, np.ndarray]:
     ds[:, 1, 4] = -z_c * sa * cr
     ds[:, 1, 5] = -z_c * ca * sr
     ds[:, 2, 3] = 1.0
-    ds[:, 3, 5] = 1.0
+    ds[:, 3, 4] = 1.0
+    ds[:, 4, 5] = 1.0
     dy = np.zeros((n, 6))
     dy[:, 1] = 1.0
     dy[:, 4] = -z_c * ca
@@ -134,7 +135,7 @@ class _CondyleStack:
             if not (np.array_equal(k.x, k0.x) and np.array_equal(k.theta, k0.theta)):
                 raise SurrogateError("a condyle's kriging fields must share their points and length scales")
         self.centre, self.half = np.asarray(centre, float), np.asarray(half, float)
-        xt, th = k0.x, k0.theta  # (m, 4), (4,)
+        xt, th = k0.x, k0.theta  # (m, dim), (dim,)
         m, dim = xt.shape
         self.theta = th
         self.exps = k0.exps
@@ -170,7 +171,7 @@ class _CondyleStack:
         self.pidx = [d * (self.deg + 1) + self.exps[:, d] for d in range(dim)]
 
     def __call__(self, s: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        """Fields (n, f) and their gradients d/ds (n, f, 4) at condyle inputs s (n, 4)."""
+        """Fields (n, f) and their gradients d/ds (n, f, dim) at condyle inputs s (n, dim)."""
         u = (np.atleast_2d(s) - self.centre) / self.half
         n = len(u)
         feat = np.hstack([u * u, u, np.ones((n, 1))])
@@ -191,34 +192,6 @@ class _CondyleStack:
         s0 = t[:, nf:2 * nf]
         grad = t[:, 2 * nf:].reshape(n, self.dim, nf) - (self.two_theta_ds * u)[:, :, None] * s0[:, None, :]
         return val, grad.transpose(0, 2, 1)
-
-    def single(self, u: list[float]) -> np.ndarray:
-        """The weighted sums (f (2 + dim),) at one scaled input u (the dynamics' hot path)."""
-        u0, u1, u2, u3 = u
-        z = np.empty(self.m + self.p)
-        np.dot(self.w_exp, (u0 * u0, u1 * u1, u2 * u2, u3 * u3, u0, u1, u2, u3, 1.0), out=z[: self.m])
-        np.maximum(z[: self.m], -60.0, out=z[: self.m])
-        np.exp(z[: self.m], out=z[: self.m])
-        z[self.m:] = _scalar_monomials4(u0, u1, u2, u3, self._exps_list, self.deg)
-        return self.w_t @ z
-
-    @property
-    def _exps_list(self) -> list[tuple[int, ...]]:
-        e = getattr(self, "_el", None)
-        if e is None:
-            e = self._el = [tuple(int(v) for v in row) for row in self.exps]
-        return e
-
-
-def _scalar_monomials4(u0: float, u1: float, u2: float, u3: float, exps: list[tuple[int, ...]],
-                       deg: int) -> list[float]:
-    p0, p1, p2, p3 = [1.0], [1.0], [1.0], [1.0]
-    for _ in range(deg):
-        p0.append(p0[-1] * u0)
-        p1.append(p1[-1] * u1)
-        p2.append(p2[-1] * u2)
-        p3.append(p3[-1] * u3)
-    return [p0[a] * p1[b] * p2[c] * p3[d] for a, b, c, d in exps]
 
 
 def _derivative_coefficients(beta: np.ndarray, exps: np.ndarray) -> list[np.ndarray]:
@@ -249,6 +222,98 @@ class Wrench6Batch:
     in_domain: np.ndarray
 
 
+class _HotPath:
+    """:meth:`Surrogate6.wrench6` for the dynamics: one pose, all condyles in a few array
+    operations (each numpy call costs ~1 us here, so the count of calls is what matters)."""
+
+    def __init__(self, condyles: list[tuple[float, _CondyleStack]]):
+        self.zc = np.array([zc for zc, _ in condyles])
+        self.stacks = [st for _, st in condyles]
+        st0 = self.stacks[0]
+        self.dim, self.deg, self.nf = st0.dim, st0.deg, st0.nf
+        for st in self.stacks[1:]:
+            if (st.dim, st.deg, st.nf) != (self.dim, self.deg, self.nf) or not np.array_equal(st.exps, st0.exps):
+                raise SurrogateError("the condyles' kriging fields must have the same trend")
+        nc = len(condyles)
+        self.centre = np.stack([st.centre for st in self.stacks])  # (c, dim)
+        self.inv = 1.0 / np.stack([st.half for st in self.stacks])
+        self.tt = np.stack([st.two_theta_ds for st in self.stacks])  # (c, dim)
+        # Flat indices of u_{c,d}^e into the (c, dim, deg + 1) power table, per monomial.
+        k = self.deg + 1
+        self.pidx = [(np.arange(nc)[:, None] * self.dim * k + d * k + st0.exps[:, d][None, :]).ravel()
+                     for d in range(self.dim)]
+        self.m = [st.m for st in self.stacks]
+        self.p = st0.p
+        self.z = [np.empty(st.m + st.p) for st in self.stacks]
+        self.w_exp = [st.w_exp for st in self.stacks]
+        self.w_t = [st.w_t for st in self.stacks]
+        self.ones = np.ones((nc, 1))
+        self.pw = np.ones((nc, self.dim, k))
+
+    def __call__(self, q: tuple[float, ...]) -> tuple[np.ndarray, np.ndarray]:
+        x, y, z, fl, a, r = q
+        ca, sa, cr, sr = math.cos(a), math.sin(a), math.cos(r), math.sin(r)
+        zc = self.zc
+        nf, dim, nc = self.nf, self.dim, len(zc)
+        s = np.empty((nc, dim))
+        s[:, 0] = x + zc * (ca * sr)
+        s[:, 1] = z + zc * (ca * cr - 1.0)
+        s[:, 2], s[:, 3], s[:, 4] = fl, a, r
+        u = (s - self.centre) * self.inv
+        feat = np.hstack([u * u, u, self.ones])
+        pw = self.pw
+        pw[:, :, 1:] = u[:, :, None]
+        np.cumprod(pw[:, :, 1:], axis=2, out=pw[:, :, 1:])
+        flat = pw.ravel()
+        mono = flat[self.pidx[0]]
+        for idx in self.pidx[1:]:
+            mono *= flat[idx]
+        mono = mono.reshape(nc, -1)
+        t = np.empty((nc, nf * (2 + dim)))
+        for c in range(nc):
+            zz, m = self.z[c], self.m[c]
+            np.dot(self.w_exp[c], feat[c], out=zz[:m])
+            np.maximum(zz[:m], -60.0, out=zz[:m])
+            np.exp(zz[:m], out=zz[:m])
+            zz[m:] = mono[c]
+            np.dot(self.w_t[c], zz, out=t[c])
+        val = t[:, :nf]
+        grad = t[:, 2 * nf:].reshape(nc, dim, nf) - (self.tt * u)[:, :, None] * t[:, None, nf:2 * nf]  # (c, dim, f)
+        d = val[:, 2] - (y - zc * sa)
+        touch = d > 0.0
+        if not touch.any():
+            return np.zeros(6), np.zeros((6, 6))
+        dd = np.where(touch, d, 1.0)
+        lr = np.log(dd * (1.0 / D_REF))
+        fy = np.where(touch, np.exp(val[:, 0] + val[:, 1] * lr), 0.0)
+        dfy_dd = fy * val[:, 1] / dd
+        dfs = fy[:, None] * (grad[:, :, 0] + lr[:, None] * grad[:, :, 1]) + dfy_dd[:, None] * grad[:, :, 2]  # (c, dim)
+        # ds/dq and dC_y/dq (c, dim, 6): the nonzero entries.
+        ds = np.zeros((nc, dim, 6))
+        ds[:, 0, 0] = 1.0
+        ds[:, 0, 4] = -zc * (sa * sr)
+        ds[:, 0, 5] = zc * (ca * cr)
+        ds[:, 1, 2] = 1.0
+        ds[:, 1, 4] = -zc * (sa * cr)
+        ds[:, 1, 5] = -zc * (ca * sr)
+        ds[:, 2, 3] = ds[:, 3, 4] = ds[:, 4, 5] = 1.0
+        # One batched product: rows [dF/ds; F dg/ds] (c, 7, dim) times ds/dq (c, dim, 6).
+        g = np.empty((nc, 6))
+        g[:, 0], g[:, 1], g[:, 2:] = val[:, 3], 1.0, val[:, 4:8]
+        a7 = np.zeros((nc, 7, dim))
+        a7[:, 0] = dfs
+        a7[:, 1] = grad[:, :, 3]
+        a7[:, 3:] = grad[:, :, 4:8].transpose(0, 2, 1)
+        a7[:, 1:] *= fy[:, None, None]
+        prod = a7 @ ds  # (c, 7, 6)
+        dfq = prod[:, 0]
+        dfq[:, 1] -= dfy_dd
+        dfq[:, 4] += dfy_dd * zc * ca
+        w = fy @ g
+        jac = g.T @ dfq + prod[:, 1:].sum(axis=0)
+        return w, jac
+
+
 class Surrogate6:
     """The six-DOF Kriging surrogate of one model directory (:func:`load_surrogate6`)."""
 
@@ -262,8 +327,7 @@ class Surrogate6:
         self.names = tuple(condyles)
         self.model_hash, self.content_hash, self.binding_hash = model_hash, content_hash, binding_hash
         self.pose_limits = pose_limits
-        self._hot = [(nm, zc, st, st.centre.tolist(), (1.0 / st.half).tolist(), st.nf,
-                      st.two_theta_ds.tolist()) for nm, (zc, st) in condyles.items()]
+        self._hot = _HotPath(list(condyles.values()))
 
     # -- batches
     def evaluate(self, q: np.ndarray) -> Wrench6Batch:
@@ -278,7 +342,7 @@ class Surrogate6:
         inside = self.domain.contains(q)
         for nm, (zc, st) in self.condyles.items():
             s, cy = condyle_inputs(q, zc)
-            val, grad = st(s)  # (n, f), (n, f, 4)
+            val, grad = st(s)  # (n, f), (n, f, dim)
             logf, nn, ymax = val[:, 0], val[:, 1], val[:, 2]
             d = ymax - cy
             touch = d > 0
@@ -292,7 +356,7 @@ class Surrogate6:
             dfy_ds = fy[:, None] * (grad[:, 0] + lr[:, None] * grad[:, 1]) + dfy_dd[:, None] * grad[:, 2]
             dfy_dq = np.einsum("nk,nkj->nj", dfy_ds, ds) - dfy_dd[:, None] * dcy
             g = np.stack([val[:, 3], np.ones(n), val[:, 4], val[:, 5], val[:, 6], val[:, 7]], axis=1)  # (n, 6)
-            dg_ds = np.zeros((n, 6, 4))
+            dg_ds = np.zeros((n, 6, grad.shape[2]))
             dg_ds[:, [0, 2, 3, 4, 5]] = grad[:, 3:8]
             w = g * fy[:, None]
             regions[nm] = w
@@ -303,49 +367,9 @@ class Surrogate6:
 
     # -- one pose (the dynamics' hot path)
     def wrench6(self, q: tuple[float, ...]) -> tuple[np.ndarray, np.ndarray]:
-        """Wrench (6,) and its Jacobian (6, 6) at one pose: :meth:`evaluate` in scalar form."""
-        x, y, z, fl, a, r = q
-        ca, sa, cr, sr = math.cos(a), math.sin(a), math.cos(r), math.sin(r)
-        w = [0.0] * 6
-        jac = np.zeros((6, 6))
-        for _, zc, st, c, inv, nf, tt in self._hot:
-            s0 = x + zc * ca * sr
-            s1 = z + zc * (ca * cr - 1.0)
-            u = [(s0 - c[0]) * inv[0], (s1 - c[1]) * inv[1], (fl - c[2]) * inv[2], (r - c[3]) * inv[3]]
-            t = st.single(u).tolist()
-            logf, n, ymax = t[0], t[1], t[2]
-            d = ymax - (y - zc * sa)
-            if d <= 0.0:
-                continue
-            lr = math.log(d / D_REF)
-            fy = math.exp(logf + n * lr)
-            dfy_dd = n * fy / d
-            # Gradients d field / ds_k: t[(2 + k) nf + f] - tt_k u_k S0_f.
-            gr = [[t[(2 + k) * nf + f] - tt[k] * u[k] * t[nf + f] for k in range(4)] for f in range(nf)]
-            dfs = [fy * (gr[0][k] + lr * gr[1][k]) + dfy_dd * gr[2][k] for k in range(4)]
-            # ds/dq (only the nonzero entries), dC_y/dq.
-            d0a, d0r = -zc * sa * sr, zc * ca * cr
-            d1a, d1r = -zc * sa * cr, -zc * ca * sr
-            dfq = [dfs[0], -dfy_dd, dfs[1], dfs[2], dfs[0] * d0a + dfs[1] * d1a + dfy_dd * zc * ca,
-                   dfs[0] * d0r + dfs[1] * d1r + dfs[3]]
-            g = (t[3], 1.0, t[4], t[5], t[6], t[7])
-            grow = (gr[3], None, gr[4], gr[5], gr[6], gr[7])
-            for i in range(6):
-                gi = g[i]
-                w[i] += gi * fy
-                row = jac[i]
-                gq = grow[i]
-                if gq is None:
-                    for j in range(6):
-                        row[j] += dfq[j]
-                    continue
-                row[0] += gi * dfq[0] + fy * gq[0]
-                row[1] += gi * dfq[1]
-                row[2] += gi * dfq[2] + fy * gq[1]
-                row[3] += gi * dfq[3] + fy * gq[2]
-                row[4] += gi * dfq[4] + fy * (gq[0] * d0a + gq[1] * d1a)
-                row[5] += gi * dfq[5] + fy * (gq[0] * d0r + gq[1] * d1r + gq[3])
-        return np.array(w), jac
+        """Wrench (6,) and its Jacobian (6, 6) at one pose: :meth:`evaluate`'s formulas on
+        small arrays over the condyles (no batch bookkeeping)."""
+        return self._hot(q)
 
     def static_y6(self, q: tuple[float, ...], load: float) -> float:
         """y_t (m) at which the condyles together carry ``load`` (N) at the rest of pose q.
@@ -402,17 +426,21 @@ def region_centres(cfg: Config) -> dict[str, float]:
     return {nm: 0.5e-3 * (r.z_mm[0] + r.z_mm[1]) for nm, r in cfg.contact.regions.items()}
 
 
-def design6(cfg: Config) -> np.ndarray:
-    """Latin hypercube over (x_t, z_t, flexion, rotation) at adduction 0: poses (points, 6)
-    with y_t 0 (each analysis finds its own)."""
-    s = cfg.surrogate6
+def box_points(cfg: Config, n: int, seed: int, kind: str = "lhs") -> np.ndarray:
+    """n poses (n, 6) filling the design box over :data:`BOX_NAMES` (y_t 0: each analysis
+    finds its own): a Latin hypercube (``lhs``) or a scrambled Halton sequence (``halton``)."""
     lo, hi = pose_box(cfg)
-    keep = [0, 1, 2, 4]  # x_t, z_t, flexion, rotation of the box
-    lhs = qmc.LatinHypercube(d=4, rng=np.random.default_rng(s.seed), optimization="random-cd")
-    unit = qmc.scale(lhs.random(s.points), lo[keep], hi[keep])
-    q = np.zeros((s.points, 6))
-    q[:, [0, 2, 3, 5]] = unit
+    rng = np.random.default_rng(seed)
+    gen = (qmc.LatinHypercube(d=5, rng=rng, optimization="random-cd") if kind == "lhs"
+           else qmc.Halton(d=5, scramble=True, rng=rng))
+    q = np.zeros((n, 6))
+    q[:, list(BOX_COORDS)] = qmc.scale(gen.random(n), lo, hi)
     return q
+
+
+def design6(cfg: Config) -> np.ndarray:
+    """The Latin hypercube design: ``surrogate6.points`` poses (points, 6)."""
+    return box_points(cfg, cfg.surrogate6.points, cfg.surrogate6.seed)
 
 
 def _tasks(q: np.ndarray, regions: list[str], loads: tuple[float, ...]) -> list[Task]:
@@ -436,7 +464,7 @@ def holdout_design6(cfg: Config) -> tuple[np.ndarray, list[Task]]:
 
 
 def _condyle_values(q: np.ndarray, results: list[Result], zc: float) -> tuple[np.ndarray, dict, list, int]:
-    """Per design point of one condyle: inputs s (k, 4), field values, failures, EF rows."""
+    """Per design point of one condyle: inputs s (k, 5), field values, failures, EF rows."""
     s_list, vals, failed, rows = [], {f: [] for f in FIELDS6}, [], 0
     for i, (p, res) in enumerate(zip(q, results, strict=True)):
         if res.error:
@@ -459,7 +487,7 @@ def _condyle_values(q: np.ndarray, results: list[Result], zc: float) -> tuple[np
 
 
 def _input_box(cfg: Config, zc: float) -> tuple[np.ndarray, np.ndarray]:
-    """Centre and half-width (4,) of a condyle's inputs over the pose box (corners and a grid
+    """Centre and half-width (5,) of a condyle's inputs over the pose box (corners and a grid
     of adduction and rotation, as C_x and C_z are not monotonic in them)."""
     lo, hi = pose_box(cfg)
     g = np.linspace(0.0, 1.0, 21)
@@ -476,25 +504,41 @@ def _input_box(cfg: Config, zc: float) -> tuple[np.ndarray, np.ndarray]:
     return 0.5 * (smin + smax), 0.5 * (smax - smin)
 
 
-def fit_condyles(cfg: Config, q: np.ndarray, results: dict[str, list[Result]]) -> dict[str, Any]:
-    """Kriging fields per condyle from the design's results."""
+def fit_condyle(cfg: Config, nm: str, q: np.ndarray, results: list[Result],
+                theta: np.ndarray | None = None) -> dict[str, Any]:
+    """One condyle's Kriging fields from its design poses q (k, 6) and their results: length
+    scales by maximum likelihood, or ``theta`` as given (the adaptive design between refits)."""
     opts = cfg.surrogate6.kriging.options()
-    out = {}
-    for nm, zc in region_centres(cfg).items():
-        s, vals, failed, rows = _condyle_values(q, results[nm], zc)
-        terms = len(monomial_exponents(opts.trend_degree, 4))
-        if len(s) <= terms:
-            raise SurrogateError(f"condyle '{nm}': only {len(s)} of {len(q)} design points gave a Hertz fit, "
-                                 f"the Kriging trend needs more than {terms}; first failure: "
-                                 f"{failed[0]['reason'] if failed else '?'}")
-        centre, half = _input_box(cfg, zc)
-        u = (s - centre) / half
-        with single_threaded_blas():
+    zc = region_centres(cfg)[nm]
+    s, vals, failed, rows = _condyle_values(q, results, zc)
+    terms = len(monomial_exponents(opts.trend_degree, len(INPUTS6)))
+    if len(s) <= terms:
+        raise SurrogateError(f"condyle '{nm}': only {len(s)} of {len(q)} design points gave a Hertz fit, "
+                             f"the Kriging trend needs more than {terms}; first failure: "
+                             f"{failed[0]['reason'] if failed else '?'}")
+    centre, half = _input_box(cfg, zc)
+    u = (s - centre) / half
+    with single_threaded_blas():
+        if theta is None:
             models = Kriging.fit_shared(u, [vals[f] for f in FIELDS6], opts)
-        fy_max = max(float(np.max(np.array(r.rows)[:, 3])) for r in results[nm] if not r.error)
-        out[nm] = {"z_c": zc, "models": models, "centre": centre, "half": half, "values": vals, "inputs": s,
-                   "failed": failed, "rows": rows, "fy_max": fy_max}
-    return out
+        else:
+            models = []
+            for f in FIELDS6:
+                k = Kriging(opts, len(INPUTS6))
+                k._prepare(u, vals[f])
+                k._finish(np.log(theta), math.nan)
+                models.append(k)
+    fy_max = max(float(np.max(np.array(r.rows)[:, 3])) for r in results if not r.error)
+    ok = [i for i, r in enumerate(results) if not r.error]
+    return {"z_c": zc, "models": models, "centre": centre, "half": half, "values": vals, "inputs": s,
+            "failed": failed, "rows": rows, "fy_max": fy_max, "design": q,
+            "fit_rows": [np.array(results[i].rows) for i in ok if not any(f["point"] == i for f in failed)],
+            "fit_poses": np.array([q[i] for i in ok if not any(f["point"] == i for f in failed)])}
+
+
+def fit_condyles(cfg: Config, q: np.ndarray, results: dict[str, list[Result]]) -> dict[str, Any]:
+    """Kriging fields per condyle from one design's results."""
+    return {nm: fit_condyle(cfg, nm, q, results[nm]) for nm in region_centres(cfg)}
 
 
 def surrogate_from_fits(cfg: Config, fits: dict[str, Any]) -> Surrogate6:
@@ -552,41 +596,62 @@ def build_surrogate6(cfg: Config, out: Path, *, rebuild: bool = False, progress:
                     in_process=in_process, log=log)
     regions = list(cfg.contact.regions)
     t0, cpu0 = time.perf_counter(), time.process_time()
-    q = design6(cfg)
-    tasks = _tasks(q, regions, s.loads_n)
+    extra: dict[str, Any] = {}
+    hq, htasks = holdout_design6(cfg) if s.holdout_poses else (np.zeros((0, 6)), [])
+    hres: list[Result] = []
     with engine:
         if journal.records:
             log(f"resuming: {len(journal.records)} analyses recorded in {journal.path}")
-        log(f"design: {len(q)} poses x {len(regions)} condyles x {len(s.loads_n)} loads = "
-            f"{len(tasks) * len(s.loads_n)} static analyses on {engine.workers} "
-            f"{'processes' if not engine.in_process else 'process (in this one)'}")
-        with progress_bar(len(tasks), "static analyses", progress) as bar:
-            results = engine.run(tasks, bar)
-        t_doe = time.perf_counter() - t0
-        hq, htasks = holdout_design6(cfg) if s.holdout_poses else (np.zeros((0, 6)), [])
-        hres: list[Result] = []
-        if htasks:
-            log(f"hold-out: {s.holdout_poses} random poses, {len(htasks)} analyses")
-            with progress_bar(len(htasks), "hold-out", progress) as bar:
-                hres = engine.run(htasks, bar)
+        if s.design == "lhs":
+            q = design6(cfg)
+            loads = s.loads_n
+            tasks = _tasks(q, regions, loads)
+            log(f"design: {len(q)} poses x {len(regions)} condyles x {len(loads)} loads = "
+                f"{len(tasks) * len(loads)} static analyses on {engine.workers} "
+                f"{'processes' if not engine.in_process else 'process (in this one)'}")
+            with progress_bar(len(tasks), "static analyses", progress) as bar:
+                results = engine.run(tasks, bar)
+            t_doe = time.perf_counter() - t0
+            if htasks:
+                log(f"hold-out: {s.holdout_poses} random poses, {len(htasks)} analyses")
+                with progress_bar(len(htasks), "hold-out", progress) as bar:
+                    hres = engine.run(htasks, bar)
+            per = {nm: [r for t, r in zip(tasks, results, strict=True) if t.region == nm] for nm in regions}
+            t1 = time.perf_counter()
+            fits = fit_condyles(cfg, q, per)
+            t_fit = time.perf_counter() - t1
+        else:
+            from .adaptive6 import run_adaptive6
+
+            ad = run_adaptive6(cfg, engine, htasks, log=log)
+            fits, hres, loads = ad.fits, ad.holdout_results, s.adaptive.loads_n
+            tasks = [t for nm in regions for t in _tasks(fits[nm]["design"], [nm], loads)]
+            results = [ad.results[t.key] for t in tasks]
+            t_doe, t_fit = time.perf_counter() - t0, ad.fit_s
+            extra.update(learning_curve=ad.curve, learning_curve_condyles=ad.curves, adaptive=ad.summary)
+            if s.adaptive.compare_lhs:
+                from .adaptive6 import compare_lhs6
+
+                extra["learning_curve_lhs"], extra["comparison_analyses"] = compare_lhs6(
+                    cfg, engine, [n for n, _ in ad.curve], htasks, hres, log)
+            q = np.vstack([fits[nm]["design"] for nm in regions])
         engine_report = engine.describe()
-    per = {nm: [r for t, r in zip(tasks, results, strict=True) if t.region == nm] for nm in regions}
-    t1 = time.perf_counter()
-    fits = fit_condyles(cfg, q, per)
-    t_fit = time.perf_counter() - t1
     sur = surrogate_from_fits(cfg, fits)
     holdout = holdout_errors6(hq, htasks, hres, sur) if htasks else {}
     computed = sum(len(t.loads) for t, r in zip(tasks, results, strict=True) if not r.resumed)
     resumed = sum(len(t.loads) for t, r in zip(tasks, results, strict=True) if r.resumed)
+    curve = extra.get("learning_curve")
+    if curve is not None and holdout:
+        curve[-1] = [curve[-1][0], holdout["fy_rel_rms_max"]]  # the final model's (after its last refit)
     report: dict[str, Any] = {
         "dof": 6,
-        "design": "lhs",
+        "design": s.design,
         "static_analyses": computed,
         "resumed_analyses": resumed,
         "design_analyses": computed + resumed,
         "holdout_analyses": len(htasks),
         "design_points": len(q),
-        "loads_per_point": len(s.loads_n),
+        "loads_per_point": len(loads),
         "condyles": {nm: {"z_c_m": f["z_c"], "fitted_points": len(f["inputs"]), "failed_fits": f["failed"],
                           "fy_max": f["fy_max"], "theta": f["models"][0].theta.tolist(),
                           "n_range": [float(f["values"]["n"].min()), float(f["values"]["n"].max())]}
@@ -600,7 +665,13 @@ def build_surrogate6(cfg: Config, out: Path, *, rebuild: bool = False, progress:
         "holdout": holdout,
         "domain": {"lo": list(sur.domain.lo), "hi": list(sur.domain.hi), "names": list(BOX_NAMES),
                    "fy_max": sur.domain.fy_max},
+        **extra,
     }
+    if s.design == "adaptive":
+        from .adaptive import write_learning_curve
+
+        report["learning_curve_files"] = write_learning_curve(out, {**report, "adaptive": {
+            "tolerance_fy_rel": s.adaptive.tolerance_fy_rel, "max_analyses": s.adaptive.max_analyses}})
     meta = {
         "dof": 6,
         "binding": binding,
@@ -609,6 +680,7 @@ def build_surrogate6(cfg: Config, out: Path, *, rebuild: bool = False, progress:
         "domain": {"lo": list(sur.domain.lo), "hi": list(sur.domain.hi), "fy_max": sur.domain.fy_max},
         "condyles": {nm: {"z_c": f["z_c"], "centre": f["centre"].tolist(), "half": f["half"].tolist()}
                      for nm, f in fits.items()},
+        "regions": list(fits),  # the configuration's order (model.json's keys are sorted)
         "fields": list(FIELDS6),
         "inputs": list(INPUTS6),
         "report": report,
@@ -616,7 +688,8 @@ def build_surrogate6(cfg: Config, out: Path, *, rebuild: bool = False, progress:
     }
     fams = {"kriging": {f"{nm}.{name}": m for nm, f in fits.items() for name, m in zip(FIELDS6, f["models"],
                                                                                      strict=True)}}
-    samples = {"design": q, **{f"{nm}.inputs": f["inputs"] for nm, f in fits.items()},
+    samples = {**{f"{nm}.design": f["design"] for nm, f in fits.items()},
+               **{f"{nm}.inputs": f["inputs"] for nm, f in fits.items()},
                **{f"{nm}.field.{k}": v for nm, f in fits.items() for k, v in f["values"].items()}}
     save_model(out, meta, fams, samples)
     return {**report, "reused": False, "model_dir": str(out)}
@@ -646,7 +719,8 @@ def load_surrogate6(model_dir: str | Path, cfg: Config | None = None) -> Surroga
         domain = Domain6(tuple(map(float, dom["lo"])), tuple(map(float, dom["hi"])),
                          {str(n): float(v) for n, v in dom["fy_max"].items()})
         condyles = {}
-        for nm, c in meta["condyles"].items():
+        for nm in meta["regions"]:
+            c = meta["condyles"][nm]
             models = []
             for name in FIELDS6:
                 pre = f"{nm}.{name}."
