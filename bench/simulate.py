@@ -15,6 +15,12 @@ making and writing the scene, ``ef_bag_mb`` the bag's size.
 Six DOF: ``ef6_cpu_s`` (median CPU of the knee-simulator cycle in six DOF with the EF),
 ``ef6_cpu_ratio`` (against ``ef_cpu_s`` of the same run), ``ef6_force_evaluations``, the
 solver's steps, and ``ef6_medial_share_stance``.
+
+Six-DOF surrogate (``--model6 DIR`` reuses a model of ``build-surrogate --dof 6``; else one is
+built): ``kriging6_speedup`` (median EF 3D-cycle CPU over median Kriging 3D-cycle CPU, runs
+interleaved), ``kriging6_wrench6_us`` (one evaluation with its Jacobian), and ``kriging6_rms`` /
+``kriging6_max`` against the EF cycle (the compare keys). ``--only-six-dof-surrogate`` runs
+just that part.
 """
 
 from __future__ import annotations
@@ -85,11 +91,66 @@ def six_dof(cfg, gait, n: int, ef_cpu_s: float) -> dict:
             "ef6_runs": n}
 
 
+def six_dof_surrogate(cfg, gait, n: int, model6: Path | None, tmp: Path) -> dict:
+    """The 3D cycle on the six-DOF Kriging surrogate against the same cycle on the EF, side by
+    side: the median CPU of each (``ef6`` runs interleaved with ``kriging6`` runs), the speed-up,
+    the per-evaluation cost of ``wrench6`` (median of timed blocks), and the compare keys."""
+    import dataclasses
+
+    from knee_contact.backends import insert_width
+    from knee_contact.compare import compare_records
+    from knee_contact.surrogate.six import build_surrogate6
+
+    cfg6 = dataclasses.replace(cfg, dynamics=dataclasses.replace(cfg.dynamics, dof=6))
+    model6 = model6 or tmp / "model6"
+    rep = build_surrogate6(cfg6, model6, progress=False)
+    ef = make_backend(cfg6, "ef")
+    sur = make_backend(cfg6, "kriging", model6)
+    w = insert_width(cfg6)
+    ef_cpu, sur_cpu = [], []
+    for _ in range(n):
+        te = simulate(ef, gait, cfg6.dynamics, w)
+        ef_cpu.append(te.info["cpu_s"])
+        for _ in range(3):
+            ts = simulate(sur, gait, cfg6.dynamics, w)
+            sur_cpu.append(ts.info["cpu_s"])
+    q = (-1e-3, float(ts.y[500]), float(ts.z_t[500]), float(ts.z_r[500]), float(ts.adduction[500]),
+         float(ts.rotation[500]))
+    blocks = []
+    for _ in range(9):
+        c0 = time.process_time()
+        for _ in range(500):
+            sur.wrench6(q)
+        blocks.append((time.process_time() - c0) / 500)
+    cmp = compare_records(te, ts)
+    return {"kriging6_cpu_s": statistics.median(sur_cpu), "kriging6_ef6_cpu_s": statistics.median(ef_cpu),
+            "kriging6_speedup": statistics.median(ef_cpu) / statistics.median(sur_cpu),
+            "kriging6_force_evaluations": ts.info["force_evaluations"],
+            "kriging6_integration_evaluations": ts.info["integration_evaluations"],
+            "kriging6_wrench6_us": statistics.median(blocks) * 1e6,
+            "kriging6_in_domain_fraction": ts.info["in_domain_fraction"],
+            "kriging6_rms": cmp["rms"], "kriging6_max": cmp["max"],
+            "kriging6_medial_share_stance": cmp["medial_share_stance"],
+            "kriging6_model": {"design": rep["design"], "design_analyses": rep["design_analyses"],
+                               "holdout_fy_rel_rms": {k: v["fy_rel_rms"] for k, v in rep["holdout"].items()
+                                                      if isinstance(v, dict)}},
+            "kriging6_runs": len(sur_cpu), "kriging6_ef6_runs": len(ef_cpu)}
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__)
     ap.add_argument("--repeat", type=int, default=11, help="runs of each surrogate (EF: a third, at least 3)")
     ap.add_argument("--model", help="existing surrogate model directory (else built in a temporary one)")
+    ap.add_argument("--model6", help="existing six-DOF model directory (else built, adaptively, in a temporary one)")
+    ap.add_argument("--only-six-dof-surrogate", action="store_true",
+                    help="run only the six-DOF surrogate against the six-DOF EF")
     args = ap.parse_args()
+    if args.only_six_dof_surrogate:
+        with tempfile.TemporaryDirectory() as tmp:
+            out = six_dof_surrogate(load_config(), run_gait(load_config()), max(3, args.repeat // 3),
+                                    Path(args.model6) if args.model6 else None, Path(tmp))
+        print(json.dumps(out, indent=2))
+        return
     cfg = load_config()
     gait = run_gait(cfg)
     with tempfile.TemporaryDirectory() as tmp:
@@ -121,6 +182,8 @@ def main() -> None:
             out[f"{name}_in_domain"] = r.info["in_domain"]
         out["ef_peak_abs_fx"] = float(np.max(np.abs(ef.fx)))
         out.update(six_dof(cfg, gait, max(3, args.repeat // 3), out["ef_cpu_s"]))
+        out.update(six_dof_surrogate(cfg, gait, max(3, args.repeat // 3), Path(args.model6) if args.model6 else None,
+                                     Path(tmp)))
         out["repeat"] = args.repeat
     print(json.dumps(out, indent=2))
 

@@ -97,9 +97,10 @@ surrogate6:
   adduction_range_deg: [-1.0, 1.0]
   rotation_range_deg: [-7.0, 3.0]
   loads_n: [10.0, 680.0, 1350.0, 2020.0]  # per condyle
-  points: 400               # Latin hypercube over (x_t, z_t, flexion, adduction, rotation)
+  points: 400               # design lhs: Latin hypercube over (x_t, z_t, flexion, adduction, rotation)
   seed: 2006
-  design: lhs               # lhs: the Latin hypercube above; adaptive: per condyle, batches (below)
+  design: adaptive          # adaptive: per condyle, batches (below); lhs: `points` poses at once. Adaptive
+                            # by default: an LHS of 400 poses (3200 analyses) gave 3.0/4.1 % hold-out F_y
   adaptive:
     initial_points: 160     # Latin hypercube to start from, per condyle (> the trend's 126 terms)
     batch_points: 40        # points per batch, per condyle

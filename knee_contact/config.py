@@ -410,7 +410,7 @@ class Surrogate6Config:
     loads_n: tuple[float, ...] = (10.0, 680.0, 1350.0, 2020.0)
     points: int = 400
     seed: int = 2006
-    design: Literal["lhs", "adaptive"] = "lhs"
+    design: Literal["lhs", "adaptive"] = "adaptive"
     adaptive: Adaptive6Config = field(default_factory=Adaptive6Config)
     holdout_poses: int = 500
     holdout_seed: int = 8

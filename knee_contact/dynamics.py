@@ -438,16 +438,38 @@ class GaitSimulation6(GaitSimulation):
     def _wrench(self, q: tuple[float, ...]) -> tuple[np.ndarray, np.ndarray]:
         if q != self._key6:
             w, j = self._w6(q)
-            if not np.all(np.isfinite(w)):
+            # One float test for six: a NaN or an infinity makes the sum non-finite.
+            if not math.isfinite(sum(w.tolist())):
                 raise DynamicsError(f"backend {self.backend.name} gave a non-finite load {w.tolist()} at pose {q}")
             self._key6, self._val6 = q, (w, j)
             self.evaluations += 1
         return self._val6
 
-    def generalized(self, t: float, qf) -> tuple[np.ndarray, np.ndarray]:
-        """Generalized forces on the free coordinates (nf,) and their Jacobian (nf, nf) at time t."""
+    def generalized(self, t: float, qf, jacobian: bool = True) -> tuple[np.ndarray, np.ndarray | None]:
+        """Generalized forces on the free coordinates (nf,) and their Jacobian (nf, nf) at time t
+        (None unless ``jacobian``, on the all-free path)."""
         q, fap, axial, tie, _ = self._pose(t, qf)
         w, jw = self._wrench(q)
+        if self.nf == 5:
+            # All five free: the expressions below written out in scalars (the same arithmetic),
+            # as the small-array version costs more than a surrogate's whole evaluation.
+            w0, w1, w2, w3, w4, w5 = w.tolist()
+            sg, cg = math.sin(q[5]), math.cos(q[5])
+            m3 = w3 + axial * (self.z_off - q[2])
+            gen = np.array([w0 + fap - self.k_ap * (q[0] - self.x0), w1 - axial, w2, m3 * cg - w5 * sg,
+                            w4 + tie - self.k_ie * q[5]])
+            if not jacobian:
+                return gen, None
+            jc = jw[:, _FREE5_COLS]
+            jg = np.empty((5, 5))
+            jg[:3] = jc[:3]
+            jg[3] = cg * jc[3] - sg * jc[5]
+            jg[3, 2] -= cg * axial
+            jg[4] = jc[4]
+            jg[0, 0] -= self.k_ap
+            jg[3, 4] -= m3 * sg + w5 * cg
+            jg[4, 4] -= self.k_ie
+            return gen, jg
         axes = joint_axes(q[3], q[4], q[5])
         moment = w[3:] + np.array([axial * (self.z_off - q[2]), 0.0, 0.0])
         # Rows of the full generalized force on (x, y, z, adduction, rotation) and their derivatives.
@@ -466,7 +488,7 @@ class GaitSimulation6(GaitSimulation):
     def rhs(self, t: float, s) -> np.ndarray:
         self.t_last = t
         nf = self.nf
-        g, _ = self.generalized(t, s[:nf])
+        g, _ = self.generalized(t, s[:nf], jacobian=False)
         return np.concatenate([s[nf:], (g - self.damp * s[nf:]) / self.mass])
 
     def jac(self, t: float, s) -> np.ndarray:
@@ -574,6 +596,7 @@ class GaitSimulation6(GaitSimulation):
 
 
 _FREE_ROW = {"x_t": 0, "y_t": 1, "z_t": 2, "adduction": 3, "rotation": 4}
+_FREE5_COLS = np.array([0, 1, 2, 4, 5])  # pose columns of the five free coordinates
 
 
 def _solve_ivp(sim: GaitSimulation, s0: np.ndarray, t_eval: np.ndarray, atol: np.ndarray):

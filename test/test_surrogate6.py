@@ -27,7 +27,8 @@ from knee_contact.surrogate.six import (
 
 # A small design (quadratic trend, 60 poses, ~17 % hold-out error): cheap, and enough for the
 # properties below and a stable 3D cycle.
-SMALL6 = {"surrogate6": {"points": 60, "kriging": {"trend_degree": 2, "starts": 1}, "holdout_poses": 20},
+SMALL6 = {"surrogate6": {"design": "lhs", "points": 60, "kriging": {"trend_degree": 2, "starts": 1},
+                         "holdout_poses": 20},
           "surrogate": {"workers": 1}}
 
 
@@ -241,3 +242,26 @@ def test_cli_builds_and_answers_in_six_dof(cli, small6, tmp_path):
     r = cli("build-surrogate", "--dof", "6", "--out", str(out), "--config", str(f), "--json")
     assert r.code == 0, r.err
     assert r.json()["reused"] is True
+
+
+def test_adaptive_design_spends_its_budget_once_and_resumes(tmp_path):
+    budget = 2 * 3 * (30 + 2 * 8)  # both condyles, 3 loads: the initial 30 poses and two batches of 8
+    cfg = load_config(overrides={"surrogate6": {
+        "design": "adaptive", "kriging": {"trend_degree": 1, "starts": 1}, "holdout_poses": 15,
+        "adaptive": {"initial_points": 30, "batch_points": 8, "max_analyses": budget, "tolerance_fy_rel": 1e-6,
+                     "candidates": 300, "compare_lhs": False}}, "surrogate": {"workers": 1}})
+    out = tmp_path / "m"
+    rep = build_surrogate6(cfg, out, progress=False, in_process=True)
+    assert rep["design"] == "adaptive" and rep["adaptive"]["stopped_by"] == {"medial": "budget", "lateral": "budget"}
+    assert rep["design_analyses"] == budget == rep["static_analyses"]
+    assert rep["adaptive"]["points"] == {"medial": 46, "lateral": 46}
+    curve = json.loads((out / "learning_curve.json").read_text())["adaptive"]
+    assert [n for n, _ in curve] == [180, 228, 276] and (out / "learning_curve.png").stat().st_size > 5000
+    # Each analysis once in the journal; a rebuild from it computes none and chooses the same batches.
+    recs = [json.loads(ln) for ln in (out / "analyses.jsonl").read_text().splitlines()[1:]]
+    keys = [Task.from_record(r).key for r in recs]
+    assert len(keys) == len(set(keys)) == budget // 3 + 2 * 15
+    (out / "model.json").unlink()
+    again = build_surrogate6(cfg, out, progress=False, in_process=True)
+    assert again["static_analyses"] == 0 and again["resumed_analyses"] == budget
+    assert again["holdout"]["fy_rel_rms_max"] == pytest.approx(rep["holdout"]["fy_rel_rms_max"], rel=1e-12)
