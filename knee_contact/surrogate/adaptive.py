@@ -201,7 +201,8 @@ def compare_lhs(cfg: Config, engine: Engine, sizes: list[int], per: int, holdout
     return out, sum(len(t.loads) for t in tasks)
 
 
-def write_learning_curve(out: Path, report: dict[str, Any]) -> dict[str, str]:
+def write_learning_curve(out: Path, report: dict[str, Any],
+                         quantity: str = "Kriging hold-out F_y relative RMS") -> dict[str, str]:
     """learning_curve.json and learning_curve.png: hold-out F_y error against analyses."""
     import matplotlib
 
@@ -210,7 +211,7 @@ def write_learning_curve(out: Path, report: dict[str, Any]) -> dict[str, str]:
 
     ad = report.get("learning_curve", [])
     lhs = report.get("learning_curve_lhs", [])
-    data = {"quantity": "Kriging hold-out F_y relative RMS", "adaptive": ad, "lhs": lhs,
+    data = {"quantity": quantity, "adaptive": ad, "lhs": lhs,
             "tolerance_fy_rel": report["adaptive"]["tolerance_fy_rel"],
             "max_analyses": report["adaptive"]["max_analyses"], "loads_per_point": report["loads_per_point"]}
     (out / "learning_curve.json").write_text(json.dumps(data, indent=2))
@@ -221,7 +222,7 @@ def write_learning_curve(out: Path, report: dict[str, Any]) -> dict[str, str]:
         ax.semilogy(*zip(*lhs, strict=True), "s--", label="plain Latin hypercube")
     ax.axhline(data["tolerance_fy_rel"], color="grey", lw=0.8, ls=":", label="tolerance")
     ax.set_xlabel("static analyses")
-    ax.set_ylabel("hold-out F_y relative RMS (Kriging)")
+    ax.set_ylabel(quantity.replace("Kriging hold-out ", "hold-out ") + " (Kriging)")
     ax.legend()
     ax.grid(True, which="both", alpha=0.3)
     fig.tight_layout()

@@ -670,8 +670,8 @@ def build_surrogate6(cfg: Config, out: Path, *, rebuild: bool = False, progress:
     if s.design == "adaptive":
         from .adaptive import write_learning_curve
 
-        report["learning_curve_files"] = write_learning_curve(out, {**report, "adaptive": {
-            "tolerance_fy_rel": s.adaptive.tolerance_fy_rel, "max_analyses": s.adaptive.max_analyses}})
+        report["learning_curve_files"] = write_learning_curve(
+            out, report, "Kriging hold-out F_y relative RMS, the worse condyle")
     meta = {
         "dof": 6,
         "binding": binding,
