@@ -8,7 +8,8 @@ The bundle holds the backend name, the server's effective configuration and its 
 binding (:meth:`Config.model_binding`: what determines the model, mesh files by their
 bytes) as JSON, the binding's hash, and the model's files:
 
-- a surrogate: ``model.json`` and every file it lists (both families' arrays, the samples);
+- a surrogate: ``model.json`` and every file it lists (both families' arrays, the samples;
+  a six-DOF model's Kriging arrays and samples, its binding then over ``surrogate6``);
 - the EF model: the user's mesh files, if any (the built-in implant is the configuration).
 
 :func:`verify` recomputes every SHA-256, :func:`build_backend` also refuses a bundle made
@@ -25,7 +26,7 @@ import tempfile
 from dataclasses import dataclass
 from pathlib import Path
 
-from .config import MODEL_SECTIONS, Config, check_model_binding, load_config
+from .config import MODEL_SECTIONS, MODEL_SECTIONS6, Config, check_model_binding, load_config
 from .errors import KneeContactError
 
 MESH_KEYS = ("femoral_mesh", "tibial_mesh")
@@ -60,9 +61,12 @@ def _sha(data: bytes) -> str:
     return hashlib.sha256(data).hexdigest()
 
 
-def determining_sections(backend: str) -> tuple[str, ...]:
-    """Configuration sections that determine a backend's answers."""
-    return ("geometry", "contact") if backend == "ef" else MODEL_SECTIONS
+def determining_sections(backend: str, dof: int = 3) -> tuple[str, ...]:
+    """Configuration sections that determine a backend's answers (``dof`` 6: a six-DOF
+    surrogate, whose design section is ``surrogate6``)."""
+    if backend == "ef":
+        return ("geometry", "contact")
+    return MODEL_SECTIONS6 if dof == 6 else MODEL_SECTIONS
 
 
 def digest(backend: str, config_json: str, config_hash: str, files: tuple[ModelFile, ...]) -> str:
@@ -80,6 +84,7 @@ def digest(backend: str, config_json: str, config_hash: str, files: tuple[ModelF
 def make_bundle(cfg: Config, backend: str, model_dir: str | Path | None = None) -> ModelBundle:
     """The bundle of what a contact node serving ``backend`` with ``cfg`` answers from."""
     files: list[ModelFile] = []
+    dof = 3
     if backend == "ef":
         for key in MESH_KEYS:
             p = getattr(cfg.geometry, key)
@@ -94,6 +99,7 @@ def make_bundle(cfg: Config, backend: str, model_dir: str | Path | None = None) 
             raise ModelBundleError(f"backend '{backend}' needs a surrogate model directory")
         model_dir = Path(model_dir)
         meta = read_metadata(model_dir)
+        dof = 6 if meta.get("dof") == 6 else 3
         if backend not in meta["files"]:
             raise ModelBundleError(f"model.json in '{model_dir}' lists no '{backend}' file")
         # Every file model.json lists: load_surrogate checks them all against it.
@@ -101,7 +107,7 @@ def make_bundle(cfg: Config, backend: str, model_dir: str | Path | None = None) 
         for name in names:
             data = (model_dir / name).read_bytes()
             files.append(ModelFile(name, data, _sha(data)))
-    binding = cfg.model_binding(determining_sections(backend))
+    binding = cfg.model_binding(determining_sections(backend, dof))
     # Key order kept: the EF sums its regions in that order.
     cfg_json = json.dumps({"config": cfg.to_dict(), "binding": binding})
     ft = tuple(files)
@@ -133,7 +139,8 @@ def build_backend(b: ModelBundle, cfg: Config, workdir: str | Path | None = None
 
     The model is built from the bundle's bytes alone (files written to ``workdir``, a
     temporary directory by default), never from the client's files. Returns a dynamics
-    backend (:class:`~knee_contact.dynamics.EFBackend` or ``SurrogateBackend``).
+    backend (:class:`~knee_contact.dynamics.EFBackend`, ``SurrogateBackend``, or
+    ``SurrogateBackend6`` for a six-DOF model).
     """
     from .backends import make_backend
 

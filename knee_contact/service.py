@@ -55,6 +55,8 @@ class LoadService:
         self.error = ""
         self.model = None
         self.surrogate = None
+        self.surrogate6 = None  # a six-DOF model (Surrogate6): ComputeWrench, and the plane for ComputeLoads
+        self._parts6: list = []  # its regions, each as a one-region Surrogate6 (per-region Jacobians)
         self.description = ""
         try:
             if backend == "ef":
@@ -65,15 +67,35 @@ class LoadService:
             elif backend in ("kriging", "polyfourier"):
                 if not model_dir:
                     raise KneeContactError(f"backend '{backend}' needs the model_dir parameter")
-                from .surrogate import load_surrogate
+                from .surrogate.six import model_dof
 
-                self.surrogate = load_surrogate(model_dir, backend, cfg)
-                self.description = (f"{backend} surrogate from {model_dir} (sha256 {self.surrogate.model_hash[:12]}, "
-                                    f"built for configuration {self.surrogate.binding_hash[:12]})")
+                if model_dof(model_dir) == 6:
+                    self._load_surrogate6(backend, model_dir)
+                else:
+                    from .surrogate import load_surrogate
+
+                    self.surrogate = load_surrogate(model_dir, backend, cfg)
+                    self.description = (f"{backend} surrogate from {model_dir} (sha256 "
+                                        f"{self.surrogate.model_hash[:12]}, built for configuration "
+                                        f"{self.surrogate.binding_hash[:12]})")
             else:
                 raise KneeContactError(f"unknown backend '{backend}': expected one of {', '.join(BACKENDS)}")
         except KneeContactError as e:
             self.error = str(e)
+
+    def _load_surrogate6(self, backend: str, model_dir: str | Path) -> None:
+        from .surrogate.six import Surrogate6, load_surrogate6
+
+        if backend != "kriging":
+            raise KneeContactError(f"backend '{backend}': the six-DOF model in '{model_dir}' has the kriging "
+                                   "family only (backend kriging)")
+        s = self.surrogate6 = load_surrogate6(model_dir, self.cfg)
+        # Surrogate6 sums its regions' wrenches and Jacobians one after the other from zero,
+        # so one-region surrogates give each region's Jacobian, and their sum in the same
+        # order is the whole model's answer to the bit (tested), at the cost of one evaluation.
+        self._parts6 = [Surrogate6(s.domain, {nm: s.condyles[nm]}) for nm in s.names]
+        self.description = (f"six-DOF kriging surrogate from {model_dir} (sha256 {s.model_hash[:12]}, built for "
+                            f"configuration {s.binding_hash[:12]})")
 
     @property
     def ok(self) -> bool:
@@ -114,6 +136,11 @@ class LoadService:
         for (name, (lo, hi), unit), v in zip(self._limits, (x, y, z), strict=True):
             if not (lo <= v <= hi):  # NaN fails this too
                 return _pose_problem(name, 0, v, lo, hi, unit), (), False
+        if self.surrogate6 is not None:
+            why, w, j, inside = self._six_one((x, y, 0.0, z, 0.0, 0.0))
+            if why:
+                return why, (), False
+            return "", (w[0], w[1], w[5], j[0, 0], j[0, 1], j[1, 0], j[1, 1]), inside
         if self.surrogate is not None:
             vals = self.surrogate.force(x, y, z)  # OUTPUTS' order
             if not all(map(math.isfinite, vals)):
@@ -132,6 +159,8 @@ class LoadService:
         problem = self.check(x, y, z)
         if problem:
             return Answer(False, problem)
+        if self.surrogate6 is not None:
+            return self._compute_plane6(x, y, z)
         if self.surrogate is not None and len(x) == 1:
             # One pose: the scalar path (same formulas, ~10x faster).
             why, vals, inside = self.one(float(x[0]), float(y[0]), float(z[0]))
@@ -166,17 +195,21 @@ class LoadService:
         """Wrenches at N six-coordinate poses (:data:`knee_contact.pose.POSE6`, SI units): the
         arrays of :data:`OUTPUTS6`, shaped (N, *shape); ``jacobian`` False leaves out the
         Jacobians, ``regions`` False the per-region arrays, whose order is
-        ``Answer.region_names``. Only the EF backend has
-        six-DOF loads; a surrogate's answer is success false."""
+        ``Answer.region_names``. The EF backend and a six-DOF surrogate have six-DOF loads
+        (the surrogate's contact areas, pressures, penetrations and centres of pressure are
+        NaN: it has none); a planar surrogate's answer is success false."""
         if self.error:
             return Answer(False, self.error)
-        if self.model is None:
+        if self.model is None and self.surrogate6 is None:
             return Answer(False, f"backend '{self.backend_name}' is planar (x_t, y_t, z_r): ask ComputeLoads "
-                                 f"({self.cfg.ros.service}); six-DOF loads need the EF backend")
+                                 f"({self.cfg.ros.service}); six-DOF loads need the EF backend or a six-DOF "
+                                 "surrogate (build-surrogate --dof 6)")
         q = [np.asarray(a, dtype=float).ravel() for a in (x_t, y_t, z_t, flexion, adduction, rotation)]
         problem = self.check6(q)
         if problem:
             return Answer(False, problem)
+        if self.surrogate6 is not None:
+            return self._compute6_surrogate(q, jacobian, regions)
         n = len(q[0])
         names = tuple(self.model.grid.names)
         r = len(names)
@@ -205,3 +238,85 @@ class LoadService:
                 if jacobian:
                     out["region_jacobian"][i, k] = rw.jacobian
         return Answer(True, "", out, np.ones(n, bool), names if regions else ())
+
+    # ------------------------------------------------------------------ six-DOF surrogate
+    def _six_one(self, pose: tuple[float, ...]) -> tuple[str, np.ndarray, np.ndarray, bool]:
+        """One pose of the six-DOF surrogate in its scalar form (:meth:`Surrogate6.wrench6`, as
+        the in-process dynamics evaluate it): (why refused or '', wrench (6,), Jacobian (6, 6),
+        in_domain)."""
+        why, rw, rj, inside = self._six_regions_one(pose)
+        if why:
+            return why, rw, rj, False
+        return "", _sum_regions(rw[0]), _sum_regions(rj[0]), bool(inside[0])
+
+    def _six_regions_one(self, pose: tuple[float, ...]):
+        """Per-region wrenches (1, R, 6), Jacobians (1, R, 6, 6) and in_domain (1,) at one pose."""
+        try:
+            parts = [p.wrench6(pose) for p in self._parts6]
+        except (OverflowError, ValueError):  # math.exp of a load far outside the fitted domain
+            parts = None
+        rw = np.stack([w for w, _ in parts])[None] if parts else np.full((1, 1, 6), np.inf)
+        rj = np.stack([j for _, j in parts])[None] if parts else np.full((1, 1, 6, 6), np.inf)
+        if not (np.all(np.isfinite(rw)) and np.all(np.isfinite(rj))):
+            return "pose 0 is far outside the surrogate's domain: its wrench is not finite", rw, rj, None
+        dom = self.surrogate6.domain
+        inside = bool(dom.contains(np.array(pose, float))[0]) and all(
+            rw[0, k, 1] <= dom.fy_limit(nm) for k, nm in enumerate(self.surrogate6.names))
+        return "", rw, rj, np.array([inside])
+
+    def _six_regions(self, q: np.ndarray):
+        """Per-region wrenches (n, R, 6), Jacobians (n, R, 6, 6) and in_domain (n,) at poses
+        q (n, 6); '' or why refused (a pose so far outside the domain that its load overflows)."""
+        if len(q) == 1:
+            return self._six_regions_one(tuple(float(v) for v in q[0]))
+        with np.errstate(all="ignore"):  # non-finite answers are refused below
+            parts = [p.evaluate(q) for p in self._parts6]
+        rw = np.stack([b.total for b in parts], axis=1)
+        rj = np.stack([b.jacobian for b in parts], axis=1)
+        bad = ~(np.isfinite(rw).all(axis=(1, 2)) & np.isfinite(rj).all(axis=(1, 2, 3)))
+        if bad.any():
+            i = int(np.flatnonzero(bad)[0])
+            return f"pose {i} is far outside the surrogate's domain: its wrench is not finite", rw, rj, None
+        return "", rw, rj, np.logical_and.reduce([b.in_domain for b in parts])
+
+    def _compute6_surrogate(self, q: list[np.ndarray], jacobian: bool, regions: bool) -> Answer:
+        why, rw, rj, inside = self._six_regions(np.stack(q, axis=1))
+        if why:
+            return Answer(False, why)
+        n, r = rw.shape[:2]
+        out = {"wrench": _sum_regions(rw, axis=1)}
+        if jacobian:
+            out["jacobian"] = _sum_regions(rj, axis=1)
+        for k in ("contact_area", "peak_pressure", "max_penetration"):
+            out[k] = np.full(n, np.nan)
+        if regions:
+            out["region_wrench"] = rw
+            if jacobian:
+                out["region_jacobian"] = rj
+            out["center_of_pressure"] = np.full((n, r, 3), np.nan)
+            out["region_contact_area"] = np.full((n, r), np.nan)
+            out["region_peak_pressure"] = np.full((n, r), np.nan)
+        return Answer(True, "", out, inside, tuple(self.surrogate6.names) if regions else ())
+
+    def _compute_plane6(self, x: np.ndarray, y: np.ndarray, z: np.ndarray) -> Answer:
+        """ComputeLoads from a six-DOF surrogate: its restriction to the plane (z_t, adduction,
+        rotation 0), as :class:`~knee_contact.dynamics.SurrogateBackend6` gives it in process."""
+        q = np.zeros((len(x), 6))
+        q[:, 0], q[:, 1], q[:, 3] = x, y, z
+        why, rw, rj, inside = self._six_regions(q)
+        if why:
+            return Answer(False, why)
+        w, j = _sum_regions(rw, axis=1), _sum_regions(rj, axis=1)
+        cols = {"fx": w[:, 0], "fy": w[:, 1], "mz": w[:, 5], "dfx_dx": j[:, 0, 0], "dfx_dy": j[:, 0, 1],
+                "dfy_dx": j[:, 1, 0], "dfy_dy": j[:, 1, 1]}
+        return Answer(True, "", {k: np.ascontiguousarray(cols[k]) for k in OUTPUTS}, inside)
+
+
+def _sum_regions(a: np.ndarray, axis: int = 0) -> np.ndarray:
+    """Sum over the region axis one region after the other, in the model's order (the
+    order and rounding of Surrogate6's own sum)."""
+    parts = np.moveaxis(a, axis, 0)
+    total = np.zeros_like(parts[0])
+    for p in parts:
+        total = total + p
+    return total

@@ -108,3 +108,38 @@ def ros(env):
     yield node, ex
     node.destroy_node()
     rclpy.try_shutdown()
+
+
+# ------------------------------------------------------------------ a small six-DOF surrogate
+# 40 design points and a quadratic trend: poor accuracy, built in seconds; for tests that
+# compare one model's answers through two paths (ROS and in process, bundle and directory).
+SURROGATE6_SMALL = {"surrogate6": {"points": 40, "kriging": {"trend_degree": 2}, "holdout_poses": 0},
+                    "surrogate": {"workers": 1}, "dynamics": {"cycle_s": 0.5}}
+
+
+@pytest.fixture(scope="session")
+def surrogate6_model(tmp_path_factory):
+    """(config, its YAML file, model directory) of a small six-DOF Kriging surrogate; the
+    file's dynamics run a half-second cycle."""
+    import yaml
+
+    from knee_contact.surrogate.six import build_surrogate6
+
+    d = tmp_path_factory.mktemp("surrogate6")
+    (d / "s6.yaml").write_text(yaml.safe_dump(SURROGATE6_SMALL))
+    cfg = load_config(d / "s6.yaml")
+    build_surrogate6(cfg, d / "model", progress=False, in_process=True)
+    return cfg, d / "s6.yaml", d / "model"
+
+
+def surrogate6_poses(sur, n: int, seed: int, loads=(200.0, 2500.0)):
+    """(n, 6) poses of a Surrogate6's box, each at the y_t where it carries a random load
+    (N, the surrogate's own static_y6): in contact, mostly in the domain."""
+    import numpy as np
+
+    rng = np.random.default_rng(seed)
+    q = np.zeros((n, 6))
+    q[:, [0, 2, 3, 4, 5]] = rng.uniform(sur.domain.lo, sur.domain.hi, (n, 5))
+    for i in range(n):
+        q[i, 1] = sur.static_y6(tuple(q[i]), float(rng.uniform(*loads)))
+    return q

@@ -135,3 +135,30 @@ def test_one_pose_path_answers_as_the_batch_path(small, backend):
                 b = svc.surrogate.evaluate(*([v] for v in p))
                 assert np.allclose(vals, [float(getattr(b, k)[0]) for k in OUTPUTS], rtol=1e-9, atol=1e-9)
                 assert inside == bool(b.in_domain[0])
+
+
+def test_bundle_of_a_six_dof_surrogate_builds_it_bit_identically(surrogate6_model, tmp_path):
+    """A six-DOF model's bundle: its files, bound over surrogate6 (not the planar design), built
+    into a SurrogateBackend6 whose wrenches are the directory's to the bit."""
+    from conftest import SURROGATE6_SMALL, surrogate6_poses
+
+    from knee_contact.config import MODEL_SECTIONS6
+    from knee_contact.dynamics import SurrogateBackend6
+
+    cfg, _, model = surrogate6_model
+    b = make_bundle(cfg, "kriging", model)
+    assert sorted(f.name for f in b.files) == ["kriging.npz", "model.json", "samples.npz"]
+    assert b.config_hash == cfg.model_hash(MODEL_SECTIONS6)
+    theirs = build_backend(b, cfg, tmp_path / "w")
+    mine = make_backend(cfg, "kriging", model)
+    assert isinstance(theirs, SurrogateBackend6) and theirs.model_hash == mine.model_hash
+    q = surrogate6_poses(mine.s, 8, seed=2)
+    for qi in map(tuple, q):
+        for a, c in zip(theirs.wrench6(qi), mine.wrench6(qi), strict=True):
+            assert np.array_equal(a, c)
+    assert np.array_equal(theirs.wrench6_batch(q)[0], mine.wrench6_batch(q)[0])
+    # Another six-DOF design is refused by the bundle's own binding, naming its section.
+    other = load_config(overrides={**SURROGATE6_SMALL, "surrogate6": {**SURROGATE6_SMALL["surrogate6"], "points": 41}})
+    with pytest.raises(ModelMismatchError, match=r"of the contact node .*surrogate6 differs \(first at "
+                                                 r"surrogate6.points\)"):
+        build_backend(b, other, tmp_path / "w2")

@@ -1,9 +1,11 @@
-"""LoadService.compute6 without ROS: the planar service's answers are its restriction."""
+"""LoadService.compute6 without ROS: the planar service's answers are its restriction; a
+six-DOF surrogate's answers are its own evaluation."""
 
 from __future__ import annotations
 
 import numpy as np
 import pytest
+from conftest import surrogate6_poses
 
 from knee_contact.config import load_config
 from knee_contact.service import OUTPUTS6, LoadService
@@ -52,3 +54,72 @@ def test_compute6_names_the_first_bad_value(service):
     deep[1][1] = 0.0  # 20 mm into the insert: deeper than the layer
     a = service.compute6(*deep)
     assert not a.success and a.message.startswith("pose 1: "), a.message
+
+
+def test_compute6_of_a_six_dof_surrogate_is_its_evaluation(surrogate6_model):
+    """Totals, Jacobians, regions and in_domain of a batch are Surrogate6.evaluate's to the bit;
+    one pose is Surrogate6.wrench6's (the in-process dynamics' path); each region's Jacobian
+    is its wrench's derivative (central differences); the EF-only outputs are NaN."""
+    from knee_contact.surrogate.six import load_surrogate6
+
+    cfg, _, model = surrogate6_model
+    sur = load_surrogate6(model, cfg)
+    svc = LoadService(cfg, "kriging", model)
+    assert svc.ok, svc.error
+    q = surrogate6_poses(sur, 30, seed=21)
+    q[0, 5] = sur.domain.lo[4] - 0.05  # rotation outside the sampled box (inside pose_limits)
+    a, b = svc.compute6(*q.T), sur.evaluate(q)
+    assert a.success, a.message
+    assert a.region_names == sur.names
+    assert np.array_equal(a.arrays["wrench"], b.total) and np.array_equal(a.arrays["jacobian"], b.jacobian)
+    assert np.array_equal(a.in_domain, b.in_domain) and not a.in_domain[0] and a.in_domain.sum() >= 20
+    for k, name in enumerate(sur.names):
+        assert np.array_equal(a.arrays["region_wrench"][:, k], b.regions[name]), name
+    for key in ("contact_area", "peak_pressure", "max_penetration", "center_of_pressure", "region_contact_area",
+                "region_peak_pressure"):
+        assert np.isnan(a.arrays[key]).all(), key
+    h = np.array([1e-7, 1e-8, 1e-7, 1e-6, 1e-6, 1e-6])
+    for i in (1, 2, 3):
+        for k, name in enumerate(sur.names):
+            fd = np.empty((6, 6))
+            for j in range(6):
+                dq = np.zeros(6)
+                dq[j] = h[j]
+                fd[:, j] = (sur.evaluate(q[i] + dq).regions[name][0] - sur.evaluate(q[i] - dq).regions[name][0]) / (
+                    2 * h[j])
+            jac = a.arrays["region_jacobian"][i, k]
+            assert np.all(np.abs(fd - jac) <= 1e-5 * np.abs(jac).max(axis=1, keepdims=True) + 1e-3), (i, name)
+    for i in (0, 1):
+        one = svc.compute6(*q[i:i + 1].T)
+        w, j = sur.wrench6(tuple(q[i]))
+        assert np.array_equal(one.arrays["wrench"][0], w) and np.array_equal(one.arrays["jacobian"][0], j)
+        assert one.in_domain.tolist() == [bool(b.in_domain[i])]
+    lean = svc.compute6(*q[:4].T, jacobian=False, regions=False)
+    assert set(lean.arrays) == {"wrench", "contact_area", "peak_pressure", "max_penetration"}
+    assert np.array_equal(lean.arrays["wrench"], sur.evaluate(q[:4]).total) and lean.region_names == ()
+
+
+def test_compute_of_a_six_dof_surrogate_is_its_plane(surrogate6_model):
+    """ComputeLoads from a six-DOF model: z_t, adduction and rotation 0, as SurrogateBackend6
+    gives the planar loads in process (one pose and a batch, to the bit)."""
+    from knee_contact.backends import make_backend
+
+    cfg, _, model = surrogate6_model
+    svc = LoadService(cfg, "kriging", model)
+    be = make_backend(cfg, "kriging", model)
+    rng = np.random.default_rng(4)
+    x, y, zr = rng.uniform(-5e-3, 2e-3, 12), rng.uniform(0.0196, 0.0202, 12), np.radians(rng.uniform(0, 60, 12))
+    for i in range(12):
+        why, vals, _ = svc.one(x[i], y[i], zr[i])
+        assert not why and vals == be.force(x[i], y[i], zr[i])
+    a = svc.compute(x, y, zr)
+    assert a.success, a.message
+    assert np.array_equal(np.stack([a.arrays[k] for k in ("fx", "fy", "mz")], axis=1), be.force_batch(x, y, zr))
+    assert "outside contact.pose_limits" in svc.compute([0.2], [0.02], [0.5]).message
+
+
+def test_a_six_dof_model_has_the_kriging_family_only(surrogate6_model):
+    cfg, _, model = surrogate6_model
+    svc = LoadService(cfg, "polyfourier", model)
+    assert not svc.ok and "has the kriging family only" in svc.error
+    assert svc.compute6(*[[0.0]] * 6).message == svc.error

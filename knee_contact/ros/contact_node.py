@@ -5,8 +5,11 @@ Parameters: ``backend`` (ef | kriging | polyfourier), ``model_dir`` (surrogates)
 ``config_file`` (YAML merged over the defaults), ``max_batch`` (0 = ros.max_batch),
 ``service`` ('' = ros.service), ``service6`` ('' = ros.service6), ``model_topic`` ('' =
 ros.model_topic). A bad request, or a backend that could not be loaded, is answered with
-success = false and a message; the node keeps serving. A surrogate is planar: its
-ComputeWrench answers are success = false, saying so.
+success = false and a message; the node keeps serving. A six-DOF surrogate (a model
+directory built with ``build-surrogate --dof 6``) answers ComputeWrench with its wrenches and
+Jacobians (NaN for the contact areas, pressures and centres of pressure it does not have) and
+ComputeLoads with its restriction to the plane (z_t, adduction, rotation 0); a planar
+surrogate's ComputeWrench answers are success = false, saying so.
 
 It also publishes what it serves on ``model_topic``, latched (transient local): a
 ContactModel with the backend, the configuration, the model's files and their SHA-256, from

@@ -10,7 +10,8 @@
   in six DOF one ComputeWrench request on ``service6`` ('' = ros.service6).
 
 ``dof`` (0 = dynamics.dof): 3, the planar cycle; 6, the six-DOF knee-simulator cycle
-(:class:`knee_contact.dynamics.GaitSimulation6`, EF backend only).
+(:class:`knee_contact.dynamics.GaitSimulation6`), with the EF backend or a six-DOF surrogate
+(a planar surrogate is refused, exit 2).
 
 Parameters: ``gait_file`` ('' = dynamics.gait_file or the built-in cycle), ``config_file``,
 ``output_bag`` ('' = none; the recorder node records the topics), ``service`` ('' =
@@ -212,6 +213,13 @@ class ServiceBackend6(ServiceBackend):
         return Wrench(w[:3], w[3:], float(a["contact_area"][0]), float(a["peak_pressure"][0]),
                       float(a["max_penetration"][0]), -1, regions)
 
+    def wrench6_batch(self, q: np.ndarray):
+        """Totals (n, 6), per-region wrenches {name: (n, 6)} and in_domain (n,) at the output
+        poses q (n, 6), in requests of ``LoadsClient.CHUNK6`` poses (no Jacobians)."""
+        a = self.client.wrench(q, jacobian=False, regions=True)
+        regions = {name: a["region_wrench"][:, k] for k, name in enumerate(a["region_names"])}
+        return a["wrench"], regions, a["in_domain"]
+
     def static_y6(self, q: tuple[float, ...], load: float) -> float:
         """y_t carrying ``load`` at q's other coordinates: :meth:`ServiceBackend.static_y`'s
         safeguarded Newton steps on F_y(y_t), over ComputeWrench."""
@@ -356,7 +364,7 @@ class DynamicsNode(Node):
             return backend
         if self.dof == 6 and not hasattr(backend, "wrench6"):
             log.fatal(f"backend '{backend.name}' gives planar loads only; a six-DOF cycle (dof 6) needs the EF "
-                      "backend")
+                      "backend or a six-DOF surrogate (build-surrogate --dof 6)")
             return 2
         try:
             if self.dof == 6:
