@@ -143,6 +143,7 @@ def test_six_dof_surrogate_run_service_mode_matches_in_process(env, tmp_path, se
     for name in same.regions:
         assert np.max(np.abs(rec.regions[name] - same.regions[name])) <= 1e-6, name
     assert rec.info["in_domain_fraction"] == same.info["in_domain_fraction"]
+    assert rec.info["model_hash"] == same.info["model_hash"] != ""
     # Its own equilibrium (Newton in process, safeguarded Newton over the service) is the same one.
     own = GaitSimulation6(make_backend(cfg6, "kriging", model), run_gait(cfg6), cfg6.dynamics,
                           insert_width(cfg6)).equilibrium6()
