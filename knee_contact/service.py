@@ -253,7 +253,7 @@ class LoadService:
         """Per-region wrenches (1, R, 6), Jacobians (1, R, 6, 6) and in_domain (1,) at one pose."""
         try:
             parts = [p.wrench6(pose) for p in self._parts6]
-        except (OverflowError, ValueError):  # math.exp of a load far outside the fitted domain
+        except OverflowError:  # math.exp of a load far outside the fitted domain
             parts = None
         rw = np.stack([w for w, _ in parts])[None] if parts else np.full((1, 1, 6), np.inf)
         rj = np.stack([j for _, j in parts])[None] if parts else np.full((1, 1, 6, 6), np.inf)

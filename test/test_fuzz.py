@@ -242,3 +242,45 @@ def test_fuzzed_service_requests(services, x, y, z, which):
         assert all(np.all(np.isfinite(v)) and len(v) == len(x) for v in ans.arrays.values())
     else:
         assert ans.message
+
+
+
+@pytest.fixture(scope="module")
+def service6(surrogate6_model):
+    cfg, _, model = surrogate6_model
+    svc = LoadService(cfg, "kriging", model, max_batch=32)
+    assert svc.ok, svc.error
+    return svc
+
+
+# Any pose within the default contact.pose_limits (far outside the surrogate's domain too).
+LIMITS6 = load_config().contact.pose_limits.si6()
+pose6 = st.tuples(*[st.floats(lo, hi) for _, (lo, hi), _ in LIMITS6])
+
+
+@FUZZ
+@given(q=st.lists(pose6, max_size=40), jac=st.booleans(), reg=st.booleans(), short=st.integers(0, 20),
+       bad=st.one_of(st.none(), st.tuples(st.integers(0, 5), st.floats(allow_nan=True, allow_infinity=True))))
+def test_fuzzed_six_dof_surrogate_requests(service6, q, jac, reg, short, bad):
+    """compute6 of a six-DOF surrogate, and compute of its plane: an answer, finite where the
+    surrogate models the value (NaN where it does not), or a one-line message."""
+    _count("six-DOF surrogate requests")
+    cols = [[p[k] for p in q] for k in range(6)]
+    if bad is not None and q:
+        cols[bad[0]][-1] = bad[1]  # any float, NaN and inf included, in the last pose
+    cut = short < 6 and len(q) > 0
+    if cut:
+        cols[short] = cols[short][:-1]  # one coordinate short: refused
+    ans = service6.compute6(*cols, jacobian=jac, regions=reg)
+    if ans.success:
+        n = len(q)
+        assert not cut and 0 < n <= 32 and ans.in_domain.shape == (n,)
+        for k in ("wrench", *(("jacobian",) if jac else ()), *(("region_wrench",) if reg else ())):
+            assert ans.arrays[k].shape[0] == n and np.all(np.isfinite(ans.arrays[k])), k
+        assert np.isnan(ans.arrays["contact_area"]).all()
+    else:
+        assert ans.message and "\n" not in ans.message
+    planar = service6.compute(cols[0], cols[1], cols[3])
+    assert planar.success or planar.message
+    if planar.success:
+        assert all(np.all(np.isfinite(v)) and len(v) == len(cols[0]) for v in planar.arrays.values())
