@@ -84,16 +84,12 @@ class LoadService:
             self.error = str(e)
 
     def _load_surrogate6(self, backend: str, model_dir: str | Path) -> None:
-        from .surrogate.six import Surrogate6, load_surrogate6
+        from .surrogate.six import load_surrogate6
 
         if backend != "kriging":
             raise KneeContactError(f"backend '{backend}': the six-DOF model in '{model_dir}' has the kriging "
                                    "family only (backend kriging)")
         s = self.surrogate6 = load_surrogate6(model_dir, self.cfg)
-        # Surrogate6 sums its regions' wrenches and Jacobians one after the other from zero,
-        # so one-region surrogates give each region's Jacobian, and their sum in the same
-        # order is the whole model's answer to the bit (tested), at the cost of one evaluation.
-        self._parts6 = [Surrogate6(s.domain, {nm: s.condyles[nm]}) for nm in s.names]
         self.description = (f"six-DOF kriging surrogate from {model_dir} (sha256 {s.model_hash[:12]}, built for "
                             f"configuration {s.binding_hash[:12]})")
 
@@ -251,12 +247,9 @@ class LoadService:
 
     def _six_regions_one(self, pose: tuple[float, ...]):
         """Per-region wrenches (1, R, 6), Jacobians (1, R, 6, 6) and in_domain (1,) at one pose."""
-        try:
-            parts = [p.wrench6(pose) for p in self._parts6]
-        except OverflowError:  # math.exp of a load far outside the fitted domain
-            parts = None
-        rw = np.stack([w for w, _ in parts])[None] if parts else np.full((1, 1, 6), np.inf)
-        rj = np.stack([j for _, j in parts])[None] if parts else np.full((1, 1, 6, 6), np.inf)
+        with np.errstate(all="ignore"):  # a load far outside the fitted domain: refused below
+            w, j = self.surrogate6.wrench6_regions(pose)
+        rw, rj = w[None], j[None]
         if not (np.all(np.isfinite(rw)) and np.all(np.isfinite(rj))):
             return "pose 0 is far outside the surrogate's domain: its wrench is not finite", rw, rj, None
         dom = self.surrogate6.domain
@@ -270,14 +263,15 @@ class LoadService:
         if len(q) == 1:
             return self._six_regions_one(tuple(float(v) for v in q[0]))
         with np.errstate(all="ignore"):  # non-finite answers are refused below
-            parts = [p.evaluate(q) for p in self._parts6]
-        rw = np.stack([b.total for b in parts], axis=1)
-        rj = np.stack([b.jacobian for b in parts], axis=1)
+            b = self.surrogate6.evaluate(q)
+        names = self.surrogate6.names
+        rw = np.stack([b.regions[nm] for nm in names], axis=1)
+        rj = np.stack([b.region_jacobians[nm] for nm in names], axis=1)
         bad = ~(np.isfinite(rw).all(axis=(1, 2)) & np.isfinite(rj).all(axis=(1, 2, 3)))
         if bad.any():
             i = int(np.flatnonzero(bad)[0])
             return f"pose {i} is far outside the surrogate's domain: its wrench is not finite", rw, rj, None
-        return "", rw, rj, np.logical_and.reduce([b.in_domain for b in parts])
+        return "", rw, rj, b.in_domain
 
     def _compute6_surrogate(self, q: list[np.ndarray], jacobian: bool, regions: bool) -> Answer:
         why, rw, rj, inside = self._six_regions(np.stack(q, axis=1))
@@ -313,10 +307,7 @@ class LoadService:
 
 
 def _sum_regions(a: np.ndarray, axis: int = 0) -> np.ndarray:
-    """Sum over the region axis one region after the other, in the model's order (the
-    order and rounding of Surrogate6's own sum)."""
-    parts = np.moveaxis(a, axis, 0)
-    total = np.zeros_like(parts[0])
-    for p in parts:
-        total = total + p
-    return total
+    """Sum over the region axis in Surrogate6's own order and rounding (:func:`sum_regions`)."""
+    from .surrogate.six import sum_regions
+
+    return sum_regions(np.moveaxis(a, axis, 0))

@@ -113,7 +113,8 @@ def ros(env):
 # ------------------------------------------------------------------ a small six-DOF surrogate
 # 40 design points and a quadratic trend: poor accuracy, built in seconds; for tests that
 # compare one model's answers through two paths (ROS and in process, bundle and directory).
-SURROGATE6_SMALL = {"surrogate6": {"points": 40, "kriging": {"trend_degree": 2}, "holdout_poses": 0},
+SURROGATE6_SMALL = {"surrogate6": {"design": "lhs", "points": 60, "kriging": {"trend_degree": 2, "starts": 1},
+                                   "holdout_poses": 0},
                     "surrogate": {"workers": 1}, "dynamics": {"cycle_s": 0.5}}
 
 

@@ -214,12 +214,24 @@ def _derivative_coefficients(beta: np.ndarray, exps: np.ndarray) -> list[np.ndar
 @dataclass(frozen=True)
 class Wrench6Batch:
     """Surrogate wrenches at n poses: ``total`` (n, 6) [F; M about the femoral origin],
-    ``jacobian`` (n, 6, 6), per region ``regions[name]`` (n, 6), ``in_domain`` (n,) bool."""
+    ``jacobian`` (n, 6, 6), per region ``regions[name]`` (n, 6) and ``region_jacobians[name]``
+    (n, 6, 6), ``in_domain`` (n,) bool. The totals are the regions' sums, one region after
+    the other in the model's order (:func:`sum_regions`)."""
 
     total: np.ndarray
     jacobian: np.ndarray
     regions: dict[str, np.ndarray]
     in_domain: np.ndarray
+    region_jacobians: dict[str, np.ndarray] | None = None
+
+
+def sum_regions(parts) -> np.ndarray:
+    """The sum of per-region arrays one region after the other from zero: the one order both
+    of the surrogate's paths and its consumers (the ROS service) use, so totals agree to the bit."""
+    total = np.zeros_like(parts[0])
+    for p in parts:
+        total = total + p
+    return total
 
 
 class _HotPath:
@@ -251,6 +263,7 @@ class _HotPath:
         self.pw = np.ones((nc, self.dim, k))
 
     def __call__(self, q: tuple[float, ...]) -> tuple[np.ndarray, np.ndarray]:
+        """Per-region wrenches (c, 6) and Jacobians (c, 6, 6) at one pose."""
         x, y, z, fl, a, r = q
         ca, sa, cr, sr = math.cos(a), math.sin(a), math.cos(r), math.sin(r)
         zc = self.zc
@@ -282,7 +295,7 @@ class _HotPath:
         d = val[:, 2] - (y - zc * sa)
         touch = d > 0.0
         if not touch.any():
-            return np.zeros(6), np.zeros((6, 6))
+            return np.zeros((nc, 6)), np.zeros((nc, 6, 6))
         dd = np.where(touch, d, 1.0)
         lr = np.log(dd * (1.0 / D_REF))
         fy = np.where(touch, np.exp(val[:, 0] + val[:, 1] * lr), 0.0)
@@ -309,9 +322,7 @@ class _HotPath:
         dfq = prod[:, 0]
         dfq[:, 1] -= dfy_dd
         dfq[:, 4] += dfy_dd * zc * ca
-        w = fy @ g
-        jac = g.T @ dfq + prod[:, 1:].sum(axis=0)
-        return w, jac
+        return fy[:, None] * g, g[:, :, None] * dfq[:, None, :] + prod[:, 1:]
 
 
 class Surrogate6:
@@ -336,9 +347,7 @@ class Surrogate6:
         if q.ndim != 2 or q.shape[1] != 6:
             raise SurrogateError(f"poses need shape (n, 6), got {q.shape}")
         n = len(q)
-        total = np.zeros((n, 6))
-        jac = np.zeros((n, 6, 6))
-        regions = {}
+        regions, rjac = {}, {}
         inside = self.domain.contains(q)
         for nm, (zc, st) in self.condyles.items():
             s, cy = condyle_inputs(q, zc)
@@ -358,17 +367,22 @@ class Surrogate6:
             g = np.stack([val[:, 3], np.ones(n), val[:, 4], val[:, 5], val[:, 6], val[:, 7]], axis=1)  # (n, 6)
             dg_ds = np.zeros((n, 6, grad.shape[2]))
             dg_ds[:, [0, 2, 3, 4, 5]] = grad[:, 3:8]
-            w = g * fy[:, None]
-            regions[nm] = w
-            total += w
-            jac += g[:, :, None] * dfy_dq[:, None, :] + fy[:, None, None] * (dg_ds @ ds)
+            regions[nm] = g * fy[:, None]
+            rjac[nm] = g[:, :, None] * dfy_dq[:, None, :] + fy[:, None, None] * (dg_ds @ ds)
             inside &= fy <= self.domain.fy_limit(nm)
-        return Wrench6Batch(total, jac, regions, inside)
+        return Wrench6Batch(sum_regions(list(regions.values())), sum_regions(list(rjac.values())), regions, inside,
+                            rjac)
 
     # -- one pose (the dynamics' hot path)
     def wrench6(self, q: tuple[float, ...]) -> tuple[np.ndarray, np.ndarray]:
         """Wrench (6,) and its Jacobian (6, 6) at one pose: :meth:`evaluate`'s formulas on
         small arrays over the condyles (no batch bookkeeping)."""
+        wr, jr = self._hot(q)
+        return sum_regions(wr), sum_regions(jr)
+
+    def wrench6_regions(self, q: tuple[float, ...]) -> tuple[np.ndarray, np.ndarray]:
+        """Per-region wrenches (c, 6) and Jacobians (c, 6, 6) at one pose, in :attr:`names`'
+        order; :meth:`wrench6` is their :func:`sum_regions`."""
         return self._hot(q)
 
     def static_y6(self, q: tuple[float, ...], load: float) -> float:
