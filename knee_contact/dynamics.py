@@ -22,6 +22,7 @@ a DynamicsError naming the time.
 
 from __future__ import annotations
 
+import inspect
 import math
 import time
 from dataclasses import dataclass, field
@@ -80,9 +81,10 @@ class EFBackend:
     def in_domain(self, x: np.ndarray, zr: np.ndarray, fy: np.ndarray) -> np.ndarray:
         return np.ones(np.shape(x), bool)
 
-    def wrench6(self, q: tuple[float, ...]) -> tuple[np.ndarray, np.ndarray]:
-        """Contact wrench (6,) [F; M about the femoral origin] and its Jacobian (6, 6) at pose q."""
-        w = self.model.wrench(q, jacobian=True, detail=False)
+    def wrench6(self, q: tuple[float, ...], jacobian: bool = True) -> tuple[np.ndarray, np.ndarray | None]:
+        """Contact wrench (6,) [F; M about the femoral origin] and its Jacobian (6, 6) at pose q
+        (None unless ``jacobian``; the wrench is the same to the bit either way)."""
+        w = self.model.wrench(q, jacobian=jacobian, detail=False)
         return np.concatenate([w.force, w.moment]), w.jacobian
 
     def wrench6_detail(self, q: tuple[float, ...]):
@@ -153,12 +155,12 @@ class SurrogateBackend6:
         self._limits = pose_limits
         self._box = [tuple(lim[1]) for lim in pose_limits] if pose_limits is not None else None
 
-    def wrench6(self, q: tuple[float, ...]) -> tuple[np.ndarray, np.ndarray]:
+    def wrench6(self, q: tuple[float, ...], jacobian: bool = True) -> tuple[np.ndarray, np.ndarray | None]:
         if self._box is not None:
             for v, (lo, hi) in zip(q, self._box, strict=True):
                 if not lo <= v <= hi:  # NaN fails it too
                     self._refuse(q)
-        return self._w6(q)
+        return self._w6(q, jacobian)
 
     def _refuse(self, q) -> None:
         from .errors import ContactError
@@ -170,7 +172,7 @@ class SurrogateBackend6:
 
     def wrench6_batch(self, q: np.ndarray):
         """Totals (n, 6), per-region wrenches {name: (n, 6)} and in_domain (n,) at poses q (n, 6)."""
-        b = self.s.evaluate(q)
+        b = self.s.evaluate(q, jacobian=False)
         return b.total, b.regions, b.in_domain
 
     def static_y6(self, q: tuple[float, ...], load: float) -> float:
@@ -423,9 +425,12 @@ class GaitSimulation6(GaitSimulation):
         self.mass = np.array([mass[c] for c in self.free])
         self.damp = np.array([damp[c] for c in self.free])
         self._w6 = backend.wrench6
+        # Backends that can leave out the Jacobian (the right-hand side needs none; the
+        # integrator asks for ~1 Jacobian per 15 right-hand sides) take a `jacobian` flag.
+        self._w6_flag = "jacobian" in inspect.signature(backend.wrench6).parameters
         self._ie = gait.sampler(ie=True).ie_torque
         self._key6: tuple[float, ...] = ()
-        self._val6: tuple[np.ndarray, np.ndarray] = (np.zeros(6), np.zeros((6, 6)))
+        self._val6: tuple[np.ndarray, np.ndarray | None] = (np.zeros(6), np.zeros((6, 6)))
 
     # ---------------------------------------------------------------- generalized forces
     def _pose(self, t: float, qf) -> tuple[tuple[float, ...], float, float, float, float]:
@@ -435,9 +440,9 @@ class GaitSimulation6(GaitSimulation):
             q[i] = float(v)
         return tuple(q), fap, -fy_applied, self._ie(t), zr
 
-    def _wrench(self, q: tuple[float, ...]) -> tuple[np.ndarray, np.ndarray]:
-        if q != self._key6:
-            w, j = self._w6(q)
+    def _wrench(self, q: tuple[float, ...], jacobian: bool = True) -> tuple[np.ndarray, np.ndarray]:
+        if q != self._key6 or (jacobian and self._val6[1] is None):
+            w, j = self._w6(q, jacobian) if self._w6_flag else self._w6(q)
             # One float test for six: a NaN or an infinity makes the sum non-finite.
             if not math.isfinite(sum(w.tolist())):
                 raise DynamicsError(f"backend {self.backend.name} gave a non-finite load {w.tolist()} at pose {q}")
@@ -447,34 +452,18 @@ class GaitSimulation6(GaitSimulation):
 
     def generalized(self, t: float, qf, jacobian: bool = True) -> tuple[np.ndarray, np.ndarray | None]:
         """Generalized forces on the free coordinates (nf,) and their Jacobian (nf, nf) at time t
-        (None unless ``jacobian``, on the all-free path)."""
+        (None unless ``jacobian``: the right-hand side needs none, and the forces are the same
+        to the bit either way)."""
         q, fap, axial, tie, _ = self._pose(t, qf)
-        w, jw = self._wrench(q)
-        if self.nf == 5:
-            # All five free: the expressions below written out in scalars (the same arithmetic),
-            # as the small-array version costs more than a surrogate's whole evaluation.
-            w0, w1, w2, w3, w4, w5 = w.tolist()
-            sg, cg = math.sin(q[5]), math.cos(q[5])
-            m3 = w3 + axial * (self.z_off - q[2])
-            gen = np.array([w0 + fap - self.k_ap * (q[0] - self.x0), w1 - axial, w2, m3 * cg - w5 * sg,
-                            w4 + tie - self.k_ie * q[5]])
-            if not jacobian:
-                return gen, None
-            jc = jw[:, _FREE5_COLS]
-            jg = np.empty((5, 5))
-            jg[:3] = jc[:3]
-            jg[3] = cg * jc[3] - sg * jc[5]
-            jg[3, 2] -= cg * axial
-            jg[4] = jc[4]
-            jg[0, 0] -= self.k_ap
-            jg[3, 4] -= m3 * sg + w5 * cg
-            jg[4, 4] -= self.k_ie
-            return gen, jg
+        w, jw = self._wrench(q, jacobian)
         axes = joint_axes(q[3], q[4], q[5])
         moment = w[3:] + np.array([axial * (self.z_off - q[2]), 0.0, 0.0])
         # Rows of the full generalized force on (x, y, z, adduction, rotation) and their derivatives.
         gen = np.array([w[0] + fap - self.k_ap * (q[0] - self.x0), w[1] - axial, w[2],
                         moment @ axes[1], moment @ axes[2] + tie - self.k_ie * q[5]])
+        rows = [_FREE_ROW[c] for c in self.free]
+        if not jacobian:
+            return gen[rows], None
         jm = jw[3:].copy()
         jm[0, 2] -= axial  # d M_axial / d z_t
         d_axes_a = np.array([-math.sin(q[5]), 0.0, -math.cos(q[5])])  # d e_a / d rotation
@@ -482,7 +471,6 @@ class GaitSimulation6(GaitSimulation):
         jg[0, 0] -= self.k_ap
         jg[3, 5] += moment @ d_axes_a
         jg[4, 5] -= self.k_ie
-        rows = [_FREE_ROW[c] for c in self.free]
         return gen[rows], jg[np.ix_(rows, self.qi)]
 
     def rhs(self, t: float, s) -> np.ndarray:
@@ -509,7 +497,7 @@ class GaitSimulation6(GaitSimulation):
         q0[1] = self.backend.static_y6((self.x0, 0.0, 0.0, zr, 0.0, 0.0), max(axial, 1.0))
 
         def res(p: np.ndarray) -> np.ndarray:
-            return self.generalized(t, p)[0]
+            return self.generalized(t, p, jacobian=False)[0]
 
         def jac(p: np.ndarray) -> np.ndarray:
             return self.generalized(t, p)[1]
@@ -596,7 +584,6 @@ class GaitSimulation6(GaitSimulation):
 
 
 _FREE_ROW = {"x_t": 0, "y_t": 1, "z_t": 2, "adduction": 3, "rotation": 4}
-_FREE5_COLS = np.array([0, 1, 2, 4, 5])  # pose columns of the five free coordinates
 
 
 def _solve_ivp(sim: GaitSimulation, s0: np.ndarray, t_eval: np.ndarray, atol: np.ndarray):

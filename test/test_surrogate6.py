@@ -265,3 +265,17 @@ def test_adaptive_design_spends_its_budget_once_and_resumes(tmp_path):
     again = build_surrogate6(cfg, out, progress=False, in_process=True)
     assert again["static_analyses"] == 0 and again["resumed_analyses"] == budget
     assert again["holdout"]["fy_rel_rms_max"] == pytest.approx(rep["holdout"]["fy_rel_rms_max"], rel=1e-12)
+
+
+def test_without_the_jacobian_the_wrench_is_the_same_to_the_bit(small6, default_model):
+    """The right-hand side of the 3D cycle asks for no Jacobian; the integrator then sees the
+    same wrench it would have seen with one (both backends)."""
+    sur = small6[3]
+    q = _poses(10, 11, sur)
+    b, bj = sur.evaluate(q, jacobian=False), sur.evaluate(q)
+    assert b.jacobian is None and np.array_equal(b.total, bj.total)
+    for p in q:
+        w, j = sur.wrench6(tuple(p), jacobian=False)
+        assert j is None and np.array_equal(w, sur.wrench6(tuple(p))[0])
+        a, c = default_model.wrench(tuple(p), jacobian=False), default_model.wrench(tuple(p), jacobian=True)
+        assert np.array_equal(a.force, c.force) and np.array_equal(a.moment, c.moment)

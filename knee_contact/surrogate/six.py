@@ -215,11 +215,11 @@ def _derivative_coefficients(beta: np.ndarray, exps: np.ndarray) -> list[np.ndar
 class Wrench6Batch:
     """Surrogate wrenches at n poses: ``total`` (n, 6) [F; M about the femoral origin],
     ``jacobian`` (n, 6, 6), per region ``regions[name]`` (n, 6) and ``region_jacobians[name]``
-    (n, 6, 6), ``in_domain`` (n,) bool. The totals are the regions' sums, one region after
-    the other in the model's order (:func:`sum_regions`)."""
+    (n, 6, 6) (both None when not asked for), ``in_domain`` (n,) bool. The totals are the
+    regions' sums, one region after the other in the model's order (:func:`sum_regions`)."""
 
     total: np.ndarray
-    jacobian: np.ndarray
+    jacobian: np.ndarray | None
     regions: dict[str, np.ndarray]
     in_domain: np.ndarray
     region_jacobians: dict[str, np.ndarray] | None = None
@@ -258,12 +258,55 @@ class _HotPath:
         self.p = st0.p
         self.z = [np.empty(st.m + st.p) for st in self.stacks]
         self.w_exp = [st.w_exp for st in self.stacks]
-        self.w_t = [st.w_t for st in self.stacks]
+        # The values' rows and the gradients' rows as two products, so that a value is the same
+        # product (and the same bits) whether or not the Jacobian is asked for.
+        self.w_val = [np.ascontiguousarray(st.w_t[: st.nf]) for st in self.stacks]
+        self.w_grad = [np.ascontiguousarray(st.w_t[st.nf:]) for st in self.stacks]
         self.ones = np.ones((nc, 1))
         self.pw = np.ones((nc, self.dim, k))
+        self._scal = [(float(zc), tuple(self.centre[c].tolist()), tuple(self.inv[c].tolist()))
+                      for c, zc in enumerate(self.zc)]
 
-    def __call__(self, q: tuple[float, ...]) -> tuple[np.ndarray, np.ndarray]:
-        """Per-region wrenches (c, 6) and Jacobians (c, 6, 6) at one pose."""
+    def _values(self, q: tuple[float, ...]) -> np.ndarray:
+        """Per-region wrenches (c, 6) alone: the same products as with the Jacobian (the same
+        bits), the few scalars around them in plain floats."""
+        x, y, z, fl, a, r = q
+        ca, sa, cr, sr = math.cos(a), math.sin(a), math.cos(r), math.sin(r)
+        rows = []
+        for zc, (c0, c1, c2, c3, c4), (i0, i1, i2, i3, i4) in self._scal:
+            rows.append(((x + zc * (ca * sr) - c0) * i0, (z + zc * (ca * cr - 1.0) - c1) * i1, (fl - c2) * i2,
+                         (a - c3) * i3, (r - c4) * i4))
+        u = np.array(rows)
+        pw = self.pw
+        pw[:, :, 1:] = u[:, :, None]
+        np.cumprod(pw[:, :, 1:], axis=2, out=pw[:, :, 1:])
+        flat = pw.ravel()
+        mono = flat[self.pidx[0]]
+        for idx in self.pidx[1:]:
+            mono *= flat[idx]
+        mono = mono.reshape(len(rows), -1)
+        out = []
+        for c, (zc, _, _) in enumerate(self._scal):
+            zz, m = self.z[c], self.m[c]
+            u0, u1, u2, u3, u4 = rows[c]
+            np.dot(self.w_exp[c], np.array([u0 * u0, u1 * u1, u2 * u2, u3 * u3, u4 * u4, u0, u1, u2, u3, u4, 1.0]),
+                   out=zz[:m])
+            np.maximum(zz[:m], -60.0, out=zz[:m])
+            np.exp(zz[:m], out=zz[:m])
+            zz[m:] = mono[c]
+            logf, n, ymax, rx, rz, ax, ay, az = (self.w_val[c] @ zz).tolist()
+            d = ymax - (y - zc * sa)
+            if d <= 0.0:
+                out.append((0.0,) * 6)
+                continue
+            fy = math.exp(logf + n * math.log(d * (1.0 / D_REF)))
+            out.append((rx * fy, fy, rz * fy, ax * fy, ay * fy, az * fy))
+        return np.array(out)
+
+    def __call__(self, q: tuple[float, ...], jacobian: bool = True) -> tuple[np.ndarray, np.ndarray | None]:
+        """Per-region wrenches (c, 6) and Jacobians (c, 6, 6) (None unless ``jacobian``) at one pose."""
+        if not jacobian:
+            return self._values(q), None
         x, y, z, fl, a, r = q
         ca, sa, cr, sr = math.cos(a), math.sin(a), math.cos(r), math.sin(r)
         zc = self.zc
@@ -282,23 +325,32 @@ class _HotPath:
         for idx in self.pidx[1:]:
             mono *= flat[idx]
         mono = mono.reshape(nc, -1)
-        t = np.empty((nc, nf * (2 + dim)))
+        val = np.empty((nc, nf))
+        t = np.empty((nc, nf * (1 + dim))) if jacobian else None
         for c in range(nc):
             zz, m = self.z[c], self.m[c]
             np.dot(self.w_exp[c], feat[c], out=zz[:m])
             np.maximum(zz[:m], -60.0, out=zz[:m])
             np.exp(zz[:m], out=zz[:m])
             zz[m:] = mono[c]
-            np.dot(self.w_t[c], zz, out=t[c])
-        val = t[:, :nf]
-        grad = t[:, 2 * nf:].reshape(nc, dim, nf) - (self.tt * u)[:, :, None] * t[:, None, nf:2 * nf]  # (c, dim, f)
+            np.dot(self.w_val[c], zz, out=val[c])
+            if jacobian:
+                np.dot(self.w_grad[c], zz, out=t[c])
         d = val[:, 2] - (y - zc * sa)
         touch = d > 0.0
         if not touch.any():
-            return np.zeros((nc, 6)), np.zeros((nc, 6, 6))
+            return np.zeros((nc, 6)), (np.zeros((nc, 6, 6)) if jacobian else None)
         dd = np.where(touch, d, 1.0)
-        lr = np.log(dd * (1.0 / D_REF))
-        fy = np.where(touch, np.exp(val[:, 0] + val[:, 1] * lr), 0.0)
+        # math's log and exp, as in _values (numpy's may differ from them in the last bit).
+        lr = np.array([math.log(v * (1.0 / D_REF)) for v in dd.tolist()])
+        fy = np.array([math.exp(f + n * v) if t else 0.0
+                       for f, n, v, t in zip(val[:, 0].tolist(), val[:, 1].tolist(), lr.tolist(), touch.tolist(),
+                                             strict=True)])
+        g = np.empty((nc, 6))
+        g[:, 0], g[:, 1], g[:, 2:] = val[:, 3], 1.0, val[:, 4:8]
+        if not jacobian:
+            return fy[:, None] * g, None
+        grad = t[:, nf:].reshape(nc, dim, nf) - (self.tt * u)[:, :, None] * t[:, None, :nf]  # (c, dim, f)
         dfy_dd = fy * val[:, 1] / dd
         dfs = fy[:, None] * (grad[:, :, 0] + lr[:, None] * grad[:, :, 1]) + dfy_dd[:, None] * grad[:, :, 2]  # (c, dim)
         # ds/dq and dC_y/dq (c, dim, 6): the nonzero entries.
@@ -311,8 +363,6 @@ class _HotPath:
         ds[:, 1, 5] = -zc * (ca * sr)
         ds[:, 2, 3] = ds[:, 3, 4] = ds[:, 4, 5] = 1.0
         # One batched product: rows [dF/ds; F dg/ds] (c, 7, dim) times ds/dq (c, dim, 6).
-        g = np.empty((nc, 6))
-        g[:, 0], g[:, 1], g[:, 2:] = val[:, 3], 1.0, val[:, 4:8]
         a7 = np.zeros((nc, 7, dim))
         a7[:, 0] = dfs
         a7[:, 1] = grad[:, :, 3]
@@ -341,8 +391,9 @@ class Surrogate6:
         self._hot = _HotPath(list(condyles.values()))
 
     # -- batches
-    def evaluate(self, q: np.ndarray) -> Wrench6Batch:
-        """Wrenches, Jacobians and per-region wrenches at poses q (n, 6)."""
+    def evaluate(self, q: np.ndarray, jacobian: bool = True) -> Wrench6Batch:
+        """Wrenches, Jacobians (unless not ``jacobian``: then None) and per-region wrenches at
+        poses q (n, 6)."""
         q = np.atleast_2d(np.asarray(q, float))
         if q.ndim != 2 or q.shape[1] != 6:
             raise SurrogateError(f"poses need shape (n, 6), got {q.shape}")
@@ -359,26 +410,31 @@ class Surrogate6:
             lr = np.log(dd / D_REF)
             with np.errstate(over="ignore"):  # only far outside the domain (flagged)
                 fy = np.where(touch, np.exp(logf + nn * lr), 0.0)
+            g = np.stack([val[:, 3], np.ones(n), val[:, 4], val[:, 5], val[:, 6], val[:, 7]], axis=1)  # (n, 6)
+            regions[nm] = g * fy[:, None]
+            inside &= fy <= self.domain.fy_limit(nm)
+            if not jacobian:
+                continue
             dfy_dd = np.where(touch, nn * fy / dd, 0.0)
             ds, dcy = _input_jacobian(q, zc)
             # dF/ds through log_f, n and y_max; dF/dq = dF/ds ds/dq - dF/dd dC_y/dq.
             dfy_ds = fy[:, None] * (grad[:, 0] + lr[:, None] * grad[:, 1]) + dfy_dd[:, None] * grad[:, 2]
             dfy_dq = np.einsum("nk,nkj->nj", dfy_ds, ds) - dfy_dd[:, None] * dcy
-            g = np.stack([val[:, 3], np.ones(n), val[:, 4], val[:, 5], val[:, 6], val[:, 7]], axis=1)  # (n, 6)
             dg_ds = np.zeros((n, 6, grad.shape[2]))
             dg_ds[:, [0, 2, 3, 4, 5]] = grad[:, 3:8]
-            regions[nm] = g * fy[:, None]
             rjac[nm] = g[:, :, None] * dfy_dq[:, None, :] + fy[:, None, None] * (dg_ds @ ds)
-            inside &= fy <= self.domain.fy_limit(nm)
+        if not jacobian:
+            return Wrench6Batch(sum_regions(list(regions.values())), None, regions, inside, None)
         return Wrench6Batch(sum_regions(list(regions.values())), sum_regions(list(rjac.values())), regions, inside,
                             rjac)
 
     # -- one pose (the dynamics' hot path)
-    def wrench6(self, q: tuple[float, ...]) -> tuple[np.ndarray, np.ndarray]:
-        """Wrench (6,) and its Jacobian (6, 6) at one pose: :meth:`evaluate`'s formulas on
-        small arrays over the condyles (no batch bookkeeping)."""
-        wr, jr = self._hot(q)
-        return sum_regions(wr), sum_regions(jr)
+    def wrench6(self, q: tuple[float, ...], jacobian: bool = True) -> tuple[np.ndarray, np.ndarray | None]:
+        """Wrench (6,) and its Jacobian (6, 6) (None unless ``jacobian``; the wrench is the same
+        to the bit either way) at one pose: :meth:`evaluate`'s formulas on small arrays over
+        the condyles (no batch bookkeeping)."""
+        wr, jr = self._hot(q, jacobian)
+        return sum_regions(wr), (sum_regions(jr) if jacobian else None)
 
     def wrench6_regions(self, q: tuple[float, ...]) -> tuple[np.ndarray, np.ndarray]:
         """Per-region wrenches (c, 6) and Jacobians (c, 6, 6) at one pose, in :attr:`names`'
