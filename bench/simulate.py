@@ -18,7 +18,8 @@ solver's steps, and ``ef6_medial_share_stance``.
 
 Six-DOF surrogate (``--model6 DIR`` reuses a model of ``build-surrogate --dof 6``; else one is
 built): ``kriging6_speedup`` (median EF 3D-cycle CPU over median Kriging 3D-cycle CPU, runs
-interleaved), ``kriging6_wrench6_us`` (one evaluation with its Jacobian), and ``kriging6_rms`` /
+interleaved), ``kriging6_wrench6_us`` (one evaluation with its Jacobian; ``_no_jacobian_us``
+without, as the right-hand side asks), and ``kriging6_rms`` /
 ``kriging6_max`` against the EF cycle (the compare keys). ``--only-six-dof-surrogate`` runs
 just that part.
 """
@@ -116,18 +117,23 @@ def six_dof_surrogate(cfg, gait, n: int, model6: Path | None, tmp: Path) -> dict
             sur_cpu.append(ts.info["cpu_s"])
     q = (-1e-3, float(ts.y[500]), float(ts.z_t[500]), float(ts.z_r[500]), float(ts.adduction[500]),
          float(ts.rotation[500]))
-    blocks = []
+    blocks, bare = [], []
     for _ in range(9):
         c0 = time.process_time()
         for _ in range(500):
             sur.wrench6(q)
         blocks.append((time.process_time() - c0) / 500)
+        c0 = time.process_time()
+        for _ in range(500):
+            sur.wrench6(q, jacobian=False)
+        bare.append((time.process_time() - c0) / 500)
     cmp = compare_records(te, ts)
     return {"kriging6_cpu_s": statistics.median(sur_cpu), "kriging6_ef6_cpu_s": statistics.median(ef_cpu),
             "kriging6_speedup": statistics.median(ef_cpu) / statistics.median(sur_cpu),
             "kriging6_force_evaluations": ts.info["force_evaluations"],
             "kriging6_integration_evaluations": ts.info["integration_evaluations"],
             "kriging6_wrench6_us": statistics.median(blocks) * 1e6,
+            "kriging6_wrench6_no_jacobian_us": statistics.median(bare) * 1e6,
             "kriging6_in_domain_fraction": ts.info["in_domain_fraction"],
             "kriging6_rms": cmp["rms"], "kriging6_max": cmp["max"],
             "kriging6_medial_share_stance": cmp["medial_share_stance"],

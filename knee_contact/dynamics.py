@@ -319,6 +319,14 @@ class GaitSimulation:
     def run(self, initial: tuple[float, float, float, float] | None = None) -> Trajectory:
         """Integrate one cycle from static equilibrium at t = 0, or from ``initial``
         (x_t, y_t, x_t', y_t')."""
+        from threadpoolctl import threadpool_limits
+
+        # BLAS on one thread: a cycle is thousands of small products, which its threads do not
+        # speed up, and their spinning between calls was 40 % of the six-DOF surrogate cycle's CPU time.
+        with threadpool_limits(limits=1, user_api="blas"):
+            return self._run(initial)
+
+    def _run(self, initial: tuple[float, float, float, float] | None) -> Trajectory:
         dyn, g = self.dyn, self.gait
         cpu0, wall0 = time.process_time(), time.perf_counter()
         if initial is None:
@@ -456,6 +464,15 @@ class GaitSimulation6(GaitSimulation):
         to the bit either way)."""
         q, fap, axial, tie, _ = self._pose(t, qf)
         w, jw = self._wrench(q, jacobian)
+        if not jacobian and self.nf == 5:
+            # The forces below, all five coordinates free, in plain floats: the same operations
+            # (M . e_a as the same 3-vector dot product, M . e_y = M_y exactly), so the same bits.
+            w0, w1, w2, w3, w4, w5 = w.tolist()
+            sg, cg = math.sin(q[5]), math.cos(q[5])
+            ea = float(np.dot(np.array([w3 + axial * (self.z_off - q[2]), w4 + 0.0, w5 + 0.0]),
+                              np.array([cg, 0.0, -sg])))
+            return np.array([w0 + fap - self.k_ap * (q[0] - self.x0), w1 - axial, w2, ea,
+                             w4 + 0.0 + tie - self.k_ie * q[5]]), None
         axes = joint_axes(q[3], q[4], q[5])
         moment = w[3:] + np.array([axial * (self.z_off - q[2]), 0.0, 0.0])
         # Rows of the full generalized force on (x, y, z, adduction, rotation) and their derivatives.
@@ -514,6 +531,14 @@ class GaitSimulation6(GaitSimulation):
     def run(self, initial=None) -> Trajectory:
         """Integrate one cycle from static equilibrium at t = 0 (or ``initial``: the free
         coordinates then their rates)."""
+        from threadpoolctl import threadpool_limits
+
+        # BLAS on one thread: a cycle is thousands of small products, which its threads do not
+        # speed up, and their spinning between calls was 40 % of the six-DOF surrogate cycle's CPU time.
+        with threadpool_limits(limits=1, user_api="blas"):
+            return self._run6(initial)
+
+    def _run6(self, initial) -> Trajectory:
         dyn, g = self.dyn, self.gait
         cpu0, wall0 = time.process_time(), time.perf_counter()
         nf = self.nf

@@ -19,7 +19,7 @@ from knee_contact.bag import read_run
 from knee_contact.compare import medial_share
 from knee_contact.config import load_config
 from knee_contact.dynamics import EFBackend, GaitSimulation, GaitSimulation6
-from knee_contact.gait import load_gait
+from knee_contact.gait import default_gait, load_gait
 from knee_contact.pose import joint_axes
 
 DATA = Path(__file__).parent / "data"
@@ -210,3 +210,18 @@ def test_config_refuses_rotation_limits_beyond_the_geometry(tmp_path):
     f.write_text(json.dumps({"contact": {"pose_limits": {"rotation_deg": [-60, 60]}}}))
     with pytest.raises(Exception, match="rotation_deg"):
         load_config(f)
+
+
+def test_right_hand_side_forces_are_those_of_the_jacobian_path_to_the_bit(ef_backend, default_config):
+    """The right-hand side (no Jacobian, plain floats) and the Jacobian path (arrays) give the
+    generalized forces with the same bits: the integrator sees one function."""
+    dyn = dataclasses.replace(default_config.dynamics, dof=6)
+    sim = GaitSimulation6(ef_backend, default_gait(dyn.cycle_s), dyn, 0.08)
+    rng = np.random.default_rng(12)
+    for _ in range(8):
+        qf = np.array([-1e-3, 0.0199, 2e-4, 0.002, -0.03]) + rng.normal(0, [1e-3, 3e-5, 3e-4, 2e-3, 3e-2])
+        t = float(rng.uniform(0, dyn.cycle_s))
+        g_rhs, none = sim.generalized(t, qf, jacobian=False)
+        g_jac, jg = sim.generalized(t, qf)
+        assert none is None and jg.shape == (5, 5)
+        assert np.array_equal(g_rhs, g_jac)
