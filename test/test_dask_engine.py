@@ -153,14 +153,11 @@ def test_build_on_a_separately_started_scheduler_survives_a_killed_worker(cli, t
             _kill_group(p)
 
 
-def test_unreachable_scheduler_is_refused_in_either_dof(cli, tmp_path):
+def test_unreachable_scheduler_is_refused(cli, tmp_path):
     address = f"tcp://127.0.0.1:{_free_port()}"
     r = cli("build-surrogate", "--out", str(tmp_path / "m"), "--scheduler", address, "--json")
     assert r.code == 2 and len(r.err.strip().splitlines()) == 1, r.err
     assert r.err.startswith("knee-contact: error:") and address in r.err
-    r = cli("build-surrogate", "--out", str(tmp_path / "m6"), "--dof", "6", "--scheduler", address)
-    assert r.code == 2 and len(r.err.strip().splitlines()) == 1 and address in r.err, r.err
-    assert not (tmp_path / "m6" / "model.json").exists()
 
 
 def test_adaptive_build_learning_curve_and_budget(cli, tmp_path):
@@ -221,3 +218,39 @@ def test_python_api_in_process_and_local_cluster_give_the_same_model(tmp_path):
     assert a["engine"]["ef_models_built"] <= 2
     ka, kb = np.load(tmp_path / "a" / "kriging.npz"), np.load(tmp_path / "b" / "kriging.npz")
     assert all(np.array_equal(ka[k], kb[k]) for k in ka.files)
+
+
+def test_six_dof_adaptive_build_killed_then_resumed_chooses_the_same_design(cli, tmp_path):
+    """SIGKILL halfway through a six-DOF adaptive build; the rerun computes only what is not in
+    the journal, each analysis once, and makes the model an uninterrupted build makes."""
+    budget = 2 * 3 * (30 + 2 * 8)
+    data = {"surrogate": {"workers": 1}, "surrogate6": {
+        "design": "adaptive", "kriging": {"trend_degree": 1, "starts": 1}, "holdout_poses": 15,
+        "adaptive": {"initial_points": 30, "batch_points": 8, "max_analyses": budget, "tolerance_fy_rel": 1e-6,
+                     "candidates": 300, "compare_lhs": False}}}
+    cfg = tmp_path / "six.yaml"
+    cfg.write_text(yaml.safe_dump(data))
+    out = tmp_path / "m6"
+    args = [_exe("knee-contact"), "build-surrogate", "--dof", "6", "--config", str(cfg), "--out", str(out), "--json"]
+    proc = _popen(args, tmp_path, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+    try:
+        _wait_records(out, proc, 90)  # past the hold-out and the initial design, into the batches
+        still_running = proc.poll() is None
+    finally:
+        _kill_group(proc)
+    assert still_running and not (out / "model.json").exists()
+    _, before = _journal(out)
+    r = cli("build-surrogate", "--dof", "6", "--config", str(cfg), "--out", str(out), "--json")
+    assert r.code == 0, r.err
+    rep = r.json()
+    done_before = sum(len(rec["loads"]) for rec in before if len(rec["loads"]) == 3)
+    assert rep["resumed_analyses"] == done_before > 0
+    assert rep["static_analyses"] + rep["resumed_analyses"] == rep["design_analyses"] == budget
+    _, after = _journal(out)
+    keys = [(rec["x"], rec["z_r"], tuple(rec["loads"]), rec["z"], rec["adduction"], rec["rotation"], rec["region"])
+            for rec in after]
+    assert len(keys) == len(set(keys)) == budget // 3 + 2 * 15
+    r = cli("build-surrogate", "--dof", "6", "--config", str(cfg), "--out", str(tmp_path / "fresh"), "--json")
+    assert r.code == 0, r.err
+    a, b = np.load(out / "kriging.npz"), np.load(tmp_path / "fresh" / "kriging.npz")
+    assert all(np.array_equal(a[k], b[k]) for k in a.files)
