@@ -12,9 +12,10 @@ The condyle's axial force is the paper's form along its approach,
 ``F_y,c = k_c (y_max,c - C_y)^n_c``, and the rest of its wrench follows through ratio and
 arm fields, ``(F_x, F_z) = (ratio_x, ratio_z) F_y,c`` and ``M = (arm_x, arm_y, arm_z) F_y,c``
 (about the femoral origin). The fields depend on the condyle's inputs
-``s_c = (C_x, C_z - z_c, flexion, rotation)``: four dimensions, not five, because adduction
-moves a condyle (through C_c) but, over the small range a knee takes, barely changes the
-shape of its contact; the hold-out samples adduction to measure that (docs/design.md, 5b).
+``s_c = (C_x, C_z - z_c, flexion, adduction, rotation)``. The approach takes up adduction's
+lever across the condyles, but not all of adduction: a condyle off the centre of its dish
+contacts up the dish's side, and tilting it there changes its load by ~12 %/deg at
+1.4 mm off-centre (docs/design.md, section 5b), so adduction stays an input.
 
 ==========  ===============================================  ==================
 field       meaning                                          transform fitted
@@ -146,7 +147,7 @@ class _CondyleStack:
         self.std = np.array([k.std for k in models])
         nf = len(models)
         self.nf = nf
-        # Exponent of r_j as one product: features [u_1^2..u_4^2, u_1..u_4, 1].
+        # Exponent of r_j as one product: features [u_1^2 .. u_dim^2, u_1 .. u_dim, 1].
         self.w_exp = np.ascontiguousarray(np.hstack([np.tile(-th, (m, 1)), 2.0 * th * xt,
                                                      -(xt**2) @ th[:, None]]))
         p = len(self.exps)
