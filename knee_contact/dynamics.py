@@ -434,7 +434,7 @@ class GaitSimulation6(GaitSimulation):
         self.damp = np.array([damp[c] for c in self.free])
         self._w6 = backend.wrench6
         # Backends that can leave out the Jacobian (the right-hand side needs none; the
-        # integrator asks for ~1 Jacobian per 15 right-hand sides) take a `jacobian` flag.
+        # integrator asks for ~1 Jacobian per 10 right-hand sides) take a `jacobian` flag.
         self._w6_flag = "jacobian" in inspect.signature(backend.wrench6).parameters
         self._ie = gait.sampler(ie=True).ie_torque
         self._key6: tuple[float, ...] = ()

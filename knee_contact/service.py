@@ -56,7 +56,6 @@ class LoadService:
         self.model = None
         self.surrogate = None
         self.surrogate6 = None  # a six-DOF model (Surrogate6): ComputeWrench, and the plane for ComputeLoads
-        self._parts6: list = []  # its regions, each as a one-region Surrogate6 (per-region Jacobians)
         self.description = ""
         try:
             if backend == "ef":
