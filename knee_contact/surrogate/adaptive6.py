@@ -140,7 +140,7 @@ def _wait(engine: Engine, keys: set, got: dict[tuple, Result]) -> None:
 
 
 def run_adaptive6(cfg: Config, engine: Engine, htasks: list[Task], *, log: Callable[[str], None]) -> AdaptiveRun6:
-    from .six import _tasks, box_points, fit_condyle, region_centres
+    from .six import _tasks, box_points, condyle_inputs, fit_condyle, region_centres
 
     s, a = cfg.surrogate6, cfg.surrogate6.adaptive
     loads = tuple(a.loads_n)
@@ -196,8 +196,6 @@ def run_adaptive6(cfg: Config, engine: Engine, htasks: list[Task], *, log: Calla
             t0 = time.perf_counter()
             with single_threaded_blas():
                 loo = _loo_fy_error(fit, zcs[nm])
-                from .six import condyle_inputs
-
                 cu = (condyle_inputs(cand, zcs[nm])[0] - fit["centre"]) / fit["half"]
                 pick = choose_batch(fit["models"][0], loo, cu, a.batch_points)
             fit_s += time.perf_counter() - t0
@@ -219,7 +217,8 @@ def run_adaptive6(cfg: Config, engine: Engine, htasks: list[Task], *, log: Calla
             fit_s += time.perf_counter() - t0
             errors[nm] = _condyle_holdout(fits[nm], htasks, hres, nm)
             curves[nm].append([len(q) * per, errors[nm]])
-    # Batches submitted but not needed (a condyle met its tolerance) are cancelled.
+    # A condyle's batch is always waited for before it stops, so nothing is pending here; the
+    # engine is left with no queue either way.
     engine.cancel()
     summary = {"stopped_by": stopped, "initial_points": a.initial_points, "batch_points": a.batch_points,
                "loads_n": list(loads), "tolerance_fy_rel": a.tolerance_fy_rel, "max_analyses": a.max_analyses,

@@ -244,6 +244,9 @@ class _HotPath:
         self.stacks = [st for _, st in condyles]
         st0 = self.stacks[0]
         self.dim, self.deg, self.nf = st0.dim, st0.deg, st0.nf
+        if self.dim != len(INPUTS6) or self.nf != len(FIELDS6):
+            raise SurrogateError(f"a six-DOF condyle has {len(FIELDS6)} fields over {len(INPUTS6)} inputs, "
+                                 f"got {self.nf} over {self.dim}")
         for st in self.stacks[1:]:
             if (st.dim, st.deg, st.nf) != (self.dim, self.deg, self.nf) or not np.array_equal(st.exps, st0.exps):
                 raise SurrogateError("the condyles' kriging fields must have the same trend")
@@ -268,6 +271,17 @@ class _HotPath:
         self._scal = [(float(zc), tuple(self.centre[c].tolist()), tuple(self.inv[c].tolist()))
                       for c, zc in enumerate(self.zc)]
 
+    def _monomials(self, u: np.ndarray) -> np.ndarray:
+        """The trend's monomials (c, p) at scaled inputs u (c, dim), from a power table."""
+        pw = self.pw
+        pw[:, :, 1:] = u[:, :, None]
+        np.cumprod(pw[:, :, 1:], axis=2, out=pw[:, :, 1:])
+        flat = pw.ravel()
+        mono = flat[self.pidx[0]]
+        for idx in self.pidx[1:]:
+            mono *= flat[idx]
+        return mono.reshape(len(u), -1)
+
     def _values(self, q: tuple[float, ...]) -> np.ndarray:
         """Per-region wrenches (c, 6) alone: the same products as with the Jacobian (the same
         bits), the few scalars around them in plain floats."""
@@ -278,14 +292,7 @@ class _HotPath:
             rows.append(((x + zc * (ca * sr) - c0) * i0, (z + zc * (ca * cr - 1.0) - c1) * i1, (fl - c2) * i2,
                          (a - c3) * i3, (r - c4) * i4))
         u = np.array(rows)
-        pw = self.pw
-        pw[:, :, 1:] = u[:, :, None]
-        np.cumprod(pw[:, :, 1:], axis=2, out=pw[:, :, 1:])
-        flat = pw.ravel()
-        mono = flat[self.pidx[0]]
-        for idx in self.pidx[1:]:
-            mono *= flat[idx]
-        mono = mono.reshape(len(rows), -1)
+        mono = self._monomials(u)
         out = []
         for c, (zc, _, _) in enumerate(self._scal):
             zz, m = self.z[c], self.m[c]
@@ -318,14 +325,7 @@ class _HotPath:
         s[:, 2], s[:, 3], s[:, 4] = fl, a, r
         u = (s - self.centre) * self.inv
         feat = np.hstack([u * u, u, self.ones])
-        pw = self.pw
-        pw[:, :, 1:] = u[:, :, None]
-        np.cumprod(pw[:, :, 1:], axis=2, out=pw[:, :, 1:])
-        flat = pw.ravel()
-        mono = flat[self.pidx[0]]
-        for idx in self.pidx[1:]:
-            mono *= flat[idx]
-        mono = mono.reshape(nc, -1)
+        mono = self._monomials(u)
         val = np.empty((nc, nf))
         t = np.empty((nc, nf * (1 + dim))) if jacobian else None
         for c in range(nc):
