@@ -201,8 +201,8 @@ def compare_lhs(cfg: Config, engine: Engine, sizes: list[int], per: int, holdout
     return out, sum(len(t.loads) for t in tasks)
 
 
-def write_learning_curve(out: Path, report: dict[str, Any],
-                         quantity: str = "Kriging hold-out F_y relative RMS") -> dict[str, str]:
+def write_learning_curve(out: Path, report: dict[str, Any], quantity: str = "Kriging hold-out F_y relative RMS",
+                         ylabel: str = "hold-out F_y relative RMS (Kriging)") -> dict[str, str]:
     """learning_curve.json and learning_curve.png: hold-out F_y error against analyses."""
     import matplotlib
 
@@ -222,7 +222,7 @@ def write_learning_curve(out: Path, report: dict[str, Any],
         ax.semilogy(*zip(*lhs, strict=True), "s--", label="plain Latin hypercube")
     ax.axhline(data["tolerance_fy_rel"], color="grey", lw=0.8, ls=":", label="tolerance")
     ax.set_xlabel("static analyses")
-    ax.set_ylabel(quantity.replace("Kriging hold-out ", "hold-out ") + " (Kriging)")
+    ax.set_ylabel(ylabel)
     ax.legend()
     ax.grid(True, which="both", alpha=0.3)
     fig.tight_layout()

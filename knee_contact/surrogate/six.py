@@ -742,7 +742,8 @@ def build_surrogate6(cfg: Config, out: Path, *, rebuild: bool = False, progress:
         from .adaptive import write_learning_curve
 
         report["learning_curve_files"] = write_learning_curve(
-            out, report, "Kriging hold-out F_y relative RMS, the worse condyle")
+            out, report, "Kriging hold-out F_y relative RMS, the worse condyle",
+            "hold-out F_y rel. RMS, worse condyle (Kriging)")
     meta = {
         "dof": 6,
         "binding": binding,
