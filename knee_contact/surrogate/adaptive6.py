@@ -31,6 +31,7 @@ import numpy as np
 from scipy import linalg
 
 from ..config import Config
+from .adaptive import _wait
 from .engine import Engine, Result, Task
 from .fields import Kriging, SurrogateError, _monomials, single_threaded_blas
 from .model import D_REF
@@ -128,15 +129,6 @@ def _condyle_holdout(fit: dict[str, Any], htasks: list[Task], hres: list[Result]
     with np.errstate(over="ignore", invalid="ignore", divide="ignore"):
         fy = np.where(d > 0, np.exp(val[:, 0] + val[:, 1] * np.log(np.maximum(d, 1e-300) / D_REF)), 0.0)
     return float(np.sqrt(np.mean((fy - ref) ** 2)) / np.sqrt(np.mean(ref**2)))
-
-
-def _wait(engine: Engine, keys: set, got: dict[tuple, Result]) -> None:
-    while not keys <= got.keys():
-        batch = engine.results()
-        if not batch and not engine.busy:
-            raise SurrogateError("adaptive design: analyses were lost (no pending task left)")
-        for t, r in batch:
-            got[t.key] = r
 
 
 def run_adaptive6(cfg: Config, engine: Engine, htasks: list[Task], *, log: Callable[[str], None]) -> AdaptiveRun6:

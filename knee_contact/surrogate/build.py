@@ -135,19 +135,9 @@ def build_surrogate(cfg: Config, out: Path, *, rebuild: bool = False, progress: 
     """
     out = Path(out)
     binding = cfg.model_binding(CONFIG_SECTIONS)
-    completed_hash = None
-    if (out / "model.json").is_file():
-        try:
-            meta = read_metadata(out)
-        except SurrogateError as e:
-            log(f"{e}: rebuilding")
-            meta = {}
-        completed_hash = meta.get("binding", {}).get("hash")
-        if not rebuild and completed_hash == binding["hash"] and meta.get("validation") == _validation(cfg):
-            return {**meta.get("report", {}), "reused": True, "model_dir": str(out)}
-        if meta and not rebuild:
-            log(f"config changed since {out} was built: rebuilding")
-    ensure_writable_dir(out, "the model")
+    reused, completed_hash = reuse_or_rebuild(out, binding, _validation(cfg), rebuild, log)
+    if reused is not None:
+        return reused
     s = cfg.surrogate
     journal = Journal.open(out, binding["hash"], fresh=rebuild, completed_hash=completed_hash)
     engine = Engine(cfg, binding["hash"], journal, workers=s.workers, scheduler=s.scheduler, in_process=in_process,
@@ -264,6 +254,27 @@ def build_surrogate(cfg: Config, out: Path, *, rebuild: bool = False, progress: 
                      **{f"field.{k}": v for k, v in values.items()}, "field.x": px, "field.z_r": pz}
     save_model(out, meta, fams, sample_arrays)
     return {**report, "reused": False, "model_dir": str(out)}
+
+
+def reuse_or_rebuild(out: Path, binding: dict[str, Any], validation: dict[str, Any], rebuild: bool,
+                     log: Callable[[str], None]) -> tuple[dict[str, Any] | None, str | None]:
+    """The report of the model in ``out`` if it was built for ``binding`` and ``validation``
+    (and not ``rebuild``), else None once ``out`` is writable; and the binding hash of the
+    model found there (None if none), which lets its finished journal be started anew."""
+    completed_hash = None
+    if (out / "model.json").is_file():
+        try:
+            meta = read_metadata(out)
+        except SurrogateError as e:
+            log(f"{e}: rebuilding")
+            meta = {}
+        completed_hash = meta.get("binding", {}).get("hash")
+        if not rebuild and completed_hash == binding["hash"] and meta.get("validation") == validation:
+            return {**meta.get("report", {}), "reused": True, "model_dir": str(out)}, completed_hash
+        if meta and not rebuild:
+            log(f"config changed since {out} was built: rebuilding")
+    ensure_writable_dir(out, "the model")
+    return None, completed_hash
 
 
 def _fit_all(cfg: Config, pts: np.ndarray, results: list[Result]):

@@ -457,14 +457,7 @@ class SurrogateContact:
 
     def check_pose(self, x: float, y: float, zr: float) -> None:
         """Refuse NaN, infinite and (given the configuration's limits) out-of-limit poses."""
-        for i, (name, v) in enumerate((("x_t", x), ("y_t", y), ("z_r", zr))):
-            if not math.isfinite(v):
-                raise ContactError(f"pose {name} = {v} is not a finite number")
-            if self.pose_limits is not None:
-                _, (lo, hi), unit = self.pose_limits[i]
-                if not lo <= v <= hi:
-                    raise ContactError(f"pose {name} = {v:.6g} {unit} is outside contact.pose_limits "
-                                       f"[{lo:.6g}, {hi:.6g}] {unit}")
+        check_pose_values(("x_t", "y_t", "z_r"), (x, y, zr), self.pose_limits)
 
     def loads(self, x: float, y: float, zr: float, jacobian: bool = False, detail: bool = True) -> ContactLoads:
         """Single-pose loads with the same interface as the EF model's."""
@@ -475,6 +468,19 @@ class SurrogateContact:
         nan = math.nan
         return ContactLoads(fx=float(b.fx[0]), fy=float(b.fy[0]), mz=float(b.mz[0]), contact_area=nan,
                             peak_pressure=nan, max_penetration=nan, elements_in_contact=0, **jac)
+
+
+def check_pose_values(names, values, pose_limits) -> None:
+    """Refuse a pose (``values`` named ``names``) with a NaN or infinite coordinate, or, given
+    ``pose_limits`` (``contact.pose_limits.si()``/``si6()``), one outside its limits."""
+    for i, (name, v) in enumerate(zip(names, values, strict=True)):
+        if not math.isfinite(v):
+            raise ContactError(f"pose {name} = {v} is not a finite number")
+        if pose_limits is not None:
+            _, (lo, hi), unit = pose_limits[i]
+            if not lo <= v <= hi:
+                raise ContactError(f"pose {name} = {v:.6g} {unit} is outside contact.pose_limits "
+                                   f"[{lo:.6g}, {hi:.6g}] {unit}")
 
 
 # ----------------------------------------------------------------------------- files

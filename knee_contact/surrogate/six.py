@@ -54,11 +54,11 @@ from scipy.stats import qmc
 
 from ..config import MODEL_SECTIONS6, Config, check_model_binding
 from ..errors import ContactError, KneeContactError
-from ..fsutil import ensure_writable_dir
+from .build import reuse_or_rebuild
 from .engine import Engine, Journal, Result, Task, progress_bar
 from .fields import Kriging, SurrogateError, monomial_exponents, single_threaded_blas
 from .hertz import fit_hertz
-from .model import D_REF, LOAD_MARGIN, _checked_file, _read_npz, read_metadata, save_model
+from .model import D_REF, LOAD_MARGIN, _checked_file, _read_npz, check_pose_values, read_metadata, save_model
 
 FIELDS6 = ("log_f", "n", "y_max", "ratio_x", "ratio_z", "arm_x", "arm_y", "arm_z")
 INPUTS6 = ("c_x", "c_z_offset", "flexion", "adduction", "rotation")
@@ -327,7 +327,7 @@ class _HotPath:
         feat = np.hstack([u * u, u, self.ones])
         mono = self._monomials(u)
         val = np.empty((nc, nf))
-        t = np.empty((nc, nf * (1 + dim))) if jacobian else None
+        t = np.empty((nc, nf * (1 + dim)))
         for c in range(nc):
             zz, m = self.z[c], self.m[c]
             np.dot(self.w_exp[c], feat[c], out=zz[:m])
@@ -335,12 +335,11 @@ class _HotPath:
             np.exp(zz[:m], out=zz[:m])
             zz[m:] = mono[c]
             np.dot(self.w_val[c], zz, out=val[c])
-            if jacobian:
-                np.dot(self.w_grad[c], zz, out=t[c])
+            np.dot(self.w_grad[c], zz, out=t[c])
         d = val[:, 2] - (y - zc * sa)
         touch = d > 0.0
         if not touch.any():
-            return np.zeros((nc, 6)), (np.zeros((nc, 6, 6)) if jacobian else None)
+            return np.zeros((nc, 6)), np.zeros((nc, 6, 6))
         dd = np.where(touch, d, 1.0)
         # math's log and exp, as in _values (numpy's may differ from them in the last bit).
         lr = np.array([math.log(v * (1.0 / D_REF)) for v in dd.tolist()])
@@ -349,8 +348,6 @@ class _HotPath:
                                              strict=True)])
         g = np.empty((nc, 6))
         g[:, 0], g[:, 1], g[:, 2:] = val[:, 3], 1.0, val[:, 4:8]
-        if not jacobian:
-            return fy[:, None] * g, None
         grad = t[:, nf:].reshape(nc, dim, nf) - (self.tt * u)[:, :, None] * t[:, None, :nf]  # (c, dim, f)
         dfy_dd = fy * val[:, 1] / dd
         dfs = fy[:, None] * (grad[:, :, 0] + lr[:, None] * grad[:, :, 1]) + dfy_dd[:, None] * grad[:, :, 2]  # (c, dim)
@@ -471,14 +468,7 @@ class Surrogate6:
         """Refuse NaN, infinite and (given the configuration's limits) out-of-limit poses."""
         from ..pose import POSE6
 
-        for i, (name, v) in enumerate(zip(POSE6, q, strict=True)):
-            if not math.isfinite(v):
-                raise ContactError(f"pose {name} = {v} is not a finite number")
-            if self.pose_limits is not None:
-                _, (lo, hi), unit = self.pose_limits[i]
-                if not lo <= v <= hi:
-                    raise ContactError(f"pose {name} = {v:.6g} {unit} is outside contact.pose_limits "
-                                       f"[{lo:.6g}, {hi:.6g}] {unit}")
+        check_pose_values(POSE6, q, self.pose_limits)
 
 
 # ------------------------------------------------------------------------------ design
@@ -649,19 +639,9 @@ def build_surrogate6(cfg: Config, out: Path, *, rebuild: bool = False, progress:
     binding = cfg.model_binding(MODEL_SECTIONS6)
     s = cfg.surrogate6
     validation = {"holdout_poses": s.holdout_poses, "holdout_seed": s.holdout_seed}
-    completed_hash = None
-    if (out / "model.json").is_file():
-        try:
-            meta = read_metadata(out)
-        except SurrogateError as e:
-            log(f"{e}: rebuilding")
-            meta = {}
-        completed_hash = meta.get("binding", {}).get("hash")
-        if not rebuild and completed_hash == binding["hash"] and meta.get("validation") == validation:
-            return {**meta.get("report", {}), "reused": True, "model_dir": str(out)}
-        if meta and not rebuild:
-            log(f"config changed since {out} was built: rebuilding")
-    ensure_writable_dir(out, "the model")
+    reused, completed_hash = reuse_or_rebuild(out, binding, validation, rebuild, log)
+    if reused is not None:
+        return reused
     journal = Journal.open(out, binding["hash"], fresh=rebuild, completed_hash=completed_hash)
     engine = Engine(cfg, binding["hash"], journal, workers=cfg.surrogate.workers, scheduler=cfg.surrogate.scheduler,
                     in_process=in_process, log=log)
