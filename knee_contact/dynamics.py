@@ -22,7 +22,6 @@ a DynamicsError naming the time.
 
 from __future__ import annotations
 
-import inspect
 import math
 import time
 from dataclasses import dataclass, field
@@ -117,13 +116,7 @@ class SurrogateBackend:
         # Six float comparisons (~0.1 us against the surrogate's ~10 us): NaN fails them too.
         if self._x0 <= x <= self._x1 and self._y0 <= y <= self._y1 and self._z0 <= zr <= self._z1:
             return self._force(x, y, zr)
-        from .errors import ContactError
-
-        for (name, (lo, hi), unit), v in zip(self._limits, (x, y, zr), strict=True):
-            if not lo <= v <= hi:
-                raise ContactError(f"pose {name} = {v:.6g} {unit} is outside contact.pose_limits "
-                                   f"[{lo:.6g}, {hi:.6g}] {unit}")
-        raise ContactError(f"pose ({x}, {y}, {zr}) is outside contact.pose_limits")
+        _refuse(self._limits, (x, y, zr))
 
     def static_y(self, x: float, zr: float, load: float) -> float:
         """Inverse of F_y = k (y_max - y)^n."""
@@ -159,16 +152,8 @@ class SurrogateBackend6:
         if self._box is not None:
             for v, (lo, hi) in zip(q, self._box, strict=True):
                 if not lo <= v <= hi:  # NaN fails it too
-                    self._refuse(q)
+                    _refuse(self._limits, q)
         return self._w6(q, jacobian)
-
-    def _refuse(self, q) -> None:
-        from .errors import ContactError
-
-        for (name, (lo, hi), unit), v in zip(self._limits, q, strict=True):
-            if not lo <= v <= hi:
-                raise ContactError(f"pose {name} = {v:.6g} {unit} is outside contact.pose_limits "
-                                   f"[{lo:.6g}, {hi:.6g}] {unit}")
 
     def wrench6_batch(self, q: np.ndarray):
         """Totals (n, 6), per-region wrenches {name: (n, 6)} and in_domain (n,) at poses q (n, 6)."""
@@ -194,6 +179,17 @@ class SurrogateBackend6:
         q = np.zeros((np.size(x), 6))
         q[:, 0], q[:, 3] = np.ravel(x), np.ravel(zr)
         return self.s.domain.contains(q)
+
+
+def _refuse(limits, q) -> None:
+    """Raise for the first coordinate of pose q outside ``limits`` (pose_limits.si()/si6())."""
+    from .errors import ContactError
+
+    for (name, (lo, hi), unit), v in zip(limits, q, strict=True):
+        if not lo <= v <= hi:
+            raise ContactError(f"pose {name} = {v:.6g} {unit} is outside contact.pose_limits "
+                               f"[{lo:.6g}, {hi:.6g}] {unit}")
+    raise ContactError(f"pose {tuple(q)} is outside contact.pose_limits")
 
 
 @dataclass
@@ -432,10 +428,9 @@ class GaitSimulation6(GaitSimulation):
                 "adduction": dyn.damping_adduction_nms_per_rad, "rotation": dyn.damping_rotation_nms_per_rad}
         self.mass = np.array([mass[c] for c in self.free])
         self.damp = np.array([damp[c] for c in self.free])
+        # wrench6(q, jacobian): the right-hand side needs no Jacobian (the integrator asks for
+        # ~1 per 10 right-hand sides), and a backend may leave it out then.
         self._w6 = backend.wrench6
-        # Backends that can leave out the Jacobian (the right-hand side needs none; the
-        # integrator asks for ~1 Jacobian per 10 right-hand sides) take a `jacobian` flag.
-        self._w6_flag = "jacobian" in inspect.signature(backend.wrench6).parameters
         self._ie = gait.sampler(ie=True).ie_torque
         self._key6: tuple[float, ...] = ()
         self._val6: tuple[np.ndarray, np.ndarray | None] = (np.zeros(6), np.zeros((6, 6)))
@@ -450,7 +445,7 @@ class GaitSimulation6(GaitSimulation):
 
     def _wrench(self, q: tuple[float, ...], jacobian: bool = True) -> tuple[np.ndarray, np.ndarray]:
         if q != self._key6 or (jacobian and self._val6[1] is None):
-            w, j = self._w6(q, jacobian) if self._w6_flag else self._w6(q)
+            w, j = self._w6(q, jacobian)
             # One float test for six: a NaN or an infinity makes the sum non-finite.
             if not math.isfinite(sum(w.tolist())):
                 raise DynamicsError(f"backend {self.backend.name} gave a non-finite load {w.tolist()} at pose {q}")

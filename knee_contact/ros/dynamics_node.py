@@ -196,7 +196,9 @@ class ServiceBackend6(ServiceBackend):
             raise kind(f"contact service {self.service6} refused a request: {r.message}")
         return r
 
-    def wrench6(self, q: tuple[float, ...]) -> tuple[np.ndarray, np.ndarray]:
+    def wrench6(self, q: tuple[float, ...], jacobian: bool = True) -> tuple[np.ndarray, np.ndarray]:
+        # One request answers both: the Jacobian comes along even when not asked for (the
+        # round trip, not the evaluation, is the cost here).
         r = self.call6(self._req6, q)
         return np.array(r.wrench), np.array(r.jacobian).reshape(6, 6)
 
