@@ -125,6 +125,12 @@ def test_build_on_a_separately_started_scheduler_survives_a_killed_worker(cli, t
             procs.append(_popen([_exe("dask"), "worker", "--scheduler-file", str(sched_file), "--nthreads", "1",
                                  "--no-nanny", "--no-dashboard"], tmp_path,
                                 stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL))
+        # Both workers connected before the build starts, so that each gets tasks before one is
+        # killed (on a loaded machine the second could connect late and compute nothing).
+        from distributed import Client
+
+        with Client(address, timeout="30s") as client:
+            client.wait_for_workers(2, timeout=60)
         points = 90
         cfg = _config(tmp_path, "c.yaml", points=points, loads_n=LOADS)
         out = tmp_path / "m"

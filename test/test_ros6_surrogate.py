@@ -103,6 +103,17 @@ def surrogate_run(env, tmp_path, cfg_file, mode: str):
     return read_run(tmp_path / "bag")
 
 
+def assert_same_run(rec, traj, tol_m: float) -> None:
+    """The recorded run is ``traj``: coordinates within tol_m (m, rad), region wrenches within
+    1e-6, the same domain fraction and model."""
+    for key in ("x", "y", "z_t", "adduction", "rotation"):
+        assert np.max(np.abs(getattr(rec, key) - getattr(traj, key))) <= tol_m, key
+    for name in traj.regions:
+        assert np.max(np.abs(rec.regions[name] - traj.regions[name])) <= 1e-6, name
+    assert rec.info["in_domain_fraction"] == traj.info["in_domain_fraction"]
+    assert rec.info["model_hash"] == traj.info["model_hash"] != ""
+
+
 def test_six_dof_surrogate_run_model_mode_is_the_in_process_cycle(env, tmp_path, served):
     from knee_contact.backends import insert_width, make_backend, run_gait
     from knee_contact.config import load_config
@@ -114,12 +125,7 @@ def test_six_dof_surrogate_run_model_mode_is_the_in_process_cycle(env, tmp_path,
     check_recorded(rec)
     cfg6 = load_config(cfg_file, overrides={"dynamics": {"dof": 6}})
     traj = simulate(make_backend(cfg6, "kriging", model), run_gait(cfg6), cfg6.dynamics, insert_width(cfg6))
-    for key in ("x", "y", "z_t", "adduction", "rotation"):
-        assert np.max(np.abs(getattr(rec, key) - getattr(traj, key))) <= 1e-9, key
-    for name in traj.regions:
-        assert np.max(np.abs(rec.regions[name] - traj.regions[name])) <= 1e-6, name
-    assert rec.info["in_domain_fraction"] == traj.info["in_domain_fraction"]
-    assert rec.info["model_hash"] == traj.info["model_hash"] != ""
+    assert_same_run(rec, traj, 1e-9)
     assert np.ptp(rec.adduction) > 0 and np.ptp(rec.rotation) > 0  # the cycle is not planar
 
 
@@ -138,12 +144,7 @@ def test_six_dof_surrogate_run_service_mode_matches_in_process(env, tmp_path, se
     sim = GaitSimulation6(make_backend(cfg6, "kriging", model), run_gait(cfg6), cfg6.dynamics, insert_width(cfg6))
     start = rec.info["initial_state"]
     same = sim.run([start[c] for c in sim.free] + [0.0] * sim.nf)
-    for key in ("x", "y", "z_t", "adduction", "rotation"):
-        assert np.max(np.abs(getattr(rec, key) - getattr(same, key))) <= 1e-12, key
-    for name in same.regions:
-        assert np.max(np.abs(rec.regions[name] - same.regions[name])) <= 1e-6, name
-    assert rec.info["in_domain_fraction"] == same.info["in_domain_fraction"]
-    assert rec.info["model_hash"] == same.info["model_hash"] != ""
+    assert_same_run(rec, same, 1e-12)
     # Its own equilibrium (Newton in process, safeguarded Newton over the service) is the same one.
     own = GaitSimulation6(make_backend(cfg6, "kriging", model), run_gait(cfg6), cfg6.dynamics,
                           insert_width(cfg6)).equilibrium6()
