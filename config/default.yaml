@@ -7,6 +7,12 @@ geometry:
   femoral_mesh: null        # STL path (femoral component); null = built-in parametric implant
   tibial_mesh: null         # STL path (tibial insert); set both or neither
   mesh_units: mm            # mm or m, for the STL files
+  # Where a mesh's own (CAD) frame puts the project's frame: the mesh's anterior and superior
+  # directions [x, y, z] and the frame's origin in mesh coordinates, in mm (femur: on the flexion
+  # axis midway between the condyles; insert: midway between the dish bottoms). null: the mesh
+  # is in the project's frame already. knee-contact import-implant writes both.
+  femoral_frame: null       # e.g. {anterior: [0, 1, 0], superior: [0, 0, 1], origin_mm: [0, 2.5, 31]}
+  tibial_frame: null
   implant:                  # the built-in parametric CR implant (docs/design.md, section 3)
     distal_radius_mm: 42.0            # sagittal J-curve, distal arc
     posterior_radius_mm: 20.0         # sagittal J-curve, posterior arc (its centre is the femoral origin)

@@ -57,5 +57,6 @@ def insert_width(cfg: Config) -> float:
         return cfg.geometry.implant.insert_ml_mm * 1e-3
     from .geometry import load_mesh
 
-    mesh = load_mesh(cfg.resolve_path(cfg.geometry.tibial_mesh), cfg.geometry.mesh_scale, "tibial")
+    mesh = load_mesh(cfg.resolve_path(cfg.geometry.tibial_mesh), cfg.geometry.mesh_scale, "tibial",
+                     cfg.geometry.tibial_frame)
     return float(mesh.bounds[1, 2] - mesh.bounds[0, 2])

@@ -101,9 +101,28 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--dof", type=int, choices=[3, 6], default=3,
                    help="3: the planar surrogate (section surrogate); 6: the six-DOF surrogate per condyle "
                         "(section surrogate6, Kriging)")
+    p.add_argument("--range-from", metavar="RUN",
+                   help="design ranges from a run's bag (its motion with a margin, docs/design.md section 5) "
+                        "instead of the configuration's x_range_mm, flexion_range_deg (and, with --dof 6, "
+                        "z_range_mm, adduction_range_deg, rotation_range_deg; a six-DOF run is needed for those)")
     p.add_argument("--no-progress", action="store_true", help="no progress bar on stderr")
     _common(p)
     p.set_defaults(func=cmd_build_surrogate)
+
+    p = sub.add_parser("import-implant", help="place a manufacturer's STL pair and write its configuration",
+                       description="Find the insert's superior axis, outline and dish bottoms, the femoral "
+                                   "component's flexion axis (posterior condylar arcs), contact regions inside "
+                                   "the outline and, from pilot EF cycles of the gait, the surrogates' design "
+                                   "ranges; write them as a configuration with a figure (implant.png) to check.")
+    p.add_argument("femur", metavar="FEMUR", help="femoral component mesh (STL or another trimesh format)")
+    p.add_argument("insert", metavar="INSERT", help="tibial insert mesh (the whole insert or its articular surface)")
+    p.add_argument("--out", required=True, metavar="FILE", help="configuration (YAML) to write; implant.png beside it")
+    p.add_argument("--units", choices=["auto", "mm", "m"], default="auto",
+                   help="the meshes' units (default auto: by their size)")
+    p.add_argument("--no-pilot", action="store_true",
+                   help="skip the pilot EF cycles on the built-in gait (the design ranges stay at the defaults)")
+    p.add_argument("--json", action="store_true", help="print one JSON object (SI units) on stdout")
+    p.set_defaults(func=cmd_import_implant)
 
     p = sub.add_parser("simulate", help="one gait cycle driven by a backend, recorded to a bag",
                        description="Integrate one gait cycle (prescribed flexion, gait loads) with "
@@ -403,6 +422,8 @@ def cmd_build_surrogate(args: argparse.Namespace) -> None:
         sur.validate("surrogate")
         cfg = dataclasses.replace(cfg, surrogate=sur)
     log = (lambda m: None) if args.json else (lambda m: print(m, file=sys.stderr))
+    if args.range_from:
+        cfg = _ranges_from(args.range_from, cfg, args.dof, log)
     if args.dof == 6:
         _build_surrogate6(args, cfg, log)
         return
@@ -422,6 +443,56 @@ def cmd_build_surrogate(args: argparse.Namespace) -> None:
                 lines.append(f"  hold-out {fam:>11}: F_y rel RMS {h['fy_rel_rms'] * 100:.2f} %, "
                              f"F_x rel RMS {h['fx_rel_rms'] * 100:.2f} %")
     _emit(args, rep, "\n".join(lines))
+
+
+def _ranges_from(run: str, cfg, dof: int, log):
+    """``cfg`` with the design ranges of the run's bag ``run`` (placement.ranges_from_run)."""
+    from .bag import read_run
+    from .placement import ranges_from_run, with_ranges
+
+    ranges = ranges_from_run(read_run(run))
+    section = "surrogate6" if dof == 6 else "surrogate"
+    if section not in ranges:
+        raise KneeContactError(f"--range-from {run}: a planar run has no z_t, adduction or rotation; "
+                               f"--dof 6 needs a six-DOF run (simulate --dof 6)")
+    log(f"design ranges from {run}: " + ", ".join(f"{k} {v}" for k, v in ranges[section].items()))
+    return with_ranges(cfg, {section: ranges[section]})
+
+
+def cmd_import_implant(args: argparse.Namespace) -> None:
+    from .config import load_config
+    from .placement import implant_config, pilot_ranges, place_implant, plot_placement, read_mesh, write_config
+
+    out = Path(args.out)
+    if out.suffix.lower() not in (".yaml", ".yml"):
+        raise KneeContactError(f"--out {out}: expected a .yaml file to write")
+    paths = [Path(args.femur).expanduser(), Path(args.insert).expanduser()]
+    femur, units = read_mesh(paths[0], args.units, "femoral")
+    insert, units_t = read_mesh(paths[1], args.units, "tibial")
+    if units_t != units:
+        raise KneeContactError(f"the femoral mesh reads as {units} and the insert as {units_t} (by their sizes): "
+                               f"geometry.mesh_units is one for both; pass --units mm or --units m")
+    placement = place_implant(femur, insert)
+    data = implant_config(placement, paths[0], paths[1], units, out)
+    notes = placement.notes
+    write_config(data, notes, out)
+    ranges: dict[str, Any] = {}
+    if not args.no_pilot:
+        ranges = pilot_ranges(load_config(out), notes)
+        for sec, keys in ranges.items():
+            data.setdefault(sec, {}).update(keys)
+        write_config(data, notes, out)
+    figure = out.with_name("implant.png")
+    plot_placement(placement, figure)
+    obj = {"config": str(out), "figure": str(figure), "units": units, **placement.summary(), "design_ranges": ranges}
+    text = [f"wrote {out} and {figure}",
+            f"  femoral origin (mesh, mm): {list(placement.femoral_frame.origin_mm)}; flexion axis from the posterior "
+            f"arcs R {', '.join(f'{a.radius * 1e3:.2f}' for a in placement.arcs)} mm",
+            f"  insert origin (mesh, mm): {list(placement.tibial_frame.origin_mm)}; regions "
+            + "; ".join(f"{k} x {v['x_mm']} z {v['z_mm']} mm" for k, v in placement.regions.items())]
+    text += [f"  design ranges {sec}: {keys}" for sec, keys in ranges.items()]
+    text += [f"  note: {n}" for n in notes]
+    _emit(args, obj, "\n".join(text))
 
 
 def _build_surrogate6(args: argparse.Namespace, cfg, log) -> None:

@@ -25,6 +25,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, Literal, get_args, get_origin
 
+import numpy as np
 import yaml
 
 from .errors import ConfigError, GeometryError, ModelMismatchError
@@ -98,10 +99,51 @@ class ImplantConfig:
 
 
 @dataclass(frozen=True)
+class MeshFrameConfig:
+    """Where a mesh's own (CAD) frame puts the project's frame (docs/design.md, section 2).
+
+    ``anterior`` and ``superior`` are directions in the mesh's coordinates; lateral (for a
+    right knee) completes the right-handed frame, anterior x superior. ``origin_mm`` is the
+    frame's origin in the mesh's coordinates, in mm whatever ``mesh_units`` says: on the
+    flexion axis midway between the condyles for the femoral component, midway between the
+    dish bottoms for the insert. A mesh point p (m) maps to ``R (p - origin)``, with the rows of
+    R the unit anterior, superior and lateral directions.
+    """
+
+    anterior: tuple[float, float, float] = (1.0, 0.0, 0.0)
+    superior: tuple[float, float, float] = (0.0, 1.0, 0.0)
+    origin_mm: tuple[float, float, float] = (0.0, 0.0, 0.0)
+
+    # Two directions further than this from perpendicular (|cos|) are a mistake, not rounding.
+    MAX_COS = 1e-3
+
+    def validate(self, path: str) -> None:
+        for key in ("anterior", "superior"):
+            v = getattr(self, key)
+            _require(math.hypot(*v) > 0, f"{path}.{key}", list(v), "a non-zero direction [x, y, z]")
+        a, s = (np.asarray(getattr(self, k)) / math.hypot(*getattr(self, k)) for k in ("anterior", "superior"))
+        _require(abs(float(a @ s)) <= self.MAX_COS, f"{path}.superior", list(self.superior),
+                 f"a direction perpendicular to anterior {list(self.anterior)} (|cos| <= {self.MAX_COS})")
+
+    def rotation(self) -> np.ndarray:
+        """(3, 3) whose rows are the unit anterior, superior and lateral directions in mesh
+        coordinates: ``R @ (p - origin)`` is p in the project's frame. Superior is made exactly
+        perpendicular to anterior (it is within MAX_COS already)."""
+        a = np.asarray(self.anterior, float)
+        a = a / np.linalg.norm(a)
+        s = np.asarray(self.superior, float)
+        s = s - (s @ a) * a
+        s = s / np.linalg.norm(s)
+        return np.stack([a, s, np.cross(a, s)])
+
+
+@dataclass(frozen=True)
 class GeometryConfig:
     femoral_mesh: str | None = None
     tibial_mesh: str | None = None
     mesh_units: Literal["mm", "m"] = "mm"
+    femoral_frame: MeshFrameConfig | None = None  # null: the mesh is in the femoral frame already
+    tibial_frame: MeshFrameConfig | None = None   # null: the mesh is in the insert frame already
     implant: ImplantConfig = field(default_factory=ImplantConfig)
 
     def validate(self, path: str) -> None:
@@ -111,6 +153,9 @@ class GeometryConfig:
             None,
             "both femoral_mesh and tibial_mesh set, or both null for the built-in implant",
         )
+        for key in ("femoral_frame", "tibial_frame"):
+            _require(getattr(self, key) is None or self.femoral_mesh is not None, f"{path}.{key}", "a frame",
+                     "null for the built-in implant (a frame places a mesh)")
 
     @property
     def mesh_scale(self) -> float:
@@ -583,6 +628,11 @@ class Config:
                 # LHS model keeps the hash it had before the adaptive design existed.
                 part.pop("design", None)
                 part.pop("adaptive", None)
+            if sec == "geometry":
+                # Frames left null are left out, so a model keeps the hash it had before frames existed.
+                for key in ("femoral_frame", "tibial_frame"):
+                    if part.get(key) is None:
+                        part.pop(key, None)
             if sec == "geometry" and self.geometry.femoral_mesh is not None:
                 part.pop("implant", None)
                 for key, role in (("femoral_mesh", "femoral"), ("tibial_mesh", "tibial")):

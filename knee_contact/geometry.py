@@ -31,7 +31,7 @@ from typing import Protocol
 import numpy as np
 import trimesh
 
-from .config import GeometryConfig, ImplantConfig
+from .config import GeometryConfig, ImplantConfig, MeshFrameConfig
 from .errors import GeometryError
 
 MM = 1e-3
@@ -467,8 +467,8 @@ def load_implant(cfg: GeometryConfig, base: Path | None = None) -> Implant:
         if base is not None and not path.is_absolute():
             path = base / path
         paths.append(path)
-    fem = load_mesh(paths[0], cfg.mesh_scale, "femoral")
-    tib = load_mesh(paths[1], cfg.mesh_scale, "tibial")
+    fem = load_mesh(paths[0], cfg.mesh_scale, "femoral", cfg.femoral_frame)
+    tib = load_mesh(paths[1], cfg.mesh_scale, "tibial", cfg.tibial_frame)
     return Implant(MeshFemur(fem), MeshInsert(tib), f"{paths[0].name}+{paths[1].name}")
 
 
@@ -477,8 +477,9 @@ def load_implant(cfg: GeometryConfig, base: Path | None = None) -> Implant:
 EXTENT_RANGE_M = (0.01, 0.5)
 
 
-def load_mesh(path: Path, scale: float, role: str) -> trimesh.Trimesh:
-    """Read and validate one STL (or other trimesh-readable) mesh, scaled to metres."""
+def load_mesh(path: Path, scale: float, role: str, frame: MeshFrameConfig | None = None) -> trimesh.Trimesh:
+    """Read and validate one STL (or other trimesh-readable) mesh, scaled to metres and, with
+    ``frame``, placed in the project's frame (``R (p - origin)``, :class:`MeshFrameConfig`)."""
     if not path.is_file():
         raise GeometryError(f"{role} mesh '{path}' does not exist")
     try:
@@ -490,7 +491,10 @@ def load_mesh(path: Path, scale: float, role: str) -> trimesh.Trimesh:
     v = np.asarray(loaded.vertices, float)
     if not np.all(np.isfinite(v)):
         raise GeometryError(f"{role} mesh '{path}' has non-finite vertex coordinates")
-    mesh = trimesh.Trimesh(v * scale, loaded.faces, process=True)
+    v = v * scale
+    if frame is not None:
+        v = (v - np.asarray(frame.origin_mm, float) * MM) @ frame.rotation().T
+    mesh = trimesh.Trimesh(v, loaded.faces, process=True)
     mesh.remove_unreferenced_vertices()
     if len(mesh.faces) == 0 or mesh.area <= 0:
         raise GeometryError(f"{role} mesh '{path}' has only degenerate triangles")
