@@ -724,7 +724,7 @@ def plot_placement(placement: Placement, path: Path) -> None:
     from matplotlib.patches import Circle, Rectangle
 
     hm = placement.height_map
-    fig, (a0, a1) = plt.subplots(1, 2, figsize=(12, 5.2))
+    fig, (a0, a1) = plt.subplots(1, 2, figsize=(13, 6.0))
     ext = [hm["zs"][0] / MM, hm["zs"][-1] / MM, hm["xs"][0] / MM, hm["xs"][-1] / MM]
     im = a0.imshow(np.where(np.isfinite(hm["y"]), hm["y"] / MM, np.nan), origin="lower", extent=ext,
                    cmap="viridis", aspect="equal")
@@ -737,7 +737,7 @@ def plot_placement(placement: Placement, path: Path) -> None:
         a0.plot(p[2] / MM, p[0] / MM, "r+", ms=12, mew=2)
     a0.set_xlabel("z (mm, lateral for a right knee)")
     a0.set_ylabel("x (mm, anterior)")
-    a0.set_title("insert from above: height (mm), outline, regions, dish bottoms (+)")
+    a0.set_title("insert from above: height (mm), regions, dish bottoms (+)", fontsize=10)
     fig.colorbar(im, ax=a0, shrink=0.8)
     for arc, colour in zip(placement.arcs, ("tab:blue", "tab:orange"), strict=False):
         p = arc.points / MM
@@ -750,11 +750,12 @@ def plot_placement(placement: Placement, path: Path) -> None:
     a1.set_aspect("equal")
     a1.set_xlabel("x (mm, anterior)")
     a1.set_ylabel("y (mm, superior)")
-    a1.set_title("femoral component, sagittal sections through the condyles")
+    a1.set_title("femoral component: sagittal sections, posterior arcs", fontsize=10)
     a1.legend(loc="upper right", fontsize=8)
+    low = min(0.45, 0.03 * len(placement.notes))
+    fig.tight_layout(rect=(0, low, 1, 1))
     if placement.notes:
         fig.text(0.01, 0.01, "\n".join(f"- {n}" for n in placement.notes), fontsize=7, va="bottom")
-    fig.tight_layout(rect=(0, 0.04 + 0.025 * len(placement.notes), 1, 1))
     path.parent.mkdir(parents=True, exist_ok=True)
     fig.savefig(path, dpi=110)
     plt.close(fig)
