@@ -476,14 +476,16 @@ class EFModel:
         f = p * a
         a = a * frac
         fxs, fys = f * nx, f * ny
+        # Sums of products by numpy's pairwise sum, not BLAS dot: OpenBLAS's kernels (chosen by
+        # the CPU) round dots differently, and an LSODA cycle moves by 5e-8 m on an ulp of load.
         fx, fy = float(fxs.sum()), float(fys.sum())
-        mzz = float(np.dot(f, w[:, 0] * ny - w[:, 1] * nx))
+        mzz = float((f * (w[:, 0] * ny - w[:, 1] * nx)).sum())
         jac = {}
         if jacobian:
             g = dp * self.grid.areas[idx] / denom  # dF_i / d delta_i
             # d delta / d t = m (insert frame), from delta = rho(phi(Q), Q_z) - |Q_xy|.
-            jac = dict(dfx_dx=float(np.dot(g * nx, mx)), dfx_dy=float(np.dot(g * nx, my)),
-                       dfy_dx=float(np.dot(g * ny, mx)), dfy_dy=float(np.dot(g * ny, my)))
+            jac = dict(dfx_dx=float((g * nx * mx).sum()), dfx_dy=float((g * nx * my).sum()),
+                       dfy_dx=float((g * ny * mx).sum()), dfy_dy=float((g * ny * my).sum()))
         regions = {}
         if detail:
             reg = self.grid.region[idx]
@@ -520,17 +522,17 @@ class EFModel:
         nx, ny, nz = self._nx[idx], self._ny[idx], self._nz[idx]
         # Rows (6, k): the wrench of a unit element load, [n; w x n].
         arm = np.stack([nx, ny, nz, wy * nz - wz * ny, wz * nx - wx * nz, wx * ny - wy * nx])
-        # Totals by the planar loads' own 1-D reductions (forces summed, moments by a dot
-        # product): at a planar pose F_x, F_y, M_z agree to the bit, and so do the planar and
-        # the restricted six-DOF cycles.
-        totals = np.array([(f * arm[j]).sum() for j in range(3)] + [np.dot(f, arm[j]) for j in range(3, 6)])
+        # Totals by the planar loads' own reductions (products summed by numpy, not BLAS): at a
+        # planar pose F_x, F_y, M_z agree to the bit, and so do the planar and the restricted
+        # six-DOF cycles.
+        totals = np.array([(f * arm[j]).sum() for j in range(6)])
         jac_total = ddelta = gd = None
         if jacobian:
             axes = joint_axes(*q[3:])
             wxm = np.stack([wy * mz - wz * my, wz * mx - wx * mz, wx * my - wy * mx], axis=1)
             ddelta = np.concatenate([np.stack([mx, my, mz]), axes @ wxm.T])  # (6, k): d delta / dq
             ga = (dp * area / denom) * arm  # (6, k): d(element wrench) / d delta
-            jac_total = np.array([[np.dot(ga[j], ddelta[k]) for k in range(6)] for j in range(6)])
+            jac_total = np.array([[(ga[j] * ddelta[k]).sum() for k in range(6)] for j in range(6)])
             # Moving the reference point (the femoral origin) with t: dM/dt_k = -e_k x F.
             jac_total[3:, :3] -= _cross_matrix_of_unit_columns(totals[:3])
             gd = ga
