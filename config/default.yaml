@@ -124,7 +124,12 @@ dynamics:
   #   m x'' = F_x,contact + F_x,applied(t) - k_ap (x - x_neutral) - c_x x'
   #   m y'' = F_y,contact - F_axial(t) - c_y y'
   # with z_r(t) prescribed. Identical for every contact backend.
-  gait_file: null               # CSV (time_s or percent, flexion_deg, axial_n, ap_n); null = built-in
+  gait_file: null               # .csv, .mot or .sto (time_s|time_ms|percent, flexion_deg, axial_n, ap_n, ...;
+                                #   see docs/design.md, section 6); null = built-in
+  gait_loads_file: null         # a second file whose columns join gait_file's (a JointReaction .sto beside an
+                                #   inverse-kinematics .mot)
+  gait_columns: {}              # role: column, e.g. {flexion: knee_angle_r, axial: -knee_r_on_tibia_r_in_tibia_r_fy,
+                                #   ap: knee_r_on_tibia_r_in_tibia_r_fx}; -COLUMN negates, a number is a constant (SI)
   gait_close: none              # none: a CSV whose last row (the cycle's end) differs from its first is
                                 # refused; blend: the difference is blended out over the cycle's last
   gait_close_fraction: 0.1      # ... this fraction, with a smooth (C2) step, and a note says how large it was

@@ -34,17 +34,24 @@ def make_backend(cfg: Config, name: str, model_dir: str | Path | None = None) ->
     raise KneeContactError(f"unknown backend '{name}': expected one of {', '.join(BACKENDS)}")
 
 
-def run_gait(cfg: Config, gait_file: str | Path | None = None) -> Gait:
-    """The gait of a run: ``gait_file``, else ``dynamics.gait_file``, else the built-in cycle.
+def run_gait(cfg: Config, gait_file: str | Path | None = None, loads_file: str | Path | None = None) -> Gait:
+    """The gait of a run: ``gait_file`` (with ``loads_file``), else ``dynamics.gait_file`` (with
+    ``dynamics.gait_loads_file``), else the built-in cycle.
 
-    A CSV is closed as ``dynamics.gait_close`` says (``none`` or ``blend``); the returned
-    gait's ``note`` then says how large the closed jump was.
+    Columns are mapped by ``dynamics.gait_columns``; a file is closed as ``dynamics.gait_close``
+    says (``none`` or ``blend``), and the returned gait's ``note`` then says how large the
+    closed jump was. A gait file given here pairs with ``loads_file`` only, not with the
+    configuration's loads file.
     """
     d = cfg.dynamics
+    if gait_file is None and loads_file is not None:
+        raise KneeContactError(f"gait loads file '{loads_file}' needs a gait file beside it (--gait FILE)")
     if gait_file is None and d.gait_file:
         gait_file = cfg.resolve_path(d.gait_file)
+        loads_file = cfg.resolve_path(d.gait_loads_file) if d.gait_loads_file else None
     if gait_file is not None:
-        return load_gait(gait_file, d.cycle_s, close=d.gait_close, fraction=d.gait_close_fraction)
+        return load_gait(gait_file, d.cycle_s, close=d.gait_close, fraction=d.gait_close_fraction,
+                         columns=d.gait_columns, loads=loads_file)
     return default_gait(d.cycle_s)
 
 

@@ -166,10 +166,13 @@ def trajectory_samples6(traj: Trajectory) -> Iterator[Sample6]:
     if traj.extra_rates is not None:
         v[:, 2], v[:, 4], v[:, 5] = traj.extra_rates.T
     w = np.stack([traj.fx, traj.fy, traj.fz, traj.mx, traj.my, traj.mz], axis=1)
-    off = float(traj.info.get("axial_offset_m", 0.0))
-    axial = -np.asarray(traj.applied_fy, float)
-    app = np.stack([traj.applied_fx, traj.applied_fy, zero, axial * (off - q[:, 2]),
-                    traj.applied_ie if traj.applied_ie is not None else zero, zero], axis=1)
+    if traj.applied is not None:  # the cycle's own record (six given components, or the load line's)
+        app = traj.applied
+    else:
+        off = float(traj.info.get("axial_offset_m", 0.0))
+        axial = -np.asarray(traj.applied_fy, float)
+        app = np.stack([traj.applied_fx, traj.applied_fy, zero, axial * (off - q[:, 2]),
+                        traj.applied_ie if traj.applied_ie is not None else zero, zero], axis=1)
     regions = traj.regions or {}
     for i in range(len(traj.t)):
         yield Sample6(float(traj.t[i]), q[i], v[i], w[i], app[i], {k: r[i] for k, r in regions.items()})

@@ -112,8 +112,16 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--model", metavar="DIR", help="surrogate model directory (kriging, polyfourier)")
     p.add_argument("--dof", type=int, choices=[3, 6],
                    help="3: the planar cycle; 6: the knee-simulator cycle in six DOF (default: dynamics.dof, 3)")
-    p.add_argument("--gait", metavar="FILE", help="gait CSV (time_s or percent, flexion_deg, axial_n, ap_n; "
-                   "optional ie_torque_nm for six-DOF runs)")
+    p.add_argument("--gait", metavar="FILE", help="gait file: .csv (time_s|time_ms|percent, flexion_deg, axial_n, "
+                   "ap_n, optional ie_torque_nm; unit suffixes _deg/_rad, _n/_lbf/_kn, _nm, _s/_ms), or OpenSim "
+                   ".mot/.sto (inDegrees honoured); six-component fx..mz instead of axial, ap and ie for --dof 6")
+    p.add_argument("--gait-loads", metavar="FILE",
+                   help="a second gait file whose columns join --gait's, e.g. a JointReaction .sto beside an "
+                        "inverse-kinematics .mot (its rows are read onto --gait's times)")
+    p.add_argument("--gait-columns", metavar="ROLE=COL,...",
+                   help="map roles to columns, e.g. flexion=knee_angle_r,axial=-knee_r_on_tibia_r_in_tibia_r_fy,"
+                        "ap=0 (-COL negates, a number is a constant in SI units; roles time, flexion, axial, ap, "
+                        "ie, fx, fy, fz, mx, my, mz); replaces dynamics.gait_columns")
     p.add_argument("--gait-close", choices=["none", "blend"],
                    help="a CSV cycle whose last row differs from its first: none refuses it, blend closes it "
                         "smoothly over the cycle's last dynamics.gait_close_fraction (default 10 %%) and notes "
@@ -486,11 +494,15 @@ def cmd_simulate(args: argparse.Namespace) -> None:
     from .backends import insert_width, make_backend, run_gait
     from .bag import check_new_bag, write_trajectory
     from .dynamics import GaitSimulation, GaitSimulation6
+    from .gait import parse_columns_flag
     from .progress import CycleProgress
 
     cfg = _load(args)
     if args.gait_close:
         cfg = dataclasses.replace(cfg, dynamics=dataclasses.replace(cfg.dynamics, gait_close=args.gait_close))
+    if args.gait_columns is not None:
+        cfg = dataclasses.replace(cfg, dynamics=dataclasses.replace(
+            cfg.dynamics, gait_columns=parse_columns_flag(args.gait_columns)))
     if args.dof:
         cfg = dataclasses.replace(cfg, dynamics=dataclasses.replace(cfg.dynamics, dof=args.dof))
     if cfg.dynamics.dof == 6 and args.backend != "ef":
@@ -506,7 +518,7 @@ def cmd_simulate(args: argparse.Namespace) -> None:
         raise KneeContactError(f"--markers-hz {args.markers_hz}: expected a rate >= 0 Hz (0: no pressure markers)")
     check_new_bag(out, make_parents=True)  # before the run, not after it
     backend = make_backend(cfg, args.backend, args.model)
-    gait = run_gait(cfg, args.gait)
+    gait = run_gait(cfg, args.gait, args.gait_loads)
     if gait.note:
         print(f"knee-contact: note: {gait.note}", file=sys.stderr)
     if cfg.dynamics.dof == 6:

@@ -442,6 +442,8 @@ class DynamicsConfig:
     """Planar gait dynamics of the femoral component (docs/design.md, section 6)."""
 
     gait_file: str | None = None
+    gait_loads_file: str | None = None
+    gait_columns: dict[str, str | float] = field(default_factory=dict)
     gait_close: Literal["none", "blend"] = "none"
     gait_close_fraction: float = 0.1
     cycle_s: float = 1.0
@@ -487,6 +489,14 @@ class DynamicsConfig:
         _require(self.rtol < 0.1, f"{path}.rtol", self.rtol, "a tolerance below 0.1")
         _require(0 < self.gait_close_fraction <= 0.5, f"{path}.gait_close_fraction", self.gait_close_fraction,
                  "a fraction of the cycle in (0, 0.5]")
+        _require(self.gait_loads_file is None or self.gait_file is not None, f"{path}.gait_loads_file",
+                 self.gait_loads_file, "null unless dynamics.gait_file is set (its columns join the gait file's)")
+        if self.gait_columns:
+            from .gait import column_problem
+
+            bad = column_problem(self.gait_columns)
+            if bad is not None:
+                _require(False, f"{path}.gait_columns.{bad[0]}", self.gait_columns[bad[0]], bad[1])
 
 
 @dataclass(frozen=True)
@@ -769,8 +779,15 @@ def _convert(tp: Any, v: Any, path: str) -> Any:
         args = get_args(tp)
         if v is None and type(None) in args:
             return None
-        (inner,) = [a for a in args if a is not type(None)]
-        return _convert(inner, v, path)
+        inner = [a for a in args if a is not type(None)]
+        if len(inner) == 1:
+            return _convert(inner[0], v, path)
+        for a in inner:  # str | float: the first that fits
+            try:
+                return _convert(a, v, path)
+            except ConfigError:
+                pass
+        raise ConfigError(f"config key '{path}' = {v!r}: expected {' or '.join(_TYPE_NAMES[a] for a in inner)}")
     if origin is Literal:
         if v not in get_args(tp):
             choices = " | ".join(map(str, get_args(tp)))
@@ -807,6 +824,9 @@ def _convert(tp: Any, v: Any, path: str) -> Any:
             raise ConfigError(f"config key '{path}' = {v!r}: expected a string")
         return v
     raise TypeError(f"unsupported config type {tp} at {path}")  # a bug, not user input
+
+
+_TYPE_NAMES = {str: "a string", float: "a number", int: "an integer", bool: "true or false"}
 
 
 def _to_plain(obj: Any) -> Any:

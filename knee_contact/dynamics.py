@@ -218,6 +218,8 @@ class Trajectory:
     my: np.ndarray | None = None
     applied_ie: np.ndarray | None = None
     regions: dict[str, np.ndarray] | None = None  # region -> (n, 6) wrench [F; M about the femoral origin]
+    # (n, 6) the applied load on the femur [F; M about the femoral origin], insert frame (six-DOF runs)
+    applied: np.ndarray | None = None
     extra_rates: np.ndarray | None = None  # (n, 3) rates of z_t, adduction, rotation
 
     @property
@@ -235,7 +237,12 @@ class Trajectory:
 class GaitSimulation:
     """One gait cycle driven by a contact backend."""
 
+    six_dof = False  # whether the cycle can apply a gait's six-component loads
+
     def __init__(self, backend: ForceBackend, gait: Gait, dyn: DynamicsConfig):
+        if gait.loads6 is not None and not self.six_dof:
+            raise DynamicsError(f"gait '{gait.source}' gives six-component loads (fx, fy, fz, mx, my, mz), which "
+                                "only the six-DOF cycle applies (--dof 6); for a planar run give axial and ap")
         self.backend = backend
         self.gait = gait
         self.dyn = dyn
@@ -400,13 +407,18 @@ class GaitSimulation6(GaitSimulation):
     axis and e_y the IE axis (:func:`knee_contact.pose.joint_axes`), so that M . e_k is the
     moment's generalized force on coordinate k. The axial force acts along -y on a line
     ``offset`` medial (-z) of the insert's centre, so M_axial = (F_axial (z_off - z_t), 0, 0)
-    about the femoral origin. The rotational inertias are effective values of the moving
-    fixture, diagonal in the joint coordinates; like the translational mass they set time
-    scales far below the gait's, so the motion is quasi-static and the values matter little.
+    about the femoral origin. A gait with six-component loads (``gait.loads6``) replaces
+    (F_ap, -F_axial, 0) by its (fx, fy, fz) and M_axial + (0, T, 0) by its (mx, my, mz), a
+    moment about the femoral origin as given (no term in z_t); the restraints stay. The
+    rotational inertias are effective values of the moving fixture, diagonal in the joint
+    coordinates; like the translational mass they set time scales far below the gait's, so
+    the motion is quasi-static and the values matter little.
 
     Restricted to ``free=("x_t", "y_t")`` these are the planar equations: the test suite
     checks that the restriction reproduces :class:`GaitSimulation`'s cycle.
     """
+
+    six_dof = True
 
     def __init__(self, backend, gait: Gait, dyn: DynamicsConfig, insert_width: float,
                  free: tuple[str, ...] = FREE6):
@@ -432,16 +444,22 @@ class GaitSimulation6(GaitSimulation):
         # ~1 per 10 right-hand sides), and a backend may leave it out then.
         self._w6 = backend.wrench6
         self._ie = gait.sampler(ie=True).ie_torque
+        self._loads6 = gait.sampler(loads6=True).extra if gait.loads6 is not None else None
         self._key6: tuple[float, ...] = ()
         self._val6: tuple[np.ndarray, np.ndarray | None] = (np.zeros(6), np.zeros((6, 6)))
 
     # ---------------------------------------------------------------- generalized forces
-    def _pose(self, t: float, qf) -> tuple[tuple[float, ...], float, float, float, float]:
+    def _pose(self, t: float, qf) -> tuple[tuple[float, ...], list[float], float]:
+        """The pose at time t with free coordinates qf, the applied wrench on the femur
+        [F; M about the femoral origin] and the axial force."""
         zr, _, fap, fy_applied = self._sampler(t)
         q = [0.0, 0.0, 0.0, zr, 0.0, 0.0]
         for i, v in zip(self.qi, qf, strict=True):
             q[i] = float(v)
-        return tuple(q), fap, -fy_applied, self._ie(t), zr
+        axial = -fy_applied
+        if self._loads6 is not None:
+            return tuple(q), self._loads6(t), axial
+        return tuple(q), [fap, fy_applied, 0.0, axial * (self.z_off - q[2]), self._ie(t), 0.0], axial
 
     def _wrench(self, q: tuple[float, ...], jacobian: bool = True) -> tuple[np.ndarray, np.ndarray]:
         if q != self._key6 or (jacobian and self._val6[1] is None):
@@ -457,27 +475,27 @@ class GaitSimulation6(GaitSimulation):
         """Generalized forces on the free coordinates (nf,) and their Jacobian (nf, nf) at time t
         (None unless ``jacobian``: the right-hand side needs none, and the forces are the same
         to the bit either way)."""
-        q, fap, axial, tie, _ = self._pose(t, qf)
+        q, (a0, a1, a2, a3, a4, a5), axial = self._pose(t, qf)
         w, jw = self._wrench(q, jacobian)
         if not jacobian and self.nf == 5:
             # The forces below, all five coordinates free, in plain floats: the same operations
             # (M . e_a as the same 3-vector dot product, M . e_y = M_y exactly), so the same bits.
             w0, w1, w2, w3, w4, w5 = w.tolist()
             sg, cg = math.sin(q[5]), math.cos(q[5])
-            ea = float(np.dot(np.array([w3 + axial * (self.z_off - q[2]), w4 + 0.0, w5 + 0.0]),
-                              np.array([cg, 0.0, -sg])))
-            return np.array([w0 + fap - self.k_ap * (q[0] - self.x0), w1 - axial, w2, ea,
-                             w4 + 0.0 + tie - self.k_ie * q[5]]), None
+            ea = float(np.dot(np.array([w3 + a3, w4 + a4, w5 + a5]), np.array([cg, 0.0, -sg])))
+            return np.array([w0 + a0 - self.k_ap * (q[0] - self.x0), w1 + a1, w2 + a2, ea,
+                             w4 + a4 - self.k_ie * q[5]]), None
         axes = joint_axes(q[3], q[4], q[5])
-        moment = w[3:] + np.array([axial * (self.z_off - q[2]), 0.0, 0.0])
+        moment = w[3:] + np.array([a3, a4, a5])
         # Rows of the full generalized force on (x, y, z, adduction, rotation) and their derivatives.
-        gen = np.array([w[0] + fap - self.k_ap * (q[0] - self.x0), w[1] - axial, w[2],
-                        moment @ axes[1], moment @ axes[2] + tie - self.k_ie * q[5]])
+        gen = np.array([w[0] + a0 - self.k_ap * (q[0] - self.x0), w[1] + a1, w[2] + a2,
+                        moment @ axes[1], moment @ axes[2] - self.k_ie * q[5]])
         rows = [_FREE_ROW[c] for c in self.free]
         if not jacobian:
             return gen[rows], None
         jm = jw[3:].copy()
-        jm[0, 2] -= axial  # d M_axial / d z_t
+        if self._loads6 is None:
+            jm[0, 2] -= axial  # d M_axial / d z_t (six given components do not move with the pose)
         d_axes_a = np.array([-math.sin(q[5]), 0.0, -math.cos(q[5])])  # d e_a / d rotation
         jg = np.vstack([jw[:3], axes[1] @ jm, axes[2] @ jm])  # (5, 6) over the six coordinates
         jg[0, 0] -= self.k_ap
@@ -578,6 +596,11 @@ class GaitSimulation6(GaitSimulation):
                 wr[i] = self._w6(qq)[0]
         self.evaluations += n
         afx, afy = g.applied(t_out)
+        if g.loads6 is not None:
+            applied = np.stack([sp(np.mod(t_out, g.period)) for sp in g.loads6], axis=1)
+        else:
+            applied = np.stack([afx, afy, np.zeros(n), -afy * (self.z_off - q[:, 2]),
+                                np.asarray(g.ie_torque(t_out), float) + np.zeros(n), np.zeros(n)], axis=1)
         cpu, wall = time.process_time() - cpu0, time.perf_counter() - wall0
         info = {
             "backend": self.backend.name,
@@ -593,6 +616,7 @@ class GaitSimulation6(GaitSimulation):
             "in_domain": bool(np.all(in_domain)), "in_domain_fraction": float(np.mean(in_domain)),
             "initial_state": {c: float(s0[k]) for k, c in enumerate(self.free)},
             "axial_offset_m": self.z_off,
+            "applied_loads": "six-component" if g.loads6 is not None else "load line",
             "gait": g.source,
         }
         zero = np.zeros(n)
@@ -600,6 +624,7 @@ class GaitSimulation6(GaitSimulation):
                           wr[:, 0], wr[:, 1], wr[:, 5], np.asarray(afx, float), np.asarray(afy, float), info,
                           z_t=q[:, 2], adduction=q[:, 4], rotation=q[:, 5], fz=wr[:, 2], mx=wr[:, 3], my=wr[:, 4],
                           applied_ie=np.asarray(g.ie_torque(t_out), float) + zero, regions=regions or None,
+                          applied=applied,
                           extra_rates=np.stack([vel.get(c, zero) for c in ("z_t", "adduction", "rotation")], axis=1))
 
 

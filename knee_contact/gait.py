@@ -1,4 +1,4 @@
-"""Gait input: flexion angle, axial force and AP force over one cycle.
+"""Gait input: flexion angle and the applied loads over one cycle.
 
 The default cycle approximates the waveforms of the knee wear-simulator standard
 ISO 14243-1 (force control): axial force with two stance peaks near 2.6 kN and about
@@ -7,19 +7,27 @@ standard's tabulated curves are not reproduced: the default is a periodic cubic 
 through control points read off their shape, smooth (C2) and periodic, documented in
 the README as an approximation.
 
-A user's cycle comes from a CSV file with a header row and the columns
+A user's cycle comes from a CSV file with a header row, or from an OpenSim .mot/.sto
+file (tab-separated, a header ending in ``endheader``; ``inDegrees=yes|no`` gives its
+angles' unit, forces are N, moments N m, time s), optionally joined by the columns of a
+second file (``loads``: e.g. a JointReaction .sto beside an inverse-kinematics .mot). Each
+role (:data:`ROLES`) reads a column: by default the one named by its stem and a unit suffix,
 
-    time_s | percent   flexion_deg   axial_n   ap_n
+    time_s | time_ms | percent   flexion_deg   axial_n   ap_n   [ie_torque_nm]
 
-(time in s, or percent of the cycle; the cycle is then ``dynamics.cycle_s`` long), and
-optionally ``ie_torque_nm`` (IE torque on the femur about +y, N m, for six-DOF runs; the
-built-in cycle has one shaped like ISO 14243-1's).
+(CSV units: ``_deg``/``_rad``, ``_n``/``_lbf``/``_kn``, ``_nm``/``_nmm``/``_lbfin``, ``_s``/``_ms``;
+with ``percent`` the cycle is ``dynamics.cycle_s`` long), or the column a mapping names
+(``flexion=knee_angle_r``, ``axial=-knee_r_on_tibia_r_in_tibia_r_fy``: negated), or a constant
+in SI units (``ap=0``). Every value is converted to SI once, when read.
 Signs: the axial force presses the femur onto the insert (applied F_y = -axial_n);
-ap_n acts on the femur along +x (anterior).
+ap_n acts on the femur along +x (anterior); the IE torque acts on the femur about +y.
+Instead of axial, ap and ie a gait may give six components, ``fx fy fz`` (N) and
+``mx my mz`` (N m): the load applied to the femoral component, in the insert (tibial)
+frame, moments about the femoral origin (docs/design.md, section 6).
 
-Where the cycle ends: with ``time_s`` at the last row (a recording from one heel strike
-to the next); with ``percent`` at 100 %, where a row at 100 is the end and rows that stop
-short of it wrap round to the first. The row at the end must repeat the first (the
+Where the cycle ends: with a time in s or ms at the last row (a recording from one heel
+strike to the next); with ``percent`` at 100 %, where a row at 100 is the end and rows that
+stop short of it wrap round to the first. The row at the end must repeat the first (the
 cycle is periodic). A recorded cycle does not end exactly where it starts: with
 ``close="blend"`` (``--gait-close blend``, ``dynamics.gait_close``) the difference is
 blended out over the cycle's last ``fraction`` with a C2 smooth step, and the gait's
@@ -30,6 +38,7 @@ from __future__ import annotations
 
 import csv
 import math
+from collections.abc import Mapping
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -69,6 +78,10 @@ class Gait:
     source: str
     note: str | None = None  # what was done to the input (a closed jump), for the user
     ie: CubicSpline | None = None  # IE torque on the femur about +y (N m); None: no torque
+    # Six-component loads (fx, fy, fz in N; mx, my, mz in N m): the load applied to the femoral
+    # component about the femoral origin, insert frame. None: the axial force on its load line,
+    # the AP force and the IE torque. With them, axial is -fy, ap is fx and ie is my.
+    loads6: tuple[CubicSpline, ...] | None = None
 
     def ie_torque(self, t: float | np.ndarray) -> float | np.ndarray:
         """Applied IE torque on the femur about the insert's +y axis, N m (0 without one)."""
@@ -85,15 +98,19 @@ class Gait:
         tt = np.mod(t, self.period)
         return self.ap(tt), -self.axial(tt)
 
-    def sampler(self, ie: bool = False) -> GaitSampler:
+    def sampler(self, ie: bool = False, loads6: bool = False) -> GaitSampler:
         """A fast scalar evaluator of the three inputs (the integrator's hot path); with ``ie``
-        also of the IE torque (:meth:`GaitSampler.ie_torque`)."""
-        return GaitSampler(self, ie)
+        also of the IE torque (:meth:`GaitSampler.ie_torque`), with ``loads6`` of the six load
+        components (:meth:`GaitSampler.extra`)."""
+        return GaitSampler(self, ie, loads6)
 
     def sample(self, n: int = 201) -> dict[str, np.ndarray]:
         t = np.linspace(0.0, self.period, n)
-        return {"t": t, "flexion_deg": np.degrees(self.z_r(t)), "axial_n": self.axial(t), "ap_n": self.ap(t),
-                "ie_torque_nm": np.asarray(self.ie_torque(t), float) + np.zeros_like(t)}
+        out = {"t": t, "flexion_deg": np.degrees(self.z_r(t)), "axial_n": self.axial(t), "ap_n": self.ap(t),
+               "ie_torque_nm": np.asarray(self.ie_torque(t), float) + np.zeros_like(t)}
+        if self.loads6 is not None:
+            out.update({f"{r}_{'n' if r[0] == 'f' else 'nm'}": sp(t) for r, sp in zip(SIX, self.loads6, strict=True)})
+        return out
 
 
 def _periodic(points: list[tuple[float, float]], period: float) -> CubicSpline:
@@ -110,102 +127,462 @@ def default_gait(period: float = 1.0) -> Gait:
                 ie=_periodic(_IE_NM, period))
 
 
-TIME_COLUMNS = ("time_s", "percent")
-VALUE_COLUMNS = ("flexion_deg", "axial_n", "ap_n")
-OPTIONAL_COLUMNS = ("ie_torque_nm",)  # IE torque on the femur about +y, N m (six-DOF runs); 0 if absent
-
-
 CLOSE_MODES = ("none", "blend")
 
+# ----------------------------------------------------------------------------- reading gait files
+LBF_N = 4.4482216152605  # one pound-force in N (0.45359237 kg times standard gravity 9.80665 m/s^2)
+# Unit suffixes of column names (``axial_lbf``): suffix -> (quantity, factor to SI). ``percent`` is
+# of the cycle. Lengths are recognised (a length mapped to a force is refused) though no role takes one yet.
+UNITS: dict[str, tuple[str, float]] = {
+    "deg": ("angle", math.pi / 180.0), "rad": ("angle", 1.0),
+    "n": ("force", 1.0), "lbf": ("force", LBF_N), "kn": ("force", 1e3),
+    "nm": ("moment", 1.0), "nmm": ("moment", 1e-3), "lbfin": ("moment", LBF_N * 0.0254),
+    "mm": ("length", 1e-3), "m": ("length", 1.0),
+    "s": ("time", 1.0), "ms": ("time", 1e-3), "percent": ("time", math.nan),
+}
+_BY_LENGTH = sorted(UNITS, key=len, reverse=True)  # "_nmm" before "_mm" before "_m"
+# How a jump is shown when a cycle is closed: (unit, factor from SI).
+_SHOWN = {"angle": ("deg", 180.0 / math.pi), "force": ("N", 1.0), "moment": ("N m", 1.0)}
 
-def load_gait(path: str | Path, period: float = 1.0, close: str = "none", fraction: float = 0.1) -> Gait:
-    """Read a user's cycle from CSV; refuses malformed input naming the row and column.
 
-    ``close``: ``none`` refuses a cycle whose end row differs from its first; ``blend``
-    closes it over the last ``fraction`` of the cycle (see the module docstring).
+@dataclass(frozen=True)
+class Role:
+    """What a gait column means: its quantity, its default name before the unit suffix, its label."""
+
+    quantity: str  # angle | force | moment | time
+    stem: str
+    label: str
+    default_unit: str
+
+
+ROLES: dict[str, Role] = {
+    "time": Role("time", "time", "time", "s"),
+    "flexion": Role("angle", "flexion", "flexion", "deg"),
+    "axial": Role("force", "axial", "axial", "n"),
+    "ap": Role("force", "ap", "AP", "n"),
+    "ie": Role("moment", "ie_torque", "IE", "nm"),
+    **{c: Role("force", c, c, "n") for c in ("fx", "fy", "fz")},
+    **{c: Role("moment", c, c, "nm") for c in ("mx", "my", "mz")},
+}
+LOAD_LINE = ("axial", "ap", "ie")  # the axial force on its load line, the AP force, the IE torque
+SIX = ("fx", "fy", "fz", "mx", "my", "mz")  # the load on the femoral component about the femoral origin
+
+
+@dataclass(frozen=True)
+class ColumnSpec:
+    """One entry of a column mapping: a file's column (negated if ``sign`` is -1), or a constant
+    ``value`` in SI units (N, N m, rad) when ``column`` is None."""
+
+    column: str | None = None
+    sign: float = 1.0
+    value: float = 0.0
+
+
+def _spec(role: str, spec: str | float) -> ColumnSpec | str:
+    """The mapping entry ``role=spec`` parsed, or what was expected instead (a str)."""
+    if role not in ROLES:
+        return f"a role among {', '.join(ROLES)}"
+    if isinstance(spec, bool) or not isinstance(spec, (str, int, float)):
+        return "a column name, -COLUMN (negated) or a constant number"
+    text = spec.strip() if isinstance(spec, str) else spec
+    try:
+        value = float(text)
+    except ValueError:
+        value = None
+    if value is not None:
+        if role == "time":
+            return "a column name (time cannot be a constant)"
+        if not math.isfinite(value):
+            return "a finite constant"
+        return ColumnSpec(None, 1.0, value)
+    sign = -1.0 if text.startswith("-") else 1.0
+    name = text[1:].strip() if sign < 0 else text
+    if not name:
+        return "a column name, -COLUMN (negated) or a constant number"
+    if role == "time" and sign < 0:
+        return "a column name (time cannot be negated)"
+    return ColumnSpec(name, sign)
+
+
+def column_problem(mapping: Mapping[str, str | float]) -> tuple[str, str] | None:
+    """The first entry of a column mapping that is wrong, as (role, what was expected), or None."""
+    for role, spec in mapping.items():
+        r = _spec(role, spec)
+        if isinstance(r, str):
+            return role, r
+    six = [r for r in mapping if r in SIX]
+    line = [r for r in mapping if r in LOAD_LINE]
+    if six and line:
+        return line[0], (f"no {line[0]} beside the six-component loads ({', '.join(six)}): they replace the "
+                         "axial force, the AP force and the IE torque")
+    return None
+
+
+def parse_columns(mapping: Mapping[str, str | float], where: str = "gait column mapping") -> dict[str, ColumnSpec]:
+    """A column mapping ({role: 'COLUMN' | '-COLUMN' | number}) checked and parsed."""
+    bad = column_problem(mapping)
+    if bad is not None:
+        raise GaitError(f"{where} {bad[0]}={mapping[bad[0]]!r}: expected {bad[1]}")
+    return {role: _spec(role, spec) for role, spec in mapping.items()}  # type: ignore[misc]
+
+
+def parse_columns_flag(text: str) -> dict[str, str]:
+    """``flexion=COL,axial=-COL,ap=0`` (``--gait-columns``) as a mapping, checked."""
+    out: dict[str, str] = {}
+    for item in text.split(","):
+        role, eq, spec = item.partition("=")
+        if not eq or not role.strip():
+            raise GaitError(f"--gait-columns {text!r}: expected ROLE=COLUMN pairs separated by commas "
+                            f"(roles: {', '.join(ROLES)})")
+        out[role.strip()] = spec.strip()
+    parse_columns(out, "--gait-columns")
+    return out
+
+
+def _split_unit(name: str) -> tuple[str, str | None]:
+    """(stem, unit suffix or None) of a column name: ``axial_lbf`` -> (axial, lbf); ``percent`` is time."""
+    low = name.strip().lower()
+    if low == "percent":
+        return "time", "percent"
+    for u in _BY_LENGTH:
+        if low.endswith("_" + u) and len(low) > len(u) + 1:
+            return low[: -len(u) - 1], u
+    return low, None
+
+
+def _units_of(quantity: str) -> str:
+    return ", ".join(u for u, (q, _) in UNITS.items() if q == quantity)
+
+
+@dataclass
+class _Table:
+    """A gait file's columns as text: names, rows of cells, each row's label for messages."""
+
+    path: Path
+    opensim: bool  # .mot/.sto: units from the header (inDegrees for angles), N, N m and s otherwise
+    names: list[str]
+    rows: list[list[str]]
+    labels: list[str]
+    in_degrees: bool | None = None
+
+    def lookup(self, name: str) -> list[int]:
+        key = name.strip().lower()
+        return [i for i, n in enumerate(self.names) if n.strip().lower() == key]
+
+    def has(self) -> str:
+        return f"'{self.path}' has {', '.join(self.names) or 'no columns'}"
+
+
+def _read_table(path: Path) -> _Table:
+    ext = path.suffix.lower()
+    if ext not in (".csv", ".mot", ".sto"):
+        raise GaitError(f"gait file '{path}': expected a .csv, .mot or .sto file")
+    try:
+        text = path.read_text()
+    except (OSError, UnicodeDecodeError) as e:
+        raise GaitError(f"cannot read gait file '{path}': {getattr(e, 'strerror', None) or e}") from None
+    if ext == ".csv":
+        rows = [r for r in csv.reader(text.splitlines()) if r and any(c.strip() for c in r)]
+        if not rows:
+            raise GaitError(f"gait file '{path}' is empty")
+        return _Table(path, False, [c.strip() for c in rows[0]], rows[1:],
+                      [f"row {r}" for r in range(2, len(rows) + 1)])
+    lines = text.splitlines()
+    end = next((i for i, ln in enumerate(lines) if ln.strip().lower() == "endheader"), None)
+    if end is None:
+        raise GaitError(f"gait file '{path}' has no 'endheader' line (an OpenSim .mot/.sto header ends with one)")
+    meta = {}
+    for ln in lines[:end]:
+        key, eq, value = ln.partition("=")
+        if eq:
+            meta[key.strip().lower()] = (key.strip(), value.strip())
+    body = [(n, ln) for n, ln in enumerate(lines[end + 1:], start=end + 2) if ln.strip()]
+    if not body:
+        raise GaitError(f"gait file '{path}' has no column labels after its 'endheader' line")
+    tabs = "\t" in body[0][1]
+
+    def split(line: str) -> list[str]:
+        return line.split("\t") if tabs else line.split()
+
+    table = _Table(path, True, [c.strip() for c in split(body[0][1])], [split(ln) for _, ln in body[1:]],
+                   [f"line {n}" for n, _ in body[1:]])
+    if "indegrees" in meta:
+        key, value = meta["indegrees"]
+        if value.lower() not in ("yes", "no"):
+            raise GaitError(f"gait file '{path}': header {key}={value}: expected yes or no")
+        table.in_degrees = value.lower() == "yes"
+    for k, n, what in (("ncolumns", len(table.names), "column labels"), ("nrows", len(table.rows), "data rows")):
+        if k in meta:
+            key, value = meta[k]
+            if not value.isdigit() or int(value) != n:
+                raise GaitError(f"gait file '{path}': header {key}={value}, but the file has {n} {what}")
+    return table
+
+
+@dataclass
+class _Column:
+    """A role's values (n,) in SI units on the gait's rows, and where they came from."""
+
+    role: str
+    values: np.ndarray
+    table: _Table | None  # None: a constant
+    name: str
+    sign: float
+    direct: bool = True  # rows are the table's own rows (not interpolated from a loads file's times)
+
+    def where(self, r: int, t: np.ndarray) -> str:
+        if self.table is None:
+            return f"gait column mapping {self.role}={self.values[0]:g}:"
+        if self.direct:
+            return f"gait file '{self.table.path}' {self.table.labels[r]}, column '{self.name}':"
+        return f"gait file '{self.table.path}' at t = {t[r]:.6g} s, column '{self.name}':"
+
+
+def _factor(table: _Table, name: str, role: str) -> float:
+    """SI factor of a column mapped to ``role``: from its unit suffix, else (.mot/.sto) the header."""
+    quantity = ROLES[role].quantity
+    _, unit = _split_unit(name)
+    if unit is not None:
+        uq, f = UNITS[unit]
+        if uq != quantity:
+            raise GaitError(f"gait file '{table.path}' column '{name}' is in {unit} (a {uq}), but {role} needs "
+                            f"a {quantity} ({_units_of(quantity)})")
+        return f
+    if not table.opensim:
+        stem = name.strip()
+        raise GaitError(f"gait file '{table.path}' column '{name}' ({role}) carries no unit: name it "
+                        f"{stem}_{ROLES[role].default_unit} or with another {quantity} unit ({_units_of(quantity)})")
+    if quantity == "angle":
+        if table.in_degrees is None:
+            raise GaitError(f"gait file '{table.path}': column '{name}' ({role}) is an angle, but the header has "
+                            "no inDegrees=yes|no")
+        return UNITS["deg" if table.in_degrees else "rad"][1]
+    return 1.0  # OpenSim: s, N, N m
+
+
+def _candidates(tables: list[_Table], role: str) -> list[tuple[_Table, int]]:
+    """Columns named by the role's default name (its stem, with or without a unit suffix)."""
+    stem = ROLES[role].stem
+    return [(t, i) for t in tables for i, n in enumerate(t.names) if _split_unit(n)[0] == stem]
+
+
+def _resolve(tables: list[_Table], role: str, spec: ColumnSpec | None, required: bool) -> tuple[_Table, int] | None:
+    """The (table, column index) a role reads: the mapping's column, else its default name."""
+    if spec is not None:
+        hits = [(t, i) for t in tables for i in t.lookup(spec.column)]
+        if not hits:
+            raise GaitError(f"gait column mapping {role}: no column '{spec.column}'; "
+                            f"{'; '.join(t.has() for t in tables)}")
+        if len(hits) > 1:
+            raise GaitError(f"gait column mapping {role}: column '{spec.column}' is there {len(hits)} times "
+                            f"({', '.join(str(t.path) for t, _ in hits)}): rename one")
+        return hits[0]
+    hits = _candidates(tables, role)
+    if len(hits) > 1:
+        names = ", ".join(f"'{t.names[i]}'" for t, i in hits)
+        raise GaitError(f"gait file '{tables[0].path}': {len(hits)} columns for {role} ({names}); keep one, or "
+                        f"map one with --gait-columns {role}=COLUMN")
+    if not hits:
+        if not required:
+            return None
+        r = ROLES[role]
+        raise GaitError(f"gait file '{tables[0].path}': missing column '{r.stem}_{r.default_unit}' ({role}: "
+                        f"{r.stem}_<unit>, a unit of {r.quantity}: {_units_of(r.quantity)}; or map one with "
+                        f"--gait-columns {role}=COLUMN); {'; '.join(t.has() for t in tables)}")
+    return hits[0]
+
+
+def _parse(table: _Table, cols: list[int]) -> np.ndarray:
+    """The table's numbers in columns ``cols``, (rows, len(cols)); the first bad cell is refused."""
+    data = np.empty((len(table.rows), len(cols)))
+    for r, row in enumerate(table.rows):
+        for j, i in enumerate(cols):
+            cell = row[i].strip() if i < len(row) else ""
+            try:
+                v = float(cell)
+            except ValueError:
+                raise GaitError(f"gait file '{table.path}' {table.labels[r]}, column '{table.names[i]}': {cell!r} "
+                                "is not a number") from None
+            if not math.isfinite(v):
+                raise GaitError(f"gait file '{table.path}' {table.labels[r]}, column '{table.names[i]}': {cell!r} "
+                                "is not finite")
+            data[r, j] = v
+    if len(data) < 4:
+        raise GaitError(f"gait file '{table.path}' has {len(data)} data rows, expected at least 4")
+    return data
+
+
+def _time_column(table: _Table, spec: ColumnSpec | None) -> int:
+    if spec is not None:
+        hits = table.lookup(spec.column)
+        if len(hits) != 1:
+            raise GaitError(f"gait column mapping time: {'no' if not hits else 'more than one'} column "
+                            f"'{spec.column}'; {table.has()}")
+        return hits[0]
+    hits = [i for _, i in _candidates([table], "time")]
+    if len(hits) != 1:
+        names = "time_s, time_ms or percent" + ("; time in .mot/.sto" if table.opensim else "")
+        raise GaitError(f"gait file '{table.path}': header {table.names} needs exactly one time column ({names})")
+    return hits[0]
+
+
+def _times(table: _Table, i: int, t: np.ndarray) -> None:
+    """Refuse a time column that does not increase, naming the row."""
+    bad = np.flatnonzero(np.diff(t) <= 0)
+    if bad.size:
+        raise GaitError(f"gait file '{table.path}' {table.labels[bad[0] + 1]}, column '{table.names[i]}': time "
+                        f"{t[bad[0] + 1]:g} does not increase (previous {t[bad[0]]:g})")
+
+
+def load_gait(path: str | Path, period: float = 1.0, close: str = "none", fraction: float = 0.1,
+              columns: Mapping[str, str | float] | None = None, loads: str | Path | None = None) -> Gait:
+    """Read a user's cycle from a CSV or an OpenSim .mot/.sto file; ``loads``, a second file whose
+    columns join the first's (e.g. a JointReaction .sto beside an inverse-kinematics .mot).
+
+    ``columns`` maps roles (:data:`ROLES`) to a file's columns, ``'-COLUMN'`` negated, or to a
+    constant in SI units; unmapped roles are read from their default names (``flexion_deg``...).
+    Units come from each column's suffix, or in a .mot/.sto from its header (``inDegrees`` for
+    angles; N, N m, s otherwise). ``close``: ``none`` refuses a cycle whose end row differs from
+    its first; ``blend`` closes it over the last ``fraction`` of the cycle (see the module
+    docstring). Malformed input is refused in one line naming the file, the row and the column.
     """
     if close not in CLOSE_MODES:
         raise GaitError(f"gait close mode {close!r}: expected one of {', '.join(CLOSE_MODES)}")
     if not 0 < fraction <= 0.5:
         raise GaitError(f"gait close fraction {fraction!r}: expected a fraction of the cycle in (0, 0.5]")
-    path = Path(path)
-    try:
-        text = path.read_text()
-    except (OSError, UnicodeDecodeError) as e:
-        raise GaitError(f"cannot read gait file '{path}': {getattr(e, 'strerror', None) or e}") from None
-    rows = list(csv.reader(text.splitlines()))
-    rows = [r for r in rows if r and any(c.strip() for c in r)]
-    if not rows:
-        raise GaitError(f"gait file '{path}' is empty")
-    header = [c.strip().lower() for c in rows[0]]
-    tcol = [c for c in TIME_COLUMNS if c in header]
-    if len(tcol) != 1:
-        raise GaitError(f"gait file '{path}': header {header} needs exactly one time column "
-                        f"({' or '.join(TIME_COLUMNS)})")
-    missing = [c for c in VALUE_COLUMNS if c not in header]
-    if missing:
-        raise GaitError(f"gait file '{path}': missing column '{missing[0]}' (header has {', '.join(header)})")
-    cols = [tcol[0], *VALUE_COLUMNS, *[c for c in OPTIONAL_COLUMNS if c in header]]
-    idx = [header.index(c) for c in cols]
-    data = np.empty((len(rows) - 1, len(cols)))
-    for r, row in enumerate(rows[1:], start=2):
-        for j, (c, i) in enumerate(zip(cols, idx, strict=True)):
-            cell = row[i].strip() if i < len(row) else ""
-            try:
-                v = float(cell)
-            except ValueError:
-                raise GaitError(f"gait file '{path}' row {r}, column '{c}': {cell!r} is not a number") from None
-            if not math.isfinite(v):
-                raise GaitError(f"gait file '{path}' row {r}, column '{c}': {cell!r} is not finite")
-            data[r - 2, j] = v
-    if len(data) < 4:
-        raise GaitError(f"gait file '{path}' has {len(data)} data rows, expected at least 4")
-    t = data[:, 0]
-    bad = np.flatnonzero(np.diff(t) <= 0)
-    if bad.size:
-        r = int(bad[0]) + 3
-        raise GaitError(f"gait file '{path}' row {r}, column '{cols[0]}': time {t[bad[0] + 1]:g} does not "
-                        f"increase (previous {t[bad[0]]:g})")
-    if np.any(data[:, 2] < 0):
-        r = int(np.flatnonzero(data[:, 2] < 0)[0]) + 2
-        raise GaitError(f"gait file '{path}' row {r}, column 'axial_n': a negative axial force pulls the "
-                        "femur off the insert")
-    if tcol[0] == "percent":
-        if t[0] < 0 or t[-1] > 100:
-            raise GaitError(f"gait file '{path}' column 'percent' must lie in 0..100")
-        t = t / 100.0 * period
-        at_end = math.isclose(t[-1], period, rel_tol=1e-9)
+    specs = parse_columns(columns or {})
+    main = _read_table(Path(path))
+    tables = [main] + ([_read_table(Path(loads))] if loads is not None else [])
+    explicit = set(specs) - {"time"}
+    if explicit & set(SIX):
+        six = True
+    elif explicit & set(LOAD_LINE):
+        six = False
     else:
+        found6 = [r for r in SIX if _candidates(tables, r)]
+        found = [r for r in LOAD_LINE if _candidates(tables, r)]
+        if found6 and found:
+            raise GaitError(f"gait file '{main.path}' has both load-line columns ({', '.join(found)}) and "
+                            f"six-component ones ({', '.join(found6)}); map one set with --gait-columns")
+        six = bool(found6)
+
+    # Which column of which file each role reads (the gait file's time first, then the roles).
+    picks: list[tuple[str, _Table | None, int]] = [("time", main, _time_column(main, specs.get("time")))]
+    for role in ("flexion", *SIX) if six else ("flexion", "axial", "ap", "ie"):
+        spec = specs.get(role)
+        if spec is not None and spec.column is None:
+            picks.append((role, None, -1))
+            continue
+        hit = _resolve(tables, role, spec, required=role != "ie")
+        if hit is not None:
+            picks.append((role, *hit))
+    raw: dict[int, np.ndarray] = {}  # table index -> its parsed columns, in pick order
+    for k, tb in enumerate(tables):
+        idx = [i for _, t_, i in picks if t_ is tb]
+        if k > 0:
+            idx = [_time_column(tb, None), *idx]
+        if idx:
+            raw[k] = _parse(tb, idx)
+    ti = picks[0][2]
+    t_raw = raw[0][:, 0]
+    _times(main, ti, t_raw)
+    percent = _split_unit(main.names[ti])[1] == "percent"
+    if percent:
+        if t_raw[0] < 0 or t_raw[-1] > 100:
+            raise GaitError(f"gait file '{main.path}' column '{main.names[ti]}' must lie in 0..100")
+        t = t_raw / 100.0 * period
+        at_end = math.isclose(t[-1], period, rel_tol=1e-9)
+        t0 = 0.0
+    else:
+        t = t_raw * _factor(main, main.names[ti], "time")
+        t0 = float(t[0])
         t = t - t[0]
         period = float(t[-1])
         at_end = True
+    onto = {k: _onto(tables[k], raw[k][:, 0], t, t0, period, percent) for k in raw if k > 0}
+
+    cols: list[_Column] = []
+    seen = dict.fromkeys(raw, 1)  # next parsed column of each table (its time is column 0)
+    for role, tb, i in picks[1:]:
+        spec = specs.get(role)
+        if tb is None:
+            cols.append(_Column(role, np.full(len(t), spec.value), None, "", 1.0))
+            continue
+        k = tables.index(tb)
+        v = raw[k][:, seen[k]] * _factor(tb, tb.names[i], role)
+        seen[k] += 1
+        sign = spec.sign if spec is not None else 1.0
+        col = _Column(role, -v if sign < 0 else v, tb, tb.names[i], sign)
+        if k > 0:
+            col.values, col.direct = onto[k](col.values)
+        cols.append(col)
+
+    def refuse_lifting(blended: bool) -> None:
+        for c in cols:
+            lift = c.values < 0 if c.role == "axial" else c.values > 0 if c.role == "fy" else None
+            if lift is None or not np.any(lift):
+                continue
+            r = int(np.flatnonzero(lift)[0])
+            neg = f" (read as {c.role}=-{c.name})" if c.sign < 0 else ""
+            if blended:
+                what = "the axial force negative" if c.role == "axial" else "fy positive"
+                raise GaitError(f"{c.where(r, t)} closing the cycle by blending makes {what} there{neg}; edit the "
+                                "file's end instead")
+            what = ("a negative axial force" if c.role == "axial"
+                    else "fy > 0 (the load on the femur, + superior: a compressive load has fy < 0)")
+            raise GaitError(f"{c.where(r, t)} {what}{neg} pulls the femur off the insert")
+
+    refuse_lifting(False)
+    data = np.column_stack([c.values for c in cols])
     note = None
     if at_end:
-        jump = data[-1, 1:] - data[0, 1:]
-        if not _closes(data):
-            what = (f"flexion {jump[0]:+.4g} deg, axial {jump[1]:+.4g} N, AP {jump[2]:+.4g} N"
-                    + (f", IE {jump[3]:+.4g} N m" if len(jump) > 3 else "") + " (last row minus first)")
+        jump = data[-1] - data[0]
+        shown = [_SHOWN[ROLES[c.role].quantity] for c in cols]
+        atol = np.array([1e-8 / s for _, s in shown])  # np.allclose's 1e-8 in the units shown
+        if not np.all(np.isclose(data[-1], data[0], rtol=1e-5, atol=atol)):
+            what = ", ".join(f"{ROLES[c.role].label} {j * s:+.4g} {u}"
+                             for c, j, (u, s) in zip(cols, jump, shown, strict=True)) + " (last row minus first)"
             if close == "none":
                 raise GaitError(
-                    f"gait file '{path}' row {len(data) + 1}: the cycle's last row must repeat the first (the "
+                    f"gait file '{main.path}' {main.labels[-1]}: the cycle's last row must repeat the first (the "
                     f"cycle is periodic), but differs by {what}; repeat the first row at the end, or pass "
                     f"--gait-close blend (dynamics.gait_close: blend) to close the cycle smoothly")
-            data = data.copy()
-            data[:, 1:] -= jump[None, :] * _smooth_step((t / period - (1.0 - fraction)) / fraction)[:, None]
-            note = (f"gait file '{path}': the cycle ended {what} away from its start; blended out over the "
+            data = data - jump[None, :] * _smooth_step((t / period - (1.0 - fraction)) / fraction)[:, None]
+            for k, c in enumerate(cols):
+                c.values = data[:, k]
+            note = (f"gait file '{main.path}': the cycle ended {what} away from its start; blended out over the "
                     f"last {fraction * 100:g} % of the cycle")
-            if np.any(data[:, 2] < 0):
-                r = int(np.flatnonzero(data[:, 2] < 0)[0]) + 2
-                raise GaitError(f"gait file '{path}' row {r}, column 'axial_n': closing the cycle by blending "
-                                "makes the axial force negative there; edit the file's end instead")
+            refuse_lifting(True)
         t, data = t[:-1], data[:-1]
     tt = np.append(t, period)
-    splines = []
-    for j in range(1, data.shape[1]):
-        v = np.append(data[:, j], data[0, j]) * (math.pi / 180.0 if j == 1 else 1.0)
-        splines.append(CubicSpline(tt, v, bc_type="periodic"))
-    return Gait(period, splines[0], splines[1], splines[2], str(path), note,
-                ie=splines[3] if len(splines) > 3 else None)
+    values = {c.role: np.append(data[:, k], data[0, k]) for k, c in enumerate(cols)}
+    splines = {role: CubicSpline(tt, v, bc_type="periodic") for role, v in values.items()}
+    source = " + ".join(str(tb.path) for tb in tables)
+    if six:
+        axial = CubicSpline(tt, -values["fy"], bc_type="periodic")
+        return Gait(period, splines["flexion"], axial, splines["fx"], source, note, ie=splines["my"],
+                    loads6=tuple(splines[r] for r in SIX))
+    return Gait(period, splines["flexion"], splines["axial"], splines["ap"], source, note, ie=splines.get("ie"))
+
+
+def _onto(table: _Table, tl_raw: np.ndarray, t: np.ndarray, t0: float, period: float, percent: bool):
+    """How a loads file's columns go onto the gait file's times ``t`` (s from its first row): its
+    own rows if the times are the same, else a cubic spline through them (which must span ``t``).
+    Returns a function of a column's values giving (values on ``t``, whether they are its rows)."""
+    ti = _time_column(table, None)
+    _times(table, ti, tl_raw)
+    if (_split_unit(table.names[ti])[1] == "percent") != percent:
+        raise GaitError(f"gait loads file '{table.path}' gives time as '{table.names[ti]}', the gait file in "
+                        f"{'percent' if percent else 'seconds'}: give both the same way")
+    tl = tl_raw / 100.0 * period if percent else tl_raw * _factor(table, table.names[ti], "time") - t0
+    tol = 1e-9 * max(period, 1.0)
+    if len(tl) == len(t) and np.allclose(tl, t, rtol=0.0, atol=tol):
+        return lambda v: (v, True)
+    if tl[0] > t[0] + tol or tl[-1] < t[-1] - tol:
+        raise GaitError(f"gait loads file '{table.path}' covers t = {tl[0]:.6g}..{tl[-1]:.6g} s of the gait file's "
+                        f"{t[0]:.6g}..{t[-1]:.6g} s (from its first row): it must span the gait's rows")
+    at = np.clip(t, tl[0], tl[-1])
+    return lambda v: (CubicSpline(tl, v)(at), False)
 
 
 def _smooth_step(s: np.ndarray) -> np.ndarray:
@@ -219,19 +596,24 @@ def _closes(data: np.ndarray) -> bool:
 
 
 class GaitSampler:
-    """The gait's three cubic splines re-expressed on their merged breakpoints.
+    """The gait's cubic splines re-expressed on their merged breakpoints.
 
     scipy's spline objects cost microseconds per call; an integrator calls the inputs
     thousands of times, so here one bisection and three Horner evaluations in plain
     Python give flexion (and its rate), AP force and axial force, identical to the
-    splines to round-off.
+    splines to round-off; :meth:`extra` gives the IE torque or the six load components.
     """
 
-    def __init__(self, gait: Gait, ie: bool = False):
+    def __init__(self, gait: Gait, ie: bool = False, loads6: bool = False):
         self.period = gait.period
-        # The IE torque's knots only where it is asked for: they would split the planar inputs'
-        # pieces and move their values by round-off.
-        splines = [gait.flexion, gait.ap, gait.axial] + ([gait.ie] if ie and gait.ie is not None else [])
+        # The extra signals' knots only where they are asked for: they would split the planar
+        # inputs' pieces and move their values by round-off.
+        extra = list(gait.loads6 or ()) if loads6 else [gait.ie] if ie and gait.ie is not None else []
+        if loads6 and not extra:
+            raise GaitError(f"gait '{gait.source}' has no six-component loads")
+        self.n_extra = len(extra)
+        self._ie = (SIX.index("my") if loads6 else 0) if extra else None  # which extra signal is the IE torque
+        splines = [gait.flexion, gait.ap, gait.axial, *extra]
         knots = np.unique(np.concatenate([sp.x for sp in splines]))
         self.knots = knots.tolist()
         left = knots[:-1]
@@ -255,14 +637,16 @@ class GaitSampler:
         axial = ((c3 * h + c2) * h + c1) * h + c0
         return zr, dzr, fx, -axial
 
-    def ie_torque(self, t: float) -> float:
-        """Applied IE torque on the femur about +y (N m) at time t; 0 if the gait has none."""
+    def extra(self, t: float) -> list[float]:
+        """The extra signals at time t: [IE torque (N m)], or the six load components
+        [fx, fy, fz (N), mx, my, mz (N m)]; [] without any."""
         import bisect
 
         tt = t % self.period
         i = min(max(bisect.bisect_right(self.knots, tt) - 1, 0), len(self.coef) - 1)
-        if len(self.coef[i]) < 4:
-            return 0.0
         h = tt - self.knots[i]
-        d3, d2, d1, d0 = self.coef[i][3]
-        return ((d3 * h + d2) * h + d1) * h + d0
+        return [((d3 * h + d2) * h + d1) * h + d0 for d3, d2, d1, d0 in self.coef[i][3:]]
+
+    def ie_torque(self, t: float) -> float:
+        """Applied IE torque on the femur about +y (N m) at time t; 0 if the gait has none."""
+        return 0.0 if self._ie is None else self.extra(t)[self._ie]
