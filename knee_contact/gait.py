@@ -466,27 +466,29 @@ def load_gait(path: str | Path, period: float = 1.0, close: str = "none", fracti
                             f"six-component ones ({', '.join(found6)}); map one set with --gait-columns")
         six = bool(found6)
 
-    # Which column of which file each role reads (the gait file's time first, then the roles).
-    picks: list[tuple[str, _Table | None, int]] = [("time", main, _time_column(main, specs.get("time")))]
+    # Which column of which file each role reads, and its unit (the gait file's time first): all of
+    # the header is checked before the rows.
+    ti = _time_column(main, specs.get("time"))
+    percent = _split_unit(main.names[ti])[1] == "percent"
+    picks: list[tuple[str, _Table | None, int, float]] = [
+        ("time", main, ti, math.nan if percent else _factor(main, main.names[ti], "time"))]
     for role in ("flexion", *SIX) if six else ("flexion", "axial", "ap", "ie"):
         spec = specs.get(role)
         if spec is not None and spec.column is None:
-            picks.append((role, None, -1))
+            picks.append((role, None, -1, 1.0))
             continue
         hit = _resolve(tables, role, spec, required=role != "ie")
         if hit is not None:
-            picks.append((role, *hit))
+            picks.append((role, *hit, _factor(hit[0], hit[0].names[hit[1]], role)))
     raw: dict[int, np.ndarray] = {}  # table index -> its parsed columns, in pick order
     for k, tb in enumerate(tables):
-        idx = [i for _, t_, i in picks if t_ is tb]
+        idx = [i for _, t_, i, _ in picks if t_ is tb]
         if k > 0:
             idx = [_time_column(tb, None), *idx]
         if idx:
             raw[k] = _parse(tb, idx)
-    ti = picks[0][2]
     t_raw = raw[0][:, 0]
     _times(main, ti, t_raw)
-    percent = _split_unit(main.names[ti])[1] == "percent"
     if percent:
         if t_raw[0] < 0 or t_raw[-1] > 100:
             raise GaitError(f"gait file '{main.path}' column '{main.names[ti]}' must lie in 0..100")
@@ -494,7 +496,7 @@ def load_gait(path: str | Path, period: float = 1.0, close: str = "none", fracti
         at_end = math.isclose(t[-1], period, rel_tol=1e-9)
         t0 = 0.0
     else:
-        t = t_raw * _factor(main, main.names[ti], "time")
+        t = t_raw * picks[0][3]
         t0 = float(t[0])
         t = t - t[0]
         period = float(t[-1])
@@ -503,13 +505,13 @@ def load_gait(path: str | Path, period: float = 1.0, close: str = "none", fracti
 
     cols: list[_Column] = []
     seen = dict.fromkeys(raw, 1)  # next parsed column of each table (its time is column 0)
-    for role, tb, i in picks[1:]:
+    for role, tb, i, f in picks[1:]:
         spec = specs.get(role)
         if tb is None:
             cols.append(_Column(role, np.full(len(t), spec.value), None, "", 1.0))
             continue
         k = tables.index(tb)
-        v = raw[k][:, seen[k]] * _factor(tb, tb.names[i], role)
+        v = raw[k][:, seen[k]] * f
         seen[k] += 1
         sign = spec.sign if spec is not None else 1.0
         col = _Column(role, -v if sign < 0 else v, tb, tb.names[i], sign)

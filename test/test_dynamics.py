@@ -133,6 +133,153 @@ def test_blend_closes_an_open_cycle_over_the_stated_fraction(tmp_path):
     assert load_gait(closed, close="blend").note is None  # nothing to close
 
 
+# Gait files as labs have them: unit suffixes, OpenSim .mot/.sto, a second loads file, six components.
+LBF = 0.45359237 * 9.80665  # N per lbf, from its definition (the pound mass under standard gravity)
+
+
+def _wave(s):
+    """A smooth cycle at fractions s of it: flexion (deg), axial, AP (N), IE torque (N m)."""
+    s = np.asarray(s, float)
+    return (5 + 40 * np.sin(np.pi * s) ** 2, 300 + 2000 * np.sin(np.pi * s) ** 2, -100 * np.sin(2 * np.pi * s),
+            3 * np.sin(2 * np.pi * s))
+
+
+def _rows(*cols):
+    """Rows of plain floats (their repr is the number) from columns."""
+    return zip(*(np.asarray(c, float).tolist() for c in cols), strict=True)
+
+
+def _sto(path, name, columns, data, in_degrees=None, extra=()):
+    """An OpenSim storage file as OpenSim writes one: key=value header, endheader, tab-separated rows."""
+    head = [name, "version=1", f"nRows={len(data)}", f"nColumns={len(columns)}"]
+    head += [f"inDegrees={in_degrees}"] if in_degrees else []
+    path.write_text("\n".join([*head, *extra, "endheader", "\t".join(columns),
+                               *("\t".join(repr(float(v)) for v in row) for row in data)]) + "\n")
+    return path
+
+
+def test_unit_suffixes_convert_once_to_si(tmp_path):
+    """The same cycle in SI and in lab units (ms, rad, lbf, kN, lbf in) is the same gait."""
+    s = np.linspace(0, 1, 21)
+    flex, axial, ap, ie = _wave(s)
+    si = tmp_path / "si.csv"
+    si.write_text("time_s,flexion_deg,axial_n,ap_n,ie_torque_nm\n" + "".join(
+        f"{0.8 * a!r},{b!r},{c!r},{d!r},{e!r}\n" for a, b, c, d, e in _rows(s, flex, axial, ap, ie)))
+    lab = tmp_path / "lab.csv"
+    lab.write_text("Time_ms,flexion_rad,AXIAL_LBF,ap_kn,ie_torque_lbfin\n" + "".join(
+        f"{800 * a!r},{math.radians(b)!r},{c / LBF!r},{d / 1000!r},{e / (LBF * 0.0254)!r}\n"
+        for a, b, c, d, e in _rows(s, flex, axial, ap, ie)))
+    g0, g1 = load_gait(si), load_gait(lab)
+    assert g0.period == pytest.approx(0.8, abs=1e-15) and g1.period == pytest.approx(0.8, abs=1e-12)
+    t = np.linspace(0, 0.8, 57)
+    assert np.max(np.abs(g1.z_r(t) - g0.z_r(t))) < 1e-12
+    for a, b in ((g1.axial, g0.axial), (g1.ap, g0.ap), (g1.ie_torque, g0.ie_torque)):
+        assert np.max(np.abs(a(t) - b(t))) < 1e-9
+    assert float(g1.axial(0.4)) == pytest.approx(2300.0, rel=1e-12)  # the row at mid-cycle, in N
+
+
+def test_opensim_mot_honours_in_degrees_and_the_column_mapping(tmp_path):
+    s = np.linspace(0, 1, 26)
+    flex, axial, ap, _ = _wave(s)
+    cols = ["time", "hip_flexion_r", "knee_angle_r", "knee_r_on_tibia_r_in_tibia_r_fx",
+            "knee_r_on_tibia_r_in_tibia_r_fy"]
+    mapping = {"flexion": "knee_angle_r", "axial": "-knee_r_on_tibia_r_in_tibia_r_fy",
+               "ap": "knee_r_on_tibia_r_in_tibia_r_fx"}
+    deg = _sto(tmp_path / "deg.mot", "Coordinates", cols, np.column_stack([s, 0 * s, flex, ap, -axial]), "yes",
+               ["", "Units are S.I. units (second, meters, Newtons, ...)", "Angles are in degrees.", ""])
+    rad = _sto(tmp_path / "rad.sto", "Coordinates", cols, np.column_stack([s, 0 * s, np.radians(flex), ap, -axial]),
+               "no")
+    g = load_gait(deg, columns=mapping)
+    assert math.degrees(float(g.z_r(0.2))) == pytest.approx(flex[5], abs=1e-12)  # degrees converted
+    assert float(g.axial(0.2)) == pytest.approx(axial[5], abs=1e-9)  # the joint's -fy on the tibia
+    assert float(g.ap(0.2)) == pytest.approx(ap[5], abs=1e-9)
+    t = np.linspace(0, 1, 41)
+    assert np.max(np.abs(load_gait(rad, columns=mapping).z_r(t) - g.z_r(t))) < 1e-14
+    # A constant instead of a column, in SI units.
+    assert np.all(load_gait(deg, columns={**mapping, "ap": 0}).ap(t) == 0)
+
+
+def test_a_loads_file_joins_the_gait_on_its_own_times(tmp_path):
+    """An inverse-kinematics .mot and a JointReaction .sto: on the same times the rows are taken as
+    they are; on other times the loads are interpolated (a cubic spline: close to the function)."""
+    s = np.linspace(0, 1, 51)
+    flex, axial, ap, _ = _wave(s)
+    ik = _sto(tmp_path / "ik.mot", "Coordinates", ["time", "knee_angle_r"], np.column_stack([1.2 + s, flex]), "yes")
+    jr_cols = ["time", "knee_r_on_tibia_r_in_tibia_r_fx", "knee_r_on_tibia_r_in_tibia_r_fy"]
+    same = _sto(tmp_path / "same.sto", "JointReaction", jr_cols, np.column_stack([1.2 + s, ap, -axial]), "no")
+    mapping = {"flexion": "knee_angle_r", "axial": "-knee_r_on_tibia_r_in_tibia_r_fy",
+               "ap": "knee_r_on_tibia_r_in_tibia_r_fx"}
+    g = load_gait(ik, columns=mapping, loads=same)
+    assert g.source == f"{ik} + {same}"
+    assert [float(g.axial(v)) for v in s[:-1:7]] == pytest.approx(list(axial[:-1:7]), abs=1e-9)
+    s2 = np.linspace(-0.02, 1.03, 80)  # other times, spanning the trial
+    _, a2, p2, _ = _wave(s2)
+    other = _sto(tmp_path / "other.sto", "JointReaction", jr_cols, np.column_stack([1.2 + s2, p2, -a2]), "no")
+    g2 = load_gait(ik, columns=mapping, loads=other, close="blend")  # the end row is interpolated too
+    assert "axial" in g2.note
+    assert np.max(np.abs(g2.axial(s[:45]) - axial[:45])) < 0.05  # of 2300 N, before the blend
+    short = _sto(tmp_path / "short.sto", "JointReaction", jr_cols, np.column_stack([1.3 + s, ap, -axial]), "no")
+    with pytest.raises(GaitError, match=r"covers t = 0\.1\.\.1\.1 s of the gait file's 0\.\.1 s"):
+        load_gait(ik, columns=mapping, loads=short)
+
+
+_MOT = "Coordinates\nversion=1\nnRows=4\nnColumns=3\ninDegrees=yes\nendheader\ntime\tknee_angle_r\tload_n\n" + "".join(
+    f"{t}\t{10 + t}\t{900 + t}\n" for t in (0, 1, 2, 3))
+
+
+@pytest.mark.parametrize("name,text,mapping,match", [
+    ("g.mot", _MOT.replace("endheader\n", ""), {}, "no 'endheader' line"),
+    ("g.mot", _MOT.replace("nRows=4", "nRows=5"), {}, "header nRows=5, but the file has 4 data rows"),
+    ("g.mot", _MOT.replace("inDegrees=yes\n", ""), {"flexion": "knee_angle_r", "axial": "load_n", "ap": 0},
+     "column 'knee_angle_r' .flexion. is an angle, but the header has no inDegrees"),
+    ("g.mot", _MOT, {"flexion": "knee_angle_l", "axial": "load_n", "ap": 0},
+     r"no column 'knee_angle_l'; '.*g\.mot' has time, knee_angle_r, load_n$"),
+    ("g.mot", _MOT, {"axial": "load_n", "ap": 0},
+     r"missing column 'flexion_deg' .*--gait-columns flexion=COLUMN.*has time, knee_angle_r, load_n$"),
+    ("g.csv", "time_s,flexion,axial_n,ap_n\n0,0,1,0\n", {}, "column 'flexion' .flexion. carries no unit: name it "
+     "flexion_deg"),
+    ("g.csv", "time_s,flexion_deg,axial_mm,ap_n\n0,0,1,0\n", {}, "column 'axial_mm' is in mm .a length., but axial "
+     "needs a force"),
+    ("g.csv", "time_s,flexion_deg,axial_n,ap_n,fx_n\n0,0,1,0,0\n", {}, "has both load-line columns"),
+    ("g.csv", "time_s,flexion_deg,axial_n,axial_lbf,ap_n\n0,0,1,1,0\n", {}, "2 columns for axial"),
+    ("g.csv", "time_s,flexion_deg,fx_n,fy_n\n0,0,1,0\n", {}, "missing column 'fz_n'"),
+    ("g.csv", "time_s,flexion_deg,axial_n,ap_n\n0,0,1,0\n", {"fx": "a", "axial": "b"}, "no axial beside the six"),
+    ("g.csv", "time_s,flexion_deg,axial_n,ap_n\n0,0,1,0\n", {"flex": "a"}, "expected a role among time, flexion"),
+    ("g.csv", "time_s,flexion_deg,axial_n,ap_n\n0,0,1,0\n", {"time": "-time_s"}, "time cannot be negated"),
+    ("g.xlsx", "", {}, r"expected a \.csv, \.mot or \.sto file"),
+])
+def test_bad_gait_inputs_are_refused_in_one_line(tmp_path, name, text, mapping, match):
+    f = tmp_path / name
+    f.write_text(text)
+    with pytest.raises(GaitError, match=match) as err:
+        load_gait(f, columns=mapping)
+    assert "\n" not in str(err.value)
+
+
+def test_a_six_component_gait_and_the_planar_cycle(tmp_path):
+    """fx..mz give the loads on the femur; axial and ap follow from fy and fx; a planar run refuses them."""
+    from knee_contact.dynamics import DynamicsError
+
+    s = np.linspace(0, 1, 11)
+    flex, axial, ap, ie = _wave(s)
+    f = tmp_path / "six.csv"
+    f.write_text("percent,flexion_deg,fx_n,fy_lbf,fz_n,mx_nm,my_nm,mz_nm\n" + "".join(
+        f"{100 * a!r},{b!r},{c!r},{-d / LBF!r},5,{0.01 * d!r},{e!r},0.5\n"
+        for a, b, c, d, e in _rows(s, flex, ap, axial, ie)))
+    g = load_gait(f)
+    assert g.loads6 is not None and len(g.loads6) == 6
+    assert float(g.axial(0.3)) == pytest.approx(axial[3], rel=1e-12) and float(g.ap(0.3)) == pytest.approx(ap[3])
+    assert float(g.ie_torque(0.3)) == pytest.approx(ie[3]) and float(g.loads6[3](0.3)) == pytest.approx(0.01 * axial[3])
+    extra = g.sampler(loads6=True).extra(0.3)
+    assert extra == pytest.approx([ap[3], -axial[3], 5.0, 0.01 * axial[3], ie[3], 0.5], abs=1e-9)
+    with pytest.raises(DynamicsError, match=r"six-component loads .* only the six-DOF cycle applies \(--dof 6\)"):
+        GaitSimulation(SpringBackend(4e7, 0.02), g, load_config().dynamics)
+    bad = tmp_path / "up.csv"
+    bad.write_text(f.read_text().replace(f",{-float(axial[4]) / LBF!r},", ",10,"))
+    with pytest.raises(GaitError, match=r"row 6, column 'fy_lbf': fy > 0 .* pulls the femur off the insert"):
+        load_gait(bad)
+
+
 class _BrokenBelow(SpringBackend):
     """A spring that fails below y0 - 20 um: NaN loads, or a refused pose (as the EF refuses one)."""
 
