@@ -217,7 +217,9 @@ def test_a_loads_file_joins_the_gait_on_its_own_times(tmp_path):
     other = _sto(tmp_path / "other.sto", "JointReaction", jr_cols, np.column_stack([1.2 + s2, p2, -a2]), "no")
     g2 = load_gait(ik, columns=mapping, loads=other, close="blend")  # the end row is interpolated too
     assert "axial" in g2.note
-    assert np.max(np.abs(g2.axial(s[:45]) - axial[:45])) < 0.05  # of 2300 N, before the blend
+    # A cubic spline's error bound, (5/384) h^4 max|f''''| with h = 1.05/79 and f = 1000 (1 - cos 2 pi s) N,
+    # is 6.3e-4 N (measured 5.0e-4 N), before the blend window.
+    assert np.max(np.abs(g2.axial(s[:45]) - axial[:45])) < 1e-3
     short = _sto(tmp_path / "short.sto", "JointReaction", jr_cols, np.column_stack([1.3 + s, ap, -axial]), "no")
     with pytest.raises(GaitError, match=r"covers t = 0\.1\.\.1\.1 s of the gait file's 0\.\.1 s"):
         load_gait(ik, columns=mapping, loads=short)
