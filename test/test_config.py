@@ -43,6 +43,12 @@ def test_user_file_merges_over_defaults(tmp_path):
     ("geometry:\n  mesh_units: inch\n", "expected one of mm | m"),
     ("- a\n- b\n", "must hold a mapping"),
     ("contact: [1, 2\n", "not valid YAML"),
+    ("dynamics:\n  gait_columns: {flex: a}\n", "'dynamics.gait_columns.flex' = 'a': expected a role among time, "
+     "flexion"),
+    ("dynamics:\n  gait_columns: {ap: [1]}\n", r"'dynamics.gait_columns.ap' = \[1\]: expected a string or a number"),
+    ("dynamics:\n  gait_columns: {fx: a, ie: b}\n", "'dynamics.gait_columns.ie' = 'b': expected no ie beside"),
+    ("dynamics:\n  gait_loads_file: jr.sto\n", "'dynamics.gait_loads_file' = 'jr.sto': expected null unless "
+     "dynamics.gait_file"),
 ])
 def test_bad_config_is_refused_with_the_key(tmp_path, text, match):
     f = tmp_path / "bad.yaml"

@@ -220,6 +220,14 @@ def test_a_loads_file_joins_the_gait_on_its_own_times(tmp_path):
     # A cubic spline's error bound, (5/384) h^4 max|f''''| with h = 1.05/79 and f = 1000 (1 - cos 2 pi s) N,
     # is 6.3e-4 N (measured 5.0e-4 N), before the blend window.
     assert np.max(np.abs(g2.axial(s[:45]) - axial[:45])) < 1e-3
+    # The same from the configuration: paths relative to its file, the mapping under dynamics.
+    user = tmp_path / "user.yaml"
+    user.write_text("dynamics:\n  gait_file: ik.mot\n  gait_loads_file: same.sto\n  gait_columns: {flexion: "
+                    "knee_angle_r, axial: -knee_r_on_tibia_r_in_tibia_r_fy, ap: knee_r_on_tibia_r_in_tibia_r_fx}\n")
+    from knee_contact.backends import run_gait
+
+    gc = run_gait(load_config(user))
+    assert gc.source == g.source and float(gc.axial(0.3)) == float(g.axial(0.3))
     short = _sto(tmp_path / "short.sto", "JointReaction", jr_cols, np.column_stack([1.3 + s, ap, -axial]), "no")
     with pytest.raises(GaitError, match=r"covers t = 0\.1\.\.1\.1 s of the gait file's 0\.\.1 s"):
         load_gait(ik, columns=mapping, loads=short)
@@ -489,6 +497,60 @@ def test_cli_gait_close(cli, tmp_path):
     cfg.write_text("dynamics:\n  output_step_s: 0.01\n  gait_close: blend\n  gait_close_fraction: 0.25\n")
     r = cli("config", "--config", str(cfg), "--json")
     assert r.json()["config"]["dynamics"]["gait_close"] == "blend"
+
+
+def test_lab_gaits_run_with_the_documented_command_lines(cli, tmp_path, default_model, default_config):
+    """The README's command lines: a lab CSV in lbf over seconds whose trial does not close; an
+    OpenSim inverse-kinematics .mot with a JointReaction .sto; the pair's six components in six
+    DOF (in process). Short trials (0.25 s) and --no-scene keep the EF runs short."""
+    from knee_contact.backends import insert_width
+    from knee_contact.compare import medial_share
+    from knee_contact.dynamics import GaitSimulation6
+
+    s = np.linspace(0, 1, 21)
+    flex, axial, ap, ie = _wave(s)
+    t = 0.4 + 0.25 * s  # the trial starts at 0.4 s
+    lab = tmp_path / "lab_gait.csv"
+    rows = [f"{a!r},{b!r},{c / LBF!r},{d / LBF!r}" for a, b, c, d in _rows(t, flex, axial, ap)]
+    rows[-1] = ",".join(repr(float(v)) for v in (t[-1], flex[0] + 1.5, axial[0] / LBF + 20, ap[0] / LBF))  # open
+    lab.write_text("time_s,flexion_deg,axial_lbf,ap_lbf\n" + "\n".join(rows) + "\n")
+    bag = tmp_path / "runs" / "lab" / "ef"
+    r = cli("simulate", "--backend", "ef", "--gait", str(lab), "--gait-close", "blend", "--out", str(bag), "--json",
+            "--no-scene")
+    assert r.code == 0, r.err
+    assert "+1.5 deg" in r.json()["gait_note"] and f"{20 * LBF:+.4g} N" in r.json()["gait_note"]  # in N
+    rec = read_run(bag)
+    assert rec.t[-1] == pytest.approx(0.25) and len(rec.t) == 251
+    assert rec.applied_fy[125] == pytest.approx(-axial[10], abs=1e-6)  # mid-trial row, lbf read as N
+
+    coords = ["time", "pelvis_tilt", "hip_flexion_r", "knee_angle_r", "ankle_angle_r"]
+    ik = _sto(tmp_path / "ik.mot", "Coordinates", coords, np.column_stack([t, 0 * t, 20 + 0 * t, flex, 0 * t]), "yes",
+              ["", "Units are S.I. units (second, meters, Newtons, ...)", "Angles are in degrees.", ""])
+    jr = "knee_r_on_tibia_r_in_tibia_r_"
+    jr_cols = ["time", *(jr + c for c in ("fx", "fy", "fz", "mx", "my", "mz", "px", "py", "pz"))]
+    # A medial load line's moment on the femur (-axial 5.6 mm) and the IE torque: on the tibia, as on the femur.
+    sto = _sto(tmp_path / "jr.sto", "JointReaction", jr_cols, np.column_stack(
+        [t, ap, -axial, 0 * t, -0.0056 * axial, ie, 0 * t, 0 * t, 0.02 + 0 * t, 0 * t]), "no")
+    bag = tmp_path / "runs" / "osim" / "ef"
+    r = cli("simulate", "--backend", "ef", "--gait", str(ik), "--gait-loads", str(sto), "--gait-columns",
+            f"flexion=knee_angle_r,axial=-{jr}fy,ap={jr}fx", "--out", str(bag), "--json", "--no-scene")
+    assert r.code == 0, r.err
+    rec = read_run(bag)
+    assert rec.z_r[125] == pytest.approx(math.radians(flex[10]), abs=1e-12)
+    assert (rec.applied_fx[125], rec.applied_fy[125]) == pytest.approx((ap[10], -axial[10]), abs=1e-9)
+    six = {"flexion": "knee_angle_r", **{c: jr + c for c in ("fx", "fy", "fz", "mx", "my", "mz")}}
+    dyn6 = dataclasses.replace(default_config.dynamics, dof=6)
+    tr = GaitSimulation6(EFBackend(default_model), load_gait(ik, columns=six, loads=sto), dyn6,
+                         insert_width(default_config)).run()
+    # The split follows the given adduction moment: 0.5 + 5.6 / 42 to the medial condyle (lever rule).
+    assert medial_share(tr) == pytest.approx(0.5 + 5.6 / 42, abs=0.01)
+    r = cli("simulate", "--backend", "ef", "--gait", str(ik), "--gait-loads", str(sto), "--gait-columns",
+            f"flexion=knee_angle_l,axial=-{jr}fy,ap={jr}fx", "--out", str(tmp_path / "bad"))
+    assert r.code == 2 and len(r.err.strip().splitlines()) == 1 and "Traceback" not in r.err
+    assert "no column 'knee_angle_l'" in r.err and "knee_angle_r" in r.err and f"{jr}fy" in r.err
+    r = cli("simulate", "--backend", "ef", "--gait", str(ik), "--gait-columns", "knee_angle_r", "--out",
+            str(tmp_path / "bad"))
+    assert r.code == 2 and len(r.err.strip().splitlines()) == 1 and "expected ROLE=COLUMN pairs" in r.err
 
 
 def test_unwritable_output_is_refused_before_the_run(cli, tmp_path):

@@ -102,6 +102,34 @@ def test_the_medial_offset_loads_the_medial_condyle_by_the_lever_rule(cycle6, de
     assert np.all(cycle6.regions["medial"][stance, 1] >= cycle6.regions["lateral"][stance, 1] - 1.0)
 
 
+def test_six_component_loads_reproduce_the_load_line_cycle(cycle6, ef_backend, default_config, tmp_path):
+    """The load-line cycle's applied load as six components in a gait file -- fx the AP force, fy
+    minus the axial force, mx the axial force's moment about the femoral origin, my the IE torque --
+    applied as given, gives the same motion.
+
+    The moment about the femoral origin is A (z_off - z_t): the load line is fixed in the insert,
+    the femoral origin moves medially by up to 0.55 mm, so mx follows the reference run's z_t
+    (with mx = A z_off alone the motion differs by 2.7e-5 m, measured)."""
+    cfg = dataclasses.replace(default_config, dynamics=dataclasses.replace(default_config.dynamics, dof=6))
+    g = run_gait(cfg)
+    t = np.arange(1000) / 1000.0  # percent rows short of 100 wrap round to the first: no closing row
+    axial = g.axial(t)
+    mx = axial * (cycle6.info["axial_offset_m"] - np.interp(t, cycle6.t, cycle6.z_t))
+    zero = np.zeros_like(t)
+    f = tmp_path / "six.csv"
+    f.write_text("percent,flexion_rad,fx_n,fy_n,fz_n,mx_nm,my_nm,mz_nm\n" + "".join(
+        ",".join(map(repr, row)) + "\n" for row in np.column_stack(
+            [100 * t, g.z_r(t), g.ap(t), -axial, zero, mx, g.ie_torque(t), zero]).tolist()))
+    six = GaitSimulation6(ef_backend, load_gait(f), cfg.dynamics, insert_width(cfg)).run()
+    assert six.info["applied_loads"] == "six-component" and cycle6.info["applied_loads"] == "load line"
+    # The recorded applied loads are the given ones (the last sample is where the rows wrap round).
+    assert np.max(np.abs(six.applied[:-1] - cycle6.applied[:-1])) < 1e-6
+    for k in ("x", "y", "z_t"):
+        assert np.max(np.abs(getattr(six, k) - getattr(cycle6, k))) <= 1e-6, k
+    for k in ("adduction", "rotation"):  # 1e-6 m at the condyles' 21 mm lever
+        assert np.max(np.abs(getattr(six, k) - getattr(cycle6, k))) <= 1e-6 / 0.021, k
+
+
 def test_generalized_force_jacobian_matches_finite_differences(ef_backend, default_config):
     dyn = dataclasses.replace(default_config.dynamics, dof=6)
     sim = GaitSimulation6(ef_backend, run_gait(default_config), dyn, 0.08)

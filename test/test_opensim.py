@@ -14,6 +14,7 @@ import numpy as np
 import pytest
 
 from knee_contact.bag import read_run
+from knee_contact.gait import load_gait
 
 
 def _opensim():
@@ -137,6 +138,52 @@ def test_external_loads_in_opensim(exported):
         np.testing.assert_allclose(v(on_insert.getForceAtTime(t)), [-run.fx[k], -run.fy[k], 0], rtol=1e-12,
                                    atol=1e-9)
     assert run.fy[i] > 1000  # a real gait load, in newtons
+
+
+def test_coordinates_read_back_as_a_gait(exported):
+    """export-sto's coordinates.sto read as a gait gives the run's flexion (to 1e-9 rad), with
+    --gait-loads contact_loads.mot giving the axial force (the insert's load on the femur, +y).
+    The run ends where its dynamics took it, not where it started: the trial is closed by blending."""
+    d, _ = exported
+    run = read_run(d / "ef")
+    g = load_gait(d / "osim" / "coordinates.sto", close="blend", loads=d / "osim" / "contact_loads.mot",
+                  columns={"flexion": "knee_flexion", "axial": "insert_on_femur_force_vy", "ap": 0})
+    assert g.period == run.t[-1] and "axial" in g.note
+    assert np.max(np.abs(g.z_r(run.t) - run.z_r)) <= 1e-9
+    kept = run.t < 0.9 * run.t[-1]  # before the blend window, the rows as they are
+    assert np.max(np.abs(g.axial(run.t[kept]) - run.fy[kept])) <= 1e-9 * run.fy.max()
+
+
+def test_gait_files_written_by_opensim_are_read(tmp_path):
+    """Files from OpenSim's own writer (STOFileAdapter: no nRows, its own header keys): an
+    inverse-kinematics .mot in degrees and a JointReaction .sto, read as one gait with the values
+    OpenSim's own reader gives, in SI units."""
+    osim = _opensim()
+    t = np.linspace(0.0, 0.5, 26)
+    s = t / 0.5
+    flex, axial, ap = 5 + 40 * np.sin(np.pi * s) ** 2, 300 + 2000 * np.sin(np.pi * s) ** 2, -100 * np.sin(2 * np.pi * s)
+    jr = "knee_r_on_tibia_r_in_tibia_r_"
+
+    def write(path, columns, data, in_degrees):
+        table = osim.TimeSeriesTable()
+        labels = osim.StdVectorString()
+        for c in columns:
+            labels.append(c)
+        table.setColumnLabels(labels)
+        for tk, row in zip(t.tolist(), data.tolist(), strict=True):
+            table.appendRow(tk, osim.RowVector(row))
+        table.addTableMetaDataString("inDegrees", in_degrees)
+        osim.STOFileAdapter.write(table, str(path))
+        return path
+
+    ik = write(tmp_path / "ik.mot", ["pelvis_tilt", "knee_angle_r"], np.column_stack([0 * t, flex]), "yes")
+    sto = write(tmp_path / "jr.sto", [jr + "fx", jr + "fy"], np.column_stack([ap, -axial]), "no")
+    assert "endheader" in ik.read_text() and "nRows" not in ik.read_text()
+    g = load_gait(ik, loads=sto, columns={"flexion": "knee_angle_r", "axial": f"-{jr}fy", "ap": f"{jr}fx"})
+    knee = osim.TimeSeriesTable(str(ik)).getDependentColumn("knee_angle_r").to_numpy()
+    fy = osim.TimeSeriesTable(str(sto)).getDependentColumn(jr + "fy").to_numpy()
+    np.testing.assert_allclose(g.z_r(t[:-1]), np.radians(knee[:-1]), rtol=0, atol=1e-12)
+    np.testing.assert_allclose(g.axial(t[:-1]), -fy[:-1], rtol=1e-12)
 
 
 def test_export_refuses_to_overwrite_and_bad_body(cli, exported):
