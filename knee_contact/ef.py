@@ -227,8 +227,16 @@ class EFModel:
 
     # Elements are preselected on a bilinear reading of the table; this margin (m) covers
     # the difference to the Hermite reading (dz |rho_z jump| / 8: 1e-7 m at 0.26 mm columns
-    # across a 20 mm frontal radius).
+    # across a 20 mm frontal radius). Where a table's slopes make the difference larger
+    # (a mesh's edges and walls), the preselection's table is raised by the bound there.
     Z_PRESELECT_MARGIN = 1e-5
+    # The Hermite reading between two rows uses each row's slope d rho / dz only within this
+    # much of the rows' secant (a slope, dimensionless). A smooth profile's slopes differ
+    # from the secant by about rho_zz dz / 2 (at most 0.015 on the default implant, so it
+    # never applies there); a mesh facet met at a grazing angle at a shell's rounded edge or
+    # a wall has slopes of 10-1000, with which the cubic overshot by millimetres (spurious
+    # penetrations). Limited, the cubic stays within 0.3 dz Z_SLOPE_LIMIT of the chord.
+    Z_SLOPE_LIMIT = 0.25
 
     def __init__(self, femur: FemoralSurface, insert: InsertSurface, contact: ContactConfig):
         self.contact = contact
@@ -263,11 +271,19 @@ class EFModel:
                                 "(is its origin on the flexion axis, between the condyles?)")
         rho[:, -1] = rho[:, 0]  # periodic wrap
         rho_z[:, -1] = rho_z[:, 0]
+        blocks = [(r0, n, dz) for _, dz, r0, n, _ in region_meta]
+        rz_up, rz_dn, pre_slope, excess = _interval_slopes(rho, rho_z, blocks, self.Z_SLOPE_LIMIT,
+                                                           0.5 * self.Z_PRESELECT_MARGIN)
         self._rho = np.ascontiguousarray(rho).ravel()
-        self._rho_z = np.ascontiguousarray(rho_z).ravel()
-        # float32 copies for the six-DOF preselection (half the memory traffic of its gathers).
-        self._rho32 = self._rho.astype(np.float32)
-        self._rho_z32 = self._rho_z.astype(np.float32)
+        # Slopes at a row as the lower (_rho_z, also the planar reading) and as the upper end
+        # (_rho_z_dn) of a Hermite interval: one array unless a slope was limited.
+        self._rho_z = np.ascontiguousarray(rz_up).ravel()
+        self._rho_z_dn = self._rho_z if rz_dn is rz_up else np.ascontiguousarray(rz_dn).ravel()
+        # float32 copies for the six-DOF preselection (half the memory traffic of its gathers),
+        # the profile raised where the Hermite reading may exceed the preselection's by more
+        # than Z_PRESELECT_MARGIN.
+        self._rho32 = (self._rho if excess is None else (rho + excess).ravel()).astype(np.float32)
+        self._rho_z32 = np.ascontiguousarray(pre_slope).ravel().astype(np.float32)
         self.table_rows = len(table_z)
         # Per element: its region's table (first row's z, spacing, flat row offset, rows) and
         # the table row of its own column (the planar reading).
@@ -407,14 +423,23 @@ class EFModel:
         t2 = t * t
         h00, h10, h01, h11 = (1 + 2 * t) * (1 - t) ** 2, t * (1 - t) ** 2, t2 * (3 - 2 * t), t2 * (t - 1)
         d00, d10, d01, d11 = 6 * t2 - 6 * t, 3 * t2 - 4 * t + 1, 6 * t - 6 * t2, 3 * t2 - 2 * t
-        rho, rz = self._rho, self._rho_z
+        rho, rz, rzd = self._rho, self._rho_z, self._rho_z_dn
         vals = []
+        lowest = None
         for off in (0, 1):
             a, b = i + off, i + step + off
-            vals.append((h00 * rho[a] + h10 * dz * rz[a] + h01 * rho[b] + h11 * dz * rz[b],
-                         (d00 * rho[a] + d01 * rho[b]) / dz + d10 * rz[a] + d11 * rz[b]))
+            ra, rb = rho[a], rho[b]
+            lowest = np.minimum(ra, rb) if lowest is None else np.minimum(lowest, np.minimum(ra, rb))
+            vals.append((h00 * ra + h10 * dz * rz[a] + h01 * rb + h11 * dz * rzd[b],
+                         (d00 * ra + d01 * rb) / dz + d10 * rz[a] + d11 * rzd[b]))
         (p0, z0), (p1, _) = vals
-        return rot, qx, qy, r, p0 + w * (p1 - p0), p1 - p0, z0
+        rho_c, rho_step = p0 + w * (p1 - p0), p1 - p0
+        # A row without surface among the four nodes: the cubic would ramp from the surface to
+        # rho = 0 within one column (its slope ~ rho / dz); that is no surface, as in phi.
+        edge = lowest <= 0.0
+        if edge.any():
+            rho_c, rho_step, z0 = np.where(edge, 0.0, rho_c), np.where(edge, 0.0, rho_step), np.where(edge, 0.0, z0)
+        return rot, qx, qy, r, rho_c, rho_step, z0
 
     def max_radial_penetration(self, x: float, y: float, zr: float) -> tuple[float, float]:
         """Largest radial penetration (m, negative = gap) and its d/dy_t there, planar pose."""
@@ -432,13 +457,25 @@ class EFModel:
         delta = np.where(ok, delta, -r)
         j0 = int(np.argmax(delta))
         margin = self._margin_of(pre)
-        cand = np.flatnonzero(delta > delta[j0] + 2 * margin) if (self.cell_x or pre is None) \
-            else np.array([j0])
-        mx, my, _, edge = self._gradient(self._read(q, cand, pre))
-        if self.cell_x:
-            edge = edge + np.abs(mx + my * self._slope[cand]) * self._half_dx[cand]
-        j = int(np.argmax(edge))
-        return float(edge[j]), float(my[j])
+        if not (self.cell_x or pre is None):
+            cand = np.array([j0])
+            mx, my, _, edge = self._gradient(self._read(q, cand, pre))
+            return float(edge[0]), float(my[0])
+        # Off the plane the preselection may exceed the exact reading by more than the margin
+        # (a mesh's raised rows, see _interval_slopes): read every element whose preselected
+        # value could still beat the best exact one found so far.
+        best, slope = -math.inf, 0.0
+        cand = np.flatnonzero(delta > delta[j0] + 2 * margin)
+        while cand.size:
+            mx, my, _, edge = self._gradient(self._read(q, cand, pre))
+            if self.cell_x:
+                edge = edge + np.abs(mx + my * self._slope[cand]) * self._half_dx[cand]
+            j = int(np.argmax(edge))
+            if edge[j] > best:
+                best, slope = float(edge[j]), float(my[j])
+            delta[cand] = -math.inf
+            cand = np.flatnonzero(delta > best + 2 * margin)
+        return best, slope
 
     def _gradient(self, reading):
         """Insert-frame gradient m of the radial penetration (d delta / d t = m) and delta."""
@@ -725,6 +762,48 @@ def _cross_matrix_of_unit_columns(f: np.ndarray) -> np.ndarray:
     """(3, 3) whose column k is e_k x f."""
     fx, fy, fz = f
     return np.array([[0.0, fz, -fy], [-fz, 0.0, fx], [fy, -fx, 0.0]])
+
+
+def _interval_slopes(rho: np.ndarray, rho_z: np.ndarray, blocks, limit: float, negligible: float):
+    """Slopes for the Hermite reading of the profile table, and the preselection's table.
+
+    ``rho``, ``rho_z`` (rows, angles): the table; ``blocks``: per region (first row, rows,
+    row spacing dz m). Between rows j and j + 1 (both with surface) with secant s, each
+    row's slope is used within ``limit`` of s: ``up`` holds row j's slope as an interval's
+    lower end, ``dn`` row j + 1's as its upper end (the same array as ``up`` when nothing
+    was limited). The preselection reads the nearest row plus a slope, ``pre`` (the mean of
+    up and dn); the cubic differs from that by at most
+    ``dz (3 e_near + e_far) / 8 + dz |up - dn| / 4`` over the half interval (e = |slope - s|),
+    which ``excess`` (rows, angles) adds to the preselection's profile where it exceeds
+    ``negligible`` (None when it never does), so that the preselection bounds the reading.
+    """
+    up = dn = rho_z
+    excess = None
+    for r0, n, dz in blocks:
+        rows = slice(r0, r0 + n)
+        rb, zb = rho[rows], rho_z[rows]
+        s = (rb[1:] - rb[:-1]) / dz
+        both = (rb[1:] > 0) & (rb[:-1] > 0)
+        lo_end = np.where(both, np.clip(zb[:-1], s - limit, s + limit), zb[:-1])
+        hi_end = np.where(both, np.clip(zb[1:], s - limit, s + limit), zb[1:])
+        if up is rho_z and not (np.array_equal(lo_end, zb[:-1]) and np.array_equal(hi_end, zb[1:])):
+            up, dn = rho_z.copy(), rho_z.copy()
+        if up is not rho_z:
+            up[r0:r0 + n - 1] = lo_end
+            dn[r0 + 1:r0 + n] = hi_end
+        e_lo, e_hi = np.abs(lo_end - s), np.abs(hi_end - s)
+        bound = np.zeros_like(rb)
+        bound[:-1] = np.where(both, dz * (3 * e_lo + e_hi) / 8, 0.0)
+        bound[1:] = np.maximum(bound[1:], np.where(both, dz * (3 * e_hi + e_lo) / 8, 0.0))
+        if up is not rho_z:
+            bound += dz * np.abs(up[rows] - dn[rows]) / 4
+        bound = np.where((bound > negligible) & (rb > 0), bound, 0.0)
+        if bound.any():
+            if excess is None:
+                excess = np.zeros_like(rho)
+            excess[rows] = bound
+    pre = up if dn is up else 0.5 * (up + dn)
+    return up, dn, pre, excess
 
 
 def _femur_z_extent(femur: FemoralSurface, column_z: np.ndarray) -> tuple[float, float]:
