@@ -7,6 +7,8 @@ geometry:
   femoral_mesh: null        # STL path (femoral component); null = built-in parametric implant
   tibial_mesh: null         # STL path (tibial insert); set both or neither
   mesh_units: mm            # mm or m, for the STL files
+  insert_feature_angle_deg: 30.0  # insert mesh normals are smoothed only across edges whose facets
+                            # meet at less than this (docs/design.md, section 3); sharper edges stay creases
   implant:                  # the built-in parametric CR implant (docs/design.md, section 3)
     distal_radius_mm: 42.0            # sagittal J-curve, distal arc
     posterior_radius_mm: 20.0         # sagittal J-curve, posterior arc (its centre is the femoral origin)

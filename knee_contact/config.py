@@ -102,6 +102,7 @@ class GeometryConfig:
     femoral_mesh: str | None = None
     tibial_mesh: str | None = None
     mesh_units: Literal["mm", "m"] = "mm"
+    insert_feature_angle_deg: float = 30.0
     implant: ImplantConfig = field(default_factory=ImplantConfig)
 
     def validate(self, path: str) -> None:
@@ -111,11 +112,19 @@ class GeometryConfig:
             None,
             "both femoral_mesh and tibial_mesh set, or both null for the built-in implant",
         )
+        _require(0.0 <= self.insert_feature_angle_deg <= 180.0, f"{path}.insert_feature_angle_deg",
+                 self.insert_feature_angle_deg,
+                 "an angle in 0..180 degrees (0: every facet flat, 180: smooth across every edge)")
 
     @property
     def mesh_scale(self) -> float:
         """Factor from the STL files' units to metres."""
         return 1e-3 if self.mesh_units == "mm" else 1.0
+
+    @property
+    def insert_feature_angle(self) -> float:
+        """The insert mesh's feature angle, rad."""
+        return math.radians(self.insert_feature_angle_deg)
 
 
 @dataclass(frozen=True)

@@ -315,6 +315,9 @@ class MeshFemur:
 
     def __init__(self, mesh: trimesh.Trimesh):
         self.mesh = mesh
+        # The last profile cast (phi, z, rho, rho_z): a second contact model of the same femur
+        # and grid (another pressure law) reuses it instead of casting again.
+        self._last: tuple[np.ndarray, ...] | None = None
 
     def z_extent(self) -> tuple[float, float]:
         return (float(self.mesh.bounds[0, 2]), float(self.mesh.bounds[1, 2]))
@@ -329,6 +332,14 @@ class MeshFemur:
 
     def radial_profile(self, phi: np.ndarray, z: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         phi, z = np.asarray(phi, float), np.asarray(z, float)
+        last = self._last
+        if last is not None and np.array_equal(last[0], phi) and np.array_equal(last[1], z):
+            return last[2].copy(), last[3].copy()
+        rho, rho_z = self._cast_profile(phi, z)
+        self._last = (phi.copy(), z.copy(), rho.copy(), rho_z.copy())
+        return rho, rho_z
+
+    def _cast_profile(self, phi: np.ndarray, z: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         rho = np.zeros((len(z), len(phi)))
         rho_z = np.zeros_like(rho)
         cols = np.nonzero(self._occupied(phi))[0]
@@ -409,10 +420,27 @@ class MeshFemur:
 
 
 class MeshInsert:
-    """Insert surface from a triangle mesh: the top-most hit of a vertical ray."""
+    """Insert surface from a triangle mesh: the top-most hit of a vertical ray.
 
-    def __init__(self, mesh: trimesh.Trimesh):
+    The normal at a hit is interpolated (barycentric) from its facet's corner normals: a
+    facet's own normal steps by the facet's angle, and F_x, made of the normals' x
+    components, would follow the steps. A corner's normal is the angle-weighted mean of the
+    facets around its vertex that are joined to its own facet across edges gentler than
+    ``feature_angle`` (rad): smooth over the facets of a curved surface, never across a
+    crease, so flat faces stay flat (:func:`feature_corner_normals`).
+    """
+
+    def __init__(self, mesh: trimesh.Trimesh, feature_angle: float = math.radians(30.0)):
         self.mesh = mesh
+        self.feature_angle = feature_angle
+        self._corner_normals: np.ndarray | None = None
+
+    @property
+    def corner_normals(self) -> np.ndarray:
+        """(faces, 3, 3) unit normals at each facet's corners, upward (+y)."""
+        if self._corner_normals is None:
+            self._corner_normals = feature_corner_normals(self.mesh, self.feature_angle)
+        return self._corner_normals
 
     def project(self, x: np.ndarray, z: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         x, z = np.asarray(x, float).ravel(), np.asarray(z, float).ravel()
@@ -423,21 +451,65 @@ class MeshInsert:
         y = np.full(x.size, np.nan)
         n = np.full((x.size, 3), np.nan)
         y[iray] = loc[:, 1]
-        # Normals interpolated from the vertices (barycentric): a facet's own normal
-        # steps by the facet's angle, and F_x, made of the normals' x components, follows.
         tri = self.mesh.faces[itri]
         bary = trimesh.triangles.points_to_barycentric(self.mesh.vertices[tri], loc)
-        vn = self.mesh.vertex_normals[tri]  # (k, 3, 3)
-        fn = self.mesh.face_normals[itri]
-        vn = np.where(np.einsum("kij,kj->ki", vn, fn)[..., None] < 0, -vn, vn)  # winding-agnostic
-        nrm = np.einsum("ki,kij->kj", bary, vn)
+        nrm = np.einsum("ki,kij->kj", bary, self.corner_normals[itri])
         length = np.linalg.norm(nrm, axis=1, keepdims=True)
-        # Where the vertex normals cancel (a crease, a degenerate facet) keep the facet's own.
+        fn = _upward(self.mesh.face_normals[itri])
+        # A degenerate facet (no barycentric coordinates): keep the facet's own normal.
         ok = np.isfinite(length) & (length > 0.5) & np.all(np.isfinite(nrm), axis=1, keepdims=True)
-        nrm = np.where(ok, nrm / np.where(ok, length, 1.0), fn)
-        nrm = np.where(nrm[:, 1:2] < 0, -nrm, nrm)  # outward = upward, whatever the winding
-        n[iray] = nrm
+        n[iray] = np.where(ok, nrm / np.where(ok, length, 1.0), fn)
         return y, n
+
+
+def _upward(normals: np.ndarray) -> np.ndarray:
+    """Unit normals (k, 3) turned to point up (+y): the outward side of an insert's top,
+    whatever the facets' winding."""
+    return np.where(normals[:, 1:2] < 0, -normals, normals)
+
+
+def feature_corner_normals(mesh: trimesh.Trimesh, feature_angle: float) -> np.ndarray:
+    """Corner normals (faces, 3, 3) of an insert mesh, smoothed only across gentle edges.
+
+    Facet normals are first turned upward (the insert is read from above, so the winding
+    does not matter). Two facets sharing an edge are joined at the edge's two vertices when
+    their normals differ by less than ``feature_angle`` (rad); the corners of one vertex
+    joined that way, directly or through other facets around it, share one normal: the
+    mean of their facets' normals weighted by the facets' angles at the vertex (the
+    angle-weighted pseudo-normal, independent of how the surface is triangulated). A crease
+    (an edge sharper than the angle) separates the corners on its two sides, so a flat facet
+    next to a sharp edge keeps its own normal, and 0 rad gives every facet its own.
+    """
+    from scipy.sparse import coo_matrix
+    from scipy.sparse.csgraph import connected_components
+
+    faces = mesh.faces
+    nf = len(faces)
+    fn = _upward(np.asarray(mesh.face_normals, float))
+    adj = mesh.face_adjacency  # (e, 2) facets sharing an edge
+    edge = mesh.face_adjacency_edges  # (e, 2) that edge's vertices
+    smooth = np.einsum("ij,ij->i", fn[adj[:, 0]], fn[adj[:, 1]]) > math.cos(feature_angle)
+    adj, edge = adj[smooth], edge[smooth]
+    # Corner id = 3 * facet + position of the vertex in the facet.
+    rows, cols = [], []
+    for k in range(2):
+        v = edge[:, k]
+        c0 = 3 * adj[:, 0] + np.argmax(faces[adj[:, 0]] == v[:, None], axis=1)
+        c1 = 3 * adj[:, 1] + np.argmax(faces[adj[:, 1]] == v[:, None], axis=1)
+        rows.append(c0)
+        cols.append(c1)
+    r, c = np.concatenate(rows), np.concatenate(cols)
+    graph = coo_matrix((np.ones(r.size), (r, c)), shape=(3 * nf, 3 * nf))
+    _, group = connected_components(graph, directed=False)
+    weights = np.asarray(mesh.face_angles, float).ravel()  # (3 nf,) corner angles
+    summed = np.zeros((group.max() + 1, 3))
+    np.add.at(summed, group, weights[:, None] * np.repeat(fn, 3, axis=0))
+    length = np.linalg.norm(summed, axis=1, keepdims=True)
+    out = summed[group] / np.where(length > 0, length, 1.0)[group]
+    # A corner whose facets cancel or have no area: the facet's own normal.
+    bad = ~(length[group, 0] > 0) | ~np.all(np.isfinite(out), axis=1)
+    out[bad] = np.repeat(fn, 3, axis=0)[bad]
+    return out.reshape(nf, 3, 3)
 
 
 # --------------------------------------------------------------------- loading, export
@@ -469,7 +541,7 @@ def load_implant(cfg: GeometryConfig, base: Path | None = None) -> Implant:
         paths.append(path)
     fem = load_mesh(paths[0], cfg.mesh_scale, "femoral")
     tib = load_mesh(paths[1], cfg.mesh_scale, "tibial")
-    return Implant(MeshFemur(fem), MeshInsert(tib), f"{paths[0].name}+{paths[1].name}")
+    return Implant(MeshFemur(fem), MeshInsert(tib, cfg.insert_feature_angle), f"{paths[0].name}+{paths[1].name}")
 
 
 # A knee component is some centimetres across; an extent outside this range means the

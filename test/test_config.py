@@ -41,6 +41,7 @@ def test_user_file_merges_over_defaults(tmp_path):
     ("contact:\n  regions:\n    a: {x_mm: [0, 1], z_mm: [0, 1], cells: [10]}\n", "expected a list of 2"),
     ("geometry:\n  femoral_mesh: a.stl\n", "both femoral_mesh and tibial_mesh"),
     ("geometry:\n  mesh_units: inch\n", "expected one of mm | m"),
+    ("geometry:\n  insert_feature_angle_deg: 200\n", r"'geometry.insert_feature_angle_deg' = 200.0: expected an angle"),
     ("- a\n- b\n", "must hold a mapping"),
     ("contact: [1, 2\n", "not valid YAML"),
 ])
