@@ -784,14 +784,19 @@ def _interval_slopes(rho: np.ndarray, rho_z: np.ndarray, blocks, limit: float, n
         rb, zb = rho[rows], rho_z[rows]
         s = (rb[1:] - rb[:-1]) / dz
         both = (rb[1:] > 0) & (rb[:-1] > 0)
-        lo_end = np.where(both, np.clip(zb[:-1], s - limit, s + limit), zb[:-1])
-        hi_end = np.where(both, np.clip(zb[1:], s - limit, s + limit), zb[1:])
-        if up is rho_z and not (np.array_equal(lo_end, zb[:-1]) and np.array_equal(hi_end, zb[1:])):
-            up, dn = rho_z.copy(), rho_z.copy()
-        if up is not rho_z:
+        e_lo = np.where(both, np.abs(zb[:-1] - s), 0.0)
+        e_hi = np.where(both, np.abs(zb[1:] - s), 0.0)
+        e_max = max(float(e_lo.max(initial=0.0)), float(e_hi.max(initial=0.0)))
+        if e_max <= limit and dz * e_max / 2 <= negligible:
+            continue  # nothing limited, and the bound below is negligible everywhere
+        if e_max > limit:
+            lo_end = np.where(both, np.clip(zb[:-1], s - limit, s + limit), zb[:-1])
+            hi_end = np.where(both, np.clip(zb[1:], s - limit, s + limit), zb[1:])
+            if up is rho_z:
+                up, dn = rho_z.copy(), rho_z.copy()
             up[r0:r0 + n - 1] = lo_end
             dn[r0 + 1:r0 + n] = hi_end
-        e_lo, e_hi = np.abs(lo_end - s), np.abs(hi_end - s)
+            e_lo, e_hi = np.minimum(e_lo, limit), np.minimum(e_hi, limit)
         bound = np.zeros_like(rb)
         bound[:-1] = np.where(both, dz * (3 * e_lo + e_hi) / 8, 0.0)
         bound[1:] = np.maximum(bound[1:], np.where(both, dz * (3 * e_hi + e_lo) / 8, 0.0))
