@@ -13,6 +13,8 @@ geometry:
   # is in the project's frame already. knee-contact import-implant writes both.
   femoral_frame: null       # e.g. {anterior: [0, 1, 0], superior: [0, 0, 1], origin_mm: [0, 2.5, 31]}
   tibial_frame: null
+  insert_feature_angle_deg: 30.0  # insert mesh normals are smoothed only across edges whose facets
+                            # meet at less than this (docs/design.md, section 3); sharper edges stay creases
   implant:                  # the built-in parametric CR implant (docs/design.md, section 3)
     distal_radius_mm: 42.0            # sagittal J-curve, distal arc
     posterior_radius_mm: 20.0         # sagittal J-curve, posterior arc (its centre is the femoral origin)

@@ -144,6 +144,7 @@ class GeometryConfig:
     mesh_units: Literal["mm", "m"] = "mm"
     femoral_frame: MeshFrameConfig | None = None  # null: the mesh is in the femoral frame already
     tibial_frame: MeshFrameConfig | None = None   # null: the mesh is in the insert frame already
+    insert_feature_angle_deg: float = 30.0
     implant: ImplantConfig = field(default_factory=ImplantConfig)
 
     def validate(self, path: str) -> None:
@@ -156,11 +157,19 @@ class GeometryConfig:
         for key in ("femoral_frame", "tibial_frame"):
             _require(getattr(self, key) is None or self.femoral_mesh is not None, f"{path}.{key}", "a frame",
                      "null for the built-in implant (a frame places a mesh)")
+        _require(0.0 <= self.insert_feature_angle_deg <= 180.0, f"{path}.insert_feature_angle_deg",
+                 self.insert_feature_angle_deg,
+                 "an angle in 0..180 degrees (0: every facet flat, 180: smooth across every edge)")
 
     @property
     def mesh_scale(self) -> float:
         """Factor from the STL files' units to metres."""
         return 1e-3 if self.mesh_units == "mm" else 1.0
+
+    @property
+    def insert_feature_angle(self) -> float:
+        """The insert mesh's feature angle, rad."""
+        return math.radians(self.insert_feature_angle_deg)
 
 
 @dataclass(frozen=True)
@@ -643,6 +652,8 @@ class Config:
                 for key in ("femoral_frame", "tibial_frame"):
                     if part.get(key) is None:
                         part.pop(key, None)
+            if sec == "geometry" and self.geometry.femoral_mesh is None:
+                part.pop("insert_feature_angle_deg", None)  # acts on mesh inserts only
             if sec == "geometry" and self.geometry.femoral_mesh is not None:
                 part.pop("implant", None)
                 for key, role in (("femoral_mesh", "femoral"), ("tibial_mesh", "tibial")):
