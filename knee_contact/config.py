@@ -189,6 +189,10 @@ class ContactConfig:
     angular_step_deg: float = 0.05
     quadrature: Literal["cell_x", "centroid"] = "cell_x"
     pose_limits: PoseLimitsConfig = field(default_factory=PoseLimitsConfig)
+    # Edge contact (docs/design.md, section 4): a region whose outermost edge_ring_cells of
+    # cells carry more than edge_share of its normal force has its patch cut by its boundary.
+    edge_share: float = 0.01
+    edge_ring_cells: int = 1
 
     def validate(self, path: str) -> None:
         _require(self.elastic_modulus_pa > 0, f"{path}.elastic_modulus_pa",
@@ -200,6 +204,13 @@ class ContactConfig:
         _require(len(self.regions) >= 1, f"{path}.regions", {}, "at least one region")
         _require(0.001 <= self.angular_step_deg <= 1.0, f"{path}.angular_step_deg",
                  self.angular_step_deg, "a step in 0.001..1 degrees")
+        _require(0.0 <= self.edge_share < 1.0, f"{path}.edge_share", self.edge_share,
+                 "a share of the region's force in [0, 1)")
+        _require(self.edge_ring_cells >= 1, f"{path}.edge_ring_cells", self.edge_ring_cells,
+                 "a ring of at least 1 cell")
+        for name, reg in self.regions.items():
+            _require(2 * self.edge_ring_cells < min(reg.cells), f"{path}.edge_ring_cells", self.edge_ring_cells,
+                     f"a ring narrower than half of region '{name}' (cells {list(reg.cells)})")
 
     @property
     def layer_thickness(self) -> float:
@@ -530,6 +541,10 @@ NOT_DETERMINING: dict[str, tuple[str, ...]] = {"contact": ("pose_limits",),
                                                 "surrogate6": ("holdout_poses", "holdout_seed")}
 # The six-DOF surrogate's (build-surrogate --dof 6): its own design section, not the planar one.
 MODEL_SECTIONS6 = ("geometry", "contact", "surrogate6")
+# Keys added after models were built, left out of a model's binding while at their defaults,
+# so that models built before them keep their hash and still load (they carry no edge-contact
+# record: their in_domain is as it was); any other value is part of the binding.
+ADDED_KEYS: dict[str, tuple[str, ...]] = {"contact": ("edge_share", "edge_ring_cells")}
 
 
 @dataclass(frozen=True)
@@ -574,6 +589,10 @@ class Config:
             if sec == "surrogate6" and self.surrogate6.design == "adaptive":
                 skip = ()
             part = {k: v for k, v in d[sec].items() if k not in skip}
+            defaults = {f.name: f.default for f in dataclasses.fields(type(getattr(self, sec)))}
+            for key in ADDED_KEYS.get(sec, ()):
+                if part.get(key) == defaults[key]:
+                    part.pop(key)
             if sec == "surrogate6" and self.surrogate6.design == "lhs":
                 part.pop("adaptive", None)  # unused by a Latin hypercube
             elif sec == "surrogate6":

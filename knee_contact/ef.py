@@ -46,10 +46,16 @@ class LayerExhaustedError(ContactError):
 
 @dataclass(frozen=True)
 class RegionLoads:
+    """One region's planar loads (N), contact area (m^2), peak pressure (Pa), and its edge
+    contact: the share of its normal force carried by its outermost ring of cells, and whether
+    that share exceeds ``contact.edge_share`` (the patch is cut by the region's boundary)."""
+
     fx: float
     fy: float
     contact_area: float
     peak_pressure: float
+    edge_share: float = 0.0
+    edge_contact: bool = False
 
 
 @dataclass(frozen=True)
@@ -73,10 +79,15 @@ class ContactLoads:
     dfy_dx: float = math.nan
     dfy_dy: float = math.nan
 
+    @property
+    def edge_contact(self) -> bool:
+        """Any region's patch cut by its boundary (known with ``detail`` only: no regions, False)."""
+        return any(r.edge_contact for r in self.regions.values())
+
     def to_dict(self) -> dict[str, object]:
         d = {k: getattr(self, k) for k in (
             "fx", "fy", "mz", "contact_area", "peak_pressure", "max_penetration",
-            "elements_in_contact", "dfx_dx", "dfx_dy", "dfy_dx", "dfy_dy")}
+            "elements_in_contact", "dfx_dx", "dfx_dy", "dfy_dx", "dfy_dy", "edge_contact")}
         d["regions"] = {k: vars(v) for k, v in self.regions.items()}
         return d
 
@@ -127,13 +138,28 @@ def build_grid(insert: InsertSurface, contact: ContactConfig) -> Grid:
                 tuple(contact.regions), np.concatenate(cdx))
 
 
+def edge_ring(contact: ContactConfig) -> np.ndarray:
+    """(n,) bool in :func:`build_grid`'s element order: the elements in each region's outermost
+    ``contact.edge_ring_cells`` of cells, the ring along the region's boundary."""
+    w = contact.edge_ring_cells
+    out = []
+    for reg in contact.regions.values():
+        nx, nz = reg.cells
+        i, j = np.meshgrid(np.arange(nx), np.arange(nz), indexing="ij")
+        out.append(((i < w) | (i >= nx - w) | (j < w) | (j >= nz - w)).ravel())
+    return np.concatenate(out)
+
+
 @dataclass(frozen=True)
 class RegionWrench:
     """One region's share of the loads on the femoral component, SI units, insert frame.
 
     ``moment`` is about the femoral origin; ``center_of_pressure`` is the load-weighted
     mean of the element centroids in contact (NaN without contact); ``jacobian`` (6, 6)
-    is d(force, moment) / d(pose) when it was asked for.
+    is d(force, moment) / d(pose) when it was asked for. ``edge_share``: the share of the
+    region's normal force (sum of p A) carried by its outermost ``contact.edge_ring_cells``
+    of cells; ``edge_contact``: that share above ``contact.edge_share``, i.e. the patch runs
+    into the region's boundary and what lies beyond it is not counted.
     """
 
     force: np.ndarray
@@ -142,12 +168,15 @@ class RegionWrench:
     contact_area: float
     peak_pressure: float
     jacobian: np.ndarray | None = None
+    edge_share: float = 0.0
+    edge_contact: bool = False
 
     def to_dict(self) -> dict[str, object]:
         d: dict[str, object] = {
             "force": self.force.tolist(), "moment": self.moment.tolist(),
             "center_of_pressure": self.center_of_pressure.tolist(),
-            "contact_area": self.contact_area, "peak_pressure": self.peak_pressure}
+            "contact_area": self.contact_area, "peak_pressure": self.peak_pressure,
+            "edge_share": self.edge_share, "edge_contact": self.edge_contact}
         if self.jacobian is not None:
             d["jacobian"] = self.jacobian.tolist()
         return d
@@ -171,11 +200,17 @@ class Wrench:
     regions: dict[str, RegionWrench] = field(default_factory=dict)
     jacobian: np.ndarray | None = None
 
+    @property
+    def edge_contact(self) -> bool:
+        """Any region's patch cut by its boundary (known with ``detail`` only: no regions, False)."""
+        return any(r.edge_contact for r in self.regions.values())
+
     def to_dict(self) -> dict[str, object]:
         d: dict[str, object] = {
             "force": self.force.tolist(), "moment": self.moment.tolist(),
             "contact_area": self.contact_area, "peak_pressure": self.peak_pressure,
             "max_penetration": self.max_penetration, "elements_in_contact": self.elements_in_contact,
+            "edge_contact": self.edge_contact,
             "regions": {k: v.to_dict() for k, v in self.regions.items()}}
         if self.jacobian is not None:
             d["jacobian"] = self.jacobian.tolist()
@@ -296,6 +331,8 @@ class EFModel:
         self._margin = -float(self._half_dx.max() * bound) if self.cell_x else 0.0
         n = g.normals
         self._nx, self._ny, self._nz = (np.ascontiguousarray(n[:, k]) for k in range(3))
+        self._ring = edge_ring(contact).astype(float)
+        self.edge_share = contact.edge_share
 
     @property
     def n_elements(self) -> int:
@@ -493,7 +530,9 @@ class EFModel:
             rarea = np.bincount(reg, a, nreg)
             rpeak = np.zeros(nreg)
             np.maximum.at(rpeak, reg, p)
-            regions = {name: RegionLoads(float(rfx[i]), float(rfy[i]), float(rarea[i]), float(rpeak[i]))
+            share = self._edge_shares(idx, reg, f)
+            regions = {name: RegionLoads(float(rfx[i]), float(rfy[i]), float(rarea[i]), float(rpeak[i]),
+                                         float(share[i]), bool(share[i] > self.edge_share))
                        for i, name in enumerate(self.grid.names)}
         return ContactLoads(fx=fx, fy=fy, mz=mzz, contact_area=float(a.sum()),
                             peak_pressure=float(p.max()), max_penetration=dmax,
@@ -540,6 +579,7 @@ class EFModel:
         reg = self.grid.region[idx]
         cents = self.grid.centroids[idx]
         a_eff = area * frac
+        share = self._edge_shares(idx, reg, f)
         out_regions = {}
         for i, name in enumerate(self.grid.names):
             sel = np.flatnonzero(reg == i)
@@ -551,9 +591,19 @@ class EFModel:
             fs = float(f[sel].sum())
             cop = (f[sel] @ cents[sel]) / fs if fs > 0 else np.full(3, math.nan)
             pk = float(p[sel].max()) if sel.size else 0.0
-            out_regions[name] = RegionWrench(fr[:3], fr[3:], cop, float(a_eff[sel].sum()), pk, jr)
+            out_regions[name] = RegionWrench(fr[:3], fr[3:], cop, float(a_eff[sel].sum()), pk, jr,
+                                             float(share[i]), bool(share[i] > self.edge_share))
         return Wrench(totals[:3], totals[3:], float(a_eff.sum()), float(p.max()), dmax, int(idx.size),
                       out_regions, jac_total)
+
+    def _edge_shares(self, idx: np.ndarray, reg: np.ndarray, f: np.ndarray) -> np.ndarray:
+        """Per region (r,): the share of its normal force (the element loads f = p A, N, of the
+        elements idx in regions reg) carried by its boundary ring (:func:`edge_ring`); 0 without
+        contact. Only the detailed loads compute it: the hot path's sums are untouched."""
+        nreg = len(self.grid.names)
+        total = np.bincount(reg, f, nreg)
+        ring = np.bincount(reg, f * self._ring[idx], nreg)
+        return np.divide(ring, total, out=np.zeros(nreg), where=total > 0)
 
     def _elements(self, q):
         """The elements in contact at pose q and what the load sums need (None: no contact)."""

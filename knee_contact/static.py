@@ -25,7 +25,12 @@ JUMP_TOLERANCE = 0.02
 
 @dataclass(frozen=True)
 class StaticResult:
-    """Equilibrium of one applied load: pose y (m) and the EF loads there (N, N*m)."""
+    """Equilibrium of one applied load: pose y (m) and the EF loads there (N, N*m).
+
+    ``edge_share`` is the largest over the regions of the share of a region's normal force on
+    its boundary ring, and ``edge_contact`` whether any region's exceeds ``contact.edge_share``
+    (its patch is cut by the region's boundary: the surrogate's design does not fit it).
+    """
 
     x: float
     z_r: float
@@ -35,6 +40,8 @@ class StaticResult:
     fy: float
     mz: float
     evaluations: int
+    edge_share: float = 0.0
+    edge_contact: bool = False
 
     def to_dict(self) -> dict[str, float | int]:
         return dict(vars(self))
@@ -187,7 +194,7 @@ def static_analysis(model: EFModel, x: float, zr: float, loads: Sequence[float],
             delta = d_hi
         else:
             delta = brentq(lambda dd, sl=sl: math.sqrt(fy_at(dd)) - sl, d_lo, d_hi, xtol=xtol, rtol=1e-12)
-        out = model.loads(x, yc - delta, zr, detail=False)
+        out = model.loads(x, yc - delta, zr)  # with the per-region sums: its edge contact
         if abs(out.fy - load) > JUMP_TOLERANCE * load:
             # Brent converges to a sign change, and on a faceted mesh F_y steps a little where
             # the tangent plane of a penetrating element turns at a facet edge (0.2 % of 10 N
@@ -196,8 +203,9 @@ def static_analysis(model: EFModel, x: float, zr: float, loads: Sequence[float],
                 f"applied load {load:g} N at x_t={x:.6g} m, z_r={zr:.6g} rad: F_y jumps past it at "
                 f"y_t={yc - delta:.9g} m ({out.fy:.6g} N there); is the femoral mesh smooth where it touches?")
         evals += counter[0] + 1
+        edge = max((r.edge_share for r in out.regions.values()), default=0.0)
         results[load] = StaticResult(x=x, z_r=zr, load=load, y=yc - delta, fx=out.fx, fy=out.fy,
-                                     mz=out.mz, evaluations=evals)
+                                     mz=out.mz, evaluations=evals, edge_share=edge, edge_contact=out.edge_contact)
         prev = (delta, out.fy)
         evals = 0
     return [results[load] for load in loads]
