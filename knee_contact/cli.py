@@ -274,7 +274,10 @@ def _surrogate6_loads(args: argparse.Namespace, q: tuple[float, ...]) -> tuple[d
     obj = {"backend": args.backend, "model": str(args.model), "dof": 6, "pose6": dict(zip(POSE6, q, strict=True)),
            "fx": float(f[0]), "fy": float(f[1]), "mz": float(m[2]), "force": f.tolist(), "moment": m.tolist(),
            "jacobian": b.jacobian[0].tolist(), "in_domain": bool(b.in_domain[0]),
-           "regions": {nm: {"force": w[0, :3].tolist(), "moment": w[0, 3:].tolist()} for nm, w in b.regions.items()},
+           "edge_contact": None if sur.domain.edge is None else any(bool(f[0]) for f in b.edge_contact.values()),
+           "regions": {nm: {"force": w[0, :3].tolist(), "moment": w[0, 3:].tolist(),
+                            "edge_contact": bool(b.edge_contact[nm][0]) if nm in b.edge_contact else None}
+                       for nm, w in b.regions.items()},
            "domain": {"names": list(BOX_NAMES), "lo": list(sur.domain.lo), "hi": list(sur.domain.hi),
                       "fy_max": sur.domain.fy_max}, "eval_wall_s": wall}
     lines = [_pose_line(args.backend, args),
@@ -288,6 +291,8 @@ def _surrogate6_loads(args: argparse.Namespace, q: tuple[float, ...]) -> tuple[d
                                           sur.domain.hi, strict=True) if not lo <= v <= hi]
         why += [f"{nm} F_y above the sampled {sur.domain.fy_limit(nm):.6g} N" for nm, w in b.regions.items()
                 if w[0, 1] > sur.domain.fy_limit(nm)]
+        why += [f"{nm}: edge contact (its nearest design point had its patch cut by the region's boundary below "
+                f"this F_y)" for nm, f in b.edge_contact.items() if f[0]]
         lines.append("  OUTSIDE the sampled domain: " + "; ".join(why) + " -- the answer is an extrapolation")
     return obj, lines
 
@@ -310,6 +315,7 @@ def _ef_loads(args: argparse.Namespace, q: tuple[float, ...]) -> tuple[dict[str,
     obj = {"backend": "ef", "pose": {"x_t": x, "y_t": y, "z_r": zr}, "pose6": dict(zip(POSE6, q, strict=True)),
            **planar, "force": w.force.tolist(), "moment": w.moment.tolist(),
            "jacobian": j.tolist(),
+           "edge_contact": w.edge_contact,
            "regions": {name: {"fx": float(r.force[0]), "fy": float(r.force[1]), **r.to_dict()}
                        for name, r in w.regions.items()},
            "elements": model.n_elements, "eval_wall_s": wall}
@@ -325,7 +331,22 @@ def _ef_loads(args: argparse.Namespace, q: tuple[float, ...]) -> tuple[dict[str,
                if r.contact_area > 0 else "no contact")
         lines.append(f"  {name:>8}: F_y = {r.force[1]:9.3f} N, area {r.contact_area * 1e6:7.2f} mm^2, "
                      f"peak {r.peak_pressure / 1e6:6.2f} MPa, {cop}")
+    lines += _edge_warnings(w.regions, model.contact)
     return obj, lines
+
+
+def _edge_warnings(regions, contact) -> list[str]:
+    """Lines for the EF regions whose patch runs into the region's boundary (also on stderr, so
+    that a --json run says it too): the loads miss what lies beyond it."""
+    out = []
+    for name, r in regions.items():
+        if r.edge_contact:
+            out.append(f"  EDGE CONTACT in region {name}: {r.edge_share:.1%} of its force is on its outermost "
+                       f"{contact.edge_ring_cells} cell(s) (more than contact.edge_share {contact.edge_share:g}); "
+                       f"the patch is cut by the region's boundary and the loads miss what lies beyond it")
+            print(f"knee-contact: warning: edge contact in region {name} ({r.edge_share:.1%} of its force on its "
+                  f"boundary cells): the patch is cut by contact.regions.{name}", file=sys.stderr)
+    return out
 
 
 def _surrogate_loads(args: argparse.Namespace, x: float, y: float, zr: float) -> tuple[dict[str, Any], list[str]]:
@@ -344,8 +365,10 @@ def _surrogate_loads(args: argparse.Namespace, x: float, y: float, zr: float) ->
     keys = ("fx", "fy", "mz", "dfx_dx", "dfx_dy", "dfy_dx", "dfy_dy")
     obj = {"backend": args.backend, "model": str(args.model), "pose": {"x_t": x, "y_t": y, "z_r": zr},
            **{k: float(getattr(b, k)[0]) for k in keys}, "in_domain": bool(b.in_domain[0]),
+           "edge_contact": (None if sur.domain.edge is None
+                            else bool(sur.domain.edge_exceeded(np.array([x]), np.array([zr]), b.fy)[0])),
            "domain": {"x": list(sur.domain.x), "z_r": list(sur.domain.z_r), "fy_max": sur.domain.fy_max,
-                      "fy_limit": sur.domain.fy_limit},
+                      "fy_limit": sur.domain.fy_limit, "edge_recorded": sur.domain.edge is not None},
            "fields": fields, "eval_wall_s": wall}
     lines = [_pose_line(args.backend, args),
              f"  F_x = {obj['fx']:10.3f} N   F_y = {obj['fy']:10.3f} N   M_z = {obj['mz']:9.4f} N*m",
@@ -368,6 +391,9 @@ def _outside_reason(domain, x: float, zr: float, fy: float) -> str:
     if fy > domain.fy_limit:
         why.append(f"F_y is above the sampled load range (at most {domain.fy_limit:.6g} N: the heaviest sample "
                    f"{domain.fy_max:.6g} N plus {LOAD_MARGIN:.0%})")
+    if bool(domain.edge_exceeded(np.array([x]), np.array([zr]), np.array([fy]))[0]):
+        why.append("edge contact: the nearest design point had its patch cut by a region's boundary below this F_y "
+                   "(not fitted there)")
     return "; ".join(why) + " -- the answer is an extrapolation"
 
 
@@ -477,6 +503,7 @@ def cmd_static(args: argparse.Namespace) -> None:
             f"  y_t = {res.y * 1e3:.6f} mm   F_x = {res.fx:.3f} N   F_y = {res.fy:.6f} N   "
             f"M_z = {res.mz:.4f} N*m\n  F_y by region: {shares}\n"
             f"  {res.evaluations} EF evaluations, {wall * 1e3:.1f} ms")
+    text = "\n".join([text, *_edge_warnings(w.regions, model.contact)])
     _emit(args, obj, text)
 
 
@@ -523,7 +550,8 @@ def cmd_simulate(args: argparse.Namespace) -> None:
         scene = scene_messages(traj, cfg, args.markers_hz)
     counts = write_trajectory(out, traj, info, scene)
     keys = ("backend", "cpu_s", "wall_s", "force_evaluations", "rhs_calls", "jacobian_calls", "solver",
-            "solver_status", "solver_message", "samples", "in_domain", "in_domain_fraction", "model_hash")
+            "solver_status", "solver_message", "samples", "in_domain", "in_domain_fraction", "edge_contact",
+            "edge_contact_fraction", "edge_contact_regions", "edge_contact_basis", "model_hash")
     obj = {**{k: traj.info.get(k) for k in keys}, "bag": str(out), "messages": counts, "gait_note": gait.note,
            "x_range": [float(traj.x.min()), float(traj.x.max())],
            "y_range": [float(traj.y.min()), float(traj.y.max())], "dof": traj.dof}
@@ -532,6 +560,11 @@ def cmd_simulate(args: argparse.Namespace) -> None:
     text = (f"{args.backend}: one cycle in {traj.info['cpu_s']:.3f} s CPU ({traj.info['force_evaluations']} force "
             f"evaluations, solver {traj.info['solver']} status {traj.info['solver_status']}), {len(traj.t)} samples"
             f"{'' if traj.info['in_domain'] else ', LEFT the surrogate domain'} -> {out}")
+    if traj.info.get("edge_contact"):
+        frac = traj.info["edge_contact_fraction"]
+        per = ", ".join(f"{nm} {v:.1%}" for nm, v in traj.info["edge_contact_regions"].items() if v > 0)
+        print(f"knee-contact: warning: edge contact in {frac:.1%} of the samples{f' ({per})' if per else ''}: "
+              f"{traj.info['edge_contact_basis']}", file=sys.stderr)
     _emit(args, obj, text)
 
 

@@ -58,6 +58,10 @@ class ForceBackend(Protocol):
         """Per output pose (with its F_y), whether the backend's answer is inside its valid domain."""
         ...
 
+    # Optional: ``loads_detail(x, y, zr)`` (the EF: loads with per-region sums, whose edge contact
+    # the run info reports), or ``edge_contact(x, y, zr, fy)`` (a surrogate: per output pose,
+    # whether its answer is out of its domain for edge contact; None without an edge record).
+
 
 class EFBackend:
     """The EF model as a dynamics backend (analytic Jacobian)."""
@@ -79,6 +83,11 @@ class EFBackend:
 
     def in_domain(self, x: np.ndarray, zr: np.ndarray, fy: np.ndarray) -> np.ndarray:
         return np.ones(np.shape(x), bool)
+
+    def loads_detail(self, x: float, y: float, zr: float):
+        """The :class:`~knee_contact.ef.ContactLoads` at a planar pose with the per-region sums
+        (edge contact), for the output grid: F_x, F_y, M_z the same bits as :meth:`force`'s."""
+        return self.model.loads(x, y, zr)
 
     def wrench6(self, q: tuple[float, ...], jacobian: bool = True) -> tuple[np.ndarray, np.ndarray | None]:
         """Contact wrench (6,) [F; M about the femoral origin] and its Jacobian (6, 6) at pose q
@@ -131,6 +140,13 @@ class SurrogateBackend:
         """Inside the design box and within the sampled load range (Domain.in_domain)."""
         return self.s.domain.in_domain(np.asarray(x), np.asarray(zr), np.asarray(fy))
 
+    def edge_contact(self, x: np.ndarray, y: np.ndarray, zr: np.ndarray, fy: np.ndarray) -> np.ndarray | None:
+        """Per pose: F_y above what the design carried without edge contact near there (out of the
+        domain for that reason); None for a model built before edge contact was recorded."""
+        if self.s.domain.edge is None:
+            return None
+        return self.s.domain.edge_exceeded(np.asarray(x), np.asarray(zr), np.asarray(fy))
+
 
 class SurrogateBackend6:
     """The six-DOF surrogate (:class:`~knee_contact.surrogate.six.Surrogate6`) as a backend:
@@ -160,6 +176,19 @@ class SurrogateBackend6:
         b = self.s.evaluate(q, jacobian=False)
         return b.total, b.regions, b.in_domain
 
+    def edge_contact6(self, q: np.ndarray, regions: dict[str, np.ndarray]) -> dict[str, np.ndarray] | None:
+        """Per region (n,) bool at poses q (n, 6) with their wrenches ``regions`` {name: (n, 6)}: the
+        region's F_y above what its design carried without edge contact near there; None for a
+        model built before edge contact was recorded."""
+        return self.s.edge_exceeded(q, {nm: w[:, 1] for nm, w in regions.items()})
+
+    def edge_contact(self, x: np.ndarray, y: np.ndarray, zr: np.ndarray, fy: np.ndarray) -> np.ndarray | None:
+        """:meth:`edge_contact6` at planar poses, any region."""
+        q = np.zeros((np.size(x), 6))
+        q[:, 0], q[:, 1], q[:, 3] = np.ravel(x), np.ravel(y), np.ravel(zr)
+        flags = self.edge_contact6(q, self.s.evaluate(q, jacobian=False).regions)
+        return None if flags is None else np.any(np.stack(list(flags.values())), axis=0)
+
     def static_y6(self, q: tuple[float, ...], load: float) -> float:
         return self.s.static_y6(q, load)
 
@@ -179,6 +208,31 @@ class SurrogateBackend6:
         q = np.zeros((np.size(x), 6))
         q[:, 0], q[:, 3] = np.ravel(x), np.ravel(zr)
         return self.s.domain.contains(q)
+
+
+def edge_info(flags: dict[str, np.ndarray] | np.ndarray | None, basis: str) -> dict[str, Any]:
+    """The run info's edge contact on the output grid, from per-region (n,) flags (a dict), flags
+    of any region (an array) or None (not known): ``edge_contact`` (any sample), its
+    ``edge_contact_fraction`` of the samples, per region ``edge_contact_regions`` (fractions;
+    empty when only 'any region' is known) and ``edge_contact_basis`` (how they were found)."""
+    if flags is None:
+        return {"edge_contact": None, "edge_contact_fraction": None, "edge_contact_regions": {},
+                "edge_contact_basis": basis}
+    per = flags if isinstance(flags, dict) else {}
+    if isinstance(flags, dict):
+        any_ = np.any(np.stack(list(per.values())), axis=0) if per else np.zeros(0, bool)
+    else:
+        any_ = np.asarray(flags, bool)
+    return {"edge_contact": bool(np.any(any_)), "edge_contact_fraction": float(np.mean(any_)) if any_.size else 0.0,
+            "edge_contact_regions": {nm: float(np.mean(f)) for nm, f in per.items()},
+            "edge_contact_basis": basis}
+
+
+# edge_contact_basis of the run info.
+EDGE_BASIS_EF = "ef: a region's boundary ring carries more than contact.edge_share of its force at the output pose"
+EDGE_BASIS_SURROGATE = "surrogate: the answer is above what its design carried without edge contact near the pose"
+EDGE_BASIS_NONE = ("not known: the surrogate model was built before edge contact was recorded, or the backend "
+                   "reports none")
 
 
 def _refuse(limits, q) -> None:
@@ -336,10 +390,17 @@ class GaitSimulation:
         x, y, vx, vy = states
         zr = np.asarray(g.z_r(t_out))
         vz = np.asarray(g.z_r(t_out, 1))
-        forces = self._output_forces(x, y, zr)
+        forces, edge = self._output_forces(x, y, zr)
         afx, afy = g.applied(t_out)
         cpu, wall = time.process_time() - cpu0, time.perf_counter() - wall0
         inside = self.backend.in_domain(x, zr, forces[:, 1])
+        if edge is not None:
+            edge_rec = edge_info(edge, EDGE_BASIS_EF)
+        elif hasattr(self.backend, "edge_contact"):
+            flags = self.backend.edge_contact(x, y, zr, forces[:, 1])
+            edge_rec = edge_info(flags, EDGE_BASIS_SURROGATE if flags is not None else EDGE_BASIS_NONE)
+        else:
+            edge_rec = edge_info(None, EDGE_BASIS_NONE)
         info = {
             "backend": self.backend.name,
             "model_hash": getattr(self.backend, "model_hash", ""),
@@ -351,6 +412,7 @@ class GaitSimulation:
             "solver": dyn.method,
             "samples": len(t_out),
             "in_domain": bool(np.all(inside)), "in_domain_fraction": float(np.mean(inside)),
+            **edge_rec,
             "initial_state": {"x_t": x0, "y_t": y0},
             "gait": g.source,
         }
@@ -372,13 +434,26 @@ class GaitSimulation:
         except KneeContactError as e:
             raise DynamicsError(f"integration stopped near t = {self.t_last:.6g} s: {e}") from None
 
-    def _output_forces(self, x: np.ndarray, y: np.ndarray, zr: np.ndarray) -> np.ndarray:
-        """(n, 3) contact F_x, F_y, M_z on the output grid, batched where the backend can."""
+    def _output_forces(self, x: np.ndarray, y: np.ndarray,
+                       zr: np.ndarray) -> tuple[np.ndarray, dict[str, np.ndarray] | None]:
+        """(n, 3) contact F_x, F_y, M_z on the output grid, batched where the backend can; and per
+        region (n,) bool edge contact where the backend's loads carry it (the EF's ``loads_detail``:
+        one evaluation per sample, as before, with the per-region sums), else None."""
+        detail = getattr(self.backend, "loads_detail", None)
+        if detail is not None:
+            out = [detail(float(a), float(b), float(c)) for a, b, c in zip(x, y, zr, strict=True)]
+            self.evaluations += len(out)
+            forces = np.array([(o.fx, o.fy, o.mz) for o in out]).reshape(len(out), 3)
+            if not np.all(np.isfinite(forces)):
+                raise DynamicsError(f"backend {self.backend.name} gave a non-finite load on the output grid")
+            names = list(out[0].regions) if out else []
+            return forces, {nm: np.array([o.regions[nm].edge_contact for o in out], bool) for nm in names}
         batch = getattr(self.backend, "force_batch", None)
         if batch is not None:
             self.evaluations += len(x)
-            return batch(x, y, zr)
-        return np.array([self._force(float(a), float(b), float(c))[:3] for a, b, c in zip(x, y, zr, strict=True)])
+            return batch(x, y, zr), None
+        return np.array([self._force(float(a), float(b), float(c))[:3]
+                         for a, b, c in zip(x, y, zr, strict=True)]), None
 
 
 FREE6 = ("x_t", "y_t", "z_t", "adduction", "rotation")
@@ -561,10 +636,17 @@ class GaitSimulation6(GaitSimulation):
         detail = getattr(self.backend, "wrench6_detail", None)
         batch = getattr(self.backend, "wrench6_batch", None)
         in_domain = np.ones(n, bool)
+        edge: dict[str, np.ndarray] | None = None
+        basis = EDGE_BASIS_NONE
         if batch is not None:
             wr, regions, in_domain = batch(q)
             if not np.all(np.isfinite(wr)):
                 raise DynamicsError(f"backend {self.backend.name} gave a non-finite load on the output grid")
+            edge6 = getattr(self.backend, "edge_contact6", None)
+            edge = edge6(q, regions) if edge6 is not None else None
+            basis = EDGE_BASIS_SURROGATE if edge is not None else EDGE_BASIS_NONE
+        elif detail is not None and hasattr(self.backend, "model"):
+            edge, basis = {}, EDGE_BASIS_EF  # the EF's own regions carry their edge contact
         for i in range(n if batch is None else 0):
             qq = tuple(float(v) for v in q[i])
             if detail is not None:
@@ -574,6 +656,8 @@ class GaitSimulation6(GaitSimulation):
                     # A backend without a local model (over a service) names its regions here.
                     reg = regions.setdefault(nm, np.zeros((n, 6)))
                     reg[i, :3], reg[i, 3:] = rw.force, rw.moment
+                    if edge is not None:
+                        edge.setdefault(nm, np.zeros(n, bool))[i] = rw.edge_contact
             else:
                 wr[i] = self._w6(qq)[0]
         self.evaluations += n
@@ -591,6 +675,7 @@ class GaitSimulation6(GaitSimulation):
             "solver": dyn.method,
             "samples": n,
             "in_domain": bool(np.all(in_domain)), "in_domain_fraction": float(np.mean(in_domain)),
+            **edge_info(edge, basis),
             "initial_state": {c: float(s0[k]) for k, c in enumerate(self.free)},
             "axial_offset_m": self.z_off,
             "gait": g.source,

@@ -71,6 +71,14 @@ def test_without_offset_and_torque_a_symmetric_knee_stays_in_the_plane(ef_backen
     assert abs(medial_share(tr) - 0.5) < 1e-3
 
 
+def test_the_default_regions_see_no_edge_contact_over_the_default_3d_cycle(cycle6):
+    """The run info reports the EF's edge contact at every output pose, per region: none here."""
+    info = cycle6.info
+    assert info["edge_contact"] is False and info["edge_contact_fraction"] == 0.0
+    assert info["edge_contact_regions"] == {"medial": 0.0, "lateral": 0.0}
+    assert info["edge_contact_basis"].startswith("ef")
+
+
 def test_the_recorded_cycle_satisfies_its_rotational_equations_of_motion(cycle6, default_config):
     """Rebuilt from the output alone (the regions' moments about the femoral origin, the axial
     load's medial offset, the IE torque and restraint): I a'' + c a' = (M + M_axial) . e_k on the

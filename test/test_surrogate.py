@@ -580,7 +580,12 @@ def test_doe_on_a_user_implant_no_one_tuned_to(tmp_path):
             "surrogate": {**SMALL["surrogate"], "holdout_poses": 0}}
     cfg = load_config(overrides=over)
     rep = build_surrogate(cfg, tmp_path / "m", progress=False)
-    assert rep["failed_fits"] == [] and rep["fitted_points"] == 40 and rep["static_analyses"] == 160
+    assert rep["failed_fits"] == [] and rep["static_analyses"] == 160
+    # The ellipse's posterior contact reaches the regions' posterior edge (x = -26 mm) at x_t near
+    # -5 mm: those points' cut analyses are not fitted, and a point left with too few is dropped.
+    edge = rep["edge_contact"]
+    assert edge["dropped_points"] > 0 and rep["fitted_points"] == 40 - edge["dropped_points"]
+    assert all(p["x_t"] < -4e-3 for p in edge["where"])
     s = np.load(tmp_path / "m" / "samples.npz", allow_pickle=False)
     assert np.ptp(s["field.y_max"]) > 5e-3  # the premise: onset far from constant over flexion
     assert s["fy"] == pytest.approx(s["load"], rel=1e-6)

@@ -48,10 +48,11 @@ def _kriging_error(cfg: Config, pts: np.ndarray, results: list[Result], holdout,
     ``loo``) each fitted point's leave-one-out F_y error."""
     from .build import _rel_rms, field_values, fit_kriging, make_domain, point_fits
 
-    fits, _, rows = point_fits(pts, results)
+    pf = point_fits(pts, results, cfg.contact.edge_share)
+    fits = pf.fits
     if len(fits) <= 15:
         raise SurrogateError(f"adaptive design: only {len(fits)} of {len(pts)} points gave a Hertz fit")
-    domain = make_domain(cfg, float(np.array(rows)[:, 5].max()))
+    domain = make_domain(cfg, float(np.array(pf.rows)[:, 5].max()))
     u = domain.scale(np.array([p[1] for p in fits]), np.array([p[2] for p in fits]))
     krig = fit_kriging(u, field_values(fits), cfg)
     sur = SurrogateContact("kriging", domain, krig)
@@ -59,7 +60,7 @@ def _kriging_error(cfg: Config, pts: np.ndarray, results: list[Result], holdout,
     r = None
     if loo:
         with single_threaded_blas():
-            r = _loo_fy_error(krig, fits, {i: np.array(results[i].rows) for i, *_ in fits})
+            r = _loo_fy_error(krig, fits)
     return _rel_rms(b.fy, holdout.fy), krig, r
 
 
@@ -68,13 +69,13 @@ def _kriging_error(cfg: Config, pts: np.ndarray, results: list[Result], holdout,
 LOO_FLOOR = float(os.environ.get("KNEE_CONTACT_LOO_FLOOR", "0.1"))
 
 
-def _loo_fy_error(krig: dict, fits: list, rows: dict[int, np.ndarray]) -> np.ndarray:
-    """Per fitted point: the relative RMS error of F_y at its own analyses when the point is
-    left out of the log_f, n and y_max fields (what the hold-out measures, at the sites)."""
+def _loo_fy_error(krig: dict, fits: list) -> np.ndarray:
+    """Per fitted point: the relative RMS error of F_y at its own (fitted) analyses when the
+    point is left out of the log_f, n and y_max fields (what the hold-out measures, at the sites)."""
     loo = {name: krig[name].leave_one_out() for name in ("log_f", "n", "y_max")}
     out = np.empty(len(fits))
     for i, p in enumerate(fits):
-        arr = rows[p[0]]
+        arr = p[6]
         logf = math.log(p[3].k) + p[3].n * math.log(D_REF) + loo["log_f"][i]
         n, y_max = p[3].n + loo["n"][i], p[3].y_max + loo["y_max"][i]
         d = np.maximum(y_max - arr[:, 1], 1e-12)
@@ -142,7 +143,7 @@ def run_adaptive(cfg: Config, engine: Engine, holdout_tasks: list[Task], *, prog
     curve: list[list[float]] = []
     stop = "budget"
     _wait(engine, {t.key for t in holdout_tasks}, got)
-    holdout = HoldoutData.from_results(holdout_tasks, [got[t.key] for t in holdout_tasks])
+    holdout = HoldoutData.from_results(holdout_tasks, [got[t.key] for t in holdout_tasks], cfg.contact.edge_share)
     while fitted < len(batches):
         _wait(engine, {t.key for t in point_tasks(batches[fitted], loads)}, got)
         fitted += 1

@@ -115,10 +115,12 @@ def choose_batch(model: Kriging, loo: np.ndarray, cand_u: np.ndarray, count: int
     return picked
 
 
-def _condyle_holdout(fit: dict[str, Any], htasks: list[Task], hres: list[Result], nm: str) -> float:
+def _condyle_holdout(fit: dict[str, Any], htasks: list[Task], hres: list[Result], nm: str, edge_share: float) -> float:
+    """The condyle's hold-out F_y rel RMS, over its analyses without edge contact."""
     from .six import _CondyleStack, condyle_inputs
 
-    idx = [i for i, t in enumerate(htasks) if t.region == nm and not hres[i].error]
+    idx = [i for i, t in enumerate(htasks) if t.region == nm and not hres[i].error
+           and hres[i].rows[0][-1] <= edge_share]
     q = np.array([[htasks[i].x, hres[i].rows[0][1], htasks[i].z, htasks[i].z_r, htasks[i].adduction,
                    htasks[i].rotation] for i in idx])
     ref = np.array([hres[i].rows[0][3] for i in idx])
@@ -173,7 +175,7 @@ def run_adaptive6(cfg: Config, engine: Engine, htasks: list[Task], *, log: Calla
             if refit:
                 theta[nm], mle_at[nm] = fit["models"][0].theta, len(q)
             fits[nm] = fit
-            err = _condyle_holdout(fit, htasks, hres, nm)
+            err = _condyle_holdout(fit, htasks, hres, nm, cfg.contact.edge_share)
             errors[nm] = err
             curves[nm].append([len(q) * per, err])
             fit_s += time.perf_counter() - t0
@@ -207,7 +209,7 @@ def run_adaptive6(cfg: Config, engine: Engine, htasks: list[Task], *, log: Calla
             t0 = time.perf_counter()
             fits[nm] = fit_condyle(cfg, nm, q, [got[t.key] for t in _tasks(q, [nm], loads)])
             fit_s += time.perf_counter() - t0
-            errors[nm] = _condyle_holdout(fits[nm], htasks, hres, nm)
+            errors[nm] = _condyle_holdout(fits[nm], htasks, hres, nm, cfg.contact.edge_share)
             curves[nm].append([len(q) * per, errors[nm]])
     # A condyle's batch is always waited for before it stops, so nothing is pending here; the
     # engine is left with no queue either way.
@@ -243,7 +245,7 @@ def compare_lhs6(cfg: Config, engine: Engine, sizes: list[int], htasks: list[Tas
             tasks = _tasks(q, [nm], loads)
             res = engine.run(tasks)
             spent += sum(len(t.loads) for t, r in zip(tasks, res, strict=True) if not r.resumed)
-            errs.append(_condyle_holdout(fit_condyle(cfg, nm, q, res), htasks, hres, nm))
+            errs.append(_condyle_holdout(fit_condyle(cfg, nm, q, res), htasks, hres, nm, cfg.contact.edge_share))
         out.append([pts * len(loads) * len(names), max(errs)])
         log(f"plain LHS: {out[-1][0]} analyses, hold-out F_y {out[-1][1] * 100:.3f} % (max over condyles)")
     return out, spent

@@ -6,7 +6,10 @@
 2. Computational experiments: static EF analyses at each design point for every
    applied load, as Dask tasks (surrogate/engine.py), journalled in the model directory.
 3. Fits: per point, (y_max, k, n) by nonlinear least squares and ratio (and arm) as
-   means of quotients; then each field over the pose by Kriging and by poly-Fourier.
+   means of quotients, over its loads without edge contact (a patch cut by a region's
+   boundary); then each field over the pose by Kriging and by poly-Fourier. Where the design
+   saw edge contact is kept (:class:`~knee_contact.surrogate.model.EdgeLimits`): an answer
+   beyond it is out of the domain.
 
 A hold-out set of random poses (random load, y_t from the EF static analysis) then
 compares EF and each family at the same poses.
@@ -14,6 +17,7 @@ compares EF and each family at the same poses.
 
 from __future__ import annotations
 
+import dataclasses
 import math
 import platform
 import time
@@ -30,7 +34,18 @@ from ..fsutil import ensure_writable_dir
 from .engine import Engine, Journal, Result, Task, progress_bar
 from .fields import Kriging, PolyFourier, SurrogateError, single_threaded_blas
 from .hertz import fit_hertz
-from .model import D_REF, FAMILIES, FIELDS, Domain, SurrogateContact, read_metadata, save_model
+from .model import (
+    D_REF,
+    FAMILIES,
+    FIELDS,
+    MIN_FIT_LOADS,
+    Domain,
+    EdgeLimits,
+    SurrogateContact,
+    clean_rows,
+    read_metadata,
+    save_model,
+)
 
 CONFIG_SECTIONS = ("geometry", "contact", "surrogate")
 
@@ -75,24 +90,59 @@ def make_domain(cfg: Config, fy_max: float) -> Domain:
                   z_r=(math.radians(s.flexion_range_deg[0]), math.radians(s.flexion_range_deg[1])), fy_max=fy_max)
 
 
-def point_fits(pts: np.ndarray, results: list[Result]) -> tuple[list, list, list]:
-    """Per design point: the Hertz fit (y_max, k, n), ratio and arm; the failures; the rows."""
-    rows, failed, fits = [], [], []
+@dataclass
+class PointFits:
+    """Per design point of the planar design: ``fits`` (index, x_t, z_r, Hertz fit, ratio, arm,
+    the rows fitted), ``failed`` (analyses or fits that failed), ``rows`` (every analysis:
+    x_t, z_r, then the engine's row), ``edge`` (the points with edge contact at some load) and
+    ``sites`` (index, x_t, z_r, largest F_y without edge contact or inf) of every analysed point."""
+
+    fits: list
+    failed: list
+    rows: list
+    edge: list
+    sites: list
+
+
+def point_fits(pts: np.ndarray, results: list[Result], edge_share: float) -> PointFits:
+    """Per design point: the Hertz fit (y_max, k, n), ratio and arm over its analyses without
+    edge contact (a region's share of force on its boundary ring above ``edge_share``); a point
+    with fewer than :data:`MIN_FIT_LOADS` of them is dropped, and reported in ``edge``."""
+    rows, failed, fits, edge, sites = [], [], [], [], []
     for i, (res, (x, z)) in enumerate(zip(results, pts, strict=True)):
         x, z = float(x), float(z)
         if res.error:
             failed.append({"point": i, "x_t": x, "z_r": z, "reason": f"static analysis: {res.error}"})
             continue
-        arr = np.array(res.rows)
+        all_rows = np.array(res.rows)
         rows += [(x, z, *r) for r in res.rows]
+        arr, fy_clean = clean_rows(all_rows, edge_share, 3)
+        sites.append((i, x, z, fy_clean))
+        if len(arr) < len(all_rows):
+            cut = all_rows[all_rows[:, -1] > edge_share]
+            edge.append({"point": i, "x_t": x, "z_r": z, "loads_n": sorted(cut[:, 0].tolist()),
+                         "edge_share_max": float(cut[:, -1].max()),
+                         "fy_clean": fy_clean if len(arr) >= MIN_FIT_LOADS else None,
+                         "fitted_loads": len(arr), "dropped": len(arr) < MIN_FIT_LOADS})
+            if len(arr) < MIN_FIT_LOADS:
+                continue
         fit = fit_hertz(arr[:, 1], arr[:, 3])
         ratio = float(np.mean(arr[:, 2] / arr[:, 3]))
         arm = float(np.mean(arr[:, 4] / arr[:, 3]))
         if not fit.ok:
             failed.append({"point": i, "x_t": x, "z_r": z, "reason": f"hertz fit: {fit.message}"})
             continue
-        fits.append((i, x, z, fit, ratio, arm))
-    return fits, failed, rows
+        fits.append((i, x, z, fit, ratio, arm, arr))
+    return PointFits(fits, failed, rows, edge, sites)
+
+
+def edge_summary(edge: list, analyses: int, edge_share: float, ring_cells: int, limited_sites: int) -> dict[str, Any]:
+    """The build's record of edge contact (report and model.json): counts and the points."""
+    cut = sum(len(e["loads_n"]) for e in edge)
+    unfitted = cut + sum(e["fitted_loads"] for e in edge if e["dropped"])  # a dropped point's other loads too
+    return {"edge_share": edge_share, "ring_cells": ring_cells, "analyses": cut, "of_analyses": analyses,
+            "points": len(edge), "dropped_points": sum(e["dropped"] for e in edge),
+            "unfitted_analyses": unfitted, "limited_sites": limited_sites, "where": edge}
 
 
 def field_values(fits: list) -> dict[str, np.ndarray]:
@@ -173,14 +223,16 @@ def build_surrogate(cfg: Config, out: Path, *, rebuild: bool = False, progress: 
         if s.holdout_poses > 0:
             log(f"hold-out: {s.holdout_poses} random poses")
             with progress_bar(len(holdout_tasks), "hold-out", progress) as bar:
-                holdout_data = HoldoutData.from_results(holdout_tasks, engine.run(holdout_tasks, bar))
+                holdout_data = HoldoutData.from_results(holdout_tasks, engine.run(holdout_tasks, bar),
+                                                        cfg.contact.edge_share)
         if s.design == "adaptive" and s.adaptive.compare_lhs:
             from .adaptive import compare_lhs
 
             extra["learning_curve_lhs"], extra["comparison_analyses"] = compare_lhs(
                 cfg, engine, [n for n, _ in extra["learning_curve"]], len(loads), holdout_data, progress, log)
         engine_report = engine.describe()
-    fams, domain, values, fits, failed, samples, t_fit = built
+    fams, domain, values, pf, samples, t_fit = built
+    fits, failed = pf.fits, pf.failed
     build_wall = time.perf_counter() - t0
     computed = sum(len(t.loads) for t, r in zip(tasks, results, strict=True) if not r.resumed)
     resumed = sum(len(t.loads) for t, r in zip(tasks, results, strict=True) if r.resumed)
@@ -202,6 +254,11 @@ def build_surrogate(cfg: Config, out: Path, *, rebuild: bool = False, progress: 
 
     residuals = np.array([p[3].rel_rms_residual for p in fits])
     fy_s = samples[:, 5]
+    edge = edge_summary(pf.edge, len(samples), cfg.contact.edge_share, cfg.contact.edge_ring_cells,
+                        domain.edge.limited)
+    if pf.edge:
+        log(f"edge contact: {edge['analyses']} of {edge['of_analyses']} analyses at {edge['points']} design points "
+            f"(a patch cut by a region's boundary): not fitted, {edge['dropped_points']} points dropped")
     report: dict[str, Any] = {
         "design": s.design,
         "static_analyses": computed,
@@ -212,6 +269,7 @@ def build_surrogate(cfg: Config, out: Path, *, rebuild: bool = False, progress: 
         "loads_per_point": len(loads),
         "fitted_points": len(fits),
         "failed_fits": failed,
+        "edge_contact": edge,
         "ef_evaluations": int(samples[:, 7].sum()),
         "wall_s": build_wall,
         "doe_wall_s": t_doe,
@@ -240,6 +298,7 @@ def build_surrogate(cfg: Config, out: Path, *, rebuild: bool = False, progress: 
         "validation": _validation(cfg),
         "config": {k: cfg.to_dict()[k] for k in CONFIG_SECTIONS},
         "domain": {"x": list(domain.x), "z_r": list(domain.z_r), "fy_max": domain.fy_max},
+        "edge_contact": {k: v for k, v in edge.items() if k != "where"},
         "fields": list(FIELDS),
         "kriging_theta": {n: fams["kriging"][n].theta.tolist() for n in FIELDS},
         "report": report,
@@ -250,8 +309,9 @@ def build_surrogate(cfg: Config, out: Path, *, rebuild: bool = False, progress: 
     pz = np.array([p[2] for p in fits])
     sample_arrays = {"x": samples[:, 0], "z_r": samples[:, 1], "load": samples[:, 2], "y": samples[:, 3],
                      "fx": samples[:, 4], "fy": samples[:, 5], "mz": samples[:, 6],
-                     "evaluations": samples[:, 7], "design": np.asarray(pts),
-                     **{f"field.{k}": v for k, v in values.items()}, "field.x": px, "field.z_r": pz}
+                     "evaluations": samples[:, 7], "edge_share": samples[:, 8], "design": np.asarray(pts),
+                     **{f"field.{k}": v for k, v in values.items()}, "field.x": px, "field.z_r": pz,
+                     **(domain.edge.to_arrays("edge.") if domain.edge.limited else {})}
     save_model(out, meta, fams, sample_arrays)
     return {**report, "reused": False, "model_dir": str(out)}
 
@@ -278,18 +338,25 @@ def reuse_or_rebuild(out: Path, binding: dict[str, Any], validation: dict[str, A
 
 
 def _fit_all(cfg: Config, pts: np.ndarray, results: list[Result]):
-    fits, failed, rows = point_fits(pts, results)
-    samples = np.array(rows)
+    pf = point_fits(pts, results, cfg.contact.edge_share)
+    fits, failed = pf.fits, pf.failed
+    samples = np.array(pf.rows)
     n_ok = len(fits)
     if n_ok < 30:
-        raise SurrogateError(f"only {n_ok} of {len(pts)} design points gave a Hertz fit; first failure: "
+        dropped = sum(e["dropped"] for e in pf.edge)
+        raise SurrogateError(f"only {n_ok} of {len(pts)} design points gave a Hertz fit"
+                             f"{f' ({dropped} dropped for edge contact)' if dropped else ''}; first failure: "
                              f"{failed[0]['reason'] if failed else '?'}")
     domain = make_domain(cfg, float(samples[:, 5].max()))
+    sites = np.array([[p[1], p[2]] for p in pf.sites])
+    domain = dataclasses.replace(domain, edge=EdgeLimits(domain.scale(sites[:, 0], sites[:, 1]),
+                                                         np.array([p[3] for p in pf.sites]))
+                                 if pf.edge else EdgeLimits.none(2))
     values = field_values(fits)
     u = domain.scale(np.array([p[1] for p in fits]), np.array([p[2] for p in fits]))
     t1 = time.perf_counter()
     fams = fit_fields(u, values, cfg)
-    return fams, domain, values, fits, failed, samples, time.perf_counter() - t1
+    return fams, domain, values, pf, samples, time.perf_counter() - t1
 
 
 def polyfourier_form(model: PolyFourier, domain: Domain) -> dict[str, Any]:
@@ -321,7 +388,9 @@ def holdout_design(cfg: Config) -> list[Task]:
 
 @dataclass
 class HoldoutData:
-    """EF at the hold-out poses: where (x, z_r), the y_t found, and the forces."""
+    """EF at the hold-out poses: where (x, z_r), the y_t found, and the forces. Poses whose
+    analysis failed (``failed``) or had edge contact (``edge_contact``: the EF's patch is cut,
+    and the surrogate flags such answers out of its domain) are left out."""
 
     x: np.ndarray
     z_r: np.ndarray
@@ -330,18 +399,21 @@ class HoldoutData:
     fy: np.ndarray
     mz: np.ndarray
     failed: int
+    edge_contact: int = 0
 
     @classmethod
-    def from_results(cls, tasks: list[Task], res: list[Result]) -> HoldoutData:
+    def from_results(cls, tasks: list[Task], res: list[Result], edge_share: float) -> HoldoutData:
         ok = [i for i, r in enumerate(res) if not r.error]
+        cut = {i for i in ok if res[i].rows[0][-1] > edge_share}
+        ok = [i for i in ok if i not in cut]
         col = lambda j: np.array([res[i].rows[0][j] for i in ok], dtype=float)  # noqa: E731
         return cls(np.array([tasks[i].x for i in ok]), np.array([tasks[i].z_r for i in ok]), col(1), col(2), col(3),
-                   col(4), len(res) - len(ok))
+                   col(4), len(res) - len(ok) - len(cut), len(cut))
 
 
 def holdout_errors(h: HoldoutData, surrogates: dict[str, SurrogateContact]) -> dict[str, Any]:
     """EF against each surrogate at the hold-out poses."""
-    out: dict[str, Any] = {"poses": len(h.x), "failed": h.failed,
+    out: dict[str, Any] = {"poses": len(h.x), "failed": h.failed, "edge_contact": h.edge_contact,
                            "ef_fy_rms": float(np.sqrt(np.mean(h.fy**2))),
                            "ef_fx_rms": float(np.sqrt(np.mean(h.fx**2)))}
     for fam, sur in surrogates.items():
@@ -363,7 +435,7 @@ def validate_holdout(cfg: Config, surrogates: dict[str, SurrogateContact], worke
     with Engine(cfg, model_config_hash(cfg), None, workers=workers, scheduler=cfg.surrogate.scheduler) as engine:
         with progress_bar(len(tasks), "hold-out", progress) as bar:
             res = engine.run(tasks, bar)
-    return holdout_errors(HoldoutData.from_results(tasks, res), surrogates)
+    return holdout_errors(HoldoutData.from_results(tasks, res, cfg.contact.edge_share), surrogates)
 
 
 def _rel_rms(pred: np.ndarray, ref: np.ndarray) -> float:

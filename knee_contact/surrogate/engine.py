@@ -32,7 +32,7 @@ from ..errors import KneeContactError, ModelMismatchError
 
 JOURNAL = "analyses.jsonl"
 JOURNAL_FORMAT = "knee_contact.analyses"
-JOURNAL_VERSION = 1
+JOURNAL_VERSION = 2  # 2: every row ends with its edge share
 # How long the build waits with tasks pending and no worker connected before it gives up.
 NO_WORKER_TIMEOUT_S = 60.0
 CONNECT_TIMEOUT_S = 10.0
@@ -84,11 +84,16 @@ class Task:
         return text
 
 
+# Column of a row that holds its edge share (StaticResult.edge_share), planar and six-DOF alike.
+EDGE_COLUMN = -1
+
+
 @dataclass
 class Result:
-    """Rows (load, y, fx, fy, mz, evaluations) per load, or the reason the analysis failed.
-    A six-DOF task's rows: (load, y, fx, fy, fz, mx, my, mz, evaluations), its region's
-    wrench in the insert frame, the moment about the femoral origin."""
+    """Rows (load, y, fx, fy, mz, evaluations, edge_share) per load, or the reason the analysis
+    failed. A six-DOF task's rows: (load, y, fx, fy, fz, mx, my, mz, evaluations, edge_share),
+    its region's wrench in the insert frame, the moment about the femoral origin. ``edge_share``
+    (the last column): the largest share of a region's normal force on its boundary ring."""
 
     rows: list[tuple[float, ...]]
     error: str = ""
@@ -110,13 +115,14 @@ def analyse(cfg: Config, cfg_hash: str, x: float, z_r: float, loads: tuple[float
     try:
         if not region:
             res = static_analysis(model, x, z_r, list(loads))
-            return {"rows": [[r.load, r.y, r.fx, r.fy, r.mz, float(r.evaluations)] for r in res], "error": "",
-                    "worker": worker}
+            return {"rows": [[r.load, r.y, r.fx, r.fy, r.mz, float(r.evaluations), r.edge_share] for r in res],
+                    "error": "", "worker": worker}
         res = static_analysis(model.at(z, adduction, rotation), x, z_r, list(loads))
         rows = []
         for r in res:
             w = model.wrench((x, r.y, z, z_r, adduction, rotation), detail=False)
-            rows.append([r.load, r.y, *map(float, w.force), *map(float, w.moment), float(r.evaluations + 1)])
+            rows.append([r.load, r.y, *map(float, w.force), *map(float, w.moment), float(r.evaluations + 1),
+                         r.edge_share])
     except KneeContactError as e:
         return {"rows": [], "error": str(e), "worker": worker}
     return {"rows": rows, "error": "", "worker": worker}
@@ -167,6 +173,8 @@ class Journal:
         if not ok:
             raise KneeContactError(f"{path} is not a {JOURNAL_FORMAT} journal: move it away, or rebuild with "
                                    f"--rebuild to discard it")
+        if head.get("version") != JOURNAL_VERSION and head["hash"] in (cfg_hash, completed_hash):
+            return cls._start(path, cfg_hash)  # rows without edge shares: computed again
         if head["hash"] != cfg_hash:
             if head["hash"] == completed_hash:
                 return cls._start(path, cfg_hash)  # the journal of the finished model: a new build

@@ -23,8 +23,9 @@ k = exp(log_f) / d_ref^n is recovered exactly: the Hertzian form is unchanged.
 Loads at poses (x, y, z_r), vectorised: ``F_y = k d^n`` with ``d = y_max - y`` (0 when
 d <= 0), ``F_x = ratio F_y``, ``M_z = arm F_y``, with the analytic partial derivatives
 with respect to x_t and y_t, and a flag per pose, ``in_domain``: (x_t, z_r) inside the
-sampled box and F_y within the sampled load range (plus LOAD_MARGIN); elsewhere the answer
-is an extrapolation.
+sampled box, F_y within the sampled load range (plus LOAD_MARGIN), and F_y at most what the
+nearest design point carried without edge contact (:class:`EdgeLimits`); elsewhere the
+answer is an extrapolation.
 
 Model directory: ``model.json`` (metadata: format, version, the binding to the configuration
 it was built for, domain, fit diagnostics, library versions, SHA-256 of each array file, and
@@ -38,7 +39,7 @@ from __future__ import annotations
 import hashlib
 import json
 import math
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
@@ -54,19 +55,110 @@ VERSION = 2  # 2: binding to the determining configuration, content hash, sample
 FIELDS = ("log_f", "n", "y_max", "ratio", "arm")
 D_REF = 1e-4  # m, reference penetration of the log_f field
 FAMILIES = ("kriging", "polyfourier")
+# A Hertz fit (k, n, y_max) needs this many loads of a design point.
+MIN_FIT_LOADS = 3
 # An answer is in the sampled domain when F_y is at most this much above the heaviest load
 # of the design (the static analyses' largest F_y); beyond it the Hertzian form extrapolates.
 LOAD_MARGIN = 0.10
 
 
 @dataclass(frozen=True)
+class EdgeLimits:
+    """Where a design saw edge contact (a static analysis whose patch a region's boundary cut;
+    docs/design.md, section 5): the design's analysed sites ``sites`` (m, d) in the surrogate's
+    scaled inputs and, per site, ``fy_clean`` (m,): the largest F_y (N) it carried below its
+    lightest load with edge contact; inf where no load of the site had edge contact, -inf where
+    too few loads were left without it to fit (the site was dropped: no answer near it holds).
+
+    An answer at scaled inputs u with force F_y is beyond them when F_y is above fy_clean of
+    the nearest site. The limit steps where a patch reaches a boundary, which no smooth field
+    follows (a fit would ring across the domain); the nearest site's own record neither
+    overshoots nor reaches beyond its neighbours, at the design's spacing. A dropped site
+    flags every answer near it: the fields have no data there and may answer any force, even
+    none where the EF's patch is cut.
+    """
+
+    sites: np.ndarray
+    fy_clean: np.ndarray
+    _tree: Any = field(default=None, compare=False, repr=False)
+
+    def __post_init__(self) -> None:
+        if self.sites.ndim != 2 or self.fy_clean.shape != (len(self.sites),):
+            raise SurrogateError(f"edge limits need sites (m, d) and fy_clean (m,), got shapes "
+                                 f"{self.sites.shape} and {self.fy_clean.shape}")
+        if self.limited:
+            from scipy.spatial import cKDTree
+
+            object.__setattr__(self, "_tree", cKDTree(self.sites))
+
+    @classmethod
+    def none(cls, dim: int) -> EdgeLimits:
+        """No site with edge contact: no answer is beyond them."""
+        return cls(np.zeros((0, dim)), np.zeros(0))
+
+    @property
+    def limited(self) -> int:
+        """How many sites had edge contact at some load."""
+        return int(np.sum(self.fy_clean < math.inf))
+
+    def exceeded(self, u: np.ndarray, fy: np.ndarray) -> np.ndarray:
+        """(n,) bool: F_y (n,) at scaled inputs u (n, d) above the nearest site's fy_clean."""
+        fy = np.asarray(fy, float)
+        out = np.zeros(fy.shape, bool)
+        if self._tree is None:
+            return out
+        cand = np.flatnonzero(fy > np.min(self.fy_clean))  # only these can exceed any site's limit
+        if cand.size:
+            _, j = self._tree.query(np.atleast_2d(u)[cand])
+            out[cand] = fy[cand] > self.fy_clean[j]
+        return out
+
+    def to_arrays(self, prefix: str = "") -> dict[str, np.ndarray]:
+        """Plain finite arrays: ``sites``, ``limited`` and ``dropped`` (0/1), and ``fy_clean``
+        (0 where not finite)."""
+        fy = self.fy_clean
+        return {f"{prefix}sites": self.sites, f"{prefix}limited": (fy < math.inf).astype(float),
+                f"{prefix}dropped": (fy == -math.inf).astype(float),
+                f"{prefix}fy_clean": np.where(np.isfinite(fy), fy, 0.0)}
+
+    @classmethod
+    def from_arrays(cls, arrays: dict[str, np.ndarray], prefix: str = "") -> EdgeLimits:
+        try:
+            sites, lim, drop, fy = (arrays[f"{prefix}{k}"] for k in ("sites", "limited", "dropped", "fy_clean"))
+        except KeyError as e:
+            raise SurrogateError(f"edge-contact arrays lack {e}") from None
+        if sites.ndim != 2 or not lim.shape == drop.shape == fy.shape == (len(sites),):
+            raise SurrogateError(f"edge-contact arrays '{prefix}' have inconsistent shapes {sites.shape}, "
+                                 f"{lim.shape}, {drop.shape}, {fy.shape}")
+        return cls(sites, np.where(drop > 0.5, -math.inf, np.where(lim > 0.5, fy, math.inf)))
+
+
+def clean_rows(rows: np.ndarray, edge_share: float, fy_col: int) -> tuple[np.ndarray, float]:
+    """One design point's analyses (rows (k, c), load in column 0, F_y in ``fy_col``, the edge
+    share last) without edge contact (share above ``edge_share``), sorted by load; and its
+    :class:`EdgeLimits` value: the largest F_y carried below its lightest load with edge contact
+    (0: the lightest had it already), inf without edge contact, -inf when fewer than
+    :data:`MIN_FIT_LOADS` rows are left (the point is dropped)."""
+    rows = rows[np.argsort(rows[:, 0], kind="stable")]
+    edge = rows[:, -1] > edge_share
+    if not edge.any():
+        return rows, math.inf
+    if np.sum(~edge) < MIN_FIT_LOADS:
+        return rows[~edge], -math.inf
+    first = int(np.argmax(edge))
+    return rows[~edge], float(rows[:first, fy_col].max()) if first else 0.0
+
+
+@dataclass(frozen=True)
 class Domain:
-    """Sampled domain of the design: the box x_t (m) x z_r (rad), and the largest F_y (N)
-    of its static analyses (``fy_max``; 0 < F_y <= fy_max was sampled)."""
+    """Sampled domain of the design: the box x_t (m) x z_r (rad), the largest F_y (N)
+    of its static analyses (``fy_max``; 0 < F_y <= fy_max was sampled), and where its design
+    saw edge contact (``edge``; None for a model built before that was recorded)."""
 
     x: tuple[float, float]
     z_r: tuple[float, float]
     fy_max: float = math.inf
+    edge: EdgeLimits | None = field(default=None, compare=False)
 
     @property
     def fy_limit(self) -> float:
@@ -74,8 +166,17 @@ class Domain:
         return (1.0 + LOAD_MARGIN) * self.fy_max
 
     def in_domain(self, x: np.ndarray, zr: np.ndarray, fy: np.ndarray) -> np.ndarray:
-        """Inside the design box and within the sampled load range (with its margin)."""
-        return self.contains(x, zr) & (np.asarray(fy) <= self.fy_limit)
+        """Inside the design box, within the sampled load range (with its margin), and not
+        beyond the design's edge-contact limits (:meth:`edge_exceeded`)."""
+        return self.contains(x, zr) & (np.asarray(fy) <= self.fy_limit) & ~self.edge_exceeded(x, zr, fy)
+
+    def edge_exceeded(self, x: np.ndarray, zr: np.ndarray, fy: np.ndarray) -> np.ndarray:
+        """(n,) bool: F_y above what the design point nearest to (x_t, z_r) carried without edge
+        contact (:class:`EdgeLimits`); all False without an edge record."""
+        fy = np.atleast_1d(np.asarray(fy, float))
+        if self.edge is None:
+            return np.zeros(fy.shape, bool)
+        return self.edge.exceeded(self.scale(np.atleast_1d(x), np.atleast_1d(zr)), fy)
 
     def scale(self, x: np.ndarray, zr: np.ndarray) -> np.ndarray:
         """Inputs mapped to [-1, 1]^2, shape (n, 2)."""
@@ -573,6 +674,21 @@ def _checked_file(model_dir: Path, meta: dict[str, Any], name: str) -> Path:
     return path
 
 
+def read_edge_limits(model_dir: Path, meta: dict[str, Any], dim: int, prefix: str = "edge.") -> EdgeLimits | None:
+    """The design's edge-contact limits of a model directory (``<prefix>*`` arrays of samples.npz,
+    written when the design saw edge contact): None for a model built before they were recorded
+    (no ``edge_contact`` in model.json: in_domain as it was), else those arrays or none at all."""
+    if "edge_contact" not in meta:
+        return None
+    arrays = _read_npz(model_dir, meta, "samples")
+    if not any(k.startswith(prefix) for k in arrays):
+        return EdgeLimits.none(dim)
+    lim = EdgeLimits.from_arrays(arrays, prefix)
+    if lim.sites.shape[1] != dim:
+        raise SurrogateError(f"edge-contact sites in '{model_dir}' have {lim.sites.shape[1]} inputs, expected {dim}")
+    return lim
+
+
 def load_surrogate(model_dir: str | Path, family: str, cfg: Config | None = None) -> SurrogateContact:
     """Load and validate one family's surrogate from a model directory.
 
@@ -599,7 +715,7 @@ def load_surrogate(model_dir: str | Path, family: str, cfg: Config | None = None
     try:
         dom = meta["domain"]
         domain = Domain(x=tuple(map(float, dom["x"])), z_r=tuple(map(float, dom["z_r"])),  # type: ignore[arg-type]
-                        fy_max=float(dom["fy_max"]))
+                        fy_max=float(dom["fy_max"]), edge=read_edge_limits(model_dir, meta, 2))
         if not (domain.x[0] < domain.x[1] and domain.z_r[0] < domain.z_r[1]):
             raise ValueError("empty domain")
         if not (math.isfinite(domain.fy_max) and domain.fy_max > 0):

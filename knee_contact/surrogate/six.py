@@ -45,7 +45,7 @@ from __future__ import annotations
 import math
 import time
 from collections.abc import Callable
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
@@ -58,7 +58,19 @@ from .build import reuse_or_rebuild
 from .engine import Engine, Journal, Result, Task, progress_bar
 from .fields import Kriging, SurrogateError, monomial_exponents, single_threaded_blas
 from .hertz import fit_hertz
-from .model import D_REF, LOAD_MARGIN, _checked_file, _read_npz, check_pose_values, read_metadata, save_model
+from .model import (
+    D_REF,
+    LOAD_MARGIN,
+    MIN_FIT_LOADS,
+    EdgeLimits,
+    _checked_file,
+    _read_npz,
+    check_pose_values,
+    clean_rows,
+    read_edge_limits,
+    read_metadata,
+    save_model,
+)
 
 FIELDS6 = ("log_f", "n", "y_max", "ratio_x", "ratio_z", "arm_x", "arm_y", "arm_z")
 INPUTS6 = ("c_x", "c_z_offset", "flexion", "adduction", "rotation")
@@ -71,11 +83,14 @@ BOX_UNITS = ("m", "m", "rad", "rad", "rad")
 @dataclass(frozen=True)
 class Domain6:
     """The sampled domain: the pose box ``lo``/``hi`` (5,) over :data:`BOX_NAMES` (SI units),
-    the heaviest load per condyle of the design (N), and each condyle's input box."""
+    the heaviest load per condyle of the design (N), and per condyle where its design saw edge
+    contact (``edge``: :class:`~knee_contact.surrogate.model.EdgeLimits` over the condyle's
+    scaled inputs; None for a model built before that was recorded)."""
 
     lo: tuple[float, ...]
     hi: tuple[float, ...]
     fy_max: dict[str, float]
+    edge: dict[str, EdgeLimits] | None = field(default=None, compare=False)
 
     def contains(self, q: np.ndarray) -> np.ndarray:
         """Poses q (n, 6) inside the box (n,) bool."""
@@ -217,13 +232,16 @@ class Wrench6Batch:
     """Surrogate wrenches at n poses: ``total`` (n, 6) [F; M about the femoral origin],
     ``jacobian`` (n, 6, 6), per region ``regions[name]`` (n, 6) and ``region_jacobians[name]``
     (n, 6, 6) (both None when not asked for), ``in_domain`` (n,) bool. The totals are the
-    regions' sums, one region after the other in the model's order (:func:`sum_regions`)."""
+    regions' sums, one region after the other in the model's order (:func:`sum_regions`).
+    ``edge_contact[name]`` (n,) bool: the region's F_y above what its design carried without
+    edge contact near there (out of the domain for that reason; empty without an edge record)."""
 
     total: np.ndarray
     jacobian: np.ndarray | None
     regions: dict[str, np.ndarray]
     in_domain: np.ndarray
     region_jacobians: dict[str, np.ndarray] | None = None
+    edge_contact: dict[str, np.ndarray] = field(default_factory=dict)
 
 
 def sum_regions(parts) -> np.ndarray:
@@ -396,7 +414,7 @@ class Surrogate6:
         if q.ndim != 2 or q.shape[1] != 6:
             raise SurrogateError(f"poses need shape (n, 6), got {q.shape}")
         n = len(q)
-        regions, rjac = {}, {}
+        regions, rjac, edge = {}, {}, {}
         inside = self.domain.contains(q)
         for nm, (zc, st) in self.condyles.items():
             s, cy = condyle_inputs(q, zc)
@@ -411,6 +429,9 @@ class Surrogate6:
             g = np.stack([val[:, 3], np.ones(n), val[:, 4], val[:, 5], val[:, 6], val[:, 7]], axis=1)  # (n, 6)
             regions[nm] = g * fy[:, None]
             inside &= fy <= self.domain.fy_limit(nm)
+            if self.domain.edge is not None:
+                edge[nm] = self._edge_exceeded(nm, s, fy)
+                inside &= ~edge[nm]
             if not jacobian:
                 continue
             dfy_dd = np.where(touch, nn * fy / dd, 0.0)
@@ -422,9 +443,26 @@ class Surrogate6:
             dg_ds[:, [0, 2, 3, 4, 5]] = grad[:, 3:8]
             rjac[nm] = g[:, :, None] * dfy_dq[:, None, :] + fy[:, None, None] * (dg_ds @ ds)
         if not jacobian:
-            return Wrench6Batch(sum_regions(list(regions.values())), None, regions, inside, None)
+            return Wrench6Batch(sum_regions(list(regions.values())), None, regions, inside, None, edge)
         return Wrench6Batch(sum_regions(list(regions.values())), sum_regions(list(rjac.values())), regions, inside,
-                            rjac)
+                            rjac, edge)
+
+    def _edge_exceeded(self, nm: str, s: np.ndarray, fy: np.ndarray) -> np.ndarray:
+        """(n,) bool: condyle ``nm``'s F_y (n,) at its inputs s (n, 5) above its design's edge limits."""
+        lim = (self.domain.edge or {}).get(nm)
+        if lim is None:
+            return np.zeros(len(fy), bool)
+        st = self.condyles[nm][1]
+        return lim.exceeded((s - st.centre) / st.half, fy)
+
+    def edge_exceeded(self, q: np.ndarray, fy: dict[str, np.ndarray]) -> dict[str, np.ndarray] | None:
+        """Per condyle (n,) bool: its F_y ``fy[name]`` (n,) at poses q (n, 6) above what its design
+        carried without edge contact near there; None for a model without an edge record."""
+        if self.domain.edge is None:
+            return None
+        q = np.atleast_2d(np.asarray(q, float))
+        return {nm: self._edge_exceeded(nm, condyle_inputs(q, zc)[0], np.asarray(fy[nm], float))
+                for nm, (zc, _) in self.condyles.items()}
 
     # -- one pose (the dynamics' hot path)
     def wrench6(self, q: tuple[float, ...], jacobian: bool = True) -> tuple[np.ndarray, np.ndarray | None]:
@@ -524,15 +562,37 @@ def holdout_design6(cfg: Config) -> tuple[np.ndarray, list[Task]]:
     return q, tasks
 
 
-def _condyle_values(q: np.ndarray, results: list[Result], zc: float) -> tuple[np.ndarray, dict, list, int]:
-    """Per design point of one condyle: inputs s (k, 5), field values, failures, EF rows."""
+def _condyle_values(q: np.ndarray, results: list[Result], zc: float,
+                    edge_share: float) -> tuple[np.ndarray, dict, list, int, dict[str, Any]]:
+    """Per design point of one condyle: inputs s (k, 5), field values, failures, EF rows, and
+    the design's edge contact: ``points`` (those with edge contact at some load; their other
+    loads are fitted, or the point dropped below 3), ``analyses`` with it, ``fit_rows`` and
+    ``fit_poses`` (the rows fitted and the pose, per fitted point), ``sites`` (inputs of every
+    analysed point) and their
+    ``fy_clean`` (largest F_y carried without edge contact, inf: no edge contact)."""
     s_list, vals, failed, rows = [], {f: [] for f in FIELDS6}, [], 0
+    edge: dict[str, Any] = {"points": [], "analyses": 0, "unfitted_analyses": 0, "fit_rows": [], "fit_poses": [],
+                            "sites": [], "fy_clean": []}
     for i, (p, res) in enumerate(zip(q, results, strict=True)):
         if res.error:
             failed.append({"point": i, "reason": f"static analysis: {res.error}"})
             continue
-        arr = np.array(res.rows)  # load, y, fx, fy, fz, mx, my, mz, evaluations
-        rows += len(arr)
+        every = np.array(res.rows)  # load, y, fx, fy, fz, mx, my, mz, evaluations, edge share
+        rows += len(every)
+        arr, fy_clean = clean_rows(every, edge_share, 3)
+        edge["sites"].append(condyle_inputs(p, zc)[0][0])
+        edge["fy_clean"].append(fy_clean)
+        if len(arr) < len(every):
+            cut = every[every[:, -1] > edge_share]
+            dropped = len(arr) < MIN_FIT_LOADS
+            edge["points"].append({"point": i, "pose": [float(v) for v in p], "loads_n": sorted(cut[:, 0].tolist()),
+                                   "edge_share_max": float(cut[:, -1].max()),
+                                   "fy_clean": None if dropped else fy_clean, "fitted_loads": len(arr),
+                                   "dropped": dropped})
+            edge["analyses"] += len(cut)
+            edge["unfitted_analyses"] += len(every) if dropped else len(cut)
+            if dropped:
+                continue
         fit = fit_hertz(arr[:, 1] - zc * math.sin(p[4]), arr[:, 3])
         if not fit.ok:
             failed.append({"point": i, "reason": f"hertz fit: {fit.message}"})
@@ -544,7 +604,9 @@ def _condyle_values(q: np.ndarray, results: list[Result], zc: float) -> tuple[np
         for name, col in (("ratio_x", 2), ("ratio_z", 4), ("arm_x", 5), ("arm_y", 6), ("arm_z", 7)):
             vals[name].append(float(np.mean(arr[:, col] / fy)))
         s_list.append(condyle_inputs(p, zc)[0][0])
-    return np.array(s_list), {k: np.array(v) for k, v in vals.items()}, failed, rows
+        edge["fit_rows"].append(arr)
+        edge["fit_poses"].append(p)
+    return np.array(s_list), {k: np.array(v) for k, v in vals.items()}, failed, rows, edge
 
 
 def _input_box(cfg: Config, zc: float) -> tuple[np.ndarray, np.ndarray]:
@@ -571,13 +633,17 @@ def fit_condyle(cfg: Config, nm: str, q: np.ndarray, results: list[Result],
     scales by maximum likelihood, or ``theta`` as given (the adaptive design between refits)."""
     opts = cfg.surrogate6.kriging.options()
     zc = region_centres(cfg)[nm]
-    s, vals, failed, rows = _condyle_values(q, results, zc)
+    s, vals, failed, rows, edge = _condyle_values(q, results, zc, cfg.contact.edge_share)
     terms = len(monomial_exponents(opts.trend_degree, len(INPUTS6)))
     if len(s) <= terms:
-        raise SurrogateError(f"condyle '{nm}': only {len(s)} of {len(q)} design points gave a Hertz fit, "
+        dropped = sum(e["dropped"] for e in edge["points"])
+        raise SurrogateError(f"condyle '{nm}': only {len(s)} of {len(q)} design points gave a Hertz fit"
+                             f"{f' ({dropped} dropped for edge contact)' if dropped else ''}, "
                              f"the Kriging trend needs more than {terms}; first failure: "
                              f"{failed[0]['reason'] if failed else '?'}")
     centre, half = _input_box(cfg, zc)
+    limits = (EdgeLimits((np.array(edge["sites"]) - centre) / half, np.array(edge["fy_clean"]))
+              if edge["points"] else EdgeLimits.none(len(INPUTS6)))
     u = (s - centre) / half
     with single_threaded_blas():
         if theta is None:
@@ -590,11 +656,11 @@ def fit_condyle(cfg: Config, nm: str, q: np.ndarray, results: list[Result],
                 k._finish(np.log(theta), math.nan)
                 models.append(k)
     fy_max = max(float(np.max(np.array(r.rows)[:, 3])) for r in results if not r.error)
-    ok = [i for i, r in enumerate(results) if not r.error]
     return {"z_c": zc, "models": models, "centre": centre, "half": half, "values": vals, "inputs": s,
             "failed": failed, "rows": rows, "fy_max": fy_max, "design": q,
-            "fit_rows": [np.array(results[i].rows) for i in ok if not any(f["point"] == i for f in failed)],
-            "fit_poses": np.array([q[i] for i in ok if not any(f["point"] == i for f in failed)])}
+            "fit_rows": edge["fit_rows"], "fit_poses": np.array(edge["fit_poses"]),
+            "edge": limits, "edge_points": edge["points"], "edge_analyses": edge["analyses"],
+            "edge_unfitted": edge["unfitted_analyses"]}
 
 
 def fit_condyles(cfg: Config, q: np.ndarray, results: dict[str, list[Result]]) -> dict[str, Any]:
@@ -604,17 +670,21 @@ def fit_condyles(cfg: Config, q: np.ndarray, results: dict[str, list[Result]]) -
 
 def surrogate_from_fits(cfg: Config, fits: dict[str, Any]) -> Surrogate6:
     lo, hi = pose_box(cfg)
-    dom = Domain6(tuple(lo.tolist()), tuple(hi.tolist()), {nm: f["fy_max"] for nm, f in fits.items()})
+    dom = Domain6(tuple(lo.tolist()), tuple(hi.tolist()), {nm: f["fy_max"] for nm, f in fits.items()},
+                  {nm: f["edge"] for nm, f in fits.items()})
     return Surrogate6(dom, {nm: (f["z_c"], _CondyleStack(f["models"], f["centre"], f["half"]))
                             for nm, f in fits.items()})
 
 
-def holdout_errors6(q: np.ndarray, tasks: list[Task], res: list[Result], sur: Surrogate6) -> dict[str, Any]:
-    """Per condyle: the EF's F_y at its static analysis against the surrogate's F_y there."""
+def holdout_errors6(q: np.ndarray, tasks: list[Task], res: list[Result], sur: Surrogate6,
+                    edge_share: float) -> dict[str, Any]:
+    """Per condyle: the EF's F_y at its static analysis against the surrogate's F_y there; the
+    analyses with edge contact (whose EF patch is cut; the surrogate flags them) left out."""
     names = list(sur.names)
-    out: dict[str, Any] = {"poses": len(q), "failed": sum(1 for r in res if r.error)}
+    cut = {i for i, r in enumerate(res) if not r.error and r.rows[0][-1] > edge_share}
+    out: dict[str, Any] = {"poses": len(q), "failed": sum(1 for r in res if r.error), "edge_contact": len(cut)}
     for nm in names:
-        idx = [i for i, t in enumerate(tasks) if t.region == nm and not res[i].error]
+        idx = [i for i, t in enumerate(tasks) if t.region == nm and not res[i].error and i not in cut]
         qq = np.array([[tasks[i].x, res[i].rows[0][1], tasks[i].z, tasks[i].z_r, tasks[i].adduction,
                         tasks[i].rotation] for i in idx])
         ref = np.array([res[i].rows[0][2:8] for i in idx])  # fx, fy, fz, mx, my, mz
@@ -688,7 +758,16 @@ def build_surrogate6(cfg: Config, out: Path, *, rebuild: bool = False, progress:
             q = np.vstack([fits[nm]["design"] for nm in regions])
         engine_report = engine.describe()
     sur = surrogate_from_fits(cfg, fits)
-    holdout = holdout_errors6(hq, htasks, hres, sur) if htasks else {}
+    holdout = holdout_errors6(hq, htasks, hres, sur, cfg.contact.edge_share) if htasks else {}
+    edge = {"edge_share": cfg.contact.edge_share, "ring_cells": cfg.contact.edge_ring_cells,
+            "analyses": sum(f["edge_analyses"] for f in fits.values()),
+            "points": sum(len(f["edge_points"]) for f in fits.values()),
+            "dropped_points": sum(e["dropped"] for f in fits.values() for e in f["edge_points"]),
+            "unfitted_analyses": sum(f["edge_unfitted"] for f in fits.values()),
+            "limited_sites": {nm: f["edge"].limited for nm, f in fits.items()}}
+    if edge["points"]:
+        log(f"edge contact: {edge['analyses']} analyses at {edge['points']} condyle design points (a patch cut by "
+            f"a region's boundary): not fitted, {edge['dropped_points']} points dropped")
     computed = sum(len(t.loads) for t, r in zip(tasks, results, strict=True) if not r.resumed)
     resumed = sum(len(t.loads) for t, r in zip(tasks, results, strict=True) if r.resumed)
     curve = extra.get("learning_curve")
@@ -705,8 +784,12 @@ def build_surrogate6(cfg: Config, out: Path, *, rebuild: bool = False, progress:
         "loads_per_point": len(loads),
         "condyles": {nm: {"z_c_m": f["z_c"], "fitted_points": len(f["inputs"]), "failed_fits": f["failed"],
                           "fy_max": f["fy_max"], "theta": f["models"][0].theta.tolist(),
-                          "n_range": [float(f["values"]["n"].min()), float(f["values"]["n"].max())]}
+                          "n_range": [float(f["values"]["n"].min()), float(f["values"]["n"].max())],
+                          "edge_contact": {"points": len(f["edge_points"]), "analyses": f["edge_analyses"],
+                                           "dropped_points": sum(e["dropped"] for e in f["edge_points"]),
+                                           "unfitted_analyses": f["edge_unfitted"], "where": f["edge_points"]}}
                      for nm, f in fits.items()},
+        "edge_contact": edge,
         "wall_s": time.perf_counter() - t0,
         "doe_wall_s": t_doe,
         "fit_wall_s": t_fit,
@@ -732,6 +815,7 @@ def build_surrogate6(cfg: Config, out: Path, *, rebuild: bool = False, progress:
         "domain": {"lo": list(sur.domain.lo), "hi": list(sur.domain.hi), "fy_max": sur.domain.fy_max},
         "condyles": {nm: {"z_c": f["z_c"], "centre": f["centre"].tolist(), "half": f["half"].tolist()}
                      for nm, f in fits.items()},
+        "edge_contact": edge,
         "regions": list(fits),  # the configuration's order (model.json's keys are sorted)
         "fields": list(FIELDS6),
         "inputs": list(INPUTS6),
@@ -742,7 +826,9 @@ def build_surrogate6(cfg: Config, out: Path, *, rebuild: bool = False, progress:
                                                                                      strict=True)}}
     samples = {**{f"{nm}.design": f["design"] for nm, f in fits.items()},
                **{f"{nm}.inputs": f["inputs"] for nm, f in fits.items()},
-               **{f"{nm}.field.{k}": v for nm, f in fits.items() for k, v in f["values"].items()}}
+               **{f"{nm}.field.{k}": v for nm, f in fits.items() for k, v in f["values"].items()},
+               **{k: v for nm, f in fits.items() if f["edge"].limited
+                  for k, v in f["edge"].to_arrays(f"{nm}.edge.").items()}}
     save_model(out, meta, fams, samples)
     return {**report, "reused": False, "model_dir": str(out)}
 
@@ -768,8 +854,11 @@ def load_surrogate6(model_dir: str | Path, cfg: Config | None = None) -> Surroga
                               theta_bounds=tuple(k["theta_bounds"]), nugget=float(k["nugget"]),
                               starts=int(k["starts"])).options()
         dom = meta["domain"]
+        edge = None
+        if "edge_contact" in meta:
+            edge = {nm: read_edge_limits(model_dir, meta, len(INPUTS6), f"{nm}.edge.") for nm in meta["regions"]}
         domain = Domain6(tuple(map(float, dom["lo"])), tuple(map(float, dom["hi"])),
-                         {str(n): float(v) for n, v in dom["fy_max"].items()})
+                         {str(n): float(v) for n, v in dom["fy_max"].items()}, edge)
         condyles = {}
         for nm in meta["regions"]:
             c = meta["condyles"][nm]
