@@ -225,6 +225,8 @@ def test_edge_limits_are_the_nearest_sites_against_brute_force():
     expect = f > fy[nearest]
     assert 0 < expect.sum() < len(u)
     assert np.array_equal(lim.exceeded(u, f), expect) and np.array_equal(back.exceeded(u, f), expect)
+    # An adaptive design adds no point whose nearest site was dropped.
+    assert np.array_equal(lim.dropped_near(u), fy[nearest] == -math.inf) and lim.dropped_near(u).any()
     assert not EdgeLimits.none(2).exceeded(u, f).any()
 
 

@@ -43,10 +43,10 @@ class AdaptiveRun:
 
 
 def _kriging_error(cfg: Config, pts: np.ndarray, results: list[Result], holdout,
-                   loo: bool = False) -> tuple[float, Any, np.ndarray | None]:
-    """Kriging hold-out F_y rel RMS of a fit to these points, the fields' models and (with
-    ``loo``) each fitted point's leave-one-out F_y error."""
-    from .build import _rel_rms, field_values, fit_kriging, make_domain, point_fits
+                   loo: bool = False) -> tuple[float, Any, np.ndarray | None, Any]:
+    """Kriging hold-out F_y rel RMS of a fit to these points, the fields' models, (with
+    ``loo``) each fitted point's leave-one-out F_y error, and the design's edge limits."""
+    from .build import _rel_rms, edge_limits, field_values, fit_kriging, make_domain, point_fits
 
     pf = point_fits(pts, results, cfg.contact.edge_share)
     fits = pf.fits
@@ -61,7 +61,7 @@ def _kriging_error(cfg: Config, pts: np.ndarray, results: list[Result], holdout,
     if loo:
         with single_threaded_blas():
             r = _loo_fy_error(krig, fits)
-    return _rel_rms(b.fy, holdout.fy), krig, r
+    return _rel_rms(b.fy, holdout.fy), krig, r, edge_limits(domain, pf)
 
 
 # Floor of the leave-one-out weight, relative to its mean: keeps some exploration where the
@@ -93,16 +93,18 @@ def _loo_weight(model, r: np.ndarray, uc: np.ndarray) -> np.ndarray:
     return np.maximum(smooth / max(float(np.mean(r)), 1e-300), LOO_FLOOR)
 
 
-def _choose(cfg: Config, model, loo: np.ndarray, sites: np.ndarray, cand: np.ndarray, count: int) -> np.ndarray:
+def _choose(cfg: Config, model, loo: np.ndarray, sites: np.ndarray, cand: np.ndarray, count: int,
+            edge) -> np.ndarray:
     """``count`` candidates of largest predictive variance weighted by the leave-one-out error
-    (:func:`_loo_weight`), chosen one at a time: each is a site before the next is picked."""
+    (:func:`_loo_weight`), chosen one at a time: each is a site before the next is picked. None
+    whose nearest design point was dropped for edge contact (``edge``, EdgeLimits)."""
     from .build import make_domain
 
     dom = make_domain(cfg, 1.0)
     uc = dom.scale(cand[:, 0], cand[:, 1])
     us = dom.scale(sites[:, 0], sites[:, 1])
     weight = _loo_weight(model, loo, uc)
-    taken = np.zeros(len(cand), bool)
+    taken = edge.dropped_near(uc)
     out = []
     for _ in range(count):
         var = kriging_variance(us, uc, model.theta, model.exps, model.options.nugget) * weight
@@ -148,7 +150,8 @@ def run_adaptive(cfg: Config, engine: Engine, holdout_tasks: list[Task], *, prog
         _wait(engine, {t.key for t in point_tasks(batches[fitted], loads)}, got)
         fitted += 1
         pts = np.vstack(batches[:fitted])
-        err, krig, loo = _kriging_error(cfg, pts, [got[t.key] for t in point_tasks(pts, loads)], holdout, loo=True)
+        err, krig, loo, edge = _kriging_error(cfg, pts, [got[t.key] for t in point_tasks(pts, loads)], holdout,
+                                              loo=True)
         curve.append([len(pts) * per, err])
         log(f"adaptive: {len(pts) * per} analyses, Kriging hold-out F_y {err * 100:.3f} %")
         if err <= a.tolerance_fy_rel:
@@ -156,7 +159,7 @@ def run_adaptive(cfg: Config, engine: Engine, holdout_tasks: list[Task], *, prog
             break
         submitted = sum(len(b) for b in batches)
         while len(batches) - fitted < a.in_flight and (submitted + a.batch_points) * per <= a.max_analyses:
-            new = _choose(cfg, krig["log_f"], loo, np.vstack(batches), cand, a.batch_points)
+            new = _choose(cfg, krig["log_f"], loo, np.vstack(batches), cand, a.batch_points, edge)
             batches.append(new)
             engine.submit(point_tasks(new, loads))
             submitted += len(new)
@@ -193,7 +196,7 @@ def compare_lhs(cfg: Config, engine: Engine, sizes: list[int], per: int, holdout
     out = []
     for n, d in designs.items():
         try:
-            err, _, _ = _kriging_error(cfg, d, [res[t.key] for t in point_tasks(d, loads)], holdout)
+            err = _kriging_error(cfg, d, [res[t.key] for t in point_tasks(d, loads)], holdout)[0]
         except SurrogateError as e:
             log(f"plain LHS of {n} analyses: {e}")
             continue

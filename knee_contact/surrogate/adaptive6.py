@@ -191,7 +191,12 @@ def run_adaptive6(cfg: Config, engine: Engine, htasks: list[Task], *, log: Calla
             with single_threaded_blas():
                 loo = _loo_fy_error(fit, zcs[nm])
                 cu = (condyle_inputs(cand, zcs[nm])[0] - fit["centre"]) / fit["half"]
-                pick = choose_batch(fit["models"][0], loo, cu, a.batch_points)
+                near = fit["edge"].dropped_near(cu)  # where a new point would be dropped for edge contact too
+                if near.any():
+                    keep = np.flatnonzero(~near)
+                    pick = [int(keep[k]) for k in choose_batch(fit["models"][0], loo, cu[keep], a.batch_points)]
+                else:
+                    pick = choose_batch(fit["models"][0], loo, cu, a.batch_points)
             fit_s += time.perf_counter() - t0
             new = cand[pick]
             designs[nm].append(new)

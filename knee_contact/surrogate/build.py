@@ -136,6 +136,15 @@ def point_fits(pts: np.ndarray, results: list[Result], edge_share: float) -> Poi
     return PointFits(fits, failed, rows, edge, sites)
 
 
+def edge_limits(domain: Domain, pf: PointFits) -> EdgeLimits:
+    """The design's :class:`~knee_contact.surrogate.model.EdgeLimits` over the domain's scaled
+    inputs, from every analysed point (none without edge contact)."""
+    if not pf.edge:
+        return EdgeLimits.none(2)
+    sites = np.array([[p[1], p[2]] for p in pf.sites])
+    return EdgeLimits(domain.scale(sites[:, 0], sites[:, 1]), np.array([p[3] for p in pf.sites]))
+
+
 def edge_summary(edge: list, analyses: int, edge_share: float, ring_cells: int, limited_sites: int) -> dict[str, Any]:
     """The build's record of edge contact (report and model.json): counts and the points."""
     cut = sum(len(e["loads_n"]) for e in edge)
@@ -348,10 +357,7 @@ def _fit_all(cfg: Config, pts: np.ndarray, results: list[Result]):
                              f"{f' ({dropped} dropped for edge contact)' if dropped else ''}; first failure: "
                              f"{failed[0]['reason'] if failed else '?'}")
     domain = make_domain(cfg, float(samples[:, 5].max()))
-    sites = np.array([[p[1], p[2]] for p in pf.sites])
-    domain = dataclasses.replace(domain, edge=EdgeLimits(domain.scale(sites[:, 0], sites[:, 1]),
-                                                         np.array([p[3] for p in pf.sites]))
-                                 if pf.edge else EdgeLimits.none(2))
+    domain = dataclasses.replace(domain, edge=edge_limits(domain, pf))
     values = field_values(fits)
     u = domain.scale(np.array([p[1] for p in fits]), np.array([p[2] for p in fits]))
     t1 = time.perf_counter()

@@ -113,6 +113,15 @@ class EdgeLimits:
             out[cand] = fy[cand] > self.fy_clean[j]
         return out
 
+    def dropped_near(self, u: np.ndarray) -> np.ndarray:
+        """(n,) bool: the nearest site of scaled inputs u (n, d) was dropped (an adaptive design
+        adds no point there: it would have edge contact and be dropped too)."""
+        u = np.atleast_2d(u)
+        if self._tree is None or not np.any(self.fy_clean == -math.inf):
+            return np.zeros(len(u), bool)
+        _, j = self._tree.query(u)
+        return self.fy_clean[j] == -math.inf
+
     def to_arrays(self, prefix: str = "") -> dict[str, np.ndarray]:
         """Plain finite arrays: ``sites``, ``limited`` and ``dropped`` (0/1), and ``fy_clean``
         (0 where not finite)."""
