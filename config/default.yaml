@@ -36,7 +36,7 @@ contact:
                             # linear across it); centroid: pressure at the centroid (classic)
   edge_share: 0.01          # edge contact: a region whose outermost ring of cells carries more than this
   edge_ring_cells: 1        # ... share of its normal force (ring this many cells wide) has its patch cut
-                            # by its boundary: flagged in the EF answer, not fitted by a surrogate
+                            # by its boundary: flagged in the EF answer, not fitted by a surrogate (1: never)
   pose_limits:              # poses outside are refused
     x_mm: [-50.0, 50.0]
     y_mm: [-50.0, 100.0]

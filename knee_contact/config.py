@@ -204,8 +204,8 @@ class ContactConfig:
         _require(len(self.regions) >= 1, f"{path}.regions", {}, "at least one region")
         _require(0.001 <= self.angular_step_deg <= 1.0, f"{path}.angular_step_deg",
                  self.angular_step_deg, "a step in 0.001..1 degrees")
-        _require(0.0 <= self.edge_share < 1.0, f"{path}.edge_share", self.edge_share,
-                 "a share of the region's force in [0, 1)")
+        _require(0.0 <= self.edge_share <= 1.0, f"{path}.edge_share", self.edge_share,
+                 "a share of the region's force in [0, 1] (1: never flagged)")
         _require(self.edge_ring_cells >= 1, f"{path}.edge_ring_cells", self.edge_ring_cells,
                  "a ring of at least 1 cell")
         for name, reg in self.regions.items():

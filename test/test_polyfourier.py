@@ -93,11 +93,11 @@ def test_fast_paths_equal_the_fields_predict():
 
 
 # ----------------------------------------------------------------------- whole builds
-def _implant_cfg(implant: dict, **surrogate):
+def _implant_cfg(implant: dict, edge_share: float = 0.01, **surrogate):
     cells = [36, 24]
     return load_config(overrides={
         "geometry": {"implant": implant},
-        "contact": {"regions": {
+        "contact": {"edge_share": edge_share, "regions": {
             "medial": {"x_mm": [-26.0, 26.0], "z_mm": [-34.0, -8.0], "cells": cells},
             "lateral": {"x_mm": [-26.0, 26.0], "z_mm": [8.0, 34.0], "cells": cells}}},
         "surrogate": {"points": 90, "loads_n": [10.0, 1010.0, 2010.0, 3010.0], "holdout_poses": 40,
@@ -142,8 +142,10 @@ def test_multi_radius_j_curve_gets_blended_fields_at_its_transition(tmp_path):
 
 def test_single_radius_j_curve_keeps_its_accuracy(tmp_path):
     """The distal arc alone over the sampled flexion (transition beyond it): every field is
-    smooth, and the model as built is as accurate as the global form alone."""
-    cfg = _implant_cfg({"transition_flexion_deg": 110.0})
+    smooth, and the model as built is as accurate as the global form alone. (Its distal arc
+    rests on the regions' anterior end, x = 26 mm, at every design pose: edge contact at every
+    analysis, so the check is off here; the fields are what this test is about.)"""
+    cfg = _implant_cfg({"transition_flexion_deg": 110.0}, edge_share=1.0)
     rep = build_surrogate(cfg, tmp_path / "m", progress=False)
     auto, glob = _holdout_both_forms(cfg, tmp_path / "m", rep)
     assert auto < 0.02

@@ -568,8 +568,7 @@ def _condyle_values(q: np.ndarray, results: list[Result], zc: float,
     the design's edge contact: ``points`` (those with edge contact at some load; their other
     loads are fitted, or the point dropped below 3), ``analyses`` with it, ``fit_rows`` and
     ``fit_poses`` (the rows fitted and the pose, per fitted point), ``sites`` (inputs of every
-    analysed point) and their
-    ``fy_clean`` (largest F_y carried without edge contact, inf: no edge contact)."""
+    analysed point) and their ``fy_clean`` (:func:`~knee_contact.surrogate.model.clean_rows`)."""
     s_list, vals, failed, rows = [], {f: [] for f in FIELDS6}, [], 0
     edge: dict[str, Any] = {"points": [], "analyses": 0, "unfitted_analyses": 0, "fit_rows": [], "fit_poses": [],
                             "sites": [], "fy_clean": []}
