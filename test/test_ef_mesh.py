@@ -160,13 +160,13 @@ def test_open_shell_off_the_plane_matches_a_ray_cast(open_shell):
         p, _ = model.pressures6(q)
         d_model = p / k_over_h
         d_ray = _ray_cast_depth(femur, model, q)
-        # Measured at most 9 um (a facet edge between two table rows: dz |slope jump| / 8),
-        # against peak penetrations of 0.1-0.3 mm; before, up to 21 mm where no ray found contact.
+        # Measured 2.9-9.7 um (a facet edge between two table rows: dz |slope jump| / 8), against
+        # peak penetrations of 0.15-0.45 mm; before, up to 21 mm where no ray found contact.
         assert np.abs(d_model - d_ray).max() < 15e-6, (x, fl, z, ad, ro, np.abs(d_model - d_ray).max())
         ref = (k_over_h * d_ray * g.areas) @ g.normals
         w = model.wrench(q)
         assert w.force[1] == pytest.approx(load, rel=1e-6)
-        # Measured 0.02-0.22 %.
+        # Measured 0.015-0.23 %.
         assert np.linalg.norm(w.force - ref) < 0.01 * np.linalg.norm(ref), (x, fl, z, ad, ro, w.force, ref)
 
 
