@@ -430,7 +430,7 @@ class MeshInsert:
     crease, so flat faces stay flat (:func:`feature_corner_normals`).
     """
 
-    def __init__(self, mesh: trimesh.Trimesh, feature_angle: float = math.radians(30.0)):
+    def __init__(self, mesh: trimesh.Trimesh, feature_angle: float):
         self.mesh = mesh
         self.feature_angle = feature_angle
         self._corner_normals: np.ndarray | None = None

@@ -54,11 +54,12 @@ RADIUS, PLATE_TOP, DEPTH = 25 * MM, 5 * MM, 0.3 * MM
 
 
 @pytest.fixture(scope="module")
-def sphere_on_plate():
+def sphere_on_plate(default_config):
     """The icosphere, and an EF model per law of it on the box plate (one 30 x 30 mm region)."""
     sphere = trimesh.creation.icosphere(subdivisions=6, radius=RADIUS)
     femur = MeshFemur(sphere)  # one profile cast, reused by the second model
-    plate = MeshInsert(trimesh.creation.box(extents=[60 * MM, 10 * MM, 60 * MM]))
+    plate = MeshInsert(trimesh.creation.box(extents=[60 * MM, 10 * MM, 60 * MM]),
+                       default_config.geometry.insert_feature_angle)
     models = {}
     for law in ("linear", "nonlinear"):
         cc = ContactConfig(law=law, regions={"plate": RegionConfig(x_mm=(-15.0, 15.0), z_mm=(-15.0, 15.0),
@@ -126,7 +127,7 @@ def open_shell(tmp_path_factory, default_config):
         meshes.append(from_cad_frame(read))
     femur, insert = meshes
     contact = dataclasses.replace(default_config.contact, quadrature="centroid")
-    return femur, EFModel(MeshFemur(femur), MeshInsert(insert), contact)
+    return femur, EFModel(MeshFemur(femur), MeshInsert(insert, default_config.geometry.insert_feature_angle), contact)
 
 
 def _ray_cast_depth(femur: trimesh.Trimesh, model: EFModel, q, lift: float = 3 * MM) -> np.ndarray:
@@ -182,26 +183,28 @@ def test_open_shell_static_analyses_at_adduction_succeed(open_shell):
 # ----------------------------------------------------------------- insert normals
 def test_insert_normals_keep_creases_and_follow_smooth_surfaces(default_config):
     imp = default_config.geometry.implant
+    angle = default_config.geometry.insert_feature_angle
+    assert angle == pytest.approx(30 * DEG)
     rim = rim_insert_mesh(imp, flip_fraction=0.0)
     start, run = 20.0, 3.0 / math.tan(40 * DEG)  # the rim's defaults: it starts at 20 mm, rises at 40 deg
     z = np.full(5, 21.0 * MM)
     # On the rim's flat ramp (between its creases), the ramp's own normal: (-sin 40, cos 40, .)
     # up to the dish's slope across z, which the ramp follows.
     xs = np.linspace(start + 0.2, start + run - 0.2, 5) * MM
-    _, n = MeshInsert(rim).project(xs, z)
+    _, n = MeshInsert(rim, angle).project(xs, z)
     assert np.all(n[:, 0] < -0.6) and np.ptp(n, axis=0).max() < 0.02, n
     # On the dish beside the crease, the dish's analytic normal (the facets' own error,
     # about half a facet's angle, 0.5 deg): nothing of the ramp leaks in, as it does when
     # every edge is smoothed.
     xd = np.array([start - 0.7, start - 0.4, start - 0.1]) * MM
     _, exact = ParametricInsert(imp).project(xd, z[:3])
-    _, n = MeshInsert(rim).project(xd, z[:3])
+    _, n = MeshInsert(rim, angle).project(xd, z[:3])
     _, smeared = MeshInsert(rim, math.pi).project(xd, z[:3])
     assert np.abs(n - exact).max() < 0.01
     assert np.abs(smeared - exact).max() > 0.05
     # The winding does not matter.
-    flipped = feature_corner_normals(flip_some(rim, 0.5, 3), 30 * DEG)
-    same = feature_corner_normals(rim, 30 * DEG)
+    flipped = feature_corner_normals(flip_some(rim, 0.5, 3), angle)
+    same = feature_corner_normals(rim, angle)
     order = np.argsort(flip_some(rim, 0.5, 3).faces, axis=1)  # corners by vertex id, both meshes
     ref_order = np.argsort(rim.faces, axis=1)
     rows = np.arange(len(rim.faces))[:, None]
