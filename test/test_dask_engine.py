@@ -62,6 +62,7 @@ def _wait_records(out: Path, proc: subprocess.Popen, count: int, timeout: float 
     raise AssertionError(f"no {count} analyses journalled in {timeout} s")
 
 
+@pytest.mark.slow
 def test_build_killed_then_resumed_computes_every_analysis_once_and_refuses_another_config(cli, tmp_path):
     points = 60
     cfg = _config(tmp_path, "a.yaml", points=points, loads_n=LOADS, workers=1)
@@ -110,6 +111,7 @@ def _free_port() -> int:
         return s.getsockname()[1]
 
 
+@pytest.mark.slow
 def test_build_on_a_separately_started_scheduler_survives_a_killed_worker(cli, tmp_path):
     sched_file = tmp_path / "scheduler.json"
     procs = [_popen([_exe("dask"), "scheduler", "--host", "127.0.0.1", "--port", "0", "--no-dashboard",
@@ -159,6 +161,7 @@ def test_build_on_a_separately_started_scheduler_survives_a_killed_worker(cli, t
             _kill_group(p)
 
 
+@pytest.mark.slow
 def test_unreachable_scheduler_is_refused(cli, tmp_path):
     address = f"tcp://127.0.0.1:{_free_port()}"
     r = cli("build-surrogate", "--out", str(tmp_path / "m"), "--scheduler", address, "--json")
@@ -226,6 +229,7 @@ def test_python_api_in_process_and_local_cluster_give_the_same_model(tmp_path):
     assert all(np.array_equal(ka[k], kb[k]) for k in ka.files)
 
 
+@pytest.mark.slow
 def test_six_dof_adaptive_build_killed_then_resumed_chooses_the_same_design(cli, tmp_path):
     """SIGKILL halfway through a six-DOF adaptive build; the rerun computes only what is not in
     the journal, each analysis once, and makes the model an uninterrupted build makes."""

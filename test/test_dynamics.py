@@ -453,6 +453,7 @@ def test_compare_measures_a_known_offset(tmp_path, spring_run):
     assert saved["runs"][0]["rms"]["y_t"] == pytest.approx(run["rms"]["y_t"])
 
 
+@pytest.mark.slow
 def test_cli_simulate_and_compare(cli, tmp_path):
     gait = tmp_path / "g.csv"
     gait.write_text("percent,flexion_deg,axial_n,ap_n\n0,10,800,0\n25,30,1500,-50\n50,20,1000,40\n"
@@ -499,6 +500,7 @@ def test_cli_gait_close(cli, tmp_path):
     assert r.json()["config"]["dynamics"]["gait_close"] == "blend"
 
 
+@pytest.mark.slow
 def test_lab_gaits_run_with_the_documented_command_lines(cli, tmp_path, default_model, default_config):
     """The README's command lines: a lab CSV in lbf over seconds whose trial does not close; an
     OpenSim inverse-kinematics .mot with a JointReaction .sto; the pair's six components in six
@@ -577,6 +579,7 @@ def full_disk(tmp_path):
     subprocess.run(["umount", str(mnt)], check=False)
 
 
+@pytest.mark.slow
 def test_disk_full_stops_the_run_with_a_clear_error(cli, tmp_path, full_disk):
     (full_disk / "earlier.txt").write_text("an earlier result")
     gait = tmp_path / "g.csv"

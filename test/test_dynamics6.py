@@ -215,6 +215,7 @@ def test_cli_refuses_bad_six_dof_poses(cli, args, match):
     assert r.err.count("\n") == 1 and match in r.err
 
 
+@pytest.mark.slow
 def test_cli_simulate_six_dof_writes_a_six_joint_bag(cli, tmp_path, cycle6):
     r = cli("simulate", "--backend", "ef", "--dof", "6", "--out", str(tmp_path / "run6"), "--no-scene", "--json",
             timeout=300)

@@ -119,6 +119,7 @@ def _holdout_both_forms(cfg, out, rep):
     return h["auto"]["fy_rel_rms"], h["global"]["fy_rel_rms"]
 
 
+@pytest.mark.slow
 def test_multi_radius_j_curve_gets_blended_fields_at_its_transition(tmp_path):
     """A J-curve of 36 mm then 22 mm radius from 25 deg: the fields' curvature jumps where
     the contact crosses that point, at flexion 25 deg + asin(x_t / (R_dish - R_posterior))
@@ -140,6 +141,7 @@ def test_multi_radius_j_curve_gets_blended_fields_at_its_transition(tmp_path):
     assert auto < 0.02 and auto < 0.5 * glob
 
 
+@pytest.mark.slow
 def test_single_radius_j_curve_keeps_its_accuracy(tmp_path):
     """The distal arc alone over the sampled flexion (transition beyond it): every field is
     smooth, and the model as built is as accurate as the global form alone. (Its distal arc

@@ -13,6 +13,7 @@ import sys
 import termios
 from pathlib import Path
 
+import pytest
 import yaml
 
 EXE = str(Path(sys.executable).parent / "knee-contact")
@@ -48,6 +49,7 @@ def _run_on_tty(args: list[str], cwd: Path) -> tuple[int, str, str]:
     return proc.returncode, out, b"".join(chunks).decode(errors="replace")
 
 
+@pytest.mark.slow
 def test_simulate_ef_shows_a_bar_on_a_terminal_only(tmp_path):
     code, out, tty = _run_on_tty(["simulate", "--backend", "ef", "--out", str(tmp_path / "a")], tmp_path)
     assert code == 0, tty

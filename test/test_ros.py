@@ -255,6 +255,7 @@ def test_dynamics_node_exits_when_the_contact_node_is_killed(env, tmp_path, smal
     assert "Traceback" not in d.text()
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("mode", ["service", "model"])
 def test_dynamics_survives_a_contact_node_restart_with_the_same_trajectory(env, tmp_path, mode):
     """SIGKILL the contact node mid-run and start a new one. Over the service the pending
@@ -548,6 +549,7 @@ def test_recorder_sigkill_then_bag_recover_reads_every_flushed_message(ros, env,
     assert cli("bag-recover", str(tmp_path / "bag")).code == 2
 
 
+@pytest.mark.slow
 def test_two_demos_at_once_do_not_see_each_other(env, tmp_path, small):
     """Each demo holds its own ROS domain: both record exactly their own 1001 samples."""
     _, cfg_file, model = small
@@ -671,6 +673,7 @@ def test_model_from_the_topic_answers_bit_identically_to_the_service(ros, env, s
         assert p.stop() == 0
 
 
+@pytest.mark.slow
 def test_dynamics_node_refuses_a_bad_model_and_never_integrates(ros, env, small, tmp_path):
     """A model whose file does not match its hash, a truncated one, and a sound one made for
     another configuration: one log line each, a non-zero exit, no integration."""

@@ -207,6 +207,7 @@ def check_tf(path, traj) -> None:
     assert np.ptp([m.transforms[0].transform.rotation.y for m in got]) > 0  # the IE rotation moves
 
 
+@pytest.mark.slow
 def test_six_dof_run_over_ros_model_mode_is_recorded_and_matches_in_process(env, tmp_path, small6):
     from knee_contact.backends import insert_width, make_backend, run_gait
     from knee_contact.dynamics import simulate
@@ -228,6 +229,7 @@ def test_six_dof_run_over_ros_model_mode_is_recorded_and_matches_in_process(env,
     assert rec_path.is_dir()
 
 
+@pytest.mark.slow
 def test_six_dof_run_over_ros_service_mode_matches_in_process(env, tmp_path, small6):
     """One ComputeWrench request per evaluation: from the start state the ROS run recorded,
     the in-process cycle is the recorded one to round-off."""

@@ -114,6 +114,7 @@ def assert_same_run(rec, traj, tol_m: float) -> None:
     assert rec.info["model_hash"] == traj.info["model_hash"] != ""
 
 
+@pytest.mark.slow
 def test_six_dof_surrogate_run_model_mode_is_the_in_process_cycle(env, tmp_path, served):
     from knee_contact.backends import insert_width, make_backend, run_gait
     from knee_contact.config import load_config

@@ -144,6 +144,7 @@ def test_surrogate_bag_has_meshes_and_tf_but_no_pressure(bags):
     assert len(_read(d / "kriging", [TOPIC_TF])) == len(read_run(d / "kriging").t)
 
 
+@pytest.mark.slow
 def test_default_ef_bag_is_under_50_mb(tmp_path):
     _cli("simulate", "--backend", "ef", "--out", str(tmp_path / "ef"))
     size = sum(f.stat().st_size for f in (tmp_path / "ef").iterdir())

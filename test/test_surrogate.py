@@ -456,6 +456,7 @@ def test_missing_directory_and_files(small_model, tmp_path):
     assert zipfile.is_zipfile(out / "kriging.npz")
 
 
+@pytest.mark.slow
 def test_cli_build_and_surrogate_loads(cli, tmp_path):
     cfg = tmp_path / "small.yaml"
     import yaml

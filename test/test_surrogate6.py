@@ -244,6 +244,7 @@ def test_cli_builds_and_answers_in_six_dof(cli, small6, tmp_path):
     assert r.json()["reused"] is True
 
 
+@pytest.mark.slow
 def test_adaptive_design_spends_its_budget_once_and_resumes(tmp_path):
     budget = 2 * 3 * (30 + 2 * 8)  # both condyles, 3 loads: the initial 30 poses and two batches of 8
     cfg = load_config(overrides={"surrogate6": {
