@@ -176,17 +176,17 @@ class SurrogateBackend6:
         b = self.s.evaluate(q, jacobian=False)
         return b.total, b.regions, b.in_domain
 
-    def edge_contact6(self, q: np.ndarray, regions: dict[str, np.ndarray]) -> dict[str, np.ndarray] | None:
+    def edge_contact_per_region(self, q: np.ndarray, regions: dict[str, np.ndarray]) -> dict[str, np.ndarray] | None:
         """Per region (n,) bool at poses q (n, 6) with their wrenches ``regions`` {name: (n, 6)}: the
         region's F_y above what its design carried without edge contact near there; None for a
         model built before edge contact was recorded."""
         return self.s.edge_exceeded(q, {nm: w[:, 1] for nm, w in regions.items()})
 
     def edge_contact(self, x: np.ndarray, y: np.ndarray, zr: np.ndarray, fy: np.ndarray) -> np.ndarray | None:
-        """:meth:`edge_contact6` at planar poses, any region."""
+        """:meth:`edge_contact_per_region` at planar poses, any region."""
         q = np.zeros((np.size(x), 6))
         q[:, 0], q[:, 1], q[:, 3] = np.ravel(x), np.ravel(y), np.ravel(zr)
-        flags = self.edge_contact6(q, self.s.evaluate(q, jacobian=False).regions)
+        flags = self.edge_contact_per_region(q, self.s.evaluate(q, jacobian=False).regions)
         return None if flags is None else np.any(np.stack(list(flags.values())), axis=0)
 
     def static_y6(self, q: tuple[float, ...], load: float) -> float:
@@ -660,7 +660,7 @@ class GaitSimulation6(GaitSimulation):
             wr, regions, in_domain = batch(q)
             if not np.all(np.isfinite(wr)):
                 raise DynamicsError(f"backend {self.backend.name} gave a non-finite load on the output grid")
-            edge6 = getattr(self.backend, "edge_contact6", None)
+            edge6 = getattr(self.backend, "edge_contact_per_region", None)
             edge = edge6(q, regions) if edge6 is not None else None
             basis = EDGE_BASIS_SURROGATE if edge is not None else EDGE_BASIS_NONE
         elif detail is not None and hasattr(self.backend, "model"):
