@@ -141,6 +141,21 @@ def test_build_on_a_separately_started_scheduler_survives_a_killed_worker(cli, t
                        text=True)
         _wait_records(out, build, 10, timeout=180)
         victim = procs[1]
+        # The victim must have built its EF model and delivered results before it dies: a worker
+        # whose model build ran late could otherwise be killed before its first 17 ms task
+        # returned, while the other had journalled 10 (it failed so once on this machine).
+        def _models_built() -> int:  # on a worker (nested: pickled by value, not by this test's module)
+            from knee_contact.surrogate import engine
+
+            return engine._BUILT
+
+        with Client(address, timeout="30s") as client:
+            addr = next(a for a, pid in client.run(os.getpid).items() if pid == victim.pid)
+            t0 = time.monotonic()
+            while client.run(_models_built, workers=[addr])[addr] < 1 and time.monotonic() - t0 < 120:
+                time.sleep(0.05)
+        done = (out / JOURNAL).read_bytes().count(b"\n")
+        _wait_records(out, build, done + 20, timeout=180)
         os.kill(victim.pid, signal.SIGKILL)  # a worker lost mid-task: its tasks go to the other
         victim.wait(timeout=30)
         assert build.poll() is None
