@@ -563,8 +563,8 @@ def place_implant(femur: trimesh.Trimesh, insert: trimesh.Trimesh, cells: tuple[
 def _femur_superior(mesh: trimesh.Trimesh, ml: np.ndarray) -> np.ndarray:
     """A rough superior direction, perpendicular to ``ml``: from the component's sagittal outline's
     vertices towards the centroid of their convex hull, which the J-curve leaves open superiorly."""
-    rot = _frame_rows(np.eye(3)[int(np.argmin(np.abs(ml)))], ml)
-    rot = _frame_rows(_unit(rot[1] - (rot[1] @ ml) * ml), ml)
+    axis = np.eye(3)[int(np.argmin(np.abs(ml)))]  # any direction far from ml, made perpendicular to it
+    rot = _frame_rows(_unit(axis - (axis @ ml) * ml), ml)
     p = (mesh.vertices @ rot.T)[:, :2]
     h = p[spatial.ConvexHull(p).vertices]  # counter-clockwise
     q = np.roll(h, -1, axis=0)
