@@ -1,13 +1,206 @@
-"""Building a contact backend and the gait of a run from the configuration."""
+"""Contact backends -- the one protocol every contact model answers -- and building a backend and
+the gait of a run from the configuration.
+
+Every backend answers ``wrench(q, jacobian=False, detail=True)`` at a six-coordinate pose q
+(:data:`knee_contact.pose.POSE6`) with one :class:`~knee_contact.wrench.Wrench`, ``wrenches(q)``
+at many poses (n, 6) with a :class:`~knee_contact.wrench.WrenchBatch`, and ``static_y(q, load)``
+(the y_t carrying an axial load at q's other coordinates, a start for equilibria). The
+backends: the EF model (:class:`EFBackend`), a fitted surrogate, planar or six-DOF
+(:class:`SurrogateBackend`), and the contact service's client (dynamics_node's
+``ServiceBackend``). ``dof`` says which poses a backend answers: 6 any pose, 3 the plane only
+(z_t, adduction and rotation 0), refusing any other with one line. The dynamics
+(:mod:`knee_contact.dynamics`) take any of them.
+"""
 
 from __future__ import annotations
 
+import math
 from pathlib import Path
+from typing import Protocol
+
+import numpy as np
 
 from .config import Config
-from .dynamics import EFBackend, ForceBackend, SurrogateBackend, SurrogateBackend6
-from .errors import KneeContactError
+from .errors import ContactError, KneeContactError
 from .gait import Gait, default_displacement_gait, default_gait, load_gait
+from .pose import POSE6, check_pose
+from .wrench import RegionWrench, Wrench, WrenchBatch
+
+# How a backend knows edge contact (the run info's edge_contact_basis).
+EDGE_BASIS_EF = "ef: a region's boundary ring carries more than contact.edge_share of its force at the output pose"
+EDGE_BASIS_SURROGATE = "surrogate: the answer is above what its design carried without edge contact near the pose"
+EDGE_BASIS_NONE = ("not known: the surrogate model was built before edge contact was recorded, or the backend "
+                   "reports none")
+
+
+class ContactBackend(Protocol):
+    """What the dynamics, the service and the model bundle need of a contact model."""
+
+    name: str  # "ef", "kriging", "polyfourier", ...
+    dof: int  # 6: any pose; 3: the plane only (z_t, adduction, rotation 0)
+    model_hash: str  # a surrogate's file hash; "" for the EF
+    model_binding: str  # the configuration hash a surrogate was built for; "" for the EF
+    region_names: tuple[str, ...]  # the regions of its answers' ``regions`` (empty: none)
+    edge_basis: str  # how its answers know edge contact (EDGE_BASIS_*)
+
+    def wrench(self, q: tuple[float, ...], jacobian: bool = False, detail: bool = True) -> Wrench:
+        """The answer at pose q (6 floats, SI): the total always, the Jacobian with ``jacobian``
+        (the total the same bits either way), regions and in_domain with ``detail``."""
+        ...
+
+    def wrenches(self, q: np.ndarray) -> WrenchBatch:
+        """Totals, per-region wrenches, in_domain and edge contact at poses q (n, 6)."""
+        ...
+
+    def static_y(self, q: tuple[float, ...], load: float) -> float:
+        """The y_t (m) at which F_y equals ``load`` (N) at q's other coordinates."""
+        ...
+
+
+def refuse_pose(q, limits) -> None:
+    """Raise ContactError for the first coordinate of pose q outside ``limits`` (pose_limits.si6())."""
+    check_pose(q, limits)
+    raise ContactError(f"pose {tuple(q)} is outside contact.pose_limits")
+
+
+def refuse_off_plane(name: str, q) -> None:
+    """A planar backend's one line for a pose off the plane."""
+    off = ", ".join(f"{POSE6[i]} = {q[i]!r}" for i in (2, 4, 5) if q[i] != 0.0)
+    raise ContactError(f"backend '{name}' is planar: it answers poses with z_t, adduction and rotation 0, "
+                       f"not {off} (a six-DOF backend: the EF, or a model of build-surrogate --dof 6)")
+
+
+def _batch_of(answers: list[Wrench], names: tuple[str, ...]) -> WrenchBatch:
+    n = len(answers)
+    total = np.array([w.total for w in answers]).reshape(n, 6)
+    regions = {nm: np.array([w.regions[nm].total for w in answers]).reshape(n, 6) for nm in names}
+    edge = {nm: np.array([w.regions[nm].edge_contact for w in answers], bool) for nm in names}
+    return WrenchBatch(total, regions, np.array([bool(w.in_domain) for w in answers], bool), edge)
+
+
+class EFBackend:
+    """The EF model (:class:`~knee_contact.ef.EFModel`) as a backend: any pose, analytic Jacobian."""
+
+    name = "ef"
+    dof = 6
+    model_hash = ""
+    model_binding = ""
+    edge_basis = EDGE_BASIS_EF
+
+    def __init__(self, model):
+        self.model = model
+        self.region_names = tuple(model.grid.names)
+
+    def wrench(self, q: tuple[float, ...], jacobian: bool = False, detail: bool = True) -> Wrench:
+        return self.model.wrench(q, jacobian, detail)
+
+    def wrenches(self, q: np.ndarray) -> WrenchBatch:
+        return _batch_of([self.model.wrench(tuple(map(float, p)), False, True) for p in np.atleast_2d(q)],
+                         self.region_names)
+
+    def static_y(self, q: tuple[float, ...], load: float) -> float:
+        from .static import static_analysis
+
+        return static_analysis(self.model.at(q[2], q[4], q[5]), q[0], q[3], [load])[0].y
+
+
+# A planar answer knows the plane's block of the Jacobian only.
+_PLANE_JACOBIAN = np.full((6, 6), math.nan)
+_OFF_PLANE = (math.nan, math.nan, math.nan)
+
+
+class SurrogateBackend:
+    """A fitted surrogate as a backend: planar (:class:`~knee_contact.surrogate.SurrogateContact`,
+    ``dof`` 3: one Hertz law for the joint, no regions; F_z, M_x, M_y NaN) or six-DOF
+    (:class:`~knee_contact.surrogate.six.Surrogate6`, per condyle). With ``pose_limits``
+    (contact.pose_limits.si6()) a pose outside them is refused, as the EF model refuses it."""
+
+    def __init__(self, surrogate, pose_limits=None):
+        self.s = surrogate
+        self.name = surrogate.family
+        self.dof = int(getattr(surrogate, "dof", 3))
+        self.model_hash = surrogate.model_hash
+        self.model_binding = surrogate.binding_hash
+        self._limits = pose_limits
+        self._box = [tuple(lim[1]) for lim in pose_limits] if pose_limits is not None else None
+        if self.dof == 6:
+            self.region_names = tuple(surrogate.names)
+            self.edge_basis = EDGE_BASIS_SURROGATE if surrogate.domain.edge is not None else EDGE_BASIS_NONE
+            self._w6 = surrogate.wrench6
+        else:
+            self.region_names = ()
+            self.edge_basis = EDGE_BASIS_SURROGATE if surrogate.domain.edge is not None else EDGE_BASIS_NONE
+            self._force = surrogate.force
+            self.wrench = self._wrench_plane  # type: ignore[method-assign]
+
+    def _check(self, q) -> None:
+        # Twelve float comparisons (well under a microsecond against the surrogate's ~10 us): NaN fails them too.
+        if self._box is not None:
+            for v, (lo, hi) in zip(q, self._box, strict=True):
+                if not lo <= v <= hi:
+                    refuse_pose(q, self._limits)
+
+    def wrench(self, q: tuple[float, ...], jacobian: bool = False, detail: bool = True) -> Wrench:
+        self._check(q)
+        w, j = self._w6(q, jacobian)
+        if not detail:
+            return Wrench(w, j)
+        rw, rj = self.s.wrench6_regions(q)
+        qa = np.array(q, float)[None, :]
+        fy = {nm: rw[k:k + 1, 1] for k, nm in enumerate(self.region_names)}
+        edge = self.s.edge_exceeded(qa, fy)
+        nan3 = np.full(3, math.nan)
+        regions = {nm: RegionWrench(rw[k, :3].copy(), rw[k, 3:].copy(), nan3.copy(), math.nan, math.nan,
+                                    rj[k] if jacobian else None, math.nan,
+                                    bool(edge[nm][0]) if edge is not None else False)
+                   for k, nm in enumerate(self.region_names)}
+        dom = self.s.domain
+        inside = bool(dom.contains(qa)[0]) and all(rw[k, 1] <= dom.fy_limit(nm)
+                                                    for k, nm in enumerate(self.region_names))
+        inside = inside and not (edge is not None and any(bool(f[0]) for f in edge.values()))
+        return Wrench(w, j, regions, inside)
+
+    def _wrench_plane(self, q: tuple[float, ...], jacobian: bool = False, detail: bool = True) -> Wrench:
+        x, y, z, zr, a, r = q
+        if z != 0.0 or a != 0.0 or r != 0.0:
+            refuse_off_plane(self.name, q)
+        self._check(q)
+        c = self._force(x, y, zr)
+        total = np.array([c[0], c[1], *_OFF_PLANE, c[2]])
+        jac = None
+        if jacobian:
+            jac = _PLANE_JACOBIAN.copy()
+            jac[0, 0], jac[0, 1], jac[1, 0], jac[1, 1] = c[3], c[4], c[5], c[6]
+        if not detail:
+            return Wrench(total, jac)
+        return Wrench(total, jac, {}, bool(self.s.domain.in_domain(np.array([x]), np.array([zr]),
+                                                                       np.array([c[1]]))[0]))
+
+    def wrenches(self, q: np.ndarray) -> WrenchBatch:
+        q = np.atleast_2d(np.asarray(q, float))
+        if self.dof == 6:
+            b = self.s.evaluate(q, jacobian=False)
+            edge = self.s.edge_exceeded(q, {nm: w[:, 1] for nm, w in b.regions.items()})
+            return WrenchBatch(b.total, b.regions, b.in_domain, edge)
+        off = np.flatnonzero(np.any(q[:, [2, 4, 5]] != 0.0, axis=1))
+        if off.size:
+            refuse_off_plane(self.name, q[off[0]])
+        x, y, zr = q[:, 0], q[:, 1], q[:, 3]
+        b = self.s.evaluate(x, y, zr)
+        total = np.full((len(q), 6), math.nan)
+        total[:, 0], total[:, 1], total[:, 5] = b.fx, b.fy, b.mz
+        dom = self.s.domain
+        # A model built before edge contact was recorded does not know it (None).
+        edge = dom.edge_exceeded(x, zr, b.fy) if dom.edge is not None else None
+        return WrenchBatch(total, {}, dom.in_domain(x, zr, b.fy), edge)
+
+    def static_y(self, q: tuple[float, ...], load: float) -> float:
+        if self.dof == 6:
+            return self.s.static_y6(q, load)
+        # The inverse of F_y = k (y_max - y)^n.
+        f = self.s.field_values(np.array([q[0]]), np.array([q[3]]))
+        return float(f["y_max"][0] - (load / f["k"][0]) ** (1.0 / f["n"][0]))
+
 
 BACKENDS = ("ef", "kriging", "polyfourier")
 
@@ -39,17 +232,12 @@ def load_contact(cfg: Config, name: str, model_dir: str | Path | None = None):
     raise KneeContactError(f"unknown backend '{name}': expected one of {', '.join(BACKENDS)}")
 
 
-def make_backend(cfg: Config, name: str, model_dir: str | Path | None = None) -> ForceBackend:
-    """The dynamics backend of :func:`load_contact`'s model, refusing poses outside ``cfg``'s
-    pose limits."""
-    from .surrogate.six import Surrogate6
-
+def make_backend(cfg: Config, name: str, model_dir: str | Path | None = None) -> ContactBackend:
+    """The backend of :func:`load_contact`'s model, refusing poses outside ``cfg``'s pose limits."""
     model = load_contact(cfg, name, model_dir)
     if name == "ef":
         return EFBackend(model)
-    if isinstance(model, Surrogate6):
-        return SurrogateBackend6(model, cfg.contact.pose_limits.si6())
-    return SurrogateBackend(model, cfg.contact.pose_limits.si())
+    return SurrogateBackend(model, cfg.contact.pose_limits.si6())
 
 
 def run_gait(cfg: Config, gait_file: str | Path | None = None, loads_file: str | Path | None = None) -> Gait:

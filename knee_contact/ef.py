@@ -36,6 +36,7 @@ from .config import ContactConfig
 from .errors import ContactError, GeometryError
 from .geometry import FemoralSurface, InsertSurface
 from .pose import check_pose, joint_axes, rotation_matrix
+from .wrench import RegionWrench, Wrench
 
 MM = 1e-3
 
@@ -148,73 +149,6 @@ def edge_ring(contact: ContactConfig) -> np.ndarray:
         i, j = np.meshgrid(np.arange(nx), np.arange(nz), indexing="ij")
         out.append(((i < w) | (i >= nx - w) | (j < w) | (j >= nz - w)).ravel())
     return np.concatenate(out)
-
-
-@dataclass(frozen=True)
-class RegionWrench:
-    """One region's share of the loads on the femoral component, SI units, insert frame.
-
-    ``moment`` is about the femoral origin; ``center_of_pressure`` is the load-weighted
-    mean of the element centroids in contact (NaN without contact); ``jacobian`` (6, 6)
-    is d(force, moment) / d(pose) when it was asked for. ``edge_share``: the share of the
-    region's normal force (sum of p A) carried by its outermost ``contact.edge_ring_cells``
-    of cells; ``edge_contact``: that share above ``contact.edge_share``, i.e. the patch runs
-    into the region's boundary and what lies beyond it is not counted.
-    """
-
-    force: np.ndarray
-    moment: np.ndarray
-    center_of_pressure: np.ndarray
-    contact_area: float
-    peak_pressure: float
-    jacobian: np.ndarray | None = None
-    edge_share: float = 0.0
-    edge_contact: bool = False
-
-    def to_dict(self) -> dict[str, object]:
-        d: dict[str, object] = {
-            "force": self.force.tolist(), "moment": self.moment.tolist(),
-            "center_of_pressure": self.center_of_pressure.tolist(),
-            "contact_area": self.contact_area, "peak_pressure": self.peak_pressure,
-            "edge_share": self.edge_share, "edge_contact": self.edge_contact}
-        if self.jacobian is not None:
-            d["jacobian"] = self.jacobian.tolist()
-        return d
-
-
-@dataclass(frozen=True)
-class Wrench:
-    """Loads that the insert applies to the femoral component at a 6-coordinate pose.
-
-    ``force`` (3,) N and ``moment`` (3,) N*m about the femoral origin, both in the insert
-    frame. ``jacobian`` (6, 6): rows fx, fy, fz, mx, my, mz; columns the pose coordinates
-    x_t, y_t, z_t (per m), flexion, adduction, rotation (per rad). ``regions`` per region.
-    """
-
-    force: np.ndarray
-    moment: np.ndarray
-    contact_area: float
-    peak_pressure: float
-    max_penetration: float
-    elements_in_contact: int
-    regions: dict[str, RegionWrench] = field(default_factory=dict)
-    jacobian: np.ndarray | None = None
-
-    @property
-    def edge_contact(self) -> bool:
-        """Any region's patch cut by its boundary (known with ``detail`` only: no regions, False)."""
-        return any(r.edge_contact for r in self.regions.values())
-
-    def to_dict(self) -> dict[str, object]:
-        d: dict[str, object] = {
-            "force": self.force.tolist(), "moment": self.moment.tolist(),
-            "contact_area": self.contact_area, "peak_pressure": self.peak_pressure,
-            "max_penetration": self.max_penetration, "elements_in_contact": self.elements_in_contact,
-            "edge_contact": self.edge_contact,
-            "regions": {k: v.to_dict() for k, v in self.regions.items()}}
-        if self.jacobian is not None:
-            d["jacobian"] = self.jacobian.tolist()
-        return d
 
 
 class _Restricted:
@@ -602,8 +536,8 @@ class EFModel:
             jac_total[3:, :3] -= _cross_matrix_of_unit_columns(totals[:3])
             gd = ga
         if not detail:
-            return Wrench(totals[:3], totals[3:], float((area * frac).sum()), float(p.max()), dmax,
-                          int(idx.size), {}, jac_total)
+            return Wrench(totals, jac_total, {}, True, float((area * frac).sum()), float(p.max()), dmax,
+                          int(idx.size))
         reg = self.grid.region[idx]
         cents = self.grid.centroids[idx]
         a_eff = area * frac
@@ -621,8 +555,7 @@ class EFModel:
             pk = float(p[sel].max()) if sel.size else 0.0
             out_regions[name] = RegionWrench(fr[:3], fr[3:], cop, float(a_eff[sel].sum()), pk, jr,
                                              float(share[i]), bool(share[i] > self.edge_share))
-        return Wrench(totals[:3], totals[3:], float(a_eff.sum()), float(p.max()), dmax, int(idx.size),
-                      out_regions, jac_total)
+        return Wrench(totals, jac_total, out_regions, True, float(a_eff.sum()), float(p.max()), dmax, int(idx.size))
 
     def _edge_shares(self, idx: np.ndarray, reg: np.ndarray, f: np.ndarray) -> np.ndarray:
         """Per region (r,): the share of its normal force (the element loads f = p A, N, of the
@@ -775,7 +708,7 @@ class EFModel:
         jr = np.zeros((6, 6)) if jacobian else None
         regions = {n: RegionWrench(z3.copy(), z3.copy(), np.full(3, math.nan), 0.0, 0.0,
                                    None if jr is None else jr.copy()) for n in self.grid.names}
-        return Wrench(z3.copy(), z3.copy(), 0.0, 0.0, 0.0, 0, regions, jr)
+        return Wrench(np.zeros(6), jr, regions, True, 0.0, 0.0, 0.0, 0)
 
 
 def ef_model_from_config(cfg) -> EFModel:

@@ -139,9 +139,8 @@ def build_backend(b: ModelBundle, cfg: Config, workdir: str | Path | None = None
     (:data:`~knee_contact.config.VALIDITY_SECTIONS`).
 
     The model is built from the bundle's bytes alone (files written to ``workdir``, a
-    temporary directory by default), never from the client's files. Returns a dynamics
-    backend (:class:`~knee_contact.dynamics.EFBackend`, ``SurrogateBackend``, or
-    ``SurrogateBackend6`` for a six-DOF model).
+    temporary directory by default), never from the client's files. Returns its contact
+    backend (:class:`~knee_contact.backends.EFBackend` or ``SurrogateBackend``).
     """
     from .backends import make_backend
 

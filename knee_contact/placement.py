@@ -657,8 +657,8 @@ def with_ranges(cfg: Any, ranges: dict[str, dict[str, list[float]]]) -> Any:
 def pilot_ranges(cfg: Any, notes: list[str]) -> dict[str, dict[str, list[float]]]:
     """Design ranges from pilot EF cycles of ``cfg``'s gait, planar and six-DOF: what each run gives
     (a six-DOF run's x_t range serves both sections); a cycle that fails is said in ``notes``."""
-    from .backends import insert_width, run_gait
-    from .dynamics import EFBackend, GaitSimulation, GaitSimulation6
+    from .backends import EFBackend, insert_width, run_gait
+    from .dynamics import FREE, PLANE, GaitSimulation
     from .ef import ef_model_from_config
     from .errors import KneeContactError
 
@@ -670,8 +670,8 @@ def pilot_ranges(cfg: Any, notes: list[str]) -> dict[str, dict[str, list[float]]
         notes.append(f"pilot cycle: the EF model of the imported implant cannot be built ({e}); design ranges "
                      f"left at their defaults")
         return out
-    for sim, what in ((lambda: GaitSimulation(backend, gait, cfg.dynamics), "planar"),
-                      (lambda: GaitSimulation6(backend, gait, cfg.dynamics, insert_width(cfg)), "six-DOF")):
+    for sim, what in ((lambda: GaitSimulation(backend, gait, cfg.dynamics, free=PLANE), "planar"),
+                      (lambda: GaitSimulation(backend, gait, cfg.dynamics, insert_width(cfg), FREE), "six-DOF")):
         try:
             traj = sim().run()
         except KneeContactError as e:

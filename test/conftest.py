@@ -25,21 +25,37 @@ SMALL_SCENE = {
                   "workers": 1, "kriging": {"starts": 1}},
 }
 class SpringBackend:  # test_dynamics.py, test_displacement.py
-    """Analytic contact: a linear spring F_y = k (y0 - y), F_x = -kx x (always in contact)."""
+    """Analytic planar contact: a linear spring F_y = k (y0 - y), F_x = -kx x (always in contact),
+    through the backend protocol (knee_contact.backends.ContactBackend)."""
 
     name = "spring"
+    dof = 3
+    model_hash = model_binding = ""
+    region_names = ()
+    edge_basis = "not known"
 
     def __init__(self, k: float, y0: float, kx: float = 0.0):
         self.k, self.y0, self.kx = k, y0, kx
 
-    def force(self, x, y, zr):
-        return (-self.kx * x, self.k * (self.y0 - y), 0.0, -self.kx, 0.0, 0.0, -self.k)
+    def wrench(self, q, jacobian=False, detail=True):
+        from knee_contact.wrench import Wrench
 
-    def static_y(self, x, zr, load):
+        x, y = q[0], q[1]
+        jac = None
+        if jacobian:
+            jac = np.zeros((6, 6))
+            jac[0, 0], jac[1, 1] = -self.kx, -self.k
+        return Wrench(np.array([-self.kx * x, self.k * (self.y0 - y), 0.0, 0.0, 0.0, 0.0]), jac, {},
+                      True if detail else None)
+
+    def wrenches(self, q):
+        from knee_contact.wrench import WrenchBatch
+
+        q = np.atleast_2d(q)
+        return WrenchBatch(np.array([self.wrench(tuple(p)).total for p in q]), {}, np.ones(len(q), bool))
+
+    def static_y(self, q, load):
         return self.y0 - load / self.k
-
-    def in_domain(self, x, zr, fy):
-        return np.ones(np.shape(x), bool)
 
 
 FUZZ_COUNTS: dict[str, int] = {}
@@ -62,7 +78,7 @@ def default_model(default_config) -> EFModel:
 
 @pytest.fixture(scope="session")
 def ef_backend(default_model):
-    from knee_contact.dynamics import EFBackend
+    from knee_contact.backends import EFBackend
 
     return EFBackend(default_model)
 
@@ -73,10 +89,10 @@ def cycle6(ef_backend, default_config):
     import dataclasses
 
     from knee_contact.backends import insert_width, run_gait
-    from knee_contact.dynamics import GaitSimulation6
+    from knee_contact.dynamics import GaitSimulation
 
     cfg = dataclasses.replace(default_config, dynamics=dataclasses.replace(default_config.dynamics, dof=6))
-    return GaitSimulation6(ef_backend, run_gait(cfg), cfg.dynamics, insert_width(cfg)).run()
+    return GaitSimulation(ef_backend, run_gait(cfg), cfg.dynamics, insert_width(cfg)).run()
 
 
 class CliResult:
@@ -182,3 +198,20 @@ def surrogate6_poses(sur, n: int, seed: int, loads=(200.0, 2500.0)):
     for i in range(n):
         q[i, 1] = sur.static_y6(tuple(q[i]), float(rng.uniform(*loads)))
     return q
+
+
+def plane_answer(backend, x: float, y: float, zr: float) -> tuple[float, ...]:
+    """(F_x, F_y, M_z, dF_x/dx_t, dF_x/dy_t, dF_y/dx_t, dF_y/dy_t) of a backend's answer at the
+    planar pose (x_t, y_t, z_r): what one ComputeLoads pose carries."""
+    w = backend.wrench((x, y, 0.0, zr, 0.0, 0.0), jacobian=True, detail=False)
+    t, j = w.total, w.jacobian
+    return (t[0], t[1], t[5], j[0, 0], j[0, 1], j[1, 0], j[1, 1])
+
+
+def plane_batch(backend, x, y, zr):
+    """(n, 3) F_x, F_y, M_z of a backend's ``wrenches`` at planar poses (x_t, y_t, z_r) (n,) each."""
+    import numpy as np
+
+    q = np.zeros((len(x), 6))
+    q[:, 0], q[:, 1], q[:, 3] = x, y, zr
+    return backend.wrenches(q).total[:, [0, 1, 5]]

@@ -20,7 +20,7 @@ from scipy.interpolate import CubicSpline
 from knee_contact.backends import insert_width, make_backend, run_gait
 from knee_contact.bag import read_run, write_trajectory
 from knee_contact.config import load_config
-from knee_contact.dynamics import DynamicsError, GaitSimulation, GaitSimulation6
+from knee_contact.dynamics import DynamicsError, GaitSimulation
 from knee_contact.errors import ConfigError
 from knee_contact.gait import Gait, GaitError, default_gait, load_gait
 from knee_contact.opensim_io import export_opensim
@@ -31,7 +31,7 @@ def rel_rms(a: np.ndarray, ref: np.ndarray) -> float:
     return float(np.sqrt(np.mean((np.asarray(a) - ref) ** 2)) / np.max(np.abs(ref)))
 
 
-def periodic(sim: GaitSimulation6, first) -> object:
+def periodic(sim: GaitSimulation, first) -> object:
     """The cycle of ``sim`` started from the end state of ``first`` (a cycle of the same gait):
     the second cycle, which ends where it starts to ~1e-9 m (a cycle from rest does not: its
     start transient and the blend that closes its export were 1.1 % of the AP load, measured)."""
@@ -155,7 +155,7 @@ def test_the_cycles_refuse_a_gait_of_the_other_control(tmp_path, ef_backend, def
     g = load_gait(planar_only, control="displacement")
     disp = dataclasses.replace(default_config.dynamics, control="displacement")
     with pytest.raises(DynamicsError, match=r"needs the gait's IE rotation, but gait '.*' has none") as e:
-        GaitSimulation6(ef_backend, g, dataclasses.replace(disp, dof=6), 0.08)
+        GaitSimulation(ef_backend, g, dataclasses.replace(disp, dof=6), 0.08)
     assert "\n" not in str(e.value)
     with pytest.raises(DynamicsError, match=r"prescribes x_t \(displacement control\): run it with --control"):
         GaitSimulation(ef_backend, g, default_config.dynamics)
@@ -193,10 +193,10 @@ def ef_round_trip(cycle6, ef_backend, default_config, tmp_path_factory):
     dyn = dataclasses.replace(default_config.dynamics, dof=6)
     cfg = dataclasses.replace(default_config, dynamics=dyn)
     width = insert_width(cfg)
-    force = periodic(GaitSimulation6(ef_backend, run_gait(cfg), dyn, width), cycle6)
+    force = periodic(GaitSimulation(ef_backend, run_gait(cfg), dyn, width), cycle6)
     tmp = tmp_path_factory.mktemp("ef_round_trip")
     g, bag = exported_as_displacement(force, tmp)
-    disp = GaitSimulation6(ef_backend, g, dataclasses.replace(dyn, control="displacement"), width).run()
+    disp = GaitSimulation(ef_backend, g, dataclasses.replace(dyn, control="displacement"), width).run()
     return force, bag, g, disp, dyn, tmp
 
 
@@ -235,12 +235,12 @@ def test_kriging_export_read_back_in_displacement_control_gives_back_the_loads(s
     cfg0, _, model = surrogate6_model
     cfg = dataclasses.replace(cfg0, dynamics=dataclasses.replace(cfg0.dynamics, dof=6))
     be, width = make_backend(cfg, "kriging", model), insert_width(cfg)
-    first = GaitSimulation6(be, run_gait(cfg), cfg.dynamics, width).run()
-    force = periodic(GaitSimulation6(be, run_gait(cfg), cfg.dynamics, width), first)
+    first = GaitSimulation(be, run_gait(cfg), cfg.dynamics, width).run()
+    force = periodic(GaitSimulation(be, run_gait(cfg), cfg.dynamics, width), first)
     assert force.info["in_domain"]
     g, bag = exported_as_displacement(force, tmp_path)
     assert np.max(np.abs(g.z_r(bag.t) - bag.z_r)) <= 1e-9
-    disp = GaitSimulation6(be, g, dataclasses.replace(cfg.dynamics, control="displacement"), width).run()
+    disp = GaitSimulation(be, g, dataclasses.replace(cfg.dynamics, control="displacement"), width).run()
     check_round_trip(force, disp, cfg.dynamics, 0.01)
 
 

@@ -10,10 +10,11 @@ import numpy as np
 import pytest
 from conftest import SpringBackend
 
+from knee_contact.backends import EFBackend
 from knee_contact.bag import TOPIC_APPLIED, TOPIC_CONTACT, TOPIC_INFO, TOPIC_JOINTS, read_run, write_trajectory
 from knee_contact.compare import compare
 from knee_contact.config import load_config
-from knee_contact.dynamics import EFBackend, GaitSimulation, simulate
+from knee_contact.dynamics import GaitSimulation, simulate
 from knee_contact.gait import GaitError, default_gait, load_gait
 from knee_contact.static import static_analysis
 
@@ -280,14 +281,16 @@ class _BrokenBelow(SpringBackend):
         super().__init__(k, y0)
         self.how = how
 
-    def force(self, x, y, zr):
-        if y < self.y0 - 2e-5:
+    def wrench(self, q, jacobian=False, detail=True):
+        if q[1] < self.y0 - 2e-5:
             if self.how == "nan":
-                return (math.nan,) * 7
+                from knee_contact.wrench import Wrench
+
+                return Wrench(np.full(6, math.nan), np.full((6, 6), math.nan) if jacobian else None)
             from knee_contact.errors import ContactError
 
-            raise ContactError(f"pose y_t = {y:.6g} m refused")
-        return super().force(x, y, zr)
+            raise ContactError(f"pose y_t = {q[1]:.6g} m refused")
+        return super().wrench(q, jacobian, detail)
 
 
 @pytest.mark.parametrize("method", ["LSODA", "BDF"])
@@ -491,7 +494,7 @@ def test_lab_gaits_run_with_the_documented_command_lines(cli, tmp_path, default_
     EF runs short."""
     from knee_contact.backends import insert_width
     from knee_contact.compare import medial_share
-    from knee_contact.dynamics import GaitSimulation6
+    from knee_contact.dynamics import GaitSimulation
 
     s = np.linspace(0, 1, 21)
     flex, axial, ap, ie = _wave(s)
@@ -526,7 +529,7 @@ def test_lab_gaits_run_with_the_documented_command_lines(cli, tmp_path, default_
     assert (rec.applied_fx[125], rec.applied_fy[125]) == pytest.approx((ap[10], -axial[10]), abs=1e-9)
     six = {"flexion": "knee_angle_r", **{c: jr + c for c in ("fx", "fy", "fz", "mx", "my", "mz")}}
     dyn6 = dataclasses.replace(default_config.dynamics, dof=6)
-    tr = GaitSimulation6(EFBackend(default_model), load_gait(ik, columns=six, loads=sto), dyn6,
+    tr = GaitSimulation(EFBackend(default_model), load_gait(ik, columns=six, loads=sto), dyn6,
                          insert_width(default_config)).run()
     # The split follows the given adduction moment: 0.5 + 5.6 / 42 to the medial condyle (lever rule).
     assert medial_share(tr) == pytest.approx(0.5 + 5.6 / 42, abs=0.01)

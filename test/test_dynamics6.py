@@ -18,7 +18,7 @@ from knee_contact.backends import insert_width, run_gait
 from knee_contact.bag import read_run
 from knee_contact.compare import medial_share
 from knee_contact.config import load_config
-from knee_contact.dynamics import GaitSimulation, GaitSimulation6, applied_about_origin
+from knee_contact.dynamics import GaitSimulation, applied_about_origin
 from knee_contact.gait import default_gait, load_gait
 from knee_contact.pose import joint_axes
 
@@ -32,18 +32,27 @@ def test_planar_cycle_is_unchanged(ef_backend, default_config):
     assert np.max(np.abs(tr.y - ref["y"])) <= 1e-9
 
 
-def test_six_dof_equations_restricted_to_the_plane_reproduce_the_planar_cycle(ef_backend, default_config):
-    """The same equations, the same EF: only x_t and y_t free gives the planar trajectory.
+def test_the_planar_cycle_is_the_six_dof_equations_restricted_to_the_plane(ef_backend, default_config):
+    """One simulator: the planar run's right-hand side and Jacobian (plain floats, for speed) are
+    the general six-DOF generalized forces with x_t and y_t free, to the bit, at any state; its
+    Trajectory is the planar projection.
 
-    (An LSODA run moves by ~5e-8 m when its loads change by one ulp, so this holds only
-    because the restricted six-DOF loads equal the planar ones to the bit.)
+    (An LSODA run moves by ~5e-8 m when its loads change by one ulp, so the planar reference
+    above holds only because the two agree to the bit.)
     """
-    ref = np.load(DATA / "planar_cycle_reference.npz")
-    tr = GaitSimulation6(ef_backend, run_gait(default_config), default_config.dynamics, 0.08,
-                         free=("x_t", "y_t")).run()
-    assert np.max(np.abs(tr.x - ref["x"])) <= 1e-9
-    assert np.max(np.abs(tr.y - ref["y"])) <= 1e-9
-    assert np.all(tr.z_t == 0) and np.all(tr.adduction == 0) and np.all(tr.rotation == 0)
+    sim = GaitSimulation(ef_backend, run_gait(default_config), default_config.dynamics)
+    assert sim.free == ("x_t", "y_t") and sim.dof == 3
+    rng = np.random.default_rng(20)
+    for _ in range(12):
+        t = float(rng.uniform(0.0, 1.0))
+        s = np.array([rng.uniform(-4e-3, 2e-3), rng.uniform(0.0200, 0.0207), *rng.normal(0.0, 1e-3, 2)])
+        g, _ = GaitSimulation.generalized(sim, t, s[:2], jacobian=False)
+        general = np.concatenate([s[2:], (g - sim.damp * s[2:]) / sim.mass])
+        assert np.array_equal(np.array(sim.rhs(t, s)), general)
+        _, jg = GaitSimulation.generalized(sim, t, s[:2])
+        jac = np.array(sim.jac(t, s))
+        assert np.array_equal(jac[2:, :2], jg / sim.mass[:, None])
+        assert np.array_equal(np.diag(jac[2:, 2:]), -sim.damp / sim.mass)
 
 
 def test_without_offset_and_torque_a_symmetric_knee_stays_in_the_plane(ef_backend, default_config):
@@ -52,7 +61,7 @@ def test_without_offset_and_torque_a_symmetric_knee_stays_in_the_plane(ef_backen
     cycle is the planar one."""
     dyn = dataclasses.replace(default_config.dynamics, dof=6, axial_offset_medial_fraction=0.0)
     gait = dataclasses.replace(run_gait(default_config), ie=None)
-    tr = GaitSimulation6(ef_backend, gait, dyn, 0.08).run()
+    tr = GaitSimulation(ef_backend, gait, dyn, 0.08).run()
     ref = np.load(DATA / "planar_cycle_reference.npz")
     assert np.max(np.abs(tr.z_t)) < 1e-7
     assert np.max(np.abs(tr.adduction)) < 1e-6 and np.max(np.abs(tr.rotation)) < 1e-6
@@ -120,7 +129,7 @@ def test_six_component_loads_reproduce_the_load_line_cycle(cycle6, ef_backend, d
     f.write_text("percent,flexion_rad,fx_n,fy_n,fz_n,mx_nm,my_nm,mz_nm\n" + "".join(
         ",".join(map(repr, row)) + "\n" for row in np.column_stack(
             [100 * t, g.z_r(t), g.ap(t), -axial, zero, mx, g.ie_torque(t), zero]).tolist()))
-    six = GaitSimulation6(ef_backend, load_gait(f), cfg.dynamics, insert_width(cfg)).run()
+    six = GaitSimulation(ef_backend, load_gait(f), cfg.dynamics, insert_width(cfg)).run()
     assert six.info["applied_loads"] == "six-component" and cycle6.info["applied_loads"] == "load line"
     # The recorded applied loads are about each run's own femoral origin; moved back to (x_t, y_t, 0)
     # they are the given ones (the last sample is where the rows wrap round).
@@ -134,8 +143,8 @@ def test_six_component_loads_reproduce_the_load_line_cycle(cycle6, ef_backend, d
 
 def test_generalized_force_jacobian_matches_finite_differences(ef_backend, default_config):
     dyn = dataclasses.replace(default_config.dynamics, dof=6)
-    sim = GaitSimulation6(ef_backend, run_gait(default_config), dyn, 0.08)
-    q0 = sim.equilibrium6(0.12)
+    sim = GaitSimulation(ef_backend, run_gait(default_config), dyn, 0.08)
+    q0 = sim.equilibrium(0.12)
     q = q0 + np.array([2e-4, -2e-6, 1e-4, 2e-3, 0.02])
     _, jg = sim.generalized(0.12, q)
     steps = np.array([1e-7, 1e-8, 1e-7, 1e-6, 1e-5])
@@ -151,8 +160,8 @@ def test_generalized_force_jacobian_matches_finite_differences(ef_backend, defau
 
 def test_static_equilibrium_at_the_start(ef_backend, default_config):
     dyn = dataclasses.replace(default_config.dynamics, dof=6)
-    sim = GaitSimulation6(ef_backend, run_gait(default_config), dyn, 0.08)
-    q = sim.equilibrium6(0.13)  # near the first axial peak
+    sim = GaitSimulation(ef_backend, run_gait(default_config), dyn, 0.08)
+    q = sim.equilibrium(0.13)  # near the first axial peak
     g, _ = sim.generalized(0.13, q)
     axial = float(sim.gait.axial(0.13))
     assert np.all(np.abs(g[:3]) < 1e-5 * axial) and np.all(np.abs(g[3:]) < 1e-5 * axial * 0.05)
@@ -247,7 +256,7 @@ def test_right_hand_side_forces_are_those_of_the_jacobian_path_to_the_bit(ef_bac
     """The right-hand side (no Jacobian, plain floats) and the Jacobian path (arrays) give the
     generalized forces with the same bits: the integrator sees one function."""
     dyn = dataclasses.replace(default_config.dynamics, dof=6)
-    sim = GaitSimulation6(ef_backend, default_gait(dyn.cycle_s), dyn, 0.08)
+    sim = GaitSimulation(ef_backend, default_gait(dyn.cycle_s), dyn, 0.08)
     rng = np.random.default_rng(12)
     for _ in range(8):
         qf = np.array([-1e-3, 0.0199, 2e-4, 0.002, -0.03]) + rng.normal(0, [1e-3, 3e-5, 3e-4, 2e-3, 3e-2])

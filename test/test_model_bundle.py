@@ -7,7 +7,7 @@ import dataclasses
 import numpy as np
 import pytest
 import yaml
-from conftest import with_file_data
+from conftest import plane_answer, with_file_data
 
 from knee_contact.backends import make_backend
 from knee_contact.config import load_config
@@ -45,7 +45,7 @@ def test_bundle_builds_a_backend_with_bit_identical_answers(small, tmp_path, bac
     mine = make_backend(cfg, backend, model)
     theirs = build_backend(b, cfg, tmp_path / "w")
     for x, y, z in zip(*poses(60), strict=True):
-        assert mine.force(x, y, z) == theirs.force(x, y, z)
+        assert plane_answer(mine, x, y, z) == plane_answer(theirs, x, y, z)
 
 
 def test_bundle_of_user_meshes_carries_their_bytes(tmp_path):
@@ -59,7 +59,7 @@ def test_bundle_of_user_meshes_carries_their_bytes(tmp_path):
     assert {f.data for f in b.files} == {fem.read_bytes(), tib.read_bytes()}
     theirs = build_backend(b, cfg, tmp_path / "w")
     # Built from the bundle's copies: the same loads as from the user's own files.
-    assert theirs.force(0.0, 0.0199, 0.5) == make_backend(cfg, "ef").force(0.0, 0.0199, 0.5)
+    assert plane_answer(theirs, 0.0, 0.0199, 0.5) == plane_answer(make_backend(cfg, "ef"), 0.0, 0.0199, 0.5)
     # The same bytes under another path are the same model; other bytes are not.
     moved = tmp_path / "moved"
     moved.mkdir()
@@ -110,7 +110,7 @@ def test_bundle_for_another_configuration_is_refused_naming_hashes_and_section(s
     design = load_config(overrides={**SMALL, "surrogate": {**SMALL["surrogate"], "points": 31, "seed": 1}})
     build_backend(make_bundle(cfg, "ef"), design, tmp_path / "ef")
     theirs, mine = build_backend(b, design, tmp_path / "s"), build_backend(b, cfg, tmp_path / "s2")
-    assert theirs.force(0.0, 0.0199, 0.5) == mine.force(0.0, 0.0199, 0.5)
+    assert plane_answer(theirs, 0.0, 0.0199, 0.5) == plane_answer(mine, 0.0, 0.0199, 0.5)
 
 
 @pytest.mark.parametrize("backend", ["ef", "kriging", "polyfourier"])
@@ -139,11 +139,11 @@ def test_one_pose_path_answers_as_the_batch_path(small, backend):
 
 def test_bundle_of_a_six_dof_surrogate_builds_it_bit_identically(surrogate6_model, tmp_path):
     """A six-DOF model's bundle: its files, bound over surrogate6 (not the planar design), built
-    into a SurrogateBackend6 whose wrenches are the directory's to the bit."""
+    into a SurrogateBackend whose wrenches are the directory's to the bit."""
     from conftest import SURROGATE6_SMALL, surrogate6_poses
 
+    from knee_contact.backends import SurrogateBackend
     from knee_contact.config import MODEL_SECTIONS6
-    from knee_contact.dynamics import SurrogateBackend6
 
     cfg, _, model = surrogate6_model
     b = make_bundle(cfg, "kriging", model)
@@ -151,16 +151,16 @@ def test_bundle_of_a_six_dof_surrogate_builds_it_bit_identically(surrogate6_mode
     assert b.config_hash == cfg.model_hash(MODEL_SECTIONS6)
     theirs = build_backend(b, cfg, tmp_path / "w")
     mine = make_backend(cfg, "kriging", model)
-    assert isinstance(theirs, SurrogateBackend6) and theirs.model_hash == mine.model_hash
+    assert isinstance(theirs, SurrogateBackend) and theirs.dof == 6 and theirs.model_hash == mine.model_hash
     q = surrogate6_poses(mine.s, 8, seed=2)
     for qi in map(tuple, q):
-        for a, c in zip(theirs.wrench6(qi), mine.wrench6(qi), strict=True):
-            assert np.array_equal(a, c)
-    assert np.array_equal(theirs.wrench6_batch(q)[0], mine.wrench6_batch(q)[0])
+        a, c = theirs.wrench(qi, jacobian=True), mine.wrench(qi, jacobian=True)
+        assert np.array_equal(a.total, c.total) and np.array_equal(a.jacobian, c.jacobian)
+    assert np.array_equal(theirs.wrenches(q).total, mine.wrenches(q).total)
     # Another six-DOF design is the bundle's own business; another contact law is refused, naming it.
     other = load_config(overrides={**SURROGATE6_SMALL, "surrogate6": {**SURROGATE6_SMALL["surrogate6"], "points": 41}})
     q0 = tuple(q[0])
-    assert np.array_equal(build_backend(b, other, tmp_path / "w2").wrench6(q0)[0], mine.wrench6(q0)[0])
+    assert np.array_equal(build_backend(b, other, tmp_path / "w2").wrench(q0).total, mine.wrench(q0).total)
     other = load_config(overrides={**SURROGATE6_SMALL, "contact": {"elastic_modulus_pa": 600e6}})
     with pytest.raises(ModelMismatchError, match=r"of the contact node .*contact differs \(first at "
                                                  r"contact.elastic_modulus_pa\)"):

@@ -17,6 +17,8 @@ import pytest
 rclpy = pytest.importorskip("rclpy", reason="ROS 2 (rclpy) is installed by `make test`")
 
 
+from conftest import plane_answer, plane_batch  # noqa: E402
+
 from knee_contact.bag import TOPIC_CONTACT, TOPIC_JOINTS, read_run  # noqa: E402
 from knee_contact.config import load_config  # noqa: E402
 from knee_contact.service import LoadService  # noqa: E402
@@ -737,11 +739,10 @@ def test_model_from_the_topic_answers_bit_identically_to_the_service(ros, env, s
             r = call(ros, svc, [x[i]], [y[i]], [z[i]])
             assert r.success, r.message
             got = (r.fx[0], r.fy[0], r.mz[0], r.dfx_dx[0], r.dfx_dy[0], r.dfy_dx[0], r.dfy_dy[0])
-            assert got == tuple(local.force(x[i], y[i], z[i])), i
+            assert got == plane_answer(local, x[i], y[i], z[i]), i
         r = call(ros, svc, x.tolist(), y.tolist(), z.tolist())
         assert r.success, r.message
-        batch = (local.force_batch(x, y, z) if hasattr(local, "force_batch")
-                 else np.array([local.force(*q)[:3] for q in zip(x, y, z, strict=True)]))
+        batch = plane_batch(local, x, y, z)
         assert np.array_equal(np.stack([r.fx, r.fy, r.mz], axis=1), batch)
         # The package's client, one request after another and streamed (two in flight):
         # every answer in order, the same as the batch's.

@@ -236,7 +236,7 @@ def test_six_dof_run_over_ros_service_mode_matches_in_process(env, tmp_path, sma
     """One ComputeWrench request per evaluation: from the start state the ROS run recorded,
     the in-process cycle is the recorded one to round-off."""
     from knee_contact.backends import insert_width, make_backend, run_gait
-    from knee_contact.dynamics import GaitSimulation6
+    from knee_contact.dynamics import GaitSimulation
 
     _, cfg_file, _ = small6
     rec = six_dof_run(env, tmp_path, cfg_file, "service")
@@ -244,7 +244,7 @@ def test_six_dof_run_over_ros_service_mode_matches_in_process(env, tmp_path, sma
     check_recorded(rec)
     cfg6 = load_config(cfg_file, overrides={"dynamics": {"dof": 6}})
     start = rec.info["initial_state"]
-    sim = GaitSimulation6(make_backend(cfg6, "ef"), run_gait(cfg6), cfg6.dynamics, insert_width(cfg6))
+    sim = GaitSimulation(make_backend(cfg6, "ef"), run_gait(cfg6), cfg6.dynamics, insert_width(cfg6))
     s0 = [start[c] for c in sim.free] + [0.0] * sim.nf
     same = sim.run(s0)
     for key in ("x", "y", "z_t", "adduction", "rotation"):
@@ -252,7 +252,7 @@ def test_six_dof_run_over_ros_service_mode_matches_in_process(env, tmp_path, sma
     for name in REGIONS:
         assert np.max(np.abs(rec.regions[name] - same.regions[name])) <= 1e-6, name
     # Its own equilibrium (Newton in process, safeguarded Newton over the service) is the same one.
-    own = GaitSimulation6(make_backend(cfg6, "ef"), run_gait(cfg6), cfg6.dynamics, insert_width(cfg6)).equilibrium6()
+    own = GaitSimulation(make_backend(cfg6, "ef"), run_gait(cfg6), cfg6.dynamics, insert_width(cfg6)).equilibrium()
     assert np.max(np.abs(own - np.array([start[c] for c in sim.free]))) < 1e-9
     check_tf(tmp_path / "bag", same)
 

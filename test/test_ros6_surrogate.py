@@ -14,7 +14,7 @@ import pytest
 
 pytest.importorskip("rclpy", reason="ROS 2 (rclpy) is installed by `make test`")
 
-from conftest import surrogate6_poses
+from conftest import plane_answer, plane_batch, surrogate6_poses
 from test_ros import node
 from test_ros6 import check_recorded, client6
 
@@ -75,15 +75,15 @@ def test_compute_wrench_of_the_six_dof_surrogate_is_its_evaluation(ros, served):
     one = client.wrench(q[5:6])
     w, j = sur.wrench6(tuple(q[5]))
     assert np.array_equal(one["wrench"][0], w) and np.array_equal(one["jacobian"][0], j)
-    # ComputeLoads: the plane (z_t, adduction, rotation 0), as SurrogateBackend6 in process.
+    # ComputeLoads: the plane (z_t, adduction, rotation 0), as the SurrogateBackend in process.
     planar = LoadsClient(ros[0], SVC, timeout_s=30.0, retry_s=30.0)
     assert planar.wait(30.0)
     be = make_backend(cfg, "kriging", model)
     x, y, zr = q[:8, 0], q[:8, 1], q[:8, 3]
     got = planar.loads(x, y, zr)
-    assert np.array_equal(np.stack([got["fx"], got["fy"], got["mz"]], axis=1), be.force_batch(x, y, zr))
+    assert np.array_equal(np.stack([got["fx"], got["fy"], got["mz"]], axis=1), plane_batch(be, x, y, zr))
     assert tuple(planar.loads(x[:1], y[:1], zr[:1])[k][0] for k in ("fx", "fy", "mz", "dfx_dx", "dfx_dy", "dfy_dx",
-                                                                    "dfy_dy")) == be.force(x[0], y[0], zr[0])
+                                                                    "dfy_dy")) == plane_answer(be, x[0], y[0], zr[0])
     assert proc.p.poll() is None and "refused" in proc.text()
 
 
@@ -135,20 +135,20 @@ def test_six_dof_surrogate_run_service_mode_matches_in_process(env, tmp_path, se
     the in-process cycle is the recorded one to round-off."""
     from knee_contact.backends import insert_width, make_backend, run_gait
     from knee_contact.config import load_config
-    from knee_contact.dynamics import GaitSimulation6
+    from knee_contact.dynamics import GaitSimulation
 
     _, cfg_file, model, _, _ = served
     rec = surrogate_run(env, tmp_path, cfg_file, "service")
     assert rec.info["contact_mode"] == "service" and rec.info["service_calls"] > 500
     check_recorded(rec)
     cfg6 = load_config(cfg_file, overrides={"dynamics": {"dof": 6}})
-    sim = GaitSimulation6(make_backend(cfg6, "kriging", model), run_gait(cfg6), cfg6.dynamics, insert_width(cfg6))
+    sim = GaitSimulation(make_backend(cfg6, "kriging", model), run_gait(cfg6), cfg6.dynamics, insert_width(cfg6))
     start = rec.info["initial_state"]
     same = sim.run([start[c] for c in sim.free] + [0.0] * sim.nf)
     assert_same_run(rec, same, 1e-12)
     # Its own equilibrium (Newton in process, safeguarded Newton over the service) is the same one.
-    own = GaitSimulation6(make_backend(cfg6, "kriging", model), run_gait(cfg6), cfg6.dynamics,
-                          insert_width(cfg6)).equilibrium6()
+    own = GaitSimulation(make_backend(cfg6, "kriging", model), run_gait(cfg6), cfg6.dynamics,
+                          insert_width(cfg6)).equilibrium()
     assert np.max(np.abs(own - np.array([start[c] for c in sim.free]))) < 1e-9
 
 

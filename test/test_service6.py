@@ -5,7 +5,7 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
-from conftest import surrogate6_poses
+from conftest import plane_answer, plane_batch, surrogate6_poses
 
 from knee_contact.config import load_config
 from knee_contact.service import OUTPUTS6, LoadService
@@ -100,7 +100,7 @@ def test_compute6_of_a_six_dof_surrogate_is_its_evaluation(surrogate6_model):
 
 
 def test_compute_of_a_six_dof_surrogate_is_its_plane(surrogate6_model):
-    """ComputeLoads from a six-DOF model: z_t, adduction and rotation 0, as SurrogateBackend6
+    """ComputeLoads from a six-DOF model: z_t, adduction and rotation 0, as its SurrogateBackend
     gives the planar loads in process (one pose and a batch, to the bit)."""
     from knee_contact.backends import make_backend
 
@@ -111,10 +111,10 @@ def test_compute_of_a_six_dof_surrogate_is_its_plane(surrogate6_model):
     x, y, zr = rng.uniform(-5e-3, 2e-3, 12), rng.uniform(0.0196, 0.0202, 12), np.radians(rng.uniform(0, 60, 12))
     for i in range(12):
         why, vals, _ = svc.one(x[i], y[i], zr[i])
-        assert not why and vals == be.force(x[i], y[i], zr[i])
+        assert not why and vals == plane_answer(be, x[i], y[i], zr[i])
     a = svc.compute(x, y, zr)
     assert a.success, a.message
-    assert np.array_equal(np.stack([a.arrays[k] for k in ("fx", "fy", "mz")], axis=1), be.force_batch(x, y, zr))
+    assert np.array_equal(np.stack([a.arrays[k] for k in ("fx", "fy", "mz")], axis=1), plane_batch(be, x, y, zr))
     assert "outside contact.pose_limits" in svc.compute([0.2], [0.02], [0.5]).message
 
 

@@ -11,7 +11,7 @@ import pytest
 
 from knee_contact.backends import insert_width, make_backend, run_gait
 from knee_contact.config import load_config
-from knee_contact.dynamics import GaitSimulation6
+from knee_contact.dynamics import GaitSimulation
 from knee_contact.errors import KneeContactError, ModelMismatchError
 from knee_contact.pose import rotation_matrix
 from knee_contact.surrogate import load_surrogate
@@ -210,17 +210,19 @@ def test_the_3d_cycle_runs_on_the_surrogate_and_its_planar_restriction(small6):
     cfg, out, _, _ = small6
     cfg6 = dataclasses.replace(cfg, dynamics=dataclasses.replace(cfg.dynamics, dof=6))
     backend = make_backend(cfg6, "kriging", out)
-    traj = GaitSimulation6(backend, run_gait(cfg6), cfg6.dynamics, insert_width(cfg6)).run()
+    traj = GaitSimulation(backend, run_gait(cfg6), cfg6.dynamics, insert_width(cfg6)).run()
     assert traj.dof == 6 and set(traj.regions) == {"medial", "lateral"}
     assert np.allclose(traj.regions["medial"] + traj.regions["lateral"],
                        np.stack([traj.fx, traj.fy, traj.fz, traj.mx, traj.my, traj.mz], axis=1), atol=1e-9)
     stance = traj.t <= 0.6 * traj.t[-1]
     share = traj.regions["medial"][stance, 1].sum() / traj.fy[stance].sum()
     assert 0.55 < share < 0.72  # the 0.07 w medial load line (the EF cycle: 63 %)
-    w, j = backend.wrench6((1e-3, 0.0199, 0.0, 0.4, 0.0, 0.0))
-    assert backend.force(1e-3, 0.0199, 0.4) == (w[0], w[1], w[5], j[0, 0], j[0, 1], j[1, 0], j[1, 1])
+    w = backend.wrench((1e-3, 0.0199, 0.0, 0.4, 0.0, 0.0), jacobian=True)
+    assert np.array_equal(w.total, backend.s.wrench6((1e-3, 0.0199, 0.0, 0.4, 0.0, 0.0))[0])
+    assert w.in_domain in (True, False) and set(w.regions) == {"medial", "lateral"}
+    assert np.array_equal(w.regions["medial"].total + w.regions["lateral"].total, w.total)
     with pytest.raises(KneeContactError, match="rotation"):
-        backend.wrench6((0.0, 0.02, 0.0, 0.3, 0.0, math.radians(40)))
+        backend.wrench((0.0, 0.02, 0.0, 0.3, 0.0, math.radians(40)))
 
 
 def test_cli_builds_and_answers_in_six_dof(cli, small6, tmp_path):

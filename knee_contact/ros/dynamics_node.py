@@ -10,7 +10,7 @@
   in six DOF one ComputeWrench request on ``service6`` ('' = ros.service6).
 
 ``dof`` (0 = dynamics.dof): 3, the planar cycle; 6, the six-DOF knee-simulator cycle
-(:class:`knee_contact.dynamics.GaitSimulation6`), with the EF backend or a six-DOF surrogate
+(:class:`knee_contact.dynamics.GaitSimulation`), with the EF backend or a six-DOF surrogate
 (a planar surrogate is refused, exit 2). ``control`` ('' = dynamics.control): ``force`` or
 ``displacement`` (ISO 14243-3 manner: the gait prescribes AP translation and IE rotation, and
 the AP force and IE torque they need go out on /knee/applied_wrench as force.x and torque.y),
@@ -58,7 +58,7 @@ from std_msgs.msg import String
 from knee_contact_interfaces.msg import ContactModel
 from knee_contact_interfaces.srv import ComputeLoads, ComputeWrench
 
-from ..backends import insert_width, run_gait
+from ..backends import EDGE_BASIS_NONE, insert_width, refuse_off_plane, run_gait
 from ..bag import (
     TOPIC_APPLIED,
     TOPIC_CONTACT,
@@ -74,27 +74,41 @@ from ..dynamics import DynamicsError, simulation
 from ..errors import ConfigError, KneeContactError
 from ..model_bundle import build_backend
 from ..scene import MARKER_RATE_HZ, TOPIC_MARKERS, TOPIC_TF, cdr_messages, check_marker_rate, scene_messages
+from ..wrench import RegionWrench, Wrench, WrenchBatch
 from .client import LoadsClient, ServiceError, wrench_arrays
 from .common import LATCHED, RELIABLE_ALL, StopFlag, node_config, run_node
 from .convert import MarkerArray, TFMessage, model_bundle, sample_messages, sample_messages6, tf_message
 
 
-class ServiceBackend:
-    """Contact loads over the ComputeLoads service (one pose per integrator call)."""
+class PlanarServiceError(ServiceError):
+    """The contact node's backend has no six-DOF loads (a planar surrogate)."""
 
-    def __init__(self, node: Node, service: str, timeout: float, stop: StopFlag, max_batch: int,
-                 retry_s: float = 0.0, y_range: tuple[float, float] = (-0.05, 0.1)):
+
+class ServiceBackend:
+    """Contact loads from contact_node's services (:class:`~knee_contact.backends.ContactBackend`),
+    one request per integrator call: a planar cycle (``dof`` 3) asks ComputeLoads at planar poses
+    (which every backend of the contact node answers, a six-DOF one by its restriction), a
+    six-DOF cycle ComputeWrench on ``service6``. The output grid goes in batched requests."""
+
+    edge_basis = EDGE_BASIS_NONE  # the services do not report edge contact
+    region_names: tuple[str, ...] = ()  # named by the answers
+
+    def __init__(self, node: Node, service: str, service6: str, timeout: float, stop: StopFlag, max_batch: int,
+                 retry_s: float = 0.0, y_range: tuple[float, float] = (-0.05, 0.1), dof: int = 3):
         self.client = LoadsClient(node, service, timeout_s=timeout, retry_s=retry_s,
-                                  stopped=lambda: stop.stopped)
+                                  stopped=lambda: stop.stopped, service6=service6)
         self.executor = self.client.executor
         self.y_range = y_range
-        self.service = service
+        self.dof = dof
+        self.service = service6 if dof == 6 else service
         self.max_batch = max_batch
         self.name = "service"
         self.model_hash = ""
         self.model_binding = ""
-        self._in_domain: np.ndarray | None = None
         self._one = ComputeLoads.Request(x_t=[0.0], y_t=[0.0], z_r=[0.0])
+        self._req6 = {(j, r): ComputeWrench.Request(x_t=[0.0], y_t=[0.0], z_t=[0.0], flexion=[0.0], adduction=[0.0],
+                                                    rotation=[0.0], jacobian=j, regions=r)
+                      for j in (False, True) for r in (False, True)}
 
     @property
     def calls(self) -> int:
@@ -105,61 +119,83 @@ class ServiceBackend:
         return self.client.retries
 
     def wait(self, timeout: float) -> bool:
-        return self.client.wait(timeout)
+        return self.client.wait6(timeout) if self.dof == 6 else self.client.wait(timeout)
 
-    def call(self, req: ComputeLoads.Request) -> ComputeLoads.Response:
-        resp = self.client.call(req)
-        if not resp.success:
-            raise ServiceError(f"contact service {self.service} refused a request: {resp.message}")
-        return resp
+    def _call(self, req, channel=None):
+        r = self.client.call(req, channel)
+        if not r.success:
+            kind = PlanarServiceError if "is planar" in r.message else ServiceError
+            raise kind(f"contact service {self.service} refused a request: {r.message}")
+        return r
 
-    def force(self, x: float, y: float, zr: float):
+    def wrench(self, q: tuple[float, ...], jacobian: bool = False, detail: bool = True) -> Wrench:
+        if self.dof == 6:
+            return self._wrench6(q, jacobian, detail)
+        x, y, z, zr, a, r = q
+        if z != 0.0 or a != 0.0 or r != 0.0:
+            refuse_off_plane(f"{self.name} over {self.service}", q)
         # One request object reused: its arrays are changed in place (call_async has
         # serialised the previous request already), which skips the message's setters.
         req = self._one
         req.x_t[0], req.y_t[0], req.z_r[0] = x, y, zr
-        r = self.call(req)
-        return r.fx[0], r.fy[0], r.mz[0], r.dfx_dx[0], r.dfx_dy[0], r.dfy_dx[0], r.dfy_dy[0]
+        ans = self._call(req)
+        total = np.array([ans.fx[0], ans.fy[0], math.nan, math.nan, math.nan, ans.mz[0]])
+        jac = None
+        if jacobian:  # the answer carries the plane's block always
+            jac = np.full((6, 6), math.nan)
+            jac[0, 0], jac[0, 1], jac[1, 0], jac[1, 1] = ans.dfx_dx[0], ans.dfx_dy[0], ans.dfy_dx[0], ans.dfy_dy[0]
+        return Wrench(total, jac, {}, bool(ans.in_domain[0]) if detail else None)
+
+    def _wrench6(self, q: tuple[float, ...], jacobian: bool, detail: bool) -> Wrench:
+        req = self._req6[(jacobian, detail)]
+        # The one-pose arrays are changed in place, as in wrench.
+        req.x_t[0], req.y_t[0], req.z_t[0], req.flexion[0], req.adduction[0], req.rotation[0] = q
+        ans = self._call(req, self.client.six)
+        if not detail:
+            return Wrench(np.array(ans.wrench), np.array(ans.jacobian).reshape(6, 6) if jacobian else None)
+        a = wrench_arrays(ans, 1)
+        regions = {name: RegionWrench(a["region_wrench"][0, k, :3], a["region_wrench"][0, k, 3:],
+                                      a["center_of_pressure"][0, k], float(a["region_contact_area"][0, k]),
+                                      float(a["region_peak_pressure"][0, k]),
+                                      a["region_jacobian"][0, k] if jacobian else None)
+                   for k, name in enumerate(a["region_names"])}
+        return Wrench(a["wrench"][0], a["jacobian"][0] if jacobian else None, regions, bool(a["in_domain"][0]),
+                      float(a["contact_area"][0]), float(a["peak_pressure"][0]), float(a["max_penetration"][0]))
 
     # Output poses go in requests of this many: each answer then comes back well within a
     # one-pose time-out even from the EF (~0.05 s); one request of 1001 EF poses took over
     # the 1 s time-out of a test and was re-sent again and again.
     BATCH = 64
 
-    def force_batch(self, x: np.ndarray, y: np.ndarray, zr: np.ndarray) -> np.ndarray:
-        out, flags = [], []
+    def wrenches(self, q: np.ndarray) -> WrenchBatch:
+        q = np.atleast_2d(np.asarray(q, float))
+        if self.dof == 6:
+            # In requests of LoadsClient.CHUNK6 poses, without Jacobians.
+            a = self.client.wrench(q, jacobian=False, regions=True)
+            regions = {name: a["region_wrench"][:, k] for k, name in enumerate(a["region_names"])}
+            return WrenchBatch(a["wrench"], regions, a["in_domain"], None)
+        off = np.flatnonzero(np.any(q[:, [2, 4, 5]] != 0.0, axis=1))
+        if off.size:
+            refuse_off_plane(f"{self.name} over {self.service}", q[off[0]])
+        total, flags = np.full((len(q), 6), math.nan), []
         step = min(self.max_batch, self.BATCH)
-        for a in range(0, len(x), step):
-            r = self.client.loads(x[a:a + step], y[a:a + step], zr[a:a + step])
-            out.append(np.stack([r["fx"], r["fy"], r["mz"]], axis=1))
+        for a in range(0, len(q), step):
+            r = self.client.loads(q[a:a + step, 0], q[a:a + step, 1], q[a:a + step, 3])
+            total[a:a + step, 0], total[a:a + step, 1], total[a:a + step, 5] = r["fx"], r["fy"], r["mz"]
             flags.append(r["in_domain"])
-        self._in_domain = np.concatenate(flags)
-        return np.concatenate(out)
+        return WrenchBatch(total, {}, np.concatenate(flags) if flags else np.zeros(0, bool), None)
 
-    def in_domain(self, x: np.ndarray, zr: np.ndarray, fy: np.ndarray | None = None) -> np.ndarray:
-        if self._in_domain is not None and len(self._in_domain) == len(x):
-            return self._in_domain
-        return np.ones(len(x), bool)
-
-    def static_y(self, x: float, zr: float, load: float) -> float:
-        """y_t carrying ``load`` at (x, z_r), over the service: Newton steps on F_y(y_t) with
-        the answer's own dF_y/dy_t, kept inside a bracket that each answer narrows (a bisection
-        step where Newton would leave it). A refused pose (too deep for the layer) counts as
-        carrying more than any load. About 10 requests where plain bisection took 60."""
-        def fy_slope(y: float) -> tuple[float, float]:
-            f = self.force(x, y, zr)
-            return f[1], f[6]
-
-        return self._newton_y(fy_slope, load)
-
-    def _newton_y(self, fy_slope, load: float) -> float:
-        """The y_t at which ``fy_slope(y) -> (F_y, dF_y/dy_t)`` carries ``load``: the safeguarded
-        Newton steps of :meth:`static_y`, inside ``y_range``."""
+    def static_y(self, q: tuple[float, ...], load: float) -> float:
+        """y_t carrying ``load`` at q's other coordinates, over the service: Newton steps on
+        F_y(y_t) with the answer's own dF_y/dy_t, kept inside a bracket that each answer narrows
+        (a bisection step where Newton would leave it). A refused pose (too deep for the layer)
+        counts as carrying more than any load. About 10 requests where plain bisection took 60."""
         lo, hi = self.y_range  # contact.pose_limits: the contact node refuses poses outside
         y = 0.5 * (lo + hi)
         for _ in range(100):
             try:
-                fy, dfy = fy_slope(y)
+                w = self.wrench((q[0], y, *q[2:]), jacobian=True, detail=False)
+                fy, dfy = float(w.total[1]), float(w.jacobian[1, 1])
             except PlanarServiceError:
                 raise
             except ServiceError as e:
@@ -172,72 +208,6 @@ class ServiceBackend:
             step = y - (fy - load) / dfy if dfy < 0.0 and math.isfinite(fy) else math.nan
             y = step if lo < step < hi else 0.5 * (lo + hi)
         return y
-
-
-class PlanarServiceError(ServiceError):
-    """The contact node's backend has no six-DOF loads (a surrogate)."""
-
-
-class ServiceBackend6(ServiceBackend):
-    """Six-DOF contact loads over the ComputeWrench service: one pose per integrator call
-    (wrench and Jacobian, no regions), one per output sample with the regions."""
-
-    def __init__(self, node: Node, service: str, service6: str, timeout: float, stop: StopFlag, max_batch: int,
-                 retry_s: float = 0.0, y_range: tuple[float, float] = (-0.05, 0.1)):
-        super().__init__(node, service, timeout, stop, max_batch, retry_s, y_range)
-        self.client.service6 = service6
-        self.service6 = service6
-        self._req6 = ComputeWrench.Request(x_t=[0.0], y_t=[0.0], z_t=[0.0], flexion=[0.0], adduction=[0.0],
-                                           rotation=[0.0], jacobian=True, regions=False)
-        self._req6_detail = ComputeWrench.Request(x_t=[0.0], y_t=[0.0], z_t=[0.0], flexion=[0.0], adduction=[0.0],
-                                                  rotation=[0.0], jacobian=False, regions=True)
-
-    def wait(self, timeout: float) -> bool:
-        return self.client.wait6(timeout)
-
-    def call6(self, req: ComputeWrench.Request, q) -> ComputeWrench.Response:
-        # The one-pose arrays are changed in place, as in ServiceBackend.force.
-        req.x_t[0], req.y_t[0], req.z_t[0], req.flexion[0], req.adduction[0], req.rotation[0] = q
-        r = self.client.call(req, self.client.six)
-        if not r.success:
-            kind = PlanarServiceError if "is planar" in r.message else ServiceError
-            raise kind(f"contact service {self.service6} refused a request: {r.message}")
-        return r
-
-    def wrench6(self, q: tuple[float, ...], jacobian: bool = True) -> tuple[np.ndarray, np.ndarray]:
-        # One request answers both: the Jacobian comes along even when not asked for (the
-        # round trip, not the evaluation, is the cost here).
-        r = self.call6(self._req6, q)
-        return np.array(r.wrench), np.array(r.jacobian).reshape(6, 6)
-
-    def wrench6_detail(self, q: tuple[float, ...]):
-        """The :class:`~knee_contact.ef.Wrench` at q with its regions (no Jacobians)."""
-        from ..ef import RegionWrench, Wrench
-
-        a = wrench_arrays(self.call6(self._req6_detail, q), 1)
-        w = a["wrench"][0]
-        regions = {name: RegionWrench(a["region_wrench"][0, k, :3], a["region_wrench"][0, k, 3:],
-                                      a["center_of_pressure"][0, k], float(a["region_contact_area"][0, k]),
-                                      float(a["region_peak_pressure"][0, k]))
-                   for k, name in enumerate(a["region_names"])}
-        return Wrench(w[:3], w[3:], float(a["contact_area"][0]), float(a["peak_pressure"][0]),
-                      float(a["max_penetration"][0]), -1, regions)
-
-    def wrench6_batch(self, q: np.ndarray):
-        """Totals (n, 6), per-region wrenches {name: (n, 6)} and in_domain (n,) at the output
-        poses q (n, 6), in requests of ``LoadsClient.CHUNK6`` poses (no Jacobians)."""
-        a = self.client.wrench(q, jacobian=False, regions=True)
-        regions = {name: a["region_wrench"][:, k] for k, name in enumerate(a["region_names"])}
-        return a["wrench"], regions, a["in_domain"]
-
-    def static_y6(self, q: tuple[float, ...], load: float) -> float:
-        """y_t carrying ``load`` at q's other coordinates: :meth:`ServiceBackend.static_y`'s
-        safeguarded Newton steps on F_y(y_t), over ComputeWrench."""
-        def fy_slope(y: float) -> tuple[float, float]:
-            w, j = self.wrench6((q[0], y, *q[2:]))
-            return float(w[1]), float(j[1, 1])
-
-        return self._newton_y(fy_slope, load)
 
 
 class DynamicsNode(Node):
@@ -339,13 +309,9 @@ class DynamicsNode(Node):
         """A backend that asks contact_node's service for every evaluation, or an exit status."""
         log = self.get_logger()
         y_range = self.cfg.contact.pose_limits.si()[1][1]
-        if self.dof == 6:
-            backend = ServiceBackend6(self, self.service_name, self.service6, self.timeout, stop,
-                                      self.cfg.ros.max_batch, self.retry_s, y_range)
-        else:
-            backend = ServiceBackend(self, self.service_name, self.timeout, stop, self.cfg.ros.max_batch,
-                                     self.retry_s, y_range)
-        name = self.service6 if self.dof == 6 else self.service_name
+        backend = ServiceBackend(self, self.service_name, self.service6, self.timeout, stop, self.cfg.ros.max_batch,
+                                 self.retry_s, y_range, self.dof)
+        name = backend.service
         if not backend.wait(self.startup):
             log.fatal(f"contact service {name} not available after {self.startup:g} s: "
                       "is contact_node running (same ROS_DOMAIN_ID)?")
@@ -397,7 +363,7 @@ class DynamicsNode(Node):
                    else self._service_backend(stop))
         if isinstance(backend, int):
             return backend
-        if self.dof == 6 and not hasattr(backend, "wrench6"):
+        if self.dof == 6 and backend.dof != 6:
             log.fatal(f"backend '{backend.name}' gives planar loads only; a six-DOF cycle (dof 6) needs the EF "
                       "backend or a six-DOF surrogate (build-surrogate --dof 6)")
             return 2
