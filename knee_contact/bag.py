@@ -102,29 +102,21 @@ def _stamp(ts, t: float):
     return Time(sec=int(sec), nanosec=round((t - sec) * 1e9) % 1_000_000_000)
 
 
+# A planar run within the six-DOF layout: its coordinates among POSE6's and its load components
+# among a wrench's [F; M]. A planar run's messages are the six-DOF ones projected on these.
+PLANAR_COORDS = (0, 1, 3)  # x_t, y_t, flexion (z_r)
+PLANAR_WRENCH = (0, 1, 5)  # F_x, F_y, M_z
+
+
 @dataclass
 class Sample:
-    """One instant of a run, SI units."""
+    """One instant of a run, SI units: pose q (6,) in :data:`~knee_contact.pose.POSE6` order
+    and its rates v (6,), the contact wrench (6,) [F; M about the femoral origin], the applied
+    wrench (6,), and per region its contact wrench (6,).
 
-    t: float
-    x: float
-    y: float
-    z_r: float
-    vx: float
-    vy: float
-    vz: float
-    fx: float
-    fy: float
-    mz: float
-    applied_fx: float
-    applied_fy: float
-
-
-@dataclass
-class Sample6:
-    """One instant of a six-DOF run, SI units: pose q (6,) and its rates v (6,), the contact
-    wrench (6,) [F; M about the femoral origin], the applied wrench (6,), and per region its
-    contact wrench (6,)."""
+    ``dof`` 3 (a planar run): its messages are the projection on the sagittal plane, the joints
+    x_t, y_t, z_r and the wrenches' F_x, F_y, M_z (the other components zero), no regions.
+    """
 
     t: float
     q: np.ndarray
@@ -132,10 +124,37 @@ class Sample6:
     wrench: np.ndarray
     applied: np.ndarray
     regions: dict[str, np.ndarray] = field(default_factory=dict)
+    dof: int = 6
 
-    def effort(self) -> np.ndarray:
-        """Generalized contact forces on the six joints: F, then M . (flexion, floating, IE axis)."""
-        return np.concatenate([self.wrench[:3], joint_axes(*self.q[3:]) @ self.wrench[3:]])
+    def __post_init__(self) -> None:
+        if self.dof not in (3, 6):
+            raise BagError(f"sample dof {self.dof!r}: expected 3 (planar) or 6")
+
+    def joint_state(self) -> tuple[tuple[str, ...], np.ndarray, np.ndarray, np.ndarray]:
+        """(names, position, velocity, effort) of /knee/joint_states. Six DOF: effort = the
+        generalized contact forces, F then M . (flexion, floating, IE axis); planar: x_t, y_t,
+        z_r with F_x, F_y, M_z (M_z is the flexion axis's component in the plane)."""
+        if self.dof == 3:
+            i = list(PLANAR_COORDS)
+            return JOINTS, np.asarray(self.q, float)[i], np.asarray(self.v, float)[i], \
+                np.asarray(self.wrench, float)[list(PLANAR_WRENCH)]
+        effort = np.concatenate([self.wrench[:3], joint_axes(*self.q[3:]) @ self.wrench[3:]])
+        return POSE6, np.asarray(self.q, float), np.asarray(self.v, float), effort
+
+    def wrenches(self) -> dict[str, np.ndarray]:
+        """The wrench (6,) of each wrench topic, by topic: contact, applied, then per region."""
+        if self.dof == 3:
+            return {TOPIC_CONTACT: _in_plane(self.wrench), TOPIC_APPLIED: _in_plane(self.applied)}
+        return {TOPIC_CONTACT: self.wrench, TOPIC_APPLIED: self.applied,
+                **{region_topic(name): w for name, w in self.regions.items()}}
+
+
+def _in_plane(w) -> np.ndarray:
+    """A wrench's projection on the plane: F_x, F_y, M_z kept, the rest zero."""
+    i = list(PLANAR_WRENCH)
+    p = np.zeros(6)
+    p[i] = np.asarray(w, float)[i]
+    return p
 
 
 def _wrench_msg(ts, stamp, w) -> Any:
@@ -146,28 +165,28 @@ def _wrench_msg(ts, stamp, w) -> Any:
                  torque=V(x=float(w[3]), y=float(w[4]), z=float(w[5]))))
 
 
-def make_messages6(s: Sample6) -> dict[str, Any]:
-    """The per-sample messages of a six-DOF run (rosbags message objects), by topic."""
+def make_messages(s: Sample) -> dict[str, Any]:
+    """The per-sample messages of a run (rosbags message objects), by topic: /knee/joint_states,
+    /knee/contact_wrench, /knee/applied_wrench and (six DOF) /knee/contact_wrench/<region>."""
     ts = typestore()
     stamp = _stamp(ts, s.t)
+    names, position, velocity, effort = s.joint_state()
     js = ts.types["sensor_msgs/msg/JointState"](
-        header=ts.types["std_msgs/msg/Header"](stamp=stamp, frame_id=FRAME), name=list(POSE6),
-        position=np.asarray(s.q, float), velocity=np.asarray(s.v, float), effort=s.effort())
-    out = {TOPIC_JOINTS: js, TOPIC_CONTACT: _wrench_msg(ts, stamp, s.wrench),
-           TOPIC_APPLIED: _wrench_msg(ts, stamp, s.applied)}
-    for name, w in s.regions.items():
-        out[region_topic(name)] = _wrench_msg(ts, stamp, w)
-    return out
+        header=ts.types["std_msgs/msg/Header"](stamp=stamp, frame_id=FRAME), name=list(names),
+        position=position, velocity=velocity, effort=effort)
+    return {TOPIC_JOINTS: js, **{topic: _wrench_msg(ts, stamp, w) for topic, w in s.wrenches().items()}}
 
 
-def trajectory_samples6(traj: Trajectory) -> Iterator[Sample6]:
-    """The :class:`Sample6` of each output time of a six-DOF trajectory."""
+def trajectory_samples(traj: Trajectory) -> Iterator[Sample]:
+    """The :class:`Sample` of each output time of a trajectory, planar or six-DOF (a planar
+    trajectory's off-plane coordinates, rates and loads are zero)."""
     q = traj.pose6()
     zero = np.zeros_like(traj.x)
     v = np.stack([traj.vx, traj.vy, zero, traj.vz, zero, zero], axis=1)
     if traj.extra_rates is not None:
         v[:, 2], v[:, 4], v[:, 5] = traj.extra_rates.T
-    w = np.stack([traj.fx, traj.fy, traj.fz, traj.mx, traj.my, traj.mz], axis=1)
+    w = np.stack([traj.fx, traj.fy, *(zero if c is None else c for c in (traj.fz, traj.mx, traj.my)), traj.mz],
+                 axis=1)
     if traj.applied is not None:  # the cycle's own record (six given components, or the load line's)
         app = traj.applied
     else:
@@ -177,28 +196,9 @@ def trajectory_samples6(traj: Trajectory) -> Iterator[Sample6]:
                                              traj.applied_ie if traj.applied_ie is not None else zero, zero],
                                             axis=1), q[:, 2])
     regions = traj.regions or {}
+    dof = traj.dof
     for i in range(len(traj.t)):
-        yield Sample6(float(traj.t[i]), q[i], v[i], w[i], app[i], {k: r[i] for k, r in regions.items()})
-
-
-def make_messages(s: Sample) -> dict[str, Any]:
-    """The three per-sample messages (rosbags message objects) for a sample."""
-    ts = typestore()
-    Header = ts.types["std_msgs/msg/Header"]
-    JointState = ts.types["sensor_msgs/msg/JointState"]
-    WrenchStamped = ts.types["geometry_msgs/msg/WrenchStamped"]
-    Wrench = ts.types["geometry_msgs/msg/Wrench"]
-    Vector3 = ts.types["geometry_msgs/msg/Vector3"]
-    stamp = _stamp(ts, s.t)
-    js = JointState(header=Header(stamp=stamp, frame_id=FRAME), name=list(JOINTS),
-                    position=np.array([s.x, s.y, s.z_r]), velocity=np.array([s.vx, s.vy, s.vz]),
-                    effort=np.array([s.fx, s.fy, s.mz]))
-    contact = WrenchStamped(header=Header(stamp=stamp, frame_id=FRAME),
-                            wrench=Wrench(force=Vector3(x=s.fx, y=s.fy, z=0.0), torque=Vector3(x=0.0, y=0.0, z=s.mz)))
-    applied = WrenchStamped(header=Header(stamp=stamp, frame_id=FRAME),
-                            wrench=Wrench(force=Vector3(x=s.applied_fx, y=s.applied_fy, z=0.0),
-                                          torque=Vector3(x=0.0, y=0.0, z=0.0)))
-    return {TOPIC_JOINTS: js, TOPIC_CONTACT: contact, TOPIC_APPLIED: applied}
+        yield Sample(float(traj.t[i]), q[i], v[i], w[i], app[i], {k: r[i] for k, r in regions.items()}, dof)
 
 
 def check_new_bag(path: Path, make_parents: bool = False) -> None:
@@ -263,10 +263,10 @@ class RunBagWriter:
             self.counts.setdefault(topic, 0)
         self.write_raw(topic, t_ns, bytes(ts.serialize_cdr(msg, msgtype)))
 
-    def write_sample(self, s: Sample | Sample6) -> None:
+    def write_sample(self, s: Sample) -> None:
         ts = typestore()
         t_ns = round(s.t * 1e9)
-        msgs = make_messages6(s) if isinstance(s, Sample6) else make_messages(s)
+        msgs = make_messages(s)
         for topic, msg in msgs.items():
             if topic in self._conns:
                 self.write_raw(topic, t_ns, bytes(ts.serialize_cdr(msg, TYPES.get(topic, TYPES[TOPIC_CONTACT]))))
@@ -328,19 +328,15 @@ def write_trajectory(path: str | Path, traj: Trajectory, info: dict[str, Any],
     """
     extra = extra or []
     k = 0
-    samples6 = list(trajectory_samples6(traj)) if traj.dof == 6 else None
+    samples = list(trajectory_samples(traj))
     with RunBagWriter(path) as w:
         w.write_info(info)
-        for i in range(len(traj.t)):
-            t_ns = round(float(traj.t[i]) * 1e9)
+        for s in samples:
+            t_ns = round(s.t * 1e9)
             while k < len(extra) and extra[k][2] <= t_ns:
                 w.write_message(*extra[k])
                 k += 1
-            w.write_sample(samples6[i] if samples6 is not None else
-                           Sample(float(traj.t[i]), float(traj.x[i]), float(traj.y[i]), float(traj.z_r[i]),
-                                  float(traj.vx[i]), float(traj.vy[i]), float(traj.vz[i]), float(traj.fx[i]),
-                                  float(traj.fy[i]), float(traj.mz[i]), float(traj.applied_fx[i]),
-                                  float(traj.applied_fy[i])))
+            w.write_sample(s)
         for e in extra[k:]:
             w.write_message(*e)
     return dict(w.counts)
@@ -404,21 +400,31 @@ def read_run(path: str | Path) -> RunRecord:
     a = np.array(js)
     order = np.argsort(a[:, 0], kind="stable")
     a = a[order]
-    app = np.array([aw[k] for k in sorted(aw)]) if aw else np.full((len(a), 6), np.nan)
-    if len(app) != len(a):
-        app = np.full((len(a), 6), np.nan)
-    if joints == list(JOINTS):
-        return RunRecord(t=a[:, 0], x=a[:, 1], y=a[:, 2], z_r=a[:, 3], vx=a[:, 4], vy=a[:, 5], vz=a[:, 6],
-                         fx=a[:, 7], fy=a[:, 8], mz=a[:, 9], applied_fx=app[:, 0], applied_fy=app[:, 1],
-                         info=info, counts=counts)
-    q, v = a[:, 1:7], a[:, 7:13]
-    wr = np.array([cw[k] for k in sorted(cw)]) if len(cw) == len(a) else np.full((len(a), 6), np.nan)
-    regs = {name: np.array([r[k] for k in sorted(r)]) for name, r in regions.items() if len(r) == len(a)}
+    n = len(a)
+    app = np.array([aw[k] for k in sorted(aw)]) if aw else np.full((n, 6), np.nan)
+    if len(app) != n:
+        app = np.full((n, 6), np.nan)
+    # One layout for both: a planar bag's joints are POSE6's PLANAR_COORDS, their efforts its
+    # contact wrench's PLANAR_WRENCH; a six-DOF bag's wrench is its /knee/contact_wrench.
+    six = joints == list(POSE6)
+    nj = len(joints)
+    cols = list(range(6)) if six else list(PLANAR_COORDS)
+    q, v = np.zeros((n, 6)), np.zeros((n, 6))
+    q[:, cols], v[:, cols] = a[:, 1:1 + nj], a[:, 1 + nj:1 + 2 * nj]
+    if six:
+        wr = np.array([cw[k] for k in sorted(cw)]) if len(cw) == n else np.full((n, 6), np.nan)
+    else:
+        wr = np.zeros((n, 6))
+        wr[:, list(PLANAR_WRENCH)] = a[:, 1 + 2 * nj:]
+    off_plane: dict[str, Any] = {}
+    if six:
+        regs = {name: np.array([r[k] for k in sorted(r)]) for name, r in regions.items() if len(r) == n}
+        off_plane = dict(z_t=q[:, 2], adduction=q[:, 4], rotation=q[:, 5], fz=wr[:, 2], mx=wr[:, 3], my=wr[:, 4],
+                         applied_ie=applied_about_origin(app, -q[:, 2])[:, 4], regions=regs or None,
+                         extra_rates=v[:, [2, 4, 5]])
     return RunRecord(t=a[:, 0], x=q[:, 0], y=q[:, 1], z_r=q[:, 3], vx=v[:, 0], vy=v[:, 1], vz=v[:, 3],
                      fx=wr[:, 0], fy=wr[:, 1], mz=wr[:, 5], applied_fx=app[:, 0], applied_fy=app[:, 1],
-                     info=info, z_t=q[:, 2], adduction=q[:, 4], rotation=q[:, 5], fz=wr[:, 2], mx=wr[:, 3],
-                     my=wr[:, 4], applied_ie=applied_about_origin(app, -q[:, 2])[:, 4], regions=regs or None,
-                     extra_rates=np.stack([v[:, 2], v[:, 4], v[:, 5]], axis=1), counts=counts)
+                     info=info, counts=counts, **off_plane)
 
 
 def recover(path: str | Path, out: str | Path | None = None) -> dict[str, Any]:

@@ -443,7 +443,9 @@ def publish_joint_states(ros, count: int) -> None:
             assert time.monotonic() < deadline, "recorder never subscribed"
             time.sleep(0.05)
         for i in range(count):
-            pub.publish(sample_messages(Sample(i * 1e-3, 0.0, 0.02 + i * 1e-7, 0.1, 0, 0, 0, 1, 2, 3, 0, 0))[1])
+            q = np.array([0.0, 0.02 + i * 1e-7, 0.0, 0.1, 0.0, 0.0])
+            w = np.array([1.0, 2.0, 0.0, 0.0, 0.0, 3.0])
+            pub.publish(sample_messages(Sample(i * 1e-3, q, np.zeros(6), w, np.zeros(6), dof=3))[1][TOPIC_JOINTS])
         assert pub.wait_for_all_acked(Duration(seconds=30))
     finally:
         n.destroy_publisher(pub)

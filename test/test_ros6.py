@@ -304,28 +304,36 @@ def test_replay_republishes_a_six_dof_bag(ros, env, tmp_path):
 
 
 def test_live_messages_are_the_bag_layout_field_for_field():
-    """What dynamics_node publishes for a six-DOF sample (and its /tf) is, field for field,
-    what an in-process bag stores for it: its CDR bytes read by rosbags and written again
+    """What dynamics_node publishes for a sample (and its /tf), six-DOF or planar, is, field for
+    field, what an in-process bag stores for it: its CDR bytes read by rosbags and written again
     are the bag's bytes (rclpy's own bytes differ in their alignment padding only)."""
     from rclpy.serialization import serialize_message
 
-    from knee_contact.bag import TYPES, Sample6, make_messages6, typestore
-    from knee_contact.ros.convert import sample_messages6, tf_message
+    from knee_contact.bag import JOINTS, TYPES, Sample, make_messages, typestore
+    from knee_contact.ros.convert import sample_messages, tf_message
     from knee_contact.scene import SCENE_TYPES, transform_message
 
     rng = np.random.default_rng(8)
-    s = Sample6(0.123456789, rng.normal(size=6), rng.normal(size=6), rng.normal(size=6), rng.normal(size=6),
-                {"medial": rng.normal(size=6), "lateral": rng.normal(size=6)})
+    s = Sample(0.123456789, rng.normal(size=6), rng.normal(size=6), rng.normal(size=6), rng.normal(size=6),
+               {"medial": rng.normal(size=6), "lateral": rng.normal(size=6)})
     ts = typestore()
-    _, live = sample_messages6(s)
-    stored = make_messages6(s)
-    assert live.keys() == stored.keys() and len(live) == 5
+
     def again(msg, msgtype: str) -> bytes:
         return bytes(ts.serialize_cdr(ts.deserialize_cdr(serialize_message(msg), msgtype), msgtype))
 
-    for topic, msg in live.items():
-        msgtype = TYPES.get(topic, TYPES[TOPIC_CONTACT])
-        assert again(msg, msgtype) == bytes(ts.serialize_cdr(stored[topic], msgtype)), topic
+    for dof, topics in ((6, 5), (3, 3)):
+        s.dof = dof
+        _, live = sample_messages(s)
+        stored = make_messages(s)
+        assert live.keys() == stored.keys() and len(live) == topics, dof
+        for topic, msg in live.items():
+            msgtype = TYPES.get(topic, TYPES[TOPIC_CONTACT])
+            assert again(msg, msgtype) == bytes(ts.serialize_cdr(stored[topic], msgtype)), (dof, topic)
+    # the planar messages: the plane's coordinates and load components, nothing else
+    js, cw = live[TOPIC_JOINTS], live[TOPIC_CONTACT]
+    assert list(js.name) == list(JOINTS) and list(js.position) == list(s.q[[0, 1, 3]])
+    assert list(js.effort) == list(s.wrench[[0, 1, 5]])
+    assert (cw.wrench.force.z, cw.wrench.torque.x, cw.wrench.torque.y) == (0.0, 0.0, 0.0)
     q = s.q
     tf = transform_message(s.t, q[0], q[1], q[3], q[2], q[4], q[5])
     assert again(tf_message(s.t, q), SCENE_TYPES[TOPIC_TF]) == bytes(ts.serialize_cdr(tf, SCENE_TYPES[TOPIC_TF]))

@@ -14,10 +14,9 @@ from std_msgs.msg import Header
 
 from knee_contact_interfaces.msg import ContactModel, ModelFile
 
-from ..bag import FRAME, JOINTS, TOPIC_APPLIED, TOPIC_CONTACT, TOPIC_JOINTS, Sample, Sample6, region_topic
+from ..bag import FRAME, TOPIC_JOINTS, Sample
 from ..model_bundle import ModelBundle
 from ..model_bundle import ModelFile as BundleFile
-from ..pose import POSE6
 from ..scene import transforms
 
 try:  # built from tools/tf2_msgs by `make` (no wheel has it); without it no live /tf
@@ -46,19 +45,6 @@ def scene_stamp_ns(msg) -> int:
     return stamp_ns(items[0])
 
 
-def sample_messages(s: Sample) -> tuple[Clock, JointState, WrenchStamped, WrenchStamped]:
-    """/clock, /knee/joint_states, /knee/contact_wrench, /knee/applied_wrench at a sample."""
-    st = stamp(s.t)
-    header = Header(stamp=st, frame_id=FRAME)
-    js = JointState(header=header, name=list(JOINTS), position=[s.x, s.y, s.z_r], velocity=[s.vx, s.vy, s.vz],
-                    effort=[s.fx, s.fy, s.mz])
-    contact = WrenchStamped(header=header, wrench=Wrench(force=Vector3(x=s.fx, y=s.fy, z=0.0),
-                                                         torque=Vector3(x=0.0, y=0.0, z=s.mz)))
-    applied = WrenchStamped(header=header, wrench=Wrench(force=Vector3(x=s.applied_fx, y=s.applied_fy, z=0.0),
-                                                         torque=Vector3(x=0.0, y=0.0, z=0.0)))
-    return Clock(clock=st), js, contact, applied
-
-
 def wrench_response(ans, resp):
     """Fill a ComputeWrench response from a successful :meth:`LoadService.compute6` answer."""
     resp.success, resp.message = True, ""
@@ -75,19 +61,18 @@ def _wrench(header: Header, w) -> WrenchStamped:
         torque=Vector3(x=float(w[3]), y=float(w[4]), z=float(w[5]))))
 
 
-def sample_messages6(s: Sample6) -> tuple[Clock, dict[str, object]]:
-    """/clock and the per-sample messages of a six-DOF run by topic, as
-    :func:`knee_contact.bag.make_messages6` makes them for a bag: /knee/joint_states (the
-    six joints of POSE6, effort = generalized forces), /knee/contact_wrench,
-    /knee/applied_wrench and /knee/contact_wrench/<region>."""
+def sample_messages(s: Sample) -> tuple[Clock, dict[str, object]]:
+    """/clock and the per-sample messages of a run by topic, planar or six-DOF, as
+    :func:`knee_contact.bag.make_messages` makes them for a bag: /knee/joint_states,
+    /knee/contact_wrench, /knee/applied_wrench and (six DOF) /knee/contact_wrench/<region>."""
     st = stamp(s.t)
     header = Header(stamp=st, frame_id=FRAME)
-    js = JointState(header=header, name=list(POSE6), position=float_array(s.q), velocity=float_array(s.v),
-                    effort=float_array(s.effort()))
-    out: dict[str, object] = {TOPIC_JOINTS: js, TOPIC_CONTACT: _wrench(header, s.wrench),
-                              TOPIC_APPLIED: _wrench(header, s.applied)}
-    for name, w in s.regions.items():
-        out[region_topic(name)] = _wrench(header, w)
+    names, position, velocity, effort = s.joint_state()
+    js = JointState(header=header, name=list(names), position=float_array(position), velocity=float_array(velocity),
+                    effort=float_array(effort))
+    out: dict[str, object] = {TOPIC_JOINTS: js}
+    for topic, w in s.wrenches().items():
+        out[topic] = _wrench(header, w)
     return Clock(clock=st), out
 
 

@@ -64,9 +64,8 @@ from ..bag import (
     TOPIC_CONTACT,
     TOPIC_INFO,
     TOPIC_JOINTS,
-    Sample,
     region_topic,
-    trajectory_samples6,
+    trajectory_samples,
     write_trajectory,
 )
 from ..config import load_config
@@ -76,7 +75,7 @@ from ..model_bundle import build_backend
 from ..scene import MARKER_RATE_HZ, TOPIC_MARKERS, TOPIC_TF, cdr_messages, check_marker_rate, scene_messages
 from .client import LoadsClient, ServiceError, wrench_arrays
 from .common import LATCHED, RELIABLE_ALL, StopFlag, node_config, run_node
-from .convert import MarkerArray, TFMessage, model_bundle, sample_messages, sample_messages6, tf_message
+from .convert import MarkerArray, TFMessage, model_bundle, sample_messages, tf_message
 
 
 class ServiceBackend:
@@ -417,9 +416,9 @@ class DynamicsNode(Node):
         log.info(f"cycle done: {traj.info['cpu_s']:.3f} s CPU, {traj.info['wall_s']:.3f} s wall, "
                  f"{traj.info['force_evaluations']} evaluations ({calls} service calls), "
                  f"solver status {traj.info['solver_status']}")
-        samples6 = list(trajectory_samples6(traj)) if traj.dof == 6 else None
+        samples = list(trajectory_samples(traj))
         markers = self._markers(traj, extra) if self.pub_markers is not None else []
-        for name in (samples6[0].regions if samples6 else ()):
+        for name in (samples[0].regions if samples and traj.dof == 6 else ()):
             self.pub_regions[name] = self.create_publisher(WrenchStamped, region_topic(name), RELIABLE_ALL)
         by_topic = {TOPIC_JOINTS: self.pub_js, TOPIC_CONTACT: self.pub_cw, TOPIC_APPLIED: self.pub_aw,
                     **{region_topic(n): p for n, p in self.pub_regions.items()}}
@@ -439,17 +438,9 @@ class DynamicsNode(Node):
         counts = dict.fromkeys((*by_topic, "/clock"), 0)
         tf_pub = self.pub_tf
         k = 0  # the next marker message: each goes out after the samples (and /tf) of its time
-        for i in range(len(traj.t)):
-            if samples6 is not None:
-                s6 = samples6[i]
-                clock, msgs = sample_messages6(s6)
-                q, t = s6.q, s6.t
-            else:
-                s = Sample(*(float(v[i]) for v in (traj.t, traj.x, traj.y, traj.z_r, traj.vx, traj.vy, traj.vz,
-                                                    traj.fx, traj.fy, traj.mz, traj.applied_fx, traj.applied_fy)))
-                clock, js, cw, aw = sample_messages(s)
-                msgs = {TOPIC_JOINTS: js, TOPIC_CONTACT: cw, TOPIC_APPLIED: aw}
-                q, t = (s.x, s.y, 0.0, s.z_r, 0.0, 0.0), s.t
+        for i, sample in enumerate(samples):
+            clock, msgs = sample_messages(sample)
+            q, t = sample.q, sample.t
             self.pub_clock.publish(clock)
             counts["/clock"] += 1
             for topic, msg in msgs.items():
