@@ -318,7 +318,7 @@ def _six_dof_part(cfg: Config, six: dict[str, Any], out: Path, ros_runs: dict[st
     import dataclasses
 
     from ..backends import insert_width, make_backend, run_gait
-    from ..compare import compare_records, medial_share, plot6
+    from ..compare import compare_records, medial_share, plot
     from ..dynamics import simulate
 
     cfg6 = dataclasses.replace(cfg, dynamics=dataclasses.replace(cfg.dynamics, dof=6))
@@ -326,7 +326,7 @@ def _six_dof_part(cfg: Config, six: dict[str, Any], out: Path, ros_runs: dict[st
     rec = read_run(six["bag"])
     c = compare_records(traj, rec)
     planar = [read_run(ros_runs["ef"]["bag"])] if "ef" in ros_runs else []
-    plot6(rec, planar, out / "six_dof.png")
+    plot(rec, planar, out / "six_dof.png")
     say(f"[ef, six DOF] ROS vs in process: RMS z_t {c['rms']['z_t'] * 1e6:.4f} um, rotation "
         f"{c['rms']['rotation']:.3g} rad; medial share over stance {medial_share(rec) * 100:.1f} %")
     ranges = {k: [float(getattr(rec, k).min()), float(getattr(rec, k).max())]
