@@ -177,14 +177,21 @@ def make_messages(s: Sample) -> dict[str, Any]:
     return {TOPIC_JOINTS: js, **{topic: _wrench_msg(ts, stamp, w) for topic, w in s.wrenches().items()}}
 
 
-def trajectory_samples(traj: Trajectory) -> Iterator[Sample]:
-    """The :class:`Sample` of each output time of a trajectory, planar or six-DOF (a planar
-    trajectory's off-plane coordinates, rates and loads are zero)."""
-    q = traj.pose6()
+def pose_rates(traj: Trajectory) -> np.ndarray:
+    """(n, 6) rates of :meth:`~knee_contact.dynamics.Trajectory.pose6`'s coordinates; zero off
+    the plane in planar runs."""
     zero = np.zeros_like(traj.x)
     v = np.stack([traj.vx, traj.vy, zero, traj.vz, zero, zero], axis=1)
     if traj.extra_rates is not None:
         v[:, 2], v[:, 4], v[:, 5] = traj.extra_rates.T
+    return v
+
+
+def trajectory_samples(traj: Trajectory) -> Iterator[Sample]:
+    """The :class:`Sample` of each output time of a trajectory, planar or six-DOF (a planar
+    trajectory's off-plane coordinates, rates and loads are zero)."""
+    q, v = traj.pose6(), pose_rates(traj)
+    zero = np.zeros_like(traj.x)
     w = np.stack([traj.fx, traj.fy, *(zero if c is None else c for c in (traj.fz, traj.mx, traj.my)), traj.mz],
                  axis=1)
     if traj.applied is not None:  # the cycle's own record (six given components, or the load line's)

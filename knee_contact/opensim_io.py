@@ -38,15 +38,26 @@ from xml.sax.saxutils import escape
 
 import numpy as np
 
-from .bag import read_run
+from .bag import PLANAR_COORDS, pose_rates, read_run
+from .dynamics import Trajectory
 from .errors import KneeContactError
 
 COORDINATES = "coordinates.sto"
 LOADS = "contact_loads.mot"
 LOADS_XML = "contact_loads.xml"
-COORD_COLUMNS = ("knee_flexion", "knee_tx", "knee_ty", "knee_flexion_u", "knee_tx_u", "knee_ty_u")
-COORD_COLUMNS6 = ("knee_flexion", "knee_adduction", "knee_rotation", "knee_tx", "knee_ty", "knee_tz",
-                  "knee_flexion_u", "knee_adduction_u", "knee_rotation_u", "knee_tx_u", "knee_ty_u", "knee_tz_u")
+# The OpenSim coordinate of each pose coordinate (its index in POSE6), angles first.
+KNEE_COORDINATES = (("knee_flexion", 3), ("knee_adduction", 4), ("knee_rotation", 5), ("knee_tx", 0),
+                    ("knee_ty", 1), ("knee_tz", 2))
+
+
+def _coordinates(dof: int) -> list[tuple[str, int]]:
+    """A run's coordinates by its DOF: all six, or the plane's (PLANAR_COORDS)."""
+    return [(name, i) for name, i in KNEE_COORDINATES if dof == 6 or i in PLANAR_COORDS]
+
+
+# coordinates.sto's columns after time, by DOF: the coordinates, then their speeds.
+COORD_COLUMNS = {dof: tuple(n for n, _ in _coordinates(dof)) + tuple(f"{n}_u" for n, _ in _coordinates(dof))
+                 for dof in (3, 6)}
 FORCES = ("insert_on_femur", "femur_on_insert")
 
 
@@ -62,31 +73,13 @@ def _table(name: str, in_degrees: bool, columns: list[str], data: np.ndarray) ->
     return "\n".join(head + rows) + "\n"
 
 
-def coordinates_table(t: np.ndarray, x: np.ndarray, y: np.ndarray, zr: np.ndarray, vx: np.ndarray,
-                      vy: np.ndarray, vz: np.ndarray) -> str:
-    deg = np.array([math.degrees(v) for v in zr])
-    deg_u = np.array([math.degrees(v) for v in vz])
-    data = np.column_stack([t, deg, x, y, deg_u, vx, vy])
-    return _table("knee_contact_coordinates", True, ["time", *COORD_COLUMNS], data)
-
-
-def coordinates_table6(run) -> str:
-    """The six joint coordinates of a six-DOF run (angles in degrees) and their speeds."""
+def coordinates_table(run: Trajectory) -> str:
+    """The joint coordinates of a run, planar or six-DOF (angles in degrees), and their speeds."""
     deg = np.vectorize(math.degrees, otypes=[float])
-    vz, va, vr = run.extra_rates.T
-    data = np.column_stack([run.t, deg(run.z_r), deg(run.adduction), deg(run.rotation), run.x, run.y, run.z_t,
-                            deg(run.vz), deg(va), deg(vr), run.vx, run.vy, vz])
-    return _table("knee_contact_coordinates", True, ["time", *COORD_COLUMNS6], data)
-
-
-def loads_table6(run, axial: np.ndarray | None = None) -> str:
-    """All six wrench components of a six-DOF run, at the femoral origin (x_t, y_t, z_t); with
-    ``axial`` (n,) the applied axial force as a last column."""
-    on_femur = [run.fx, run.fy, run.fz, run.x, run.y, run.z_t, run.mx, run.my, run.mz]
-    on_insert = [-run.fx, -run.fy, -run.fz, run.x, run.y, run.z_t, -run.mx, -run.my, -run.mz]
-    extra = [] if axial is None else [axial]
-    return _table("knee_contact_loads", False, loads_columns(axial is not None),
-                  np.column_stack([run.t, *on_femur, *on_insert, *extra]))
+    q, v = run.pose6(), pose_rates(run)
+    coords = _coordinates(run.dof)
+    data = np.column_stack([run.t, *(deg(a[:, i]) if i >= 3 else a[:, i] for a in (q, v) for _, i in coords)])
+    return _table("knee_contact_coordinates", True, ["time", *COORD_COLUMNS[run.dof]], data)
 
 
 AXIAL = "axial"  # contact_loads.mot's column of the applied axial force (N), the gait role's default name
@@ -100,13 +93,20 @@ def loads_columns(axial: bool = False) -> list[str]:
     return cols + ([AXIAL] if axial else [])
 
 
-def loads_table(t: np.ndarray, x: np.ndarray, y: np.ndarray, fx: np.ndarray, fy: np.ndarray,
-                mz: np.ndarray, axial: np.ndarray | None = None) -> str:
-    z = np.zeros_like(t)
-    on_femur = [fx, fy, z, x, y, z, z, z, mz]
-    # Newton's third law, at the same point: the insert receives -F and -M_z.
-    on_insert = [-fx, -fy, z, x, y, z, z, z, -mz]
-    data = np.column_stack([t, *on_femur, *on_insert, *([] if axial is None else [axial])])
+def loads_table(run: Trajectory, axial: np.ndarray | None = None) -> str:
+    """The contact wrench of a run, planar or six-DOF, on the femur and (Newton's third law, at
+    the same point) on the insert, applied at the femoral origin (x_t, y_t, z_t) with the moment
+    about it; with ``axial`` (n,) the applied axial force as a last column. A planar run's
+    off-plane components are zero (never negated: -0 is not written for them)."""
+    zero = np.zeros_like(run.t)
+    force, torque = (run.fx, run.fy, run.fz), (run.mx, run.my, run.mz)
+    point = [zero if c is None else c for c in (run.x, run.y, run.z_t)]
+
+    def on(sign: float, cs) -> list[np.ndarray]:
+        return [zero if c is None else (c if sign > 0 else -c) for c in cs]
+
+    data = np.column_stack([run.t, *on(1, force), *point, *on(1, torque), *on(-1, force), *point, *on(-1, torque),
+                            *([] if axial is None else [axial])])
     return _table("knee_contact_loads", False, loads_columns(axial is not None), data)
 
 
@@ -157,12 +157,8 @@ def export_opensim(bag: str | Path, out: str | Path, femur_body: str = "femur_r"
     run = read_run(bag)
     axial = -np.asarray(run.applied_fy, float)
     axial = axial if np.all(np.isfinite(axial)) else None  # a bag without /knee/applied_wrench
-    if run.dof == 6:
-        texts = {COORDINATES: coordinates_table6(run), LOADS: loads_table6(run, axial)}
-    else:
-        texts = {COORDINATES: coordinates_table(run.t, run.x, run.y, run.z_r, run.vx, run.vy, run.vz),
-                 LOADS: loads_table(run.t, run.x, run.y, run.fx, run.fy, run.mz, axial)}
-    texts[LOADS_XML] = external_loads_xml(femur_body, tibia_body)
+    texts = {COORDINATES: coordinates_table(run), LOADS: loads_table(run, axial),
+             LOADS_XML: external_loads_xml(femur_body, tibia_body)}
     try:
         out.mkdir(parents=True, exist_ok=True)
         for k, text in texts.items():
