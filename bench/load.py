@@ -30,7 +30,7 @@ def worker(service: str, backend: str, model: str, requests: int, batch: int, se
 
     from knee_contact.config import load_config
     from knee_contact.ros.client import LoadsClient, ServiceError
-    from knee_contact.service import OUTPUTS, LoadService
+    from knee_contact.service import LOADS_OUTPUTS, LoadService
     from knee_contact_interfaces.srv import ComputeLoads
 
     ref = LoadService(load_config(), backend, model or None)
@@ -62,12 +62,12 @@ def worker(service: str, backend: str, model: str, requests: int, batch: int, se
             continue
         out["latency_s"].append(time.perf_counter() - t0)
         out["answered"] += 1
-        expect = ref.compute(x, y, z)
+        expect = ref.compute_loads(x, y, z)
         if r.success != expect.success:
             out["wrong"] += 1
         elif not r.success:
             out["refused"] += 1
-        elif not all(np.array_equal(np.asarray(getattr(r, k)), expect.arrays[k]) for k in OUTPUTS):
+        elif not all(np.array_equal(np.asarray(getattr(r, k)), expect.arrays[k]) for k in LOADS_OUTPUTS):
             out["wrong"] += 1
         else:
             out["poses"] += batch

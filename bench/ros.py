@@ -98,7 +98,7 @@ def client_figures(service: str, cfg, model: Path, repeat: int) -> dict:
                 piped_rates.append(reps * b / (time.perf_counter() - t0))
                 t0 = time.perf_counter()
                 for _ in range(reps):
-                    ans = local.compute(x, y, z)
+                    ans = local.compute_loads(x, y, z)
                 local_rates.append(reps * b / (time.perf_counter() - t0))
                 assert ans.success, ans.message
             out["batch"][str(b)] = {"poses_per_s": statistics.median(ros_rates),

@@ -18,10 +18,10 @@ from .config import Config
 from .errors import KneeContactError
 from .pose import limit_problem
 
-OUTPUTS = ("fx", "fy", "mz", "dfx_dx", "dfx_dy", "dfy_dx", "dfy_dy")
+LOADS_OUTPUTS = ("fx", "fy", "mz", "dfx_dx", "dfx_dy", "dfy_dx", "dfy_dy")
 # ComputeWrench's arrays (knee_contact_interfaces/srv/ComputeWrench.srv), with their shapes
 # per pose: N poses, R regions. The message carries each flattened in C order.
-OUTPUTS6 = {"wrench": (6,), "jacobian": (6, 6), "contact_area": (), "peak_pressure": (),
+WRENCH_OUTPUTS = {"wrench": (6,), "jacobian": (6, 6), "contact_area": (), "peak_pressure": (),
             "max_penetration": (), "region_wrench": ("R", 6), "region_jacobian": ("R", 6, 6),
             "center_of_pressure": ("R", 3), "region_contact_area": ("R",), "region_peak_pressure": ("R",)}
 
@@ -37,7 +37,7 @@ class Answer:
     message: str
     arrays: dict[str, np.ndarray] = field(default_factory=dict)
     in_domain: np.ndarray = field(default_factory=lambda: np.zeros(0, bool))
-    region_names: tuple[str, ...] = ()  # compute6: the order of the per-region arrays
+    region_names: tuple[str, ...] = ()  # compute_wrench: the order of the per-region arrays
 
 
 class LoadService:
@@ -54,7 +54,7 @@ class LoadService:
         self.error = ""
         self.model = None
         self.surrogate = None
-        self.surrogate6 = None  # a six-DOF model (Surrogate6): ComputeWrench, and the plane for ComputeLoads
+        self._six = None  # a six-DOF model (Surrogate6): ComputeWrench, and the plane for ComputeLoads
         self.description = ""
         try:
             from .surrogate.six import Surrogate6
@@ -64,7 +64,7 @@ class LoadService:
                 self.model = model
                 self.description = f"EF model, {model.n_elements} elements, {cfg.contact.law} law"
             elif isinstance(model, Surrogate6):
-                self.surrogate6 = model
+                self._six = model
                 self.description = (f"six-DOF kriging surrogate from {model_dir} (sha256 {model.model_hash[:12]}, "
                                     f"built for configuration {model.binding_hash[:12]})")
             else:
@@ -78,13 +78,11 @@ class LoadService:
     def ok(self) -> bool:
         return not self.error
 
-    def check(self, x: np.ndarray, y: np.ndarray, z: np.ndarray) -> str:
-        """Empty string for a valid request, else why it is refused."""
-        return self._check_batch(self._limits, (x, y, z))
-
-    def _check_batch(self, limits, arrays) -> str:
-        """Why a batch of poses (one array per coordinate, ``limits`` as pose_limits.si()) is
-        refused: unequal or no lengths, too many poses, or its first bad coordinate; else ''."""
+    def check(self, arrays) -> str:
+        """Why a batch of poses is refused, else '': one array per coordinate, three (x_t, y_t, z_r:
+        ComputeLoads) or six (:data:`knee_contact.pose.POSE6`: ComputeWrench); unequal or no lengths,
+        too many poses, or its first bad coordinate."""
+        limits = self._limits if len(arrays) == 3 else self._limits6
         names = [name for name, _, _ in limits]
         lengths = [len(a) for a in arrays]
         if len(set(lengths)) != 1:
@@ -107,19 +105,19 @@ class LoadService:
     def one(self, x: float, y: float, z: float) -> tuple[str, tuple[float, ...], bool]:
         """One pose, the dynamics' case, in scalar arithmetic (the same checks and formulas
         as :meth:`compute`, without numpy's per-call overhead): (why refused or '', the
-        OUTPUTS in order, in_domain)."""
+        LOADS_OUTPUTS in order, in_domain)."""
         if self.error:
             return self.error, (), False
         for (name, (lo, hi), unit), v in zip(self._limits, (x, y, z), strict=True):
             if not (lo <= v <= hi):  # NaN fails this too
                 return _pose_problem(name, 0, v, lo, hi, unit), (), False
-        if self.surrogate6 is not None:
+        if self._six is not None:
             why, w, j, inside = self._six_one((x, y, 0.0, z, 0.0, 0.0))
             if why:
                 return why, (), False
             return "", (w[0], w[1], w[5], j[0, 0], j[0, 1], j[1, 0], j[1, 1]), inside
         if self.surrogate is not None:
-            vals = self.surrogate.force(x, y, z)  # OUTPUTS' order
+            vals = self.surrogate.force(x, y, z)  # LOADS_OUTPUTS' order
             if not all(map(math.isfinite, vals)):
                 return "pose 0 is far outside the surrogate's domain: its loads are not finite", (), False
             return "", vals, bool(self.surrogate.domain.in_domain(x, z, vals[1]))
@@ -129,68 +127,64 @@ class LoadService:
             return f"pose 0: {e}", (), False
         return "", (o.fx, o.fy, o.mz, o.dfx_dx, o.dfx_dy, o.dfy_dx, o.dfy_dy), True
 
-    def compute(self, x, y, z) -> Answer:
+    def compute_loads(self, x, y, z) -> Answer:
         if self.error:
             return Answer(False, self.error)
         x, y, z = (np.asarray(a, dtype=float).ravel() for a in (x, y, z))
-        problem = self.check(x, y, z)
+        problem = self.check((x, y, z))
         if problem:
             return Answer(False, problem)
-        if self.surrogate6 is not None:
-            return self._compute_plane6(x, y, z)
+        if self._six is not None:
+            return self._loads_from_six(x, y, z)
         if self.surrogate is not None and len(x) == 1:
             # One pose: the scalar path (same formulas, ~10x faster).
             why, vals, inside = self.one(float(x[0]), float(y[0]), float(z[0]))
             if why:
                 return Answer(False, why)
-            arrays = {k: np.array([v]) for k, v in zip(OUTPUTS, vals, strict=True)}
+            arrays = {k: np.array([v]) for k, v in zip(LOADS_OUTPUTS, vals, strict=True)}
             return Answer(True, "", arrays, np.array([inside]))
         if self.surrogate is not None:
             b = self.surrogate.evaluate(x, y, z)
-            arrays = {k: np.asarray(getattr(b, k), float) for k in OUTPUTS}
+            arrays = {k: np.asarray(getattr(b, k), float) for k in LOADS_OUTPUTS}
             bad = [k for k, v in arrays.items() if not np.all(np.isfinite(v))]
             if bad:
                 i = int(np.flatnonzero(~np.isfinite(arrays[bad[0]]))[0])
                 return Answer(False, f"pose {i} is far outside the surrogate's domain: {bad[0]} is not finite")
             return Answer(True, "", arrays, np.asarray(b.in_domain, bool))
-        out = np.empty((len(OUTPUTS), len(x)))
+        out = np.empty((len(LOADS_OUTPUTS), len(x)))
         for i in range(len(x)):
             try:
                 o = self.model.loads(float(x[i]), float(y[i]), float(z[i]), jacobian=True, detail=False)
             except KneeContactError as e:
                 return Answer(False, f"pose {i}: {e}")
             out[:, i] = (o.fx, o.fy, o.mz, o.dfx_dx, o.dfx_dy, o.dfy_dx, o.dfy_dy)
-        return Answer(True, "", dict(zip(OUTPUTS, out, strict=True)), np.ones(len(x), bool))
+        return Answer(True, "", dict(zip(LOADS_OUTPUTS, out, strict=True)), np.ones(len(x), bool))
 
     # ------------------------------------------------------------------ six DOF
-    def check6(self, q: list[np.ndarray]) -> str:
-        """Empty string for a valid six-DOF request (six arrays, POSE6 order), else why not."""
-        return self._check_batch(self._limits6, q)
-
-    def compute6(self, x_t, y_t, z_t, flexion, adduction, rotation, jacobian: bool = True,
-                 regions: bool = True) -> Answer:
+    def compute_wrench(self, x_t, y_t, z_t, flexion, adduction, rotation, jacobian: bool = True,
+                       regions: bool = True) -> Answer:
         """Wrenches at N six-coordinate poses (:data:`knee_contact.pose.POSE6`, SI units): the
-        arrays of :data:`OUTPUTS6`, shaped (N, *shape); ``jacobian`` False leaves out the
+        arrays of :data:`WRENCH_OUTPUTS`, shaped (N, *shape); ``jacobian`` False leaves out the
         Jacobians, ``regions`` False the per-region arrays, whose order is
         ``Answer.region_names``. The EF backend and a six-DOF surrogate have six-DOF loads
         (the surrogate's contact areas, pressures, penetrations and centres of pressure are
         NaN: it has none); a planar surrogate's answer is success false."""
         if self.error:
             return Answer(False, self.error)
-        if self.model is None and self.surrogate6 is None:
+        if self.model is None and self._six is None:
             return Answer(False, f"backend '{self.backend_name}' is planar (x_t, y_t, z_r): ask ComputeLoads "
                                  f"({self.cfg.ros.service}); six-DOF loads need the EF backend or a six-DOF "
                                  "surrogate (build-surrogate --dof 6)")
         q = [np.asarray(a, dtype=float).ravel() for a in (x_t, y_t, z_t, flexion, adduction, rotation)]
-        problem = self.check6(q)
+        problem = self.check(q)
         if problem:
             return Answer(False, problem)
-        if self.surrogate6 is not None:
-            return self._compute6_surrogate(q, jacobian, regions)
+        if self._six is not None:
+            return self._wrench_surrogate(q, jacobian, regions)
         n = len(q[0])
         names = tuple(self.model.grid.names)
         r = len(names)
-        out = {k: np.empty((n, *(r if d == "R" else d for d in shape))) for k, shape in OUTPUTS6.items()
+        out = {k: np.empty((n, *(r if d == "R" else d for d in shape))) for k, shape in WRENCH_OUTPUTS.items()
                if (jacobian or "jacobian" not in k) and (regions or not (k.startswith("region_")
                                                                          or k == "center_of_pressure"))}
         for i in range(n):
@@ -229,13 +223,13 @@ class LoadService:
     def _six_regions_one(self, pose: tuple[float, ...]):
         """Per-region wrenches (1, R, 6), Jacobians (1, R, 6, 6) and in_domain (1,) at one pose."""
         with np.errstate(all="ignore"):  # a load far outside the fitted domain: refused below
-            w, j = self.surrogate6.wrench6_regions(pose)
+            w, j = self._six.wrench6_regions(pose)
         rw, rj = w[None], j[None]
         if not (np.all(np.isfinite(rw)) and np.all(np.isfinite(rj))):
             return "pose 0 is far outside the surrogate's domain: its wrench is not finite", rw, rj, None
-        dom = self.surrogate6.domain
+        dom = self._six.domain
         inside = bool(dom.contains(np.array(pose, float))[0]) and all(
-            rw[0, k, 1] <= dom.fy_limit(nm) for k, nm in enumerate(self.surrogate6.names))
+            rw[0, k, 1] <= dom.fy_limit(nm) for k, nm in enumerate(self._six.names))
         return "", rw, rj, np.array([inside])
 
     def _six_regions(self, q: np.ndarray):
@@ -244,8 +238,8 @@ class LoadService:
         if len(q) == 1:
             return self._six_regions_one(tuple(float(v) for v in q[0]))
         with np.errstate(all="ignore"):  # non-finite answers are refused below
-            b = self.surrogate6.evaluate(q)
-        names = self.surrogate6.names
+            b = self._six.evaluate(q)
+        names = self._six.names
         rw = np.stack([b.regions[nm] for nm in names], axis=1)
         rj = np.stack([b.region_jacobians[nm] for nm in names], axis=1)
         bad = ~(np.isfinite(rw).all(axis=(1, 2)) & np.isfinite(rj).all(axis=(1, 2, 3)))
@@ -254,7 +248,7 @@ class LoadService:
             return f"pose {i} is far outside the surrogate's domain: its wrench is not finite", rw, rj, None
         return "", rw, rj, b.in_domain
 
-    def _compute6_surrogate(self, q: list[np.ndarray], jacobian: bool, regions: bool) -> Answer:
+    def _wrench_surrogate(self, q: list[np.ndarray], jacobian: bool, regions: bool) -> Answer:
         why, rw, rj, inside = self._six_regions(np.stack(q, axis=1))
         if why:
             return Answer(False, why)
@@ -271,11 +265,11 @@ class LoadService:
             out["center_of_pressure"] = np.full((n, r, 3), np.nan)
             out["region_contact_area"] = np.full((n, r), np.nan)
             out["region_peak_pressure"] = np.full((n, r), np.nan)
-        return Answer(True, "", out, inside, tuple(self.surrogate6.names) if regions else ())
+        return Answer(True, "", out, inside, tuple(self._six.names) if regions else ())
 
-    def _compute_plane6(self, x: np.ndarray, y: np.ndarray, z: np.ndarray) -> Answer:
+    def _loads_from_six(self, x: np.ndarray, y: np.ndarray, z: np.ndarray) -> Answer:
         """ComputeLoads from a six-DOF surrogate: its restriction to the plane (z_t, adduction,
-        rotation 0), as :class:`~knee_contact.dynamics.SurrogateBackend6` gives it in process."""
+        rotation 0), as its :class:`~knee_contact.backends.SurrogateBackend` gives it in process."""
         q = np.zeros((len(x), 6))
         q[:, 0], q[:, 1], q[:, 3] = x, y, z
         why, rw, rj, inside = self._six_regions(q)
@@ -284,7 +278,7 @@ class LoadService:
         w, j = _sum_regions(rw, axis=1), _sum_regions(rj, axis=1)
         cols = {"fx": w[:, 0], "fy": w[:, 1], "mz": w[:, 5], "dfx_dx": j[:, 0, 0], "dfx_dy": j[:, 0, 1],
                 "dfy_dx": j[:, 1, 0], "dfy_dy": j[:, 1, 1]}
-        return Answer(True, "", {k: np.ascontiguousarray(cols[k]) for k in OUTPUTS}, inside)
+        return Answer(True, "", {k: np.ascontiguousarray(cols[k]) for k in LOADS_OUTPUTS}, inside)
 
 
 def _sum_regions(a: np.ndarray, axis: int = 0) -> np.ndarray:

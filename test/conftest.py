@@ -24,6 +24,14 @@ SMALL_SCENE = {
     "surrogate": {"points": 30, "loads_n": [10.0, 1010.0, 2010.0, 3010.0], "holdout_poses": 10,
                   "workers": 1, "kriging": {"starts": 1}},
 }
+# The analytic Jacobians against central differences, per entry relative to its row's largest
+# entry: the EF neglects the tangent-plane factor's change with the pose (measured 0.09-0.16 %;
+# docs/design.md states this bar); a surrogate's Jacobian is its own exact derivative. Named once,
+# for test_contract.py, test_ef6.py and test_ef_invariants.py.
+JACOBIAN_TOL_EF = 2e-3
+JACOBIAN_TOL_SURROGATE = 1e-5
+
+
 class SpringBackend:  # test_dynamics.py, test_displacement.py
     """Analytic planar contact: a linear spring F_y = k (y0 - y), F_x = -kx x (always in contact),
     through the backend protocol (knee_contact.backends.ContactBackend)."""

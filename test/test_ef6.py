@@ -21,6 +21,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 import trimesh
+from conftest import JACOBIAN_TOL_EF
 from synthetic_implant import write_elliptical_implant
 from test_ef_closed_form import R, sphere_linear, sphere_nonlinear
 
@@ -295,7 +296,7 @@ def test_jacobian_matches_central_differences(default_model, default_poses):
     # tangent-plane factor and neglects that factor's own change with the pose: relative
     # size ~ delta theta / R_f (0.1 mm x 0.1 rad / 22 mm = 0.05 %) up to a few times that
     # where the patch is wide. Measured at most 0.11 % per region and 0.16 % in total (of
-    # each row's scale over the regions) at these poses; the bar is 0.3 %. A dropped term
+    # each row's scale over the regions) at these poses; the bar is JACOBIAN_TOL_EF. A dropped term
     # (the -e_k x F of the moving reference point, a rotation axis) is of order 10-100 %.
     for q in default_poses:
         w = default_model.wrench(q, jacobian=True)
@@ -304,9 +305,9 @@ def test_jacobian_matches_central_differences(default_model, default_poses):
         for name, fd in fd_regions.items():
             own = _jac_scale([w.regions[name].jacobian])
             err = float(np.max(np.abs(w.regions[name].jacobian - fd) / own))
-            assert err < 3e-3, (q, name, err)
+            assert err < JACOBIAN_TOL_EF, (q, name, err)
         err = float(np.max(np.abs(w.jacobian - fd_total) / scale))
-        assert err < 3e-3, (q, "total", err)
+        assert err < JACOBIAN_TOL_EF, (q, "total", err)
         assert np.allclose(w.jacobian, sum(r.jacobian for r in w.regions.values()), rtol=1e-12, atol=1e-9 * scale.max())
 
 

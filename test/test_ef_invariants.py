@@ -7,6 +7,7 @@ import math
 
 import numpy as np
 import pytest
+from conftest import JACOBIAN_TOL_EF
 
 from knee_contact.config import ContactConfig, RegionConfig
 from knee_contact.ef import EFModel, LayerExhaustedError
@@ -98,10 +99,11 @@ def test_jacobian_matches_finite_differences(default_model, pose):
 
     fx_x, fy_x = fd(eps, 0.0)
     fx_y, fy_y = fd(0.0, eps)
-    scale = abs(fy_y)
-    assert out.dfy_dy == pytest.approx(fy_y, rel=0.02)
-    for ana, num in ((out.dfx_dx, fx_x), (out.dfx_dy, fx_y), (out.dfy_dx, fy_x)):
-        assert abs(ana - num) < 0.02 * scale
+    # Per entry, relative to its row's largest (the plane's block of the 6 x 6 Jacobian).
+    fx_scale, fy_scale = max(abs(fx_x), abs(fx_y)), max(abs(fy_x), abs(fy_y))
+    for ana, num, scale in ((out.dfy_dy, fy_y, fy_scale), (out.dfy_dx, fy_x, fy_scale), (out.dfx_dx, fx_x, fx_scale),
+                            (out.dfx_dy, fx_y, fx_scale)):
+        assert abs(ana - num) < JACOBIAN_TOL_EF * scale, (ana, num)
 
 
 @pytest.mark.parametrize("flexion_deg", [0.0, 17.0, 50.0])

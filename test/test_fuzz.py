@@ -236,7 +236,7 @@ arr = st.lists(num, max_size=80)
 @given(x=arr, y=arr, z=arr, which=st.integers(0, 2))
 def test_fuzzed_service_requests(services, x, y, z, which):
     _count("service requests")
-    ans = services[which].compute(x, y, z)
+    ans = services[which].compute_loads(x, y, z)
     if ans.success:
         assert len({len(x), len(y), len(z)}) == 1 and 0 < len(x) <= 64
         assert all(np.all(np.isfinite(v)) and len(v) == len(x) for v in ans.arrays.values())
@@ -262,7 +262,7 @@ pose6 = st.tuples(*[st.floats(lo, hi) for _, (lo, hi), _ in LIMITS6])
 @given(q=st.lists(pose6, max_size=40), jac=st.booleans(), reg=st.booleans(), short=st.integers(0, 20),
        bad=st.one_of(st.none(), st.tuples(st.integers(0, 5), st.floats(allow_nan=True, allow_infinity=True))))
 def test_fuzzed_six_dof_surrogate_requests(service6, q, jac, reg, short, bad):
-    """compute6 of a six-DOF surrogate, and compute of its plane: an answer, finite where the
+    """compute_wrench of a six-DOF surrogate, and compute of its plane: an answer, finite where the
     surrogate models the value (NaN where it does not), or a one-line message."""
     _count("six-DOF surrogate requests")
     cols = [[p[k] for p in q] for k in range(6)]
@@ -271,7 +271,7 @@ def test_fuzzed_six_dof_surrogate_requests(service6, q, jac, reg, short, bad):
     cut = short < 6 and len(q) > 0
     if cut:
         cols[short] = cols[short][:-1]  # one coordinate short: refused
-    ans = service6.compute6(*cols, jacobian=jac, regions=reg)
+    ans = service6.compute_wrench(*cols, jacobian=jac, regions=reg)
     if ans.success:
         n = len(q)
         assert not cut and 0 < n <= 32 and ans.in_domain.shape == (n,)
@@ -280,7 +280,7 @@ def test_fuzzed_six_dof_surrogate_requests(service6, q, jac, reg, short, bad):
         assert np.isnan(ans.arrays["contact_area"]).all()
     else:
         assert ans.message and "\n" not in ans.message
-    planar = service6.compute(cols[0], cols[1], cols[3])
+    planar = service6.compute_loads(cols[0], cols[1], cols[3])
     assert planar.success or planar.message
     if planar.success:
         assert all(np.all(np.isfinite(v)) and len(v) == len(cols[0]) for v in planar.arrays.values())

@@ -118,7 +118,7 @@ def test_one_pose_path_answers_as_the_batch_path(small, backend):
     """LoadService.one (the node's one-pose path) gives compute()'s answer and refusals."""
     import math
 
-    from knee_contact.service import OUTPUTS, LoadService
+    from knee_contact.service import LOADS_OUTPUTS, LoadService
 
     cfg, model = small
     svc = LoadService(cfg, backend, model)
@@ -127,13 +127,13 @@ def test_one_pose_path_answers_as_the_batch_path(small, backend):
              (0.0, 0.0, 0.5)]
     for p in cases:
         why, vals, inside = svc.one(*p)
-        ans = svc.compute(*([v] for v in p))
+        ans = svc.compute_loads(*([v] for v in p))
         assert (why == "") == ans.success and (why == ans.message or ans.success), (p, why, ans.message)
         if ans.success:
-            assert vals == tuple(float(ans.arrays[k][0]) for k in OUTPUTS) and inside == bool(ans.in_domain[0])
+            assert vals == tuple(float(ans.arrays[k][0]) for k in LOADS_OUTPUTS) and inside == bool(ans.in_domain[0])
             if svc.surrogate is not None:  # compute() takes one() for one pose: check it on evaluate()
                 b = svc.surrogate.evaluate(*([v] for v in p))
-                assert np.allclose(vals, [float(getattr(b, k)[0]) for k in OUTPUTS], rtol=1e-9, atol=1e-9)
+                assert np.allclose(vals, [float(getattr(b, k)[0]) for k in LOADS_OUTPUTS], rtol=1e-9, atol=1e-9)
                 assert inside == bool(b.in_domain[0])
 
 

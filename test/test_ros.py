@@ -109,7 +109,7 @@ def test_service_round_trip_matches_the_in_process_backend(ros, env, small, tmp_
         y = np.full(20, 0.0199)
         resp = call(ros, svc, x.tolist(), y.tolist(), z.tolist())
         assert resp.success, resp.message
-        ref = LoadService(cfg, backend, model).compute(x, y, z)
+        ref = LoadService(cfg, backend, model).compute_loads(x, y, z)
         for k in ("fx", "fy", "mz", "dfx_dx", "dfx_dy", "dfy_dx", "dfy_dy"):
             assert np.array_equal(np.asarray(getattr(resp, k)), ref.arrays[k]), k
         assert list(resp.in_domain) == ref.in_domain.tolist()

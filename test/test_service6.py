@@ -1,4 +1,4 @@
-"""LoadService.compute6 without ROS: the planar service's answers are its restriction; a
+"""LoadService.compute_wrench without ROS: the planar service's answers are its restriction; a
 six-DOF surrogate's answers are its own evaluation."""
 
 from __future__ import annotations
@@ -8,7 +8,7 @@ import pytest
 from conftest import plane_answer, plane_batch, surrogate6_poses
 
 from knee_contact.config import load_config
-from knee_contact.service import OUTPUTS6, LoadService
+from knee_contact.service import WRENCH_OUTPUTS, LoadService
 
 SMALL = {"contact": {"regions": {
     "medial": {"x_mm": [-26.0, 26.0], "z_mm": [-34.0, -8.0], "cells": [40, 40]},
@@ -24,8 +24,8 @@ def test_compute6_at_planar_poses_is_compute(service):
     rng = np.random.default_rng(11)
     x, y, zr = rng.uniform(-4e-3, 2e-3, 10), rng.uniform(0.0196, 0.0203, 10), np.radians(rng.uniform(0, 60, 10))
     zero = np.zeros(10)
-    planar = service.compute(x, y, zr)
-    six = service.compute6(x, y, zero, zr, zero, zero)
+    planar = service.compute_loads(x, y, zr)
+    six = service.compute_wrench(x, y, zero, zr, zero, zero)
     assert planar.success and six.success, (planar.message, six.message)
     w, j = six.arrays["wrench"], six.arrays["jacobian"]
     assert np.array_equal(w[:, 0], planar.arrays["fx"]) and np.array_equal(w[:, 1], planar.arrays["fy"])
@@ -34,9 +34,9 @@ def test_compute6_at_planar_poses_is_compute(service):
     # The planar Jacobian's four terms are the six-DOF one's (x_t, y_t) block.
     for (r, c), k in {(0, 0): "dfx_dx", (0, 1): "dfx_dy", (1, 0): "dfy_dx", (1, 1): "dfy_dy"}.items():
         assert np.allclose(j[:, r, c], planar.arrays[k], rtol=1e-12, atol=1e-6), k
-    # Regions sum to the total; shapes as OUTPUTS6 states.
+    # Regions sum to the total; shapes as WRENCH_OUTPUTS states.
     assert np.allclose(six.arrays["region_wrench"].sum(axis=1), w, rtol=1e-12, atol=1e-9)
-    for k, shape in OUTPUTS6.items():
+    for k, shape in WRENCH_OUTPUTS.items():
         assert six.arrays[k].shape == (10, *(2 if d == "R" else d for d in shape)), k
 
 
@@ -45,14 +45,14 @@ def test_compute6_names_the_first_bad_value(service):
     bad = [a.copy() for a in q]
     bad[5][1] = 1.0  # rotation beyond its limit (30 deg)
     bad[2][0] = np.inf
-    msg = service.compute6(*bad).message
+    msg = service.compute_wrench(*bad).message
     assert msg.startswith("z_t[0] = inf is not a finite number"), msg
     bad[2][0] = 0.0
-    assert "rotation[1] = 1 rad is outside contact.pose_limits" in service.compute6(*bad).message
-    assert "exceed the maximum batch of 16" in service.compute6(*[np.zeros(17)] * 6).message
+    assert "rotation[1] = 1 rad is outside contact.pose_limits" in service.compute_wrench(*bad).message
+    assert "exceed the maximum batch of 16" in service.compute_wrench(*[np.zeros(17)] * 6).message
     deep = [a.copy() for a in q]
     deep[1][1] = 0.0  # 20 mm into the insert: deeper than the layer
-    a = service.compute6(*deep)
+    a = service.compute_wrench(*deep)
     assert not a.success and a.message.startswith("pose 1: "), a.message
 
 
@@ -68,7 +68,7 @@ def test_compute6_of_a_six_dof_surrogate_is_its_evaluation(surrogate6_model):
     assert svc.ok, svc.error
     q = surrogate6_poses(sur, 30, seed=21)
     q[0, 5] = sur.domain.lo[4] - 0.05  # rotation outside the sampled box (inside pose_limits)
-    a, b = svc.compute6(*q.T), sur.evaluate(q)
+    a, b = svc.compute_wrench(*q.T), sur.evaluate(q)
     assert a.success, a.message
     assert a.region_names == sur.names
     assert np.array_equal(a.arrays["wrench"], b.total) and np.array_equal(a.arrays["jacobian"], b.jacobian)
@@ -90,11 +90,11 @@ def test_compute6_of_a_six_dof_surrogate_is_its_evaluation(surrogate6_model):
             jac = a.arrays["region_jacobian"][i, k]
             assert np.all(np.abs(fd - jac) <= 1e-5 * np.abs(jac).max(axis=1, keepdims=True) + 1e-3), (i, name)
     for i in (0, 1):
-        one = svc.compute6(*q[i:i + 1].T)
+        one = svc.compute_wrench(*q[i:i + 1].T)
         w, j = sur.wrench6(tuple(q[i]))
         assert np.array_equal(one.arrays["wrench"][0], w) and np.array_equal(one.arrays["jacobian"][0], j)
         assert one.in_domain.tolist() == [bool(b.in_domain[i])]
-    lean = svc.compute6(*q[:4].T, jacobian=False, regions=False)
+    lean = svc.compute_wrench(*q[:4].T, jacobian=False, regions=False)
     assert set(lean.arrays) == {"wrench", "contact_area", "peak_pressure", "max_penetration"}
     assert np.array_equal(lean.arrays["wrench"], sur.evaluate(q[:4]).total) and lean.region_names == ()
 
@@ -112,14 +112,14 @@ def test_compute_of_a_six_dof_surrogate_is_its_plane(surrogate6_model):
     for i in range(12):
         why, vals, _ = svc.one(x[i], y[i], zr[i])
         assert not why and vals == plane_answer(be, x[i], y[i], zr[i])
-    a = svc.compute(x, y, zr)
+    a = svc.compute_loads(x, y, zr)
     assert a.success, a.message
     assert np.array_equal(np.stack([a.arrays[k] for k in ("fx", "fy", "mz")], axis=1), plane_batch(be, x, y, zr))
-    assert "outside contact.pose_limits" in svc.compute([0.2], [0.02], [0.5]).message
+    assert "outside contact.pose_limits" in svc.compute_loads([0.2], [0.02], [0.5]).message
 
 
 def test_a_six_dof_model_has_the_kriging_family_only(surrogate6_model):
     cfg, _, model = surrogate6_model
     svc = LoadService(cfg, "polyfourier", model)
     assert not svc.ok and "has the kriging family only" in svc.error
-    assert svc.compute6(*[[0.0]] * 6).message == svc.error
+    assert svc.compute_wrench(*[[0.0]] * 6).message == svc.error

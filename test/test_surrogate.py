@@ -524,7 +524,7 @@ def test_service_refuses_a_mismatched_model_and_flags_extrapolation(small_model)
     other = load_config(overrides={**SMALL, "contact": {**SMALL["contact"], "layer_thickness_mm": 7.0}})
     bad = LoadService(other, "kriging", out)
     assert not bad.ok and "was built for another configuration" in bad.error and "contact differs" in bad.error
-    ans = bad.compute([0.0], [0.0199], [0.5])
+    ans = bad.compute_loads([0.0], [0.0199], [0.5])
     assert not ans.success and ans.message == bad.error
     svc = LoadService(cfg, "kriging", out)
     assert svc.ok, svc.error
@@ -532,12 +532,12 @@ def test_service_refuses_a_mismatched_model_and_flags_extrapolation(small_model)
     x, zr = np.array([0.0, 0.0, 0.0]), np.radians([30.0, 30.0, 70.0])
     ymax = s.field_values(x, zr)["y_max"]
     y = ymax - np.array([1e-4, 0.019, 1e-4])  # in domain; 19 mm deep; flexion above the box
-    batch = svc.compute(x, y, zr)
+    batch = svc.compute_loads(x, y, zr)
     assert batch.success and batch.in_domain.tolist() == [True, False, False]
     assert batch.arrays["fy"][1] > 1e6 > 3310.0 * 1.1  # tens of MN, beyond the sampled 3010 N + 10 %
-    singles = [svc.compute(x[i:i + 1], y[i:i + 1], zr[i:i + 1]) for i in range(3)]
+    singles = [svc.compute_loads(x[i:i + 1], y[i:i + 1], zr[i:i + 1]) for i in range(3)]
     assert [bool(a.in_domain[0]) for a in singles] == [True, False, False]  # the one-pose path agrees
-    r = svc.compute([0.0], [0.2], [0.5])
+    r = svc.compute_loads([0.0], [0.2], [0.5])
     assert not r.success and "outside contact.pose_limits" in r.message
 
 

@@ -31,7 +31,7 @@ from rclpy.node import Node
 from knee_contact_interfaces.srv import ComputeLoads, ComputeWrench
 
 from ..errors import KneeContactError
-from ..service import OUTPUTS, OUTPUTS6
+from ..service import LOADS_OUTPUTS, WRENCH_OUTPUTS
 from . import lean
 from .common import SERVICE_QOS
 from .convert import float_array
@@ -188,7 +188,7 @@ class LoadsClient:
         r = self.call(req)
         if not r.success:
             raise ServiceError(f"contact service {self.service} refused a request: {r.message}")
-        out = {k: np.frombuffer(getattr(r, k), dtype=np.float64) for k in OUTPUTS}
+        out = {k: np.frombuffer(getattr(r, k), dtype=np.float64) for k in LOADS_OUTPUTS}
         out["in_domain"] = np.asarray(r.in_domain, bool)
         return out
 
@@ -227,10 +227,10 @@ class LoadsClient:
 
 
 def wrench_arrays(r: ComputeWrench.Response, n: int) -> dict:
-    """The arrays of a successful ComputeWrench response, shaped as OUTPUTS6 says (n poses)."""
+    """The arrays of a successful ComputeWrench response, shaped as WRENCH_OUTPUTS says (n poses)."""
     names = tuple(r.region_names)
     out: dict = {"region_names": names, "in_domain": np.asarray(r.in_domain, bool)}
-    for k, shape in OUTPUTS6.items():
+    for k, shape in WRENCH_OUTPUTS.items():
         a = np.frombuffer(getattr(r, k), dtype=np.float64)
         if a.size:
             out[k] = a.reshape(n, *(len(names) if d == "R" else d for d in shape))

@@ -31,7 +31,7 @@ from knee_contact_interfaces.srv import ComputeLoads, ComputeWrench
 
 from ..errors import KneeContactError
 from ..model_bundle import make_bundle
-from ..service import OUTPUTS, LoadService
+from ..service import LOADS_OUTPUTS, LoadService
 from . import lean
 from .common import LATCHED, SERVICE_QOS, StopFlag, node_config, run_node
 from .convert import float_array, model_message, wrench_response
@@ -108,14 +108,14 @@ class ContactNode(Node):
         try:
             if len(req.x_t) == len(req.y_t) == len(req.z_r) == 1:
                 return self._one(req, resp)
-            ans = self.loads.compute(np.asarray(req.x_t), np.asarray(req.y_t), np.asarray(req.z_r))
+            ans = self.loads.compute_loads(np.asarray(req.x_t), np.asarray(req.y_t), np.asarray(req.z_r))
         except Exception as e:  # a bug must not take the service down: answer and log it
             self.get_logger().error(f"request {self.requests} failed: {type(e).__name__}: {e}")
             resp.success, resp.message = False, f"internal error: {type(e).__name__}: {e}"
             return resp
         resp.success, resp.message = ans.success, ans.message
         if ans.success:
-            for k in OUTPUTS:
+            for k in LOADS_OUTPUTS:
                 setattr(resp, k, float_array(ans.arrays[k]))
             resp.in_domain = ans.in_domain.tolist()
         else:
@@ -139,7 +139,7 @@ class ContactNode(Node):
     def _on_request6(self, req: ComputeWrench.Request, resp: ComputeWrench.Response) -> ComputeWrench.Response:
         self.requests += 1
         try:
-            ans = self.loads.compute6(np.asarray(req.x_t), np.asarray(req.y_t), np.asarray(req.z_t),
+            ans = self.loads.compute_wrench(np.asarray(req.x_t), np.asarray(req.y_t), np.asarray(req.z_t),
                                       np.asarray(req.flexion), np.asarray(req.adduction), np.asarray(req.rotation),
                                       jacobian=bool(req.jacobian), regions=bool(req.regions))
             if ans.success:

@@ -46,7 +46,7 @@ def scene_stamp_ns(msg) -> int:
 
 
 def wrench_response(ans, resp):
-    """Fill a ComputeWrench response from a successful :meth:`LoadService.compute6` answer."""
+    """Fill a ComputeWrench response from a successful :meth:`LoadService.compute_wrench` answer."""
     resp.success, resp.message = True, ""
     resp.region_names = list(ans.region_names)
     for k, v in ans.arrays.items():

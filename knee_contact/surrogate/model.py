@@ -561,7 +561,10 @@ class SurrogateContact:
         if d <= 0.0:
             return 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0
         lr = math.log(d / D_REF)
-        fy = math.exp(logf + n * lr)
+        try:
+            fy = math.exp(logf + n * lr)
+        except OverflowError:  # far outside the domain: infinite, as the batch's np.exp gives it
+            fy = math.inf
         dfy_dd = n * fy / d
         dfy_dx = fy * (dlogf + lr * dn) + dfy_dd * dymax
         return (ratio * fy, fy, arm * fy, dratio * fy + ratio * dfy_dx, -ratio * dfy_dd, dfy_dx, -dfy_dd)

@@ -243,6 +243,14 @@ def sum_regions(parts) -> np.ndarray:
     return total
 
 
+def _exp(v: float) -> float:
+    """math.exp, infinite where it overflows (far outside the domain), as numpy's exp gives it."""
+    try:
+        return math.exp(v)
+    except OverflowError:
+        return math.inf
+
+
 class _HotPath:
     """:meth:`Surrogate6.wrench6` for the dynamics: one pose, all condyles in a few array
     operations (each numpy call costs ~1 us here, so the count of calls is what matters)."""
@@ -315,7 +323,7 @@ class _HotPath:
             if d <= 0.0:
                 out.append((0.0,) * 6)
                 continue
-            fy = math.exp(logf + n * math.log(d * (1.0 / D_REF)))
+            fy = _exp(logf + n * math.log(d * (1.0 / D_REF)))
             out.append((rx * fy, fy, rz * fy, ax * fy, ay * fy, az * fy))
         return np.array(out)
 
@@ -351,7 +359,7 @@ class _HotPath:
         dd = np.where(touch, d, 1.0)
         # math's log and exp, as in _values (numpy's may differ from them in the last bit).
         lr = np.array([math.log(v * (1.0 / D_REF)) for v in dd.tolist()])
-        fy = np.array([math.exp(f + n * v) if t else 0.0
+        fy = np.array([_exp(f + n * v) if t else 0.0
                        for f, n, v, t in zip(val[:, 0].tolist(), val[:, 1].tolist(), lr.tolist(), touch.tolist(),
                                              strict=True)])
         g = np.empty((nc, 6))
