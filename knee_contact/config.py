@@ -604,16 +604,17 @@ class RosConfig:
         _require(self.service_retry_s >= 0, f"{path}.service_retry_s", self.service_retry_s, "a time >= 0")
 
 
-# The sections that determine a surrogate model, and the keys of them that do not: the number
-# of worker processes, the hold-out validation (a report, not the model) and the pose limits
-# (which poses a consumer accepts, checked by every consumer against its own configuration).
-MODEL_SECTIONS = ("geometry", "contact", "surrogate")
+# The sections that determine a surrogate model, per DOF: the implant, the contact law and the
+# DOF's own design section (build-surrogate --dof 6 has surrogate6, not the planar one); and the
+# keys of them that do not: the number of worker processes, the hold-out validation (a report,
+# not the model) and the pose limits (which poses a consumer accepts, checked by every consumer
+# against its own configuration).
+MODEL_SECTIONS: dict[int, tuple[str, ...]] = {3: ("geometry", "contact", "surrogate"),
+                                              6: ("geometry", "contact", "surrogate6")}
 NOT_DETERMINING: dict[str, tuple[str, ...]] = {"contact": ("pose_limits",),
                                                 "surrogate": ("workers", "scheduler", "holdout_poses",
                                                               "holdout_seed"),
                                                 "surrogate6": ("holdout_poses", "holdout_seed")}
-# The six-DOF surrogate's (build-surrogate --dof 6): its own design section, not the planar one.
-MODEL_SECTIONS6 = ("geometry", "contact", "surrogate6")
 # Keys added after models were built, left out of a model's binding while at their defaults,
 # so that models built before them keep their hash and still load (they carry no edge-contact
 # record: their in_domain is as it was); any other value is part of the binding.
@@ -643,7 +644,7 @@ class Config:
             d = {k: d[k] for k in sections}
         return hashlib.sha256(json.dumps(d, sort_keys=True).encode()).hexdigest()
 
-    def determining(self, sections: tuple[str, ...] = MODEL_SECTIONS) -> dict[str, Any]:
+    def determining(self, sections: tuple[str, ...] = MODEL_SECTIONS[3]) -> dict[str, Any]:
         """What determines a model built from ``sections``, as plain data.
 
         A mesh file stands for its bytes (SHA-256 and size), not its path: a moved copy is the
@@ -689,14 +690,14 @@ class Config:
             out[sec] = part
         return out
 
-    def model_binding(self, sections: tuple[str, ...] = MODEL_SECTIONS) -> dict[str, Any]:
+    def model_binding(self, sections: tuple[str, ...] = MODEL_SECTIONS[3]) -> dict[str, Any]:
         """The record a model keeps of the configuration it was built for: ``hash`` over
         ``sections`` (one hash per section), and ``determined_by`` (:meth:`determining`)."""
         det = self.determining(sections)
         per = {sec: _digest(v) for sec, v in det.items()}
         return {"hash": _digest(per), "sections": per, "determined_by": det}
 
-    def model_hash(self, sections: tuple[str, ...] = MODEL_SECTIONS) -> str:
+    def model_hash(self, sections: tuple[str, ...] = MODEL_SECTIONS[3]) -> str:
         """SHA-256 of what determines a model built from ``sections`` (mesh files by content)."""
         return self.model_binding(sections)["hash"]
 
@@ -736,7 +737,7 @@ def check_model_binding(recorded: Any, cfg: Config, what: str, hint: str = REBUI
     """Refuse a model built for another implant or contact law than ``cfg``'s.
 
     ``recorded`` is the model's :meth:`Config.model_binding` record (a surrogate's over
-    :data:`MODEL_SECTIONS` or :data:`MODEL_SECTIONS6`, an EF model's over geometry and
+    :data:`MODEL_SECTIONS` of its DOF, an EF model's over geometry and
     contact); of it the sections of :data:`VALIDITY_SECTIONS` are compared, each by its own
     digest, so a model answers with the configuration given to any design (the command line
     that built it included). ``what`` names the model in the message (e.g. ``"surrogate model

@@ -26,7 +26,7 @@ import tempfile
 from dataclasses import dataclass
 from pathlib import Path
 
-from .config import MODEL_SECTIONS, MODEL_SECTIONS6, Config, check_model_binding, load_config
+from .config import MODEL_SECTIONS, Config, check_model_binding, load_config
 from .errors import KneeContactError
 
 MESH_KEYS = ("femoral_mesh", "tibial_mesh")
@@ -66,7 +66,7 @@ def determining_sections(backend: str, dof: int = 3) -> tuple[str, ...]:
     surrogate, whose design section is ``surrogate6``)."""
     if backend == "ef":
         return ("geometry", "contact")
-    return MODEL_SECTIONS6 if dof == 6 else MODEL_SECTIONS
+    return MODEL_SECTIONS[6 if dof == 6 else 3]
 
 
 def digest(backend: str, config_json: str, config_hash: str, files: tuple[ModelFile, ...]) -> str:

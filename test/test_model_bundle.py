@@ -142,13 +142,13 @@ def test_bundle_of_a_six_dof_surrogate_builds_it_bit_identically(surrogate6_mode
     into a SurrogateBackend6 whose wrenches are the directory's to the bit."""
     from conftest import SURROGATE6_SMALL, surrogate6_poses
 
-    from knee_contact.config import MODEL_SECTIONS6
+    from knee_contact.config import MODEL_SECTIONS
     from knee_contact.dynamics import SurrogateBackend6
 
     cfg, _, model = surrogate6_model
     b = make_bundle(cfg, "kriging", model)
     assert sorted(f.name for f in b.files) == ["kriging.npz", "model.json", "samples.npz"]
-    assert b.config_hash == cfg.model_hash(MODEL_SECTIONS6)
+    assert b.config_hash == cfg.model_hash(MODEL_SECTIONS[6])
     theirs = build_backend(b, cfg, tmp_path / "w")
     mine = make_backend(cfg, "kriging", model)
     assert isinstance(theirs, SurrogateBackend6) and theirs.model_hash == mine.model_hash
