@@ -108,11 +108,10 @@ def six_dof_surrogate(cfg, gait, n: int, model6: Path | None, tmp: Path) -> dict
 
     from knee_contact.backends import insert_width
     from knee_contact.compare import compare_records
-    from knee_contact.surrogate.build import build_surrogate6
 
     cfg6 = dataclasses.replace(cfg, dynamics=dataclasses.replace(cfg.dynamics, dof=6))
     model6 = model6 or tmp / "model6"
-    rep = build_surrogate6(cfg6, model6, progress=False)
+    rep = build_surrogate(cfg6, model6, dof=6, progress=False)
     ef = make_backend(cfg6, "ef")
     sur = make_backend(cfg6, "kriging", model6)
     w = insert_width(cfg6)

@@ -28,14 +28,8 @@ def load_contact(cfg: Config, name: str, model_dir: str | Path | None = None):
         if not model_dir:
             raise KneeContactError(f"backend '{name}' needs a surrogate model directory (build-surrogate --out DIR)")
         from .surrogate import load_surrogate
-        from .surrogate.six import load_surrogate6, model_dof
 
-        if model_dof(model_dir) == 6:
-            if name != "kriging":
-                raise KneeContactError(f"backend '{name}': the six-DOF model in '{model_dir}' has the kriging "
-                                       "family only (backend kriging)")
-            return load_surrogate6(model_dir, cfg)
-        return load_surrogate(model_dir, name, cfg)
+        return load_surrogate(model_dir, name, cfg)  # planar or six-DOF, as the model says
     raise KneeContactError(f"unknown backend '{name}': expected one of {', '.join(BACKENDS)}")
 
 

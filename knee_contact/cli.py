@@ -285,7 +285,7 @@ def cmd_loads(args: argparse.Namespace) -> None:
     if args.backend == "ef":
         obj, lines = _ef_loads(args, (x, y, z, zr, ad, ro))
     else:
-        from .surrogate.six import model_dof
+        from .surrogate.files import model_dof
 
         if not args.model:
             raise KneeContactError(f"--backend {args.backend} needs --model DIR (make one with build-surrogate)")
@@ -304,13 +304,13 @@ def _surrogate6_loads(args: argparse.Namespace, q: tuple[float, ...]) -> tuple[d
     import numpy as np
 
     from .pose import POSE6
-    from .surrogate import design_record
-    from .surrogate.six import BOX_NAMES, BOX_UNITS, load_surrogate6
+    from .surrogate import design_record, load_surrogate
+    from .surrogate.six import BOX_NAMES, BOX_UNITS
 
     if args.backend != "kriging":
         raise KneeContactError(f"--backend {args.backend}: a six-DOF model has the kriging family only "
                                "(--backend kriging)")
-    sur = load_surrogate6(args.model, _load(args))  # refuses a model built for another config
+    sur = load_surrogate(args.model, "kriging", _load(args))  # refuses a model built for another config
     sur.check_pose6(q)
     t0 = time.perf_counter()
     b = sur.evaluate(np.array([q]))
@@ -455,6 +455,7 @@ def cmd_build_surrogate(args: argparse.Namespace) -> None:
     import dataclasses
     import re
 
+    from .config import MODEL_SECTIONS
     from .surrogate.build import build_surrogate
 
     cfg = _load(args)
@@ -467,32 +468,34 @@ def cmd_build_surrogate(args: argparse.Namespace) -> None:
         if not re.fullmatch(r"(tcp|tls|inproc|ws|wss)://\S+", args.scheduler):
             raise KneeContactError(f"--scheduler {args.scheduler!r}: expected an address such as tcp://HOST:PORT")
         changes["scheduler"] = args.scheduler
-    if args.design is not None and args.dof == 3:
-        changes["design"] = args.design
-    if changes:
-        sur = dataclasses.replace(cfg.surrogate, **changes)
-        sur.validate("surrogate")
-        cfg = dataclasses.replace(cfg, surrogate=sur)
+    section = MODEL_SECTIONS[args.dof][-1]  # the DOF's design section: --design sets its design
+    for sec, keys in (("surrogate", changes), (section, {"design": args.design} if args.design else {})):
+        if keys:
+            part = dataclasses.replace(getattr(cfg, sec), **keys)
+            part.validate(sec)
+            cfg = dataclasses.replace(cfg, **{sec: part})
     log = (lambda m: None) if args.json else (lambda m: print(m, file=sys.stderr))
     if args.range_from:
         cfg = _ranges_from(args.range_from, cfg, args.dof, log)
-    if args.dof == 6:
-        _build_surrogate6(args, cfg, log)
-        return
-    rep = build_surrogate(cfg, Path(args.out), rebuild=args.rebuild, progress=_progress(args), log=log)
-    lines = [f"surrogate model in {rep['model_dir']}" + (" (reused: config unchanged)" if rep["reused"] else "")]
+    rep = build_surrogate(cfg, Path(args.out), dof=args.dof, rebuild=args.rebuild, progress=_progress(args), log=log)
+    what = "six-DOF surrogate model" if args.dof == 6 else "surrogate model"
+    lines = [f"{what} in {rep['model_dir']}" + (" (reused: config unchanged)" if rep["reused"] else "")]
     if rep.get("design_analyses", rep.get("static_analyses")):
+        fails = f", {len(rep['failed_fits'])} failed fits" if "failed_fits" in rep else ""
         lines.append(f"  {rep.get('design', 'lhs')} design: {rep['static_analyses']} static analyses computed, "
-                     f"{rep.get('resumed_analyses', 0)} resumed, {len(rep['failed_fits'])} failed fits, "
-                     f"built in {rep['wall_s']:.1f} s")
+                     f"{rep.get('resumed_analyses', 0)} resumed{fails}, built in {rep['wall_s']:.1f} s")
         if rep.get("adaptive"):
+            discarded = ("" if args.dof == 6
+                         else f" ({rep.get('discarded_analyses', 0)} of a cancelled batch discarded)")
             lines.append(f"  adaptive: stopped by {rep['adaptive']['stopped_by']} after {rep['design_analyses']} "
-                         f"analyses ({rep.get('discarded_analyses', 0)} of a cancelled batch discarded); "
-                         f"learning curve in {Path(rep['model_dir']) / 'learning_curve.png'}")
-        for fam in ("kriging", "polyfourier"):
-            h = rep.get("holdout", {}).get(fam)
-            if h:
-                lines.append(f"  hold-out {fam:>11}: F_y rel RMS {h['fy_rel_rms'] * 100:.2f} %, "
+                         f"analyses{discarded}; learning curve in {Path(rep['model_dir']) / 'learning_curve.png'}")
+        for name, h in rep.get("holdout", {}).items():
+            if not isinstance(h, dict):
+                continue
+            if args.dof == 6:
+                lines.append(f"  hold-out {name:>8}: F_y rel RMS {h['fy_rel_rms'] * 100:.2f} % over {h['poses']} poses")
+            else:
+                lines.append(f"  hold-out {name:>11}: F_y rel RMS {h['fy_rel_rms'] * 100:.2f} %, "
                              f"F_x rel RMS {h['fx_rel_rms'] * 100:.2f} %")
     _emit(args, rep, "\n".join(lines))
 
@@ -545,29 +548,6 @@ def cmd_import_implant(args: argparse.Namespace) -> None:
     text += [f"  design ranges {sec}: {keys}" for sec, keys in ranges.items()]
     text += [f"  note: {n}" for n in notes]
     _emit(args, obj, "\n".join(text))
-
-
-def _build_surrogate6(args: argparse.Namespace, cfg, log) -> None:
-    import dataclasses
-
-    from .surrogate.build import build_surrogate6
-
-    if args.design is not None:
-        s6 = dataclasses.replace(cfg.surrogate6, design=args.design)
-        s6.validate("surrogate6")
-        cfg = dataclasses.replace(cfg, surrogate6=s6)
-    rep = build_surrogate6(cfg, Path(args.out), rebuild=args.rebuild, progress=_progress(args), log=log)
-    reused = " (reused: config unchanged)" if rep["reused"] else ""
-    lines = [f"six-DOF surrogate model in {rep['model_dir']}{reused}",
-             f"  {rep['design']} design: {rep['static_analyses']} static analyses computed, "
-             f"{rep['resumed_analyses']} resumed, built in {rep['wall_s']:.1f} s"]
-    if rep.get("adaptive"):
-        lines.append(f"  adaptive: stopped by {rep['adaptive']['stopped_by']} after {rep['design_analyses']} "
-                     f"analyses; learning curve in {Path(rep['model_dir']) / 'learning_curve.png'}")
-    for nm, h in rep.get("holdout", {}).items():
-        if isinstance(h, dict):
-            lines.append(f"  hold-out {nm:>8}: F_y rel RMS {h['fy_rel_rms'] * 100:.2f} % over {h['poses']} poses")
-    _emit(args, rep, "\n".join(lines))
 
 
 def _progress(args: argparse.Namespace) -> bool:
@@ -623,7 +603,7 @@ def cmd_simulate(args: argparse.Namespace) -> None:
             cfg.dynamics, gait_columns=parse_columns_flag(args.gait_columns)))
     model_dofs = None  # 3 or 6: the surrogate model's, read once
     if args.model and args.backend != "ef":
-        from .surrogate.six import model_dof
+        from .surrogate.files import model_dof
 
         model_dofs = model_dof(args.model)
         if args.dof is None and model_dofs == 6:

@@ -162,12 +162,12 @@ def surrogate6_model(tmp_path_factory):
     file's dynamics run a half-second cycle."""
     import yaml
 
-    from knee_contact.surrogate.build import build_surrogate6
+    from knee_contact.surrogate.build import build_surrogate
 
     d = tmp_path_factory.mktemp("surrogate6")
     (d / "s6.yaml").write_text(yaml.safe_dump(SURROGATE6_SMALL))
     cfg = load_config(d / "s6.yaml")
-    build_surrogate6(cfg, d / "model", progress=False, in_process=True)
+    build_surrogate(cfg, d / "model", dof=6, progress=False, in_process=True)
     return cfg, d / "s6.yaml", d / "model"
 
 

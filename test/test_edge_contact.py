@@ -312,13 +312,14 @@ def test_six_dof_design_reports_edge_contact_per_condyle_and_flags_its_answers(t
     from knee_contact.backends import insert_width, make_backend, run_gait
     from knee_contact.dynamics import simulate
     from knee_contact.static import static_analysis
-    from knee_contact.surrogate.build import build_surrogate6
-    from knee_contact.surrogate.six import condyle_inputs, load_surrogate6
+    from knee_contact.surrogate import load_surrogate
+    from knee_contact.surrogate.build import build_surrogate
+    from knee_contact.surrogate.six import condyle_inputs
 
     cfg = load_config(overrides=CUT6)
-    rep = build_surrogate6(cfg, tmp_path / "m", progress=False, in_process=True)
+    rep = build_surrogate(cfg, tmp_path / "m", dof=6, progress=False, in_process=True)
     assert rep["edge_contact"]["points"] == sum(c["edge_contact"]["points"] for c in rep["condyles"].values()) > 0
-    sur = load_surrogate6(tmp_path / "m", cfg)
+    sur = load_surrogate(tmp_path / "m", "kriging", cfg)
     checked = 0
     for nm, c in rep["condyles"].items():
         assert c["fitted_points"] == 60 - c["edge_contact"]["dropped_points"] - len(c["failed_fits"])

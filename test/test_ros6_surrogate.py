@@ -26,7 +26,7 @@ SVC, SVC6, TOPIC = "/test6s/compute_loads", "/test6s/compute_wrench", "/test6s/m
 @pytest.fixture(scope="module")
 def served(env, surrogate6_model, tmp_path_factory):
     """contact_node serving the six-DOF model: (config, config file, model dir, Surrogate6)."""
-    from knee_contact.surrogate.six import load_surrogate6
+    from knee_contact.surrogate import load_surrogate
 
     cfg, cfg_file, model = surrogate6_model
     log = tmp_path_factory.mktemp("contact6s") / "c.log"
@@ -35,7 +35,7 @@ def served(env, surrogate6_model, tmp_path_factory):
     try:
         p.wait_for("serving")
         assert "six-DOF kriging surrogate" in p.text()
-        yield cfg, cfg_file, model, load_surrogate6(model, cfg), p
+        yield cfg, cfg_file, model, load_surrogate(model, "kriging", cfg), p
     finally:
         assert p.stop() == 0
 

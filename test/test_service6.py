@@ -60,10 +60,10 @@ def test_compute6_of_a_six_dof_surrogate_is_its_evaluation(surrogate6_model):
     """Totals, Jacobians, regions and in_domain of a batch are Surrogate6.evaluate's to the bit;
     one pose is Surrogate6.wrench6's (the in-process dynamics' path); each region's Jacobian
     is its wrench's derivative (central differences); the EF-only outputs are NaN."""
-    from knee_contact.surrogate.six import load_surrogate6
+    from knee_contact.surrogate import load_surrogate
 
     cfg, _, model = surrogate6_model
-    sur = load_surrogate6(model, cfg)
+    sur = load_surrogate(model, "kriging", cfg)
     svc = LoadService(cfg, "kriging", model)
     assert svc.ok, svc.error
     q = surrogate6_poses(sur, 30, seed=21)

@@ -15,12 +15,12 @@ from knee_contact.dynamics import GaitSimulation6
 from knee_contact.errors import KneeContactError, ModelMismatchError
 from knee_contact.pose import rotation_matrix
 from knee_contact.surrogate import load_surrogate
-from knee_contact.surrogate.adaptive6 import choose_batch, loo_residuals
-from knee_contact.surrogate.build import build_surrogate6
+from knee_contact.surrogate.adaptive import choose_batch, loo_residuals
+from knee_contact.surrogate.build import build_surrogate
 from knee_contact.surrogate.design import region_centres
 from knee_contact.surrogate.engine import Task
 from knee_contact.surrogate.fields import Kriging, SurrogateError
-from knee_contact.surrogate.six import condyle_inputs, load_surrogate6
+from knee_contact.surrogate.six import Surrogate6, condyle_inputs
 
 # A small design (quadratic trend, 60 poses, ~17 % hold-out error): cheap, and enough for the
 # properties below and a stable 3D cycle.
@@ -33,8 +33,8 @@ SMALL6 = {"surrogate6": {"design": "lhs", "points": 60, "kriging": {"trend_degre
 def small6(tmp_path_factory):
     out = tmp_path_factory.mktemp("six") / "model"
     cfg = load_config(overrides=SMALL6)
-    rep = build_surrogate6(cfg, out, progress=False, in_process=True)
-    return cfg, out, rep, load_surrogate6(out, cfg)
+    rep = build_surrogate(cfg, out, dof=6, progress=False, in_process=True)
+    return cfg, out, rep, load_surrogate(out, "kriging", cfg)
 
 
 def _poses(n: int, seed: int, sur) -> np.ndarray:
@@ -146,13 +146,15 @@ def test_out_of_box_and_overload_are_flagged(small6):
 
 def test_model_files_are_checked(small6, tmp_path):
     cfg, out, _, sur = small6
-    with pytest.raises(SurrogateError, match="six-DOF model"):
-        load_surrogate(out, "kriging", cfg)
+    # One loader for either DOF: the model's metadata says which; a six-DOF one has Kriging only.
+    assert isinstance(sur, Surrogate6) and sur.dof == 6
+    with pytest.raises(SurrogateError, match=r"six-DOF model .* has the kriging family only"):
+        load_surrogate(out, "polyfourier", cfg)
     other = load_config(overrides={**SMALL6, "surrogate6": {**SMALL6["surrogate6"], "seed": 1}})
-    assert load_surrogate6(out, other).binding_hash == sur.binding_hash  # the design is the model's own
+    assert load_surrogate(out, "kriging", other).binding_hash == sur.binding_hash  # the design is the model's own
     other = load_config(overrides={**SMALL6, "contact": {**SMALL6.get("contact", {}), "poisson_ratio": 0.4}})
     with pytest.raises(ModelMismatchError, match=r"contact differs \(first at contact.poisson_ratio\)"):
-        load_surrogate6(out, other)
+        load_surrogate(out, "kriging", other)
     import shutil
 
     bad = tmp_path / "bad"
@@ -161,21 +163,21 @@ def test_model_files_are_checked(small6, tmp_path):
     data[len(data) // 2] ^= 0xFF
     (bad / "kriging.npz").write_bytes(bytes(data))
     with pytest.raises(SurrogateError, match="SHA-256"):
-        load_surrogate6(bad, cfg)
-    again = load_surrogate6(out, cfg)
+        load_surrogate(bad, "kriging", cfg)
+    again = load_surrogate(out, "kriging", cfg)
     q = _poses(5, 9, sur)
     assert np.array_equal(again.evaluate(q).total, sur.evaluate(q).total)
 
 
 def test_a_rerun_reuses_and_a_rebuild_resumes_from_the_journal(small6, tmp_path):
     cfg, out, rep, _ = small6
-    assert build_surrogate6(cfg, out, progress=False, in_process=True)["reused"] is True
+    assert build_surrogate(cfg, out, dof=6, progress=False, in_process=True)["reused"] is True
     import shutil
 
     copy = tmp_path / "m"
     shutil.copytree(out, copy)
     (copy / "model.json").unlink()  # as if killed after every analysis, before the fit
-    again = build_surrogate6(cfg, copy, progress=False, in_process=True)
+    again = build_surrogate(cfg, copy, dof=6, progress=False, in_process=True)
     assert again["static_analyses"] == 0 and again["resumed_analyses"] == rep["static_analyses"]
     assert again["holdout"]["medial"]["fy_rel_rms"] == pytest.approx(rep["holdout"]["medial"]["fy_rel_rms"],
                                                                      rel=1e-12)
@@ -251,7 +253,7 @@ def test_adaptive_design_spends_its_budget_once_and_resumes(tmp_path):
         "adaptive": {"initial_points": 30, "batch_points": 8, "max_analyses": budget, "tolerance_fy_rel": 1e-6,
                      "candidates": 300, "compare_lhs": False}}, "surrogate": {"workers": 1}})
     out = tmp_path / "m"
-    rep = build_surrogate6(cfg, out, progress=False, in_process=True)
+    rep = build_surrogate(cfg, out, dof=6, progress=False, in_process=True)
     assert rep["design"] == "adaptive" and rep["adaptive"]["stopped_by"] == {"medial": "budget", "lateral": "budget"}
     assert rep["design_analyses"] == budget == rep["static_analyses"]
     assert rep["adaptive"]["points"] == {"medial": 46, "lateral": 46}
@@ -262,7 +264,7 @@ def test_adaptive_design_spends_its_budget_once_and_resumes(tmp_path):
     keys = [Task.from_record(r).key for r in recs]
     assert len(keys) == len(set(keys)) == budget // 3 + 2 * 15
     (out / "model.json").unlink()
-    again = build_surrogate6(cfg, out, progress=False, in_process=True)
+    again = build_surrogate(cfg, out, dof=6, progress=False, in_process=True)
     assert again["static_analyses"] == 0 and again["resumed_analyses"] == budget
     assert again["holdout"]["fy_rel_rms_max"] == pytest.approx(rep["holdout"]["fy_rel_rms_max"], rel=1e-12)
 

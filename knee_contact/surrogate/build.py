@@ -1,20 +1,21 @@
 """Building a surrogate from the EF model (docs/design.md, section 5): the stages in order.
 
-The stages live in their own modules: designs (surrogate/design.py, and the adaptive loops of
-adaptive.py and adaptive6.py), the engine that runs the EF analyses (engine.py), the fits
-(fit.py), the evaluators (model.py, six.py) and the files (model.py). This module runs them
-for a planar (:func:`build_surrogate`) or a six-DOF (:func:`build_surrogate6`) model.
+The stages live in their own modules: designs (surrogate/design.py, and the adaptive loop of
+adaptive.py), the engine that runs the EF analyses (engine.py), the fits (fit.py), the
+evaluators (model.py, six.py) and the files (model.py writes, files.py loads). This module runs
+them for a planar or a six-DOF model (:func:`build_surrogate`, ``dof``).
 
-1. Design of experiments: a seeded Latin hypercube (scipy.stats.qmc) over (x_t, z_r).
-   Or an adaptive design (surrogate.design: adaptive, surrogate/adaptive.py): a small
-   hypercube, then batches where the Kriging predictive variance is largest.
+1. Design of experiments: a seeded Latin hypercube (scipy.stats.qmc) over the design box
+   (planar: (x_t, z_r); six-DOF: the pose box, one task per pose and condyle). Or an adaptive
+   design (``design: adaptive``, surrogate/adaptive.py): a small hypercube, then batches where
+   the Kriging predictive variance is largest.
 2. Computational experiments: static EF analyses at each design point for every
    applied load, as Dask tasks (surrogate/engine.py), journalled in the model directory.
 3. Fits: per point, (y_max, k, n) by nonlinear least squares and ratio (and arm) as
    means of quotients, over its loads without edge contact (a patch cut by a region's
-   boundary); then each field over the pose by Kriging and by poly-Fourier. Where the design
-   saw edge contact is kept (:class:`~knee_contact.surrogate.model.EdgeLimits`): an answer
-   beyond it is out of the domain.
+   boundary); then each field over the pose (planar: by Kriging and by poly-Fourier; six-DOF:
+   per condyle over its inputs, by Kriging). Where the design saw edge contact is kept
+   (:class:`~knee_contact.surrogate.model.EdgeLimits`): an answer beyond it is out of the domain.
 
 A hold-out set of random poses (random load, y_t from the EF static analysis) then
 compares EF and each family at the same poses.
@@ -31,22 +32,19 @@ from typing import Any
 
 import numpy as np
 
-from ..config import MODEL_SECTIONS6, Config
+from ..config import MODEL_SECTIONS, Config
 from ..fsutil import ensure_writable_dir
-from .adaptive import compare_lhs, run_adaptive, write_learning_curve
-from .adaptive6 import compare_lhs6, run_adaptive6
-from .design import design, design6, holdout_design, holdout_design6, point_tasks, region_tasks
-from .engine import Engine, Journal, Result, progress_bar
+from .adaptive import AdaptiveRun, adaptive_space, compare_lhs, run_adaptive, write_learning_curve
+from .design import design, design_section, holdout_design, point_tasks, region_tasks
+from .engine import Engine, Journal, Result, Task, progress_bar
 from .fields import SurrogateError, single_threaded_blas
 from .fit import (
-    HoldoutData,
     edge_limits,
     edge_summary,
     field_values,
     fit_condyles,
     fit_fields,
     holdout_errors,
-    holdout_errors6,
     make_domain,
     point_fits,
     polyfourier_form,
@@ -55,80 +53,113 @@ from .fit import (
 from .model import FAMILIES, FIELDS, SurrogateContact, read_metadata, save_model
 from .six import BOX_NAMES, FIELDS6, INPUTS6
 
-CONFIG_SECTIONS = ("geometry", "contact", "surrogate")
-
 
 def model_config_hash(cfg: Config) -> str:
-    """Hash of what determines a surrogate: geometry (mesh files by their bytes), contact and
-    the surrogate's design and fits (:meth:`Config.model_hash`)."""
-    return cfg.model_hash(CONFIG_SECTIONS)
+    """Hash of what determines a planar surrogate: geometry (mesh files by their bytes),
+    contact and the surrogate's design and fits (:meth:`Config.model_hash`)."""
+    return cfg.model_hash(MODEL_SECTIONS[3])
 
 
-def _validation(cfg: Config) -> dict[str, int]:
+def _validation(cfg: Config, dof: int) -> dict[str, int]:
     """The hold-out settings: not part of the model, but of the report a reuse returns."""
-    return {"holdout_poses": cfg.surrogate.holdout_poses, "holdout_seed": cfg.surrogate.holdout_seed}
+    s = design_section(cfg, dof)
+    return {"holdout_poses": s.holdout_poses, "holdout_seed": s.holdout_seed}
 
 
-def build_surrogate(cfg: Config, out: Path, *, rebuild: bool = False, progress: bool = True,
+def build_surrogate(cfg: Config, out: Path, *, dof: int = 3, rebuild: bool = False, progress: bool = True,
                     log: Callable[[str], None] = lambda s: None, in_process: bool | None = None) -> dict[str, Any]:
     """Build (or reuse) the surrogate model directory ``out``; returns the report.
 
+    ``dof`` 3: the planar surrogate (section ``surrogate``: Kriging and poly-Fourier fields
+    over (x_t, z_r)); 6: the six-DOF one (section ``surrogate6``: Kriging fields per condyle).
     The static analyses run on :class:`~knee_contact.surrogate.engine.Engine` (Dask, or this
-    process for one worker; ``in_process`` forces either) and are journalled in ``out``: a
-    killed build, rerun, takes what was done from there.
+    process for one worker; ``in_process`` forces either; workers and scheduler are
+    ``surrogate``'s for both) and are journalled in ``out``: a killed build, rerun, takes what
+    was done from there.
     """
     out = Path(out)
-    binding = cfg.model_binding(CONFIG_SECTIONS)
-    reused, completed_hash = reuse_or_rebuild(out, binding, _validation(cfg), rebuild, log)
+    s = design_section(cfg, dof)
+    binding = cfg.model_binding(MODEL_SECTIONS[dof])
+    validation = _validation(cfg, dof)
+    reused, completed_hash = reuse_or_rebuild(out, binding, validation, rebuild, log)
     if reused is not None:
         return reused
-    s = cfg.surrogate
     journal = Journal.open(out, binding["hash"], fresh=rebuild, completed_hash=completed_hash)
-    engine = Engine(cfg, binding["hash"], journal, workers=s.workers, scheduler=s.scheduler, in_process=in_process,
-                    log=log)
-    t0 = time.perf_counter()
-    cpu0 = time.process_time()
+    engine = Engine(cfg, binding["hash"], journal, workers=cfg.surrogate.workers, scheduler=cfg.surrogate.scheduler,
+                    in_process=in_process, log=log)
+    regions = list(cfg.contact.regions)
+    t0, cpu0 = time.perf_counter(), time.process_time()
     extra: dict[str, Any] = {}
+    htasks = holdout_design(cfg, dof)
+    ad: AdaptiveRun | None = None
     with engine:
         if journal.records:
             log(f"resuming: {len(journal.records)} analyses recorded in {journal.path}")
-        holdout_tasks = holdout_design(cfg)
         if s.design == "lhs":
-            pts = design(cfg)
-            loads = s.loads_n
-            tasks = point_tasks(pts, loads)
-            log(f"design: {len(pts)} points x {len(loads)} loads = {len(pts) * len(loads)} static analyses "
+            pts, loads = design(cfg, dof=dof), tuple(s.loads_n)
+            tasks = point_tasks(pts, loads) if dof == 3 else region_tasks(pts, regions, loads)
+            split = f" x {len(regions)} condyles" if dof == 6 else ""
+            log(f"design: {len(pts)} points{split} x {len(loads)} loads = {len(tasks) * len(loads)} static analyses "
                 f"on {engine.workers} {'processes' if not engine.in_process else 'process (in this one)'}")
             with progress_bar(len(tasks), "static analyses", progress) as bar:
                 results = engine.run(tasks, bar)
-            t_doe = time.perf_counter() - t0
         else:
-            ad = run_adaptive(cfg, engine, holdout_tasks, progress=progress, log=log)
-            pts, loads, results = ad.points, ad.loads, ad.results
-            tasks = point_tasks(pts, loads)
-            t_doe = time.perf_counter() - t0
-            extra["learning_curve"] = ad.curve
-            extra["adaptive"] = ad.summary
-            extra["discarded_analyses"] = ad.summary["discarded_analyses"]
-        built = _fit_all(cfg, pts, results)
-        holdout_data = None
-        if s.holdout_poses > 0:
-            log(f"hold-out: {s.holdout_poses} random poses")
-            with progress_bar(len(holdout_tasks), "hold-out", progress) as bar:
-                holdout_data = HoldoutData.from_results(holdout_tasks, engine.run(holdout_tasks, bar),
-                                                        cfg.contact.edge_share)
-        if s.design == "adaptive" and s.adaptive.compare_lhs:
+            space = adaptive_space(cfg, htasks, dof)
+            ad = run_adaptive(space, engine, log=log)
+            loads = space.loads
+            tasks = [t for g, q in ad.designs.items() for t in space.tasks(g, q)]
+            results = [ad.results[t.key] for t in tasks]
+            extra.update(learning_curve=ad.curve, adaptive=ad.summary)
+        t_doe = time.perf_counter() - t0
+        hres: list[Result] = []
+        if htasks:
+            log(f"hold-out: {s.holdout_poses} random poses, {len(htasks)} analyses")
+            with progress_bar(len(htasks), "hold-out", progress) as bar:
+                hres = engine.run(htasks, bar)  # the adaptive design's come from its journal
+        if ad is not None and s.adaptive.compare_lhs:
             extra["learning_curve_lhs"], extra["comparison_analyses"] = compare_lhs(
-                cfg, engine, [n for n, _ in extra["learning_curve"]], len(loads), holdout_data, progress, log)
+                space, engine, [n for n, _ in ad.curve], hres, log)
         engine_report = engine.describe()
-    fams, domain, values, pf, samples, t_fit = built
-    fits, failed = pf.fits, pf.failed
-    build_wall = time.perf_counter() - t0
     computed = sum(len(t.loads) for t, r in zip(tasks, results, strict=True) if not r.resumed)
     resumed = sum(len(t.loads) for t, r in zip(tasks, results, strict=True) if r.resumed)
+    if dof == 3:
+        pts = ad.designs["joint"] if ad is not None else pts
+        own, meta, fams, samples = _planar_model(cfg, pts, results, computed + resumed, htasks, hres, extra, log)
+    else:
+        if ad is None:
+            fits, fit_s = _condyle_fits(cfg, pts, tasks, results)
+        else:
+            fits, fit_s = {nm: f.fit for nm, f in ad.fits.items()}, ad.fit_s
+            extra["learning_curve_condyles"] = ad.curves
+        own, meta, fams, samples = _condyle_model(cfg, fits, fit_s, htasks, hres, extra, log)
+    report: dict[str, Any] = {
+        "design": s.design, "static_analyses": computed, "resumed_analyses": resumed,
+        "design_analyses": computed + resumed, "holdout_analyses": len(htasks),
+        "design_points": len(pts) if ad is None else sum(len(q) for q in ad.designs.values()),
+        "loads_per_point": len(loads),
+        **own, "wall_s": time.perf_counter() - t0, "doe_wall_s": t_doe,
+        "cpu_s_main_process": time.process_time() - cpu0, "workers": engine.workers, "engine": engine_report,
+        **extra}
+    if s.design == "adaptive":
+        quantity = (() if dof == 3 else ("Kriging hold-out F_y relative RMS, the worse condyle",
+                                         "hold-out F_y rel. RMS, worse condyle (Kriging)"))
+        report["learning_curve_files"] = write_learning_curve(out, report, *quantity)
+    meta = {**meta, "binding": binding, "validation": validation,
+            "config": {k: cfg.to_dict()[k] for k in MODEL_SECTIONS[dof]}, "report": report,
+            "created": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime())}
+    save_model(out, meta, fams, samples)
+    return {**report, "reused": False, "model_dir": str(out)}
 
+
+def _planar_model(cfg: Config, pts: np.ndarray, results: list[Result], analyses: int, htasks: list[Task],
+                  hres: list[Result], extra: dict[str, Any], log: Callable[[str], None]):
+    """The planar model of the design points ``pts`` and their results: the report's own
+    entries (``extra``'s learning curve completed), model.json's own entries, the families'
+    fields and the sample arrays."""
+    fams, domain, values, pf, samples, t_fit = _fit_all(cfg, pts, results)
+    fits, failed = pf.fits, pf.failed
     # Leave-one-out errors of every field, per family.
-    loo = {fam: {} for fam in FAMILIES}
+    loo: dict[str, dict[str, Any]] = {fam: {} for fam in FAMILIES}
     for fam in FAMILIES:
         for name in FIELDS:
             with single_threaded_blas():  # thousands of small solves: threads only contend
@@ -137,11 +168,12 @@ def build_surrogate(cfg: Config, out: Path, *, rebuild: bool = False, progress: 
             loo[fam][name] = {"rms": float(np.sqrt(np.nanmean(r**2))), "max": float(np.nanmax(np.abs(r))),
                               "rms_over_std": float(np.sqrt(np.nanmean(r**2)) / spread)}
     surrogates = {fam: SurrogateContact(fam, domain, fams[fam]) for fam in FAMILIES}
-    holdout = holdout_errors(holdout_data, surrogates) if holdout_data is not None else {}
+    holdout = holdout_errors(htasks, hres, surrogates, cfg.contact.edge_share) if htasks else {}
+    if "adaptive" in extra:
+        extra["discarded_analyses"] = extra["adaptive"]["discarded_analyses"]
     curve = extra.get("learning_curve")
-    if curve is not None and holdout and curve[-1][0] != computed + resumed:
-        curve.append([computed + resumed, holdout["kriging"]["fy_rel_rms"]])  # with the batch still in flight
-
+    if curve is not None and holdout and curve[-1][0] != analyses:
+        curve.append([analyses, holdout["kriging"]["fy_rel_rms"]])  # with the batch still in flight
     residuals = np.array([p[3].rel_rms_residual for p in fits])
     fy_s = samples[:, 5]
     edge = edge_summary(pf.edge, len(samples), cfg.contact.edge_share, cfg.contact.edge_ring_cells,
@@ -149,24 +181,12 @@ def build_surrogate(cfg: Config, out: Path, *, rebuild: bool = False, progress: 
     if pf.edge:
         log(f"edge contact: {edge['analyses']} of {edge['of_analyses']} analyses at {edge['points']} design points "
             f"(a patch cut by a region's boundary): not fitted, {edge['dropped_points']} points dropped")
-    report: dict[str, Any] = {
-        "design": s.design,
-        "static_analyses": computed,
-        "resumed_analyses": resumed,
-        "design_analyses": computed + resumed,
-        "holdout_analyses": len(holdout_tasks) if holdout_data is not None else 0,
-        "design_points": len(pts),
-        "loads_per_point": len(loads),
+    report = {
         "fitted_points": len(fits),
         "failed_fits": failed,
         "edge_contact": edge,
         "ef_evaluations": int(samples[:, 7].sum()),
-        "wall_s": build_wall,
-        "doe_wall_s": t_doe,
         "fit_wall_s": t_fit,
-        "cpu_s_main_process": time.process_time() - cpu0,
-        "workers": engine.workers,
-        "engine": engine_report,
         "hertz_fit": {"rel_rms_residual_median": float(np.median(residuals)),
                       "rel_rms_residual_max": float(residuals.max()),
                       "onset_at_lightest_load": int(sum(p[3].onset_at_lightest_load for p in fits)),
@@ -177,21 +197,13 @@ def build_surrogate(cfg: Config, out: Path, *, rebuild: bool = False, progress: 
         "holdout": holdout,
         "domain": {"x": list(domain.x), "z_r": list(domain.z_r), "fy_max": domain.fy_max,
                    "fy_limit": domain.fy_limit},
-        **extra,
     }
-    if s.design == "adaptive":
-        report["learning_curve_files"] = write_learning_curve(out, report)
     meta = {
-        "binding": binding,
-        "validation": _validation(cfg),
-        "config": {k: cfg.to_dict()[k] for k in CONFIG_SECTIONS},
         "domain": {"x": list(domain.x), "z_r": list(domain.z_r), "fy_max": domain.fy_max},
         "edge_contact": {k: v for k, v in edge.items() if k != "where"},
         "fields": list(FIELDS),
         "kriging_theta": {n: fams["kriging"][n].theta.tolist() for n in FIELDS},
-        "report": report,
         "versions": _versions(),
-        "created": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime()),
     }
     px = np.array([p[1] for p in fits])
     pz = np.array([p[2] for p in fits])
@@ -200,8 +212,68 @@ def build_surrogate(cfg: Config, out: Path, *, rebuild: bool = False, progress: 
                      "evaluations": samples[:, 7], "edge_share": samples[:, 8], "design": np.asarray(pts),
                      **{f"field.{k}": v for k, v in values.items()}, "field.x": px, "field.z_r": pz,
                      **(domain.edge.to_arrays("edge.") if domain.edge.limited else {})}
-    save_model(out, meta, fams, sample_arrays)
-    return {**report, "reused": False, "model_dir": str(out)}
+    return report, meta, fams, sample_arrays
+
+
+def _condyle_fits(cfg: Config, q: np.ndarray, tasks: list[Task], results: list[Result]) -> tuple[dict[str, Any], float]:
+    """Per condyle, the fields of a Latin hypercube's results
+    (:func:`~knee_contact.surrogate.fit.fit_condyles`), and the time they took (s)."""
+    per = {nm: [r for t, r in zip(tasks, results, strict=True) if t.region == nm] for nm in cfg.contact.regions}
+    t1 = time.perf_counter()
+    fits = fit_condyles(cfg, q, per)
+    return fits, time.perf_counter() - t1
+
+
+def _condyle_model(cfg: Config, fits: dict[str, Any], fit_s: float, htasks: list[Task], hres: list[Result],
+                   extra: dict[str, Any], log: Callable[[str], None]):
+    """The six-DOF model of its condyles' fits: as :func:`_planar_model`."""
+    sur = surrogate_from_fits(cfg, fits)
+    holdout = holdout_errors(htasks, hres, {"kriging": sur}, cfg.contact.edge_share) if htasks else {}
+    edge = {"edge_share": cfg.contact.edge_share, "ring_cells": cfg.contact.edge_ring_cells,
+            "analyses": sum(f["edge_analyses"] for f in fits.values()),
+            "points": sum(len(f["edge_points"]) for f in fits.values()),
+            "dropped_points": sum(e["dropped"] for f in fits.values() for e in f["edge_points"]),
+            "unfitted_analyses": sum(f["edge_unfitted"] for f in fits.values()),
+            "limited_sites": {nm: f["edge"].limited for nm, f in fits.items()}}
+    if edge["points"]:
+        log(f"edge contact: {edge['analyses']} analyses at {edge['points']} condyle design points (a patch cut by "
+            f"a region's boundary): not fitted, {edge['dropped_points']} points dropped")
+    curve = extra.get("learning_curve")
+    if curve is not None and holdout:
+        curve[-1] = [curve[-1][0], holdout["fy_rel_rms_max"]]  # the final model's (after its last refit)
+    report = {
+        "dof": 6,
+        "condyles": {nm: {"z_c_m": f["z_c"], "fitted_points": len(f["inputs"]), "failed_fits": f["failed"],
+                          "fy_max": f["fy_max"], "theta": f["models"][0].theta.tolist(),
+                          "n_range": [float(f["values"]["n"].min()), float(f["values"]["n"].max())],
+                          "edge_contact": {"points": len(f["edge_points"]), "analyses": f["edge_analyses"],
+                                           "dropped_points": sum(e["dropped"] for e in f["edge_points"]),
+                                           "unfitted_analyses": f["edge_unfitted"], "where": f["edge_points"]}}
+                     for nm, f in fits.items()},
+        "edge_contact": edge,
+        "fit_wall_s": fit_s,
+        "holdout": holdout,
+        "domain": {"lo": list(sur.domain.lo), "hi": list(sur.domain.hi), "names": list(BOX_NAMES),
+                   "fy_max": sur.domain.fy_max},
+    }
+    meta = {
+        "dof": 6,
+        "domain": {"lo": list(sur.domain.lo), "hi": list(sur.domain.hi), "fy_max": sur.domain.fy_max},
+        "condyles": {nm: {"z_c": f["z_c"], "centre": f["centre"].tolist(), "half": f["half"].tolist()}
+                     for nm, f in fits.items()},
+        "edge_contact": edge,
+        "regions": list(fits),  # the configuration's order (model.json's keys are sorted)
+        "fields": list(FIELDS6),
+        "inputs": list(INPUTS6),
+    }
+    fams = {"kriging": {f"{nm}.{name}": m for nm, f in fits.items() for name, m in zip(FIELDS6, f["models"],
+                                                                                     strict=True)}}
+    samples = {**{f"{nm}.design": f["design"] for nm, f in fits.items()},
+               **{f"{nm}.inputs": f["inputs"] for nm, f in fits.items()},
+               **{f"{nm}.field.{k}": v for nm, f in fits.items() for k, v in f["values"].items()},
+               **{k: v for nm, f in fits.items() if f["edge"].limited
+                  for k, v in f["edge"].to_arrays(f"{nm}.edge.").items()}}
+    return report, meta, fams, samples
 
 
 def reuse_or_rebuild(out: Path, binding: dict[str, Any], validation: dict[str, Any], rebuild: bool,
@@ -246,12 +318,12 @@ def _fit_all(cfg: Config, pts: np.ndarray, results: list[Result]):
 
 def validate_holdout(cfg: Config, surrogates: dict[str, SurrogateContact], workers: int = 1,
                      progress: bool = False) -> dict[str, Any]:
-    """EF versus each surrogate at random poses inside the domain, random loads."""
+    """EF versus each planar surrogate at random poses inside the domain, random loads."""
     tasks = holdout_design(cfg)
     with Engine(cfg, model_config_hash(cfg), None, workers=workers, scheduler=cfg.surrogate.scheduler) as engine:
         with progress_bar(len(tasks), "hold-out", progress) as bar:
             res = engine.run(tasks, bar)
-    return holdout_errors(HoldoutData.from_results(tasks, res, cfg.contact.edge_share), surrogates)
+    return holdout_errors(tasks, res, surrogates, cfg.contact.edge_share)
 
 
 def _versions() -> dict[str, str]:
@@ -263,133 +335,4 @@ def _versions() -> dict[str, str]:
             "python": platform.python_version()}
 
 
-
-
-
-def build_surrogate6(cfg: Config, out: Path, *, rebuild: bool = False, progress: bool = True,
-                     log: Callable[[str], None] = lambda s: None, in_process: bool | None = None) -> dict[str, Any]:
-    """Build (or reuse) the six-DOF surrogate in ``out``; returns the report (as the planar
-    :func:`~knee_contact.surrogate.build.build_surrogate`: engine, journal, resume)."""
-    out = Path(out)
-    binding = cfg.model_binding(MODEL_SECTIONS6)
-    s = cfg.surrogate6
-    validation = {"holdout_poses": s.holdout_poses, "holdout_seed": s.holdout_seed}
-    reused, completed_hash = reuse_or_rebuild(out, binding, validation, rebuild, log)
-    if reused is not None:
-        return reused
-    journal = Journal.open(out, binding["hash"], fresh=rebuild, completed_hash=completed_hash)
-    engine = Engine(cfg, binding["hash"], journal, workers=cfg.surrogate.workers, scheduler=cfg.surrogate.scheduler,
-                    in_process=in_process, log=log)
-    regions = list(cfg.contact.regions)
-    t0, cpu0 = time.perf_counter(), time.process_time()
-    extra: dict[str, Any] = {}
-    hq, htasks = holdout_design6(cfg) if s.holdout_poses else (np.zeros((0, 6)), [])
-    hres: list[Result] = []
-    with engine:
-        if journal.records:
-            log(f"resuming: {len(journal.records)} analyses recorded in {journal.path}")
-        if s.design == "lhs":
-            q = design6(cfg)
-            loads = s.loads_n
-            tasks = region_tasks(q, regions, loads)
-            log(f"design: {len(q)} poses x {len(regions)} condyles x {len(loads)} loads = "
-                f"{len(tasks) * len(loads)} static analyses on {engine.workers} "
-                f"{'processes' if not engine.in_process else 'process (in this one)'}")
-            with progress_bar(len(tasks), "static analyses", progress) as bar:
-                results = engine.run(tasks, bar)
-            t_doe = time.perf_counter() - t0
-            if htasks:
-                log(f"hold-out: {s.holdout_poses} random poses, {len(htasks)} analyses")
-                with progress_bar(len(htasks), "hold-out", progress) as bar:
-                    hres = engine.run(htasks, bar)
-            per = {nm: [r for t, r in zip(tasks, results, strict=True) if t.region == nm] for nm in regions}
-            t1 = time.perf_counter()
-            fits = fit_condyles(cfg, q, per)
-            t_fit = time.perf_counter() - t1
-        else:
-            ad = run_adaptive6(cfg, engine, htasks, log=log)
-            fits, hres, loads = ad.fits, ad.holdout_results, s.adaptive.loads_n
-            tasks = [t for nm in regions for t in region_tasks(fits[nm]["design"], [nm], loads)]
-            results = [ad.results[t.key] for t in tasks]
-            t_doe, t_fit = time.perf_counter() - t0, ad.fit_s
-            extra.update(learning_curve=ad.curve, learning_curve_condyles=ad.curves, adaptive=ad.summary)
-            if s.adaptive.compare_lhs:
-                extra["learning_curve_lhs"], extra["comparison_analyses"] = compare_lhs6(
-                    cfg, engine, [n for n, _ in ad.curve], htasks, hres, log)
-            q = np.vstack([fits[nm]["design"] for nm in regions])
-        engine_report = engine.describe()
-    sur = surrogate_from_fits(cfg, fits)
-    holdout = holdout_errors6(hq, htasks, hres, sur, cfg.contact.edge_share) if htasks else {}
-    edge = {"edge_share": cfg.contact.edge_share, "ring_cells": cfg.contact.edge_ring_cells,
-            "analyses": sum(f["edge_analyses"] for f in fits.values()),
-            "points": sum(len(f["edge_points"]) for f in fits.values()),
-            "dropped_points": sum(e["dropped"] for f in fits.values() for e in f["edge_points"]),
-            "unfitted_analyses": sum(f["edge_unfitted"] for f in fits.values()),
-            "limited_sites": {nm: f["edge"].limited for nm, f in fits.items()}}
-    if edge["points"]:
-        log(f"edge contact: {edge['analyses']} analyses at {edge['points']} condyle design points (a patch cut by "
-            f"a region's boundary): not fitted, {edge['dropped_points']} points dropped")
-    computed = sum(len(t.loads) for t, r in zip(tasks, results, strict=True) if not r.resumed)
-    resumed = sum(len(t.loads) for t, r in zip(tasks, results, strict=True) if r.resumed)
-    curve = extra.get("learning_curve")
-    if curve is not None and holdout:
-        curve[-1] = [curve[-1][0], holdout["fy_rel_rms_max"]]  # the final model's (after its last refit)
-    report: dict[str, Any] = {
-        "dof": 6,
-        "design": s.design,
-        "static_analyses": computed,
-        "resumed_analyses": resumed,
-        "design_analyses": computed + resumed,
-        "holdout_analyses": len(htasks),
-        "design_points": len(q),
-        "loads_per_point": len(loads),
-        "condyles": {nm: {"z_c_m": f["z_c"], "fitted_points": len(f["inputs"]), "failed_fits": f["failed"],
-                          "fy_max": f["fy_max"], "theta": f["models"][0].theta.tolist(),
-                          "n_range": [float(f["values"]["n"].min()), float(f["values"]["n"].max())],
-                          "edge_contact": {"points": len(f["edge_points"]), "analyses": f["edge_analyses"],
-                                           "dropped_points": sum(e["dropped"] for e in f["edge_points"]),
-                                           "unfitted_analyses": f["edge_unfitted"], "where": f["edge_points"]}}
-                     for nm, f in fits.items()},
-        "edge_contact": edge,
-        "wall_s": time.perf_counter() - t0,
-        "doe_wall_s": t_doe,
-        "fit_wall_s": t_fit,
-        "cpu_s_main_process": time.process_time() - cpu0,
-        "workers": engine.workers,
-        "engine": engine_report,
-        "holdout": holdout,
-        "domain": {"lo": list(sur.domain.lo), "hi": list(sur.domain.hi), "names": list(BOX_NAMES),
-                   "fy_max": sur.domain.fy_max},
-        **extra,
-    }
-    if s.design == "adaptive":
-        report["learning_curve_files"] = write_learning_curve(
-            out, report, "Kriging hold-out F_y relative RMS, the worse condyle",
-            "hold-out F_y rel. RMS, worse condyle (Kriging)")
-    meta = {
-        "dof": 6,
-        "binding": binding,
-        "validation": validation,
-        "config": {k: cfg.to_dict()[k] for k in MODEL_SECTIONS6},
-        "domain": {"lo": list(sur.domain.lo), "hi": list(sur.domain.hi), "fy_max": sur.domain.fy_max},
-        "condyles": {nm: {"z_c": f["z_c"], "centre": f["centre"].tolist(), "half": f["half"].tolist()}
-                     for nm, f in fits.items()},
-        "edge_contact": edge,
-        "regions": list(fits),  # the configuration's order (model.json's keys are sorted)
-        "fields": list(FIELDS6),
-        "inputs": list(INPUTS6),
-        "report": report,
-        "created": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime()),
-    }
-    fams = {"kriging": {f"{nm}.{name}": m for nm, f in fits.items() for name, m in zip(FIELDS6, f["models"],
-                                                                                     strict=True)}}
-    samples = {**{f"{nm}.design": f["design"] for nm, f in fits.items()},
-               **{f"{nm}.inputs": f["inputs"] for nm, f in fits.items()},
-               **{f"{nm}.field.{k}": v for nm, f in fits.items() for k, v in f["values"].items()},
-               **{k: v for nm, f in fits.items() if f["edge"].limited
-                  for k, v in f["edge"].to_arrays(f"{nm}.edge.").items()}}
-    save_model(out, meta, fams, samples)
-    return {**report, "reused": False, "model_dir": str(out)}
-
-
-__all__ = ["build_surrogate", "build_surrogate6", "model_config_hash", "reuse_or_rebuild", "validate_holdout"]
+__all__ = ["build_surrogate", "model_config_hash", "reuse_or_rebuild", "validate_holdout"]

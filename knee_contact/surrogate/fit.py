@@ -15,12 +15,12 @@ from typing import Any
 import numpy as np
 
 from ..config import Config
-from .design import pose_box, region_centres
+from .design import design_box, region_centres
 from .engine import Result, Task
 from .fields import Kriging, PolyFourier, SurrogateError, monomial_exponents, single_threaded_blas
 from .hertz import fit_hertz
-from .model import D_REF, FAMILIES, FIELDS, MIN_FIT_LOADS, Domain, EdgeLimits, SurrogateContact, clean_rows
-from .six import FIELDS6, INPUTS6, CondyleStack, Domain6, Surrogate6, condyle_inputs
+from .model import D_REF, FAMILIES, FIELDS, MIN_FIT_LOADS, Domain, EdgeLimits, clean_rows
+from .six import FIELDS6, INPUTS6, CondyleStack, PoseBoxDomain, Surrogate6, condyle_inputs
 
 
 def make_domain(cfg: Config, fy_max: float) -> Domain:
@@ -164,23 +164,6 @@ class HoldoutData:
                    col(4), len(res) - len(ok) - len(cut), len(cut))
 
 
-def holdout_errors(h: HoldoutData, surrogates: dict[str, SurrogateContact]) -> dict[str, Any]:
-    """EF against each surrogate at the hold-out poses."""
-    out: dict[str, Any] = {"poses": len(h.x), "failed": h.failed, "edge_contact": h.edge_contact,
-                           "ef_fy_rms": float(np.sqrt(np.mean(h.fy**2))),
-                           "ef_fx_rms": float(np.sqrt(np.mean(h.fx**2)))}
-    for fam, sur in surrogates.items():
-        b = sur.evaluate(h.x, h.y, h.z_r)
-        out[fam] = {
-            "fy_rel_rms": rel_rms(b.fy, h.fy), "fx_rel_rms": rel_rms(b.fx, h.fx),
-            "mz_rel_rms": rel_rms(b.mz, h.mz),
-            "fy_rms_n": float(np.sqrt(np.mean((b.fy - h.fy) ** 2))),
-            "fx_rms_n": float(np.sqrt(np.mean((b.fx - h.fx) ** 2))),
-            "fy_max_abs_n": float(np.max(np.abs(b.fy - h.fy))),
-        }
-    return out
-
-
 def rel_rms(pred: np.ndarray, ref: np.ndarray) -> float:
     return float(np.sqrt(np.mean((pred - ref) ** 2)) / max(np.sqrt(np.mean(ref**2)), 1e-300))
 
@@ -234,7 +217,7 @@ def _condyle_values(q: np.ndarray, results: list[Result], zc: float,
 def _input_box(cfg: Config, zc: float) -> tuple[np.ndarray, np.ndarray]:
     """Centre and half-width (5,) of a condyle's inputs over the pose box (corners and a grid
     of adduction and rotation, as C_x and C_z are not monotonic in them)."""
-    lo, hi = pose_box(cfg)
+    lo, hi = design_box(cfg, 6)
     g = np.linspace(0.0, 1.0, 21)
     aa, rr = np.meshgrid(lo[3] + g * (hi[3] - lo[3]), lo[4] + g * (hi[4] - lo[4]))
     corners = []
@@ -288,22 +271,45 @@ def fit_condyles(cfg: Config, q: np.ndarray, results: dict[str, list[Result]]) -
 
 
 def surrogate_from_fits(cfg: Config, fits: dict[str, Any]) -> Surrogate6:
-    lo, hi = pose_box(cfg)
-    dom = Domain6(tuple(lo.tolist()), tuple(hi.tolist()), {nm: f["fy_max"] for nm, f in fits.items()},
+    lo, hi = design_box(cfg, 6)
+    dom = PoseBoxDomain(tuple(lo.tolist()), tuple(hi.tolist()), {nm: f["fy_max"] for nm, f in fits.items()},
                   {nm: f["edge"] for nm, f in fits.items()})
     return Surrogate6(dom, {nm: (f["z_c"], CondyleStack(f["models"], f["centre"], f["half"]))
                             for nm, f in fits.items()})
 
 
-def holdout_errors6(q: np.ndarray, tasks: list[Task], res: list[Result], sur: Surrogate6,
-                    edge_share: float) -> dict[str, Any]:
-    """Per condyle: the EF's F_y at its static analysis against the surrogate's F_y there; the
-    analyses with edge contact (whose EF patch is cut; the surrogate flags them) left out."""
+def holdout_errors(tasks: list[Task], res: list[Result], surrogates: dict[str, Any],
+                   edge_share: float) -> dict[str, Any]:
+    """The EF at the hold-out analyses (``tasks``, :func:`~knee_contact.surrogate.design.holdout_design`)
+    against each surrogate family (name -> planar SurrogateContact or six-DOF Surrogate6),
+    the analyses that failed or had edge contact (whose EF patch is cut; the surrogate flags
+    them) left out. Planar: F_y, F_x and M_z per family; six-DOF (Kriging only): the wrench per
+    condyle, and the worse condyle's F_y error."""
+    cut = sum(1 for r in res if not r.error and r.rows[0][-1] > edge_share)
+    head: dict[str, Any] = {"failed": sum(1 for r in res if r.error), "edge_contact": cut}
+    if all(getattr(sur, "dof", 3) == 3 for sur in surrogates.values()):
+        h = HoldoutData.from_results(tasks, res, edge_share)
+        out: dict[str, Any] = {"poses": len(h.x), **head, "ef_fy_rms": float(np.sqrt(np.mean(h.fy**2))),
+                               "ef_fx_rms": float(np.sqrt(np.mean(h.fx**2)))}
+        for fam, sur in surrogates.items():
+            b = sur.evaluate(h.x, h.y, h.z_r)
+            out[fam] = {
+                "fy_rel_rms": rel_rms(b.fy, h.fy), "fx_rel_rms": rel_rms(b.fx, h.fx),
+                "mz_rel_rms": rel_rms(b.mz, h.mz),
+                "fy_rms_n": float(np.sqrt(np.mean((b.fy - h.fy) ** 2))),
+                "fx_rms_n": float(np.sqrt(np.mean((b.fx - h.fx) ** 2))),
+                "fy_max_abs_n": float(np.max(np.abs(b.fy - h.fy))),
+            }
+        return out
+    if list(surrogates) != ["kriging"]:
+        raise SurrogateError(f"six-DOF hold-out of families {list(surrogates)}: the six-DOF surrogate has the "
+                             "kriging family only")
+    sur = surrogates["kriging"]
     names = list(sur.names)
-    cut = {i for i, r in enumerate(res) if not r.error and r.rows[0][-1] > edge_share}
-    out: dict[str, Any] = {"poses": len(q), "failed": sum(1 for r in res if r.error), "edge_contact": len(cut)}
+    out = {"poses": len(tasks) // max(len(names), 1), **head}
     for nm in names:
-        idx = [i for i, t in enumerate(tasks) if t.region == nm and not res[i].error and i not in cut]
+        idx = [i for i, t in enumerate(tasks) if t.region == nm and not res[i].error
+               and res[i].rows[0][-1] <= edge_share]
         qq = np.array([[tasks[i].x, res[i].rows[0][1], tasks[i].z, tasks[i].z_r, tasks[i].adduction,
                         tasks[i].rotation] for i in idx])
         ref = np.array([res[i].rows[0][2:8] for i in idx])  # fx, fy, fz, mx, my, mz

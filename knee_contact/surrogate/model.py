@@ -30,7 +30,8 @@ answer is an extrapolation.
 Model directory: ``model.json`` (metadata: format, version, the binding to the configuration
 it was built for, domain, fit diagnostics, library versions, SHA-256 of each array file, and
 one content hash over all of it) and ``<family>.npz`` files of plain float arrays, read with
-``allow_pickle=False``. :func:`load_surrogate` checks the content hash, every file's SHA-256
+``allow_pickle=False``. :func:`~knee_contact.surrogate.files.load_surrogate`
+checks the content hash, every file's SHA-256
 and, given the configuration in use, the binding.
 """
 
@@ -45,9 +46,8 @@ from typing import Any
 
 import numpy as np
 
-from ..config import Config, KrigingConfig, PolyFourierConfig, check_model_binding
+from ..config import MODEL_SECTIONS
 from ..ef import ContactLoads
-from ..errors import KneeContactError
 from ..pose import check_pose
 from .fields import Kriging, PolyFourier, SurrogateError, monomial_exponents
 
@@ -646,7 +646,7 @@ def read_metadata(model_dir: Path) -> dict[str, Any]:
     for key, tp in expect.items():
         if not isinstance(meta[key], tp):
             raise SurrogateError(f"{path}: '{key}' is a {type(meta[key]).__name__}, expected a {tp.__name__}")
-    section = "surrogate6" if meta.get("dof") == 6 else "surrogate"
+    section = MODEL_SECTIONS[6 if meta.get("dof") == 6 else 3][-1]
     if not isinstance(meta["config"].get(section), dict):
         raise SurrogateError(f"{path}: 'config.{section}' is missing or not a mapping")
     return meta
@@ -657,7 +657,7 @@ def design_record(model_dir: str | Path) -> dict[str, Any]:
     section's binding (LHS or adaptive, seeds, batch sizes, ranges). Shown, not checked
     (:data:`~knee_contact.config.VALIDITY_SECTIONS`)."""
     meta = read_metadata(Path(model_dir))
-    section = "surrogate6" if meta.get("dof") == 6 else "surrogate"
+    section = MODEL_SECTIONS[6 if meta.get("dof") == 6 else 3][-1]
     det = meta["binding"].get("determined_by") or {}
     return {"section": section, **(det.get(section) or {})}
 
@@ -700,65 +700,3 @@ def read_edge_limits(model_dir: Path, meta: dict[str, Any], dim: int, prefix: st
     if lim.sites.shape[1] != dim:
         raise SurrogateError(f"edge-contact sites in '{model_dir}' have {lim.sites.shape[1]} inputs, expected {dim}")
     return lim
-
-
-def load_surrogate(model_dir: str | Path, family: str, cfg: Config | None = None) -> SurrogateContact:
-    """Load and validate one family's surrogate from a model directory.
-
-    Every check is here: model.json's format, version and content hash, the SHA-256 of every
-    file it lists, the arrays' types, shapes and finiteness, and -- given ``cfg``, the
-    configuration in use -- that the model was built for its implant and contact law
-    (:func:`check_model_binding`: geometry with the mesh files' bytes, and contact; the design
-    is the model's own, :func:`design_record`). With ``cfg`` the
-    surrogate's :meth:`SurrogateContact.loads` also refuses poses outside its pose limits.
-    """
-    model_dir = Path(model_dir)
-    if family not in FAMILIES:
-        raise SurrogateError(f"surrogate family '{family}': expected one of {', '.join(FAMILIES)}")
-    meta = read_metadata(model_dir)
-    if meta.get("dof") == 6:
-        raise SurrogateError(f"surrogate model '{model_dir}' is a six-DOF model (build-surrogate --dof 6): use it "
-                             f"with six-DOF poses (simulate --dof 6, loads with --z-mm/--adduction-deg/"
-                             f"--rotation-deg)")
-    if cfg is not None:
-        check_model_binding(meta["binding"], cfg, f"surrogate model '{model_dir}'")
-    for name in meta["files"]:
-        if name != family:
-            checked_file(model_dir, meta, name)
-    arrays = read_arrays(model_dir, meta, family)
-    try:
-        dom = meta["domain"]
-        domain = Domain(x=tuple(map(float, dom["x"])), z_r=tuple(map(float, dom["z_r"])),  # type: ignore[arg-type]
-                        fy_max=float(dom["fy_max"]), edge=read_edge_limits(model_dir, meta, 2))
-        if not (domain.x[0] < domain.x[1] and domain.z_r[0] < domain.z_r[1]):
-            raise ValueError("empty domain")
-        if not (math.isfinite(domain.fy_max) and domain.fy_max > 0):
-            raise ValueError(f"domain fy_max {domain.fy_max!r}: expected a finite force > 0 N")
-        sur = meta["config"]["surrogate"]
-        fields: dict[str, Kriging | PolyFourier] = {}
-        for name in FIELDS:
-            if family == "kriging":
-                k = sur["kriging"]
-                opts = KrigingConfig(trend_degree=int(k["trend_degree"]), theta0=float(k["theta0"]),
-                                     theta_bounds=tuple(k["theta_bounds"]), nugget=float(k["nugget"]),
-                                     starts=int(k["starts"]),
-                                     shared_length_scales=tuple(tuple(g) for g in k["shared_length_scales"]))
-                arrays[f"{name}.exps"] = arrays[f"{name}.exps"].astype(np.int64)
-                fields[name] = Kriging.from_arrays(arrays, f"{name}.", opts)
-            else:
-                p = sur["polyfourier"]
-                opts2 = PolyFourierConfig(poly_degree=int(p["poly_degree"]), harmonics=int(p["harmonics"]),
-                                          period=float(p["period"]), ridge=float(p["ridge"]),
-                                          fit_frequency=bool(p["fit_frequency"]),
-                                          # absent in models built before the blended form
-                                          transition=str(p.get("transition", "none")),  # type: ignore[arg-type]
-                                          piece_degree=int(p.get("piece_degree", 5)))
-                fields[name] = PolyFourier.from_arrays(arrays, f"{name}.", opts2)
-        binding_hash = str(meta["binding"]["hash"])
-    except SurrogateError:
-        raise
-    except (KeyError, TypeError, ValueError, AttributeError, KneeContactError) as e:
-        raise SurrogateError(f"model in '{model_dir}' is malformed: {type(e).__name__}: {e}") from None
-    return SurrogateContact(family, domain, fields, model_hash=meta["files"][family]["sha256"],
-                            content_hash=meta["content_hash"], binding_hash=binding_hash,
-                            pose_limits=cfg.contact.pose_limits.si() if cfg is not None else None)

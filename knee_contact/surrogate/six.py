@@ -44,22 +44,16 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass, field
-from pathlib import Path
 
 import numpy as np
 
-from ..config import Config, check_model_binding
-from ..errors import ContactError, KneeContactError
+from ..errors import ContactError
 from .fields import Kriging, SurrogateError
 from .model import (
     D_REF,
     LOAD_MARGIN,
     EdgeLimits,
     check_pose_values,
-    checked_file,
-    read_arrays,
-    read_edge_limits,
-    read_metadata,
 )
 
 FIELDS6 = ("log_f", "n", "y_max", "ratio_x", "ratio_z", "arm_x", "arm_y", "arm_z")
@@ -71,7 +65,7 @@ BOX_UNITS = ("m", "m", "rad", "rad", "rad")
 
 
 @dataclass(frozen=True)
-class Domain6:
+class PoseBoxDomain:
     """The sampled domain: the pose box ``lo``/``hi`` (5,) over :data:`BOX_NAMES` (SI units),
     the heaviest load per condyle of the design (N), and per condyle where its design saw edge
     contact (``edge``: :class:`~knee_contact.surrogate.model.EdgeLimits` over the condyle's
@@ -382,12 +376,12 @@ class _HotPath:
 
 
 class Surrogate6:
-    """The six-DOF Kriging surrogate of one model directory (:func:`load_surrogate6`)."""
+    """The six-DOF Kriging surrogate of one model directory (:func:`~knee_contact.surrogate.files.load_surrogate`)."""
 
     dof = 6
     family = "kriging"
 
-    def __init__(self, domain: Domain6, condyles: dict[str, tuple[float, CondyleStack]], model_hash: str = "",
+    def __init__(self, domain: PoseBoxDomain, condyles: dict[str, tuple[float, CondyleStack]], model_hash: str = "",
                  content_hash: str = "", binding_hash: str = "", pose_limits: tuple | None = None):
         self.domain = domain
         self.condyles = condyles  # name -> (z_c, stack)
@@ -499,59 +493,4 @@ class Surrogate6:
         check_pose_values(POSE6, q, self.pose_limits)
 
 
-# ------------------------------------------------------------------------------ design
-
-
-def load_surrogate6(model_dir: str | Path, cfg: Config | None = None) -> Surrogate6:
-    """Load and validate a six-DOF model directory (the checks of the planar loader)."""
-    model_dir = Path(model_dir)
-    meta = read_metadata(model_dir)
-    if meta.get("dof") != 6:
-        raise SurrogateError(f"surrogate model '{model_dir}' is planar (build-surrogate --dof 3): a six-DOF use "
-                             f"needs a model built with --dof 6")
-    if cfg is not None:
-        check_model_binding(meta["binding"], cfg, f"surrogate model '{model_dir}'")
-    for name in meta["files"]:
-        if name != "kriging":
-            checked_file(model_dir, meta, name)
-    arrays = read_arrays(model_dir, meta, "kriging")
-    try:
-        k = meta["config"]["surrogate6"]["kriging"]
-        from ..config import Kriging6Config
-
-        opts = Kriging6Config(trend_degree=int(k["trend_degree"]), theta0=float(k["theta0"]),
-                              theta_bounds=tuple(k["theta_bounds"]), nugget=float(k["nugget"]),
-                              starts=int(k["starts"])).options()
-        dom = meta["domain"]
-        edge = None
-        if "edge_contact" in meta:
-            edge = {nm: read_edge_limits(model_dir, meta, len(INPUTS6), f"{nm}.edge.") for nm in meta["regions"]}
-        domain = Domain6(tuple(map(float, dom["lo"])), tuple(map(float, dom["hi"])),
-                         {str(n): float(v) for n, v in dom["fy_max"].items()}, edge)
-        condyles = {}
-        for nm in meta["regions"]:
-            c = meta["condyles"][nm]
-            models = []
-            for name in FIELDS6:
-                pre = f"{nm}.{name}."
-                arrays[pre + "exps"] = arrays[pre + "exps"].astype(np.int64)
-                models.append(Kriging.from_arrays(arrays, pre, opts))
-            condyles[nm] = (float(c["z_c"]), CondyleStack(models, np.array(c["centre"], float),
-                                                           np.array(c["half"], float)))
-        binding_hash = str(meta["binding"]["hash"])
-    except SurrogateError:
-        raise
-    except (KeyError, TypeError, ValueError, AttributeError, KneeContactError) as e:
-        raise SurrogateError(f"model in '{model_dir}' is malformed: {type(e).__name__}: {e}") from None
-    return Surrogate6(domain, condyles, model_hash=meta["files"]["kriging"]["sha256"],
-                      content_hash=meta["content_hash"], binding_hash=binding_hash,
-                      pose_limits=cfg.contact.pose_limits.si6() if cfg is not None else None)
-
-
-def model_dof(model_dir: str | Path) -> int:
-    """3 or 6: which surrogate a model directory holds (read from its checked model.json)."""
-    return 6 if read_metadata(Path(model_dir)).get("dof") == 6 else 3
-
-
-__all__ = ["FIELDS6", "CondyleStack", "Domain6", "Surrogate6", "Wrench6Batch", "condyle_inputs", "load_surrogate6",
-           "model_dof"]
+__all__ = ["FIELDS6", "CondyleStack", "PoseBoxDomain", "Surrogate6", "Wrench6Batch", "condyle_inputs"]
