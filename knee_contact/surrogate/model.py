@@ -30,9 +30,9 @@ answer is an extrapolation.
 Model directory: ``model.json`` (metadata: format, version, the binding to the configuration
 it was built for, domain, fit diagnostics, library versions, SHA-256 of each array file, and
 one content hash over all of it) and ``<family>.npz`` files of plain float arrays, read with
-``allow_pickle=False``. :func:`~knee_contact.surrogate.files.load_surrogate`
-checks the content hash, every file's SHA-256
-and, given the configuration in use, the binding.
+``allow_pickle=False``. The loader (:func:`~knee_contact.surrogate.files.load_surrogate`, either
+DOF) checks the content hash, every file's SHA-256 and, given the configuration in use, the
+binding.
 """
 
 from __future__ import annotations
