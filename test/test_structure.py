@@ -86,3 +86,45 @@ def test_no_import_cycle_among_the_package_modules():
 def test_no_private_name_is_imported_from_another_module():
     _, private = _imports(_modules())
     assert private == []
+
+
+def _defined_names(mods: dict[str, Path]) -> dict[str, list[str]]:
+    """Every class, function, method and module-level constant defined in the package: name ->
+    where ('module' or 'module.Class')."""
+    out: dict[str, list[str]] = {}
+    for m, f in mods.items():
+        tree = ast.parse(f.read_text())
+        for node in tree.body:
+            where = m
+            if isinstance(node, (ast.FunctionDef, ast.AsyncFunctionDef, ast.ClassDef)):
+                out.setdefault(node.name, []).append(where)
+            if isinstance(node, ast.ClassDef):
+                for sub in node.body:
+                    if isinstance(sub, (ast.FunctionDef, ast.AsyncFunctionDef)):
+                        out.setdefault(sub.name, []).append(f"{m}.{node.name}")
+            if isinstance(node, (ast.Assign, ast.AnnAssign)):
+                for t in node.targets if isinstance(node, ast.Assign) else [node.target]:
+                    if isinstance(t, ast.Name):
+                        out.setdefault(t.id, []).append(where)
+    return out
+
+
+def _twins(names: dict[str, list[str]]) -> list[str]:
+    """Names ending in 6 beside a planar name: the same without the 6 (``wrench6``/``wrench``), or
+    without ``6`` before a final ``_``-part or capital (``Surrogate6Config``/``SurrogateConfig``)."""
+    found = []
+    for n in names:
+        if n.endswith("6") and n[:-1].rstrip("_") in names:
+            found.append(f"{n} ({', '.join(names[n])}) beside {n[:-1].rstrip('_')}")
+    return sorted(found)
+
+
+def test_the_twin_checker_finds_a_twin():
+    assert _twins({"wrench": ["a"], "wrench6": ["b"], "POSE6": ["c"]}) == ["wrench6 (b) beside wrench"]
+
+
+def test_no_planar_and_six_dof_twins():
+    """One code path for both: where a name ends in 6, no planar name stands beside it."""
+    names = _defined_names(_modules())
+    assert len(names) > 300  # the package was read
+    assert _twins(names) == []

@@ -129,7 +129,7 @@ class ServiceBackend:
 
     def wrench(self, q: tuple[float, ...], jacobian: bool = False, detail: bool = True) -> Wrench:
         if self.dof == 6:
-            return self._wrench6(q, jacobian, detail)
+            return self._wrench_six_dof(q, jacobian, detail)
         x, y, z, zr, a, r = q
         if z != 0.0 or a != 0.0 or r != 0.0:
             refuse_off_plane(f"{self.name} over {self.service}", q)
@@ -139,13 +139,16 @@ class ServiceBackend:
         req.x_t[0], req.y_t[0], req.z_r[0] = x, y, zr
         ans = self._call(req)
         total = np.array([ans.fx[0], ans.fy[0], math.nan, math.nan, math.nan, ans.mz[0]])
-        jac = None
-        if jacobian:  # the answer carries the plane's block always
-            jac = np.full((6, 6), math.nan)
-            jac[0, 0], jac[0, 1], jac[1, 0], jac[1, 1] = ans.dfx_dx[0], ans.dfx_dy[0], ans.dfy_dx[0], ans.dfy_dy[0]
+        # The answer carries the plane's block always: given even when not asked for, so that the
+        # integrator's Jacobian at the point of its last right-hand side costs no second round trip.
+        jac = np.full((6, 6), math.nan)
+        jac[0, 0], jac[0, 1], jac[1, 0], jac[1, 1] = ans.dfx_dx[0], ans.dfx_dy[0], ans.dfy_dx[0], ans.dfy_dy[0]
         return Wrench(total, jac, {}, bool(ans.in_domain[0]) if detail else None)
 
-    def _wrench6(self, q: tuple[float, ...], jacobian: bool, detail: bool) -> Wrench:
+    def _wrench_six_dof(self, q: tuple[float, ...], jacobian: bool, detail: bool) -> Wrench:
+        # Without detail one request answers both: the Jacobian comes along even when not asked for
+        # (the round trip, not the evaluation, is the cost here).
+        jacobian = jacobian or not detail
         req = self._req6[(jacobian, detail)]
         # The one-pose arrays are changed in place, as in wrench.
         req.x_t[0], req.y_t[0], req.z_t[0], req.flexion[0], req.adduction[0], req.rotation[0] = q
