@@ -51,7 +51,7 @@ from .fit import (
     surrogate_from_fits,
 )
 from .model import FAMILIES, FIELDS, SurrogateContact, read_metadata, save_model
-from .six import BOX_NAMES, FIELDS6, INPUTS6
+from .six import BOX_NAMES, CONDYLE_FIELDS, CONDYLE_INPUTS
 
 
 def model_config_hash(cfg: Config) -> str:
@@ -263,10 +263,10 @@ def _condyle_model(cfg: Config, fits: dict[str, Any], fit_s: float, htasks: list
                      for nm, f in fits.items()},
         "edge_contact": edge,
         "regions": list(fits),  # the configuration's order (model.json's keys are sorted)
-        "fields": list(FIELDS6),
-        "inputs": list(INPUTS6),
+        "fields": list(CONDYLE_FIELDS),
+        "inputs": list(CONDYLE_INPUTS),
     }
-    fams = {"kriging": {f"{nm}.{name}": m for nm, f in fits.items() for name, m in zip(FIELDS6, f["models"],
+    fams = {"kriging": {f"{nm}.{name}": m for nm, f in fits.items() for name, m in zip(CONDYLE_FIELDS, f["models"],
                                                                                      strict=True)}}
     samples = {**{f"{nm}.design": f["design"] for nm, f in fits.items()},
                **{f"{nm}.inputs": f["inputs"] for nm, f in fits.items()},

@@ -25,7 +25,7 @@ from .model import (
     read_edge_limits,
     read_metadata,
 )
-from .six import FIELDS6, INPUTS6, CondyleStack, PoseBoxDomain, Surrogate6
+from .six import CONDYLE_FIELDS, CONDYLE_INPUTS, CondyleStack, PoseBoxDomain, Surrogate6
 
 
 def model_dof(model_dir: str | Path) -> int:
@@ -122,14 +122,14 @@ def _six_dof(model_dir: Path, meta: dict,
     dom = meta["domain"]
     edge = None
     if "edge_contact" in meta:
-        edge = {nm: read_edge_limits(model_dir, meta, len(INPUTS6), f"{nm}.edge.") for nm in meta["regions"]}
+        edge = {nm: read_edge_limits(model_dir, meta, len(CONDYLE_INPUTS), f"{nm}.edge.") for nm in meta["regions"]}
     domain = PoseBoxDomain(tuple(map(float, dom["lo"])), tuple(map(float, dom["hi"])),
                            {str(n): float(v) for n, v in dom["fy_max"].items()}, edge)
     condyles = {}
     for nm in meta["regions"]:
         c = meta["condyles"][nm]
         models = []
-        for name in FIELDS6:
+        for name in CONDYLE_FIELDS:
             pre = f"{nm}.{name}."
             arrays[pre + "exps"] = arrays[pre + "exps"].astype(np.int64)
             models.append(Kriging.from_arrays(arrays, pre, opts))

@@ -20,7 +20,7 @@ from .engine import Result, Task
 from .fields import Kriging, PolyFourier, SurrogateError, monomial_exponents, single_threaded_blas
 from .hertz import fit_hertz
 from .model import D_REF, FAMILIES, FIELDS, MIN_FIT_LOADS, Domain, EdgeLimits, clean_rows
-from .six import FIELDS6, INPUTS6, CondyleStack, PoseBoxDomain, Surrogate6, condyle_inputs
+from .six import CONDYLE_FIELDS, CONDYLE_INPUTS, CondyleStack, PoseBoxDomain, Surrogate6, condyle_inputs
 
 
 def make_domain(cfg: Config, fy_max: float) -> Domain:
@@ -175,7 +175,7 @@ def _condyle_values(q: np.ndarray, results: list[Result], zc: float,
     loads are fitted, or the point dropped below 3), ``analyses`` with it, ``fit_rows`` and
     ``fit_poses`` (the rows fitted and the pose, per fitted point), ``sites`` (inputs of every
     analysed point) and their ``fy_clean`` (:func:`~knee_contact.surrogate.model.clean_rows`)."""
-    s_list, vals, failed, rows = [], {f: [] for f in FIELDS6}, [], 0
+    s_list, vals, failed, rows = [], {f: [] for f in CONDYLE_FIELDS}, [], 0
     edge: dict[str, Any] = {"points": [], "analyses": 0, "unfitted_analyses": 0, "fit_rows": [], "fit_poses": [],
                             "sites": [], "fy_clean": []}
     for i, (p, res) in enumerate(zip(q, results, strict=True)):
@@ -239,7 +239,7 @@ def fit_condyle(cfg: Config, nm: str, q: np.ndarray, results: list[Result],
     opts = cfg.surrogate6.kriging.options()
     zc = region_centres(cfg)[nm]
     s, vals, failed, rows, edge = _condyle_values(q, results, zc, cfg.contact.edge_share)
-    terms = len(monomial_exponents(opts.trend_degree, len(INPUTS6)))
+    terms = len(monomial_exponents(opts.trend_degree, len(CONDYLE_INPUTS)))
     if len(s) <= terms:
         dropped = sum(e["dropped"] for e in edge["points"])
         raise SurrogateError(f"condyle '{nm}': only {len(s)} of {len(q)} design points gave a Hertz fit"
@@ -248,15 +248,15 @@ def fit_condyle(cfg: Config, nm: str, q: np.ndarray, results: list[Result],
                              f"{failed[0]['reason'] if failed else '?'}")
     centre, half = _input_box(cfg, zc)
     limits = (EdgeLimits((np.array(edge["sites"]) - centre) / half, np.array(edge["fy_clean"]))
-              if edge["points"] else EdgeLimits.none(len(INPUTS6)))
+              if edge["points"] else EdgeLimits.none(len(CONDYLE_INPUTS)))
     u = (s - centre) / half
     with single_threaded_blas():
         if theta is None:
-            models = Kriging.fit_shared(u, [vals[f] for f in FIELDS6], opts)
+            models = Kriging.fit_shared(u, [vals[f] for f in CONDYLE_FIELDS], opts)
         else:
             models = []
-            for f in FIELDS6:
-                models.append(Kriging(opts, len(INPUTS6)).fit_fixed(u, vals[f], theta))
+            for f in CONDYLE_FIELDS:
+                models.append(Kriging(opts, len(CONDYLE_INPUTS)).fit_fixed(u, vals[f], theta))
     fy_max = max(float(np.max(np.array(r.rows)[:, 3])) for r in results if not r.error)
     return {"z_c": zc, "models": models, "centre": centre, "half": half, "values": vals, "inputs": s,
             "failed": failed, "rows": rows, "fy_max": fy_max, "design": q,

@@ -56,8 +56,8 @@ from .model import (
     check_pose_values,
 )
 
-FIELDS6 = ("log_f", "n", "y_max", "ratio_x", "ratio_z", "arm_x", "arm_y", "arm_z")
-INPUTS6 = ("c_x", "c_z_offset", "flexion", "adduction", "rotation")
+CONDYLE_FIELDS = ("log_f", "n", "y_max", "ratio_x", "ratio_z", "arm_x", "arm_y", "arm_z")
+CONDYLE_INPUTS = ("c_x", "c_z_offset", "flexion", "adduction", "rotation")
 # Pose box coordinates (x_t, z_t, flexion, adduction, rotation): indices into the pose q.
 BOX_COORDS = (0, 2, 3, 4, 5)
 BOX_NAMES = ("x_t", "z_t", "flexion", "adduction", "rotation")
@@ -254,9 +254,9 @@ class _HotPath:
         self.stacks = [st for _, st in condyles]
         st0 = self.stacks[0]
         self.dim, self.deg, self.nf = st0.dim, st0.deg, st0.nf
-        if self.dim != len(INPUTS6) or self.nf != len(FIELDS6):
-            raise SurrogateError(f"a six-DOF condyle has {len(FIELDS6)} fields over {len(INPUTS6)} inputs, "
-                                 f"got {self.nf} over {self.dim}")
+        if self.dim != len(CONDYLE_INPUTS) or self.nf != len(CONDYLE_FIELDS):
+            raise SurrogateError(f"a six-DOF condyle has {len(CONDYLE_FIELDS)} fields over "
+                                 f"{len(CONDYLE_INPUTS)} inputs, got {self.nf} over {self.dim}")
         for st in self.stacks[1:]:
             if (st.dim, st.deg, st.nf) != (self.dim, self.deg, self.nf) or not np.array_equal(st.exps, st0.exps):
                 raise SurrogateError("the condyles' kriging fields must have the same trend")
@@ -501,4 +501,4 @@ class Surrogate6:
         check_pose_values(POSE6, q, self.pose_limits)
 
 
-__all__ = ["FIELDS6", "CondyleStack", "PoseBoxDomain", "Surrogate6", "Wrench6Batch", "condyle_inputs"]
+__all__ = ["CONDYLE_FIELDS", "CondyleStack", "PoseBoxDomain", "Surrogate6", "Wrench6Batch", "condyle_inputs"]
