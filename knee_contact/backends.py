@@ -179,9 +179,7 @@ class SurrogateBackend:
     def wrenches(self, q: np.ndarray) -> WrenchBatch:
         q = np.atleast_2d(np.asarray(q, float))
         if self.dof == 6:
-            b = self.s.evaluate(q, jacobian=False)
-            edge = self.s.edge_exceeded(q, {nm: w[:, 1] for nm, w in b.regions.items()})
-            return WrenchBatch(b.total, b.regions, b.in_domain, edge)
+            return self.s.evaluate(q, jacobian=False)
         off = np.flatnonzero(np.any(q[:, [2, 4, 5]] != 0.0, axis=1))
         if off.size:
             refuse_off_plane(self.name, q[off[0]])

@@ -319,9 +319,9 @@ def _surrogate6_loads(args: argparse.Namespace, q: tuple[float, ...]) -> tuple[d
     obj = {"backend": args.backend, "model": str(args.model), "dof": 6, "pose6": dict(zip(POSE6, q, strict=True)),
            "fx": float(f[0]), "fy": float(f[1]), "mz": float(m[2]), "force": f.tolist(), "moment": m.tolist(),
            "jacobian": b.jacobian[0].tolist(), "in_domain": bool(b.in_domain[0]),
-           "edge_contact": None if sur.domain.edge is None else any(bool(f[0]) for f in b.edge_contact.values()),
+           "edge_contact": None if b.edge is None else any(bool(f[0]) for f in b.edge.values()),
            "regions": {nm: {"force": w[0, :3].tolist(), "moment": w[0, 3:].tolist(),
-                            "edge_contact": bool(b.edge_contact[nm][0]) if nm in b.edge_contact else None}
+                            "edge_contact": bool(b.edge[nm][0]) if b.edge is not None else None}
                        for nm, w in b.regions.items()},
            "domain": {"names": list(BOX_NAMES), "lo": list(sur.domain.lo), "hi": list(sur.domain.hi),
                       "fy_max": sur.domain.fy_max}, "model_design": design_record(args.model), "eval_wall_s": wall}
@@ -337,7 +337,7 @@ def _surrogate6_loads(args: argparse.Namespace, q: tuple[float, ...]) -> tuple[d
         why += [f"{nm} F_y above the sampled {sur.domain.fy_limit(nm):.6g} N" for nm, w in b.regions.items()
                 if w[0, 1] > sur.domain.fy_limit(nm)]
         why += [f"{nm}: edge contact (its nearest design point had its patch cut by the region's boundary below "
-                f"this F_y)" for nm, f in b.edge_contact.items() if f[0]]
+                f"this F_y)" for nm, f in (b.edge or {}).items() if f[0]]
         lines.append("  OUTSIDE the sampled domain: " + "; ".join(why) + " -- the answer is an extrapolation")
     return obj, lines
 

@@ -334,7 +334,7 @@ def test_six_dof_design_reports_edge_contact_per_condyle_and_flags_its_answers(t
             if p["dropped"]:  # every answer near a dropped point is out of the domain
                 q[1] = sur.static_y6(tuple(q), 800.0)
                 b = sur.evaluate(np.array([q]), jacobian=False)
-                assert b.edge_contact[nm][0] and not b.in_domain[0]
+                assert b.edge[nm][0] and not b.in_domain[0]
                 checked += 1
     assert checked
     # The 3D cycle on it: the run info's fraction is that of the answers beyond the nearest site's limit.

@@ -102,6 +102,8 @@ def _defined_names(mods: dict[str, Path]) -> dict[str, list[str]]:
                 for sub in node.body:
                     if isinstance(sub, (ast.FunctionDef, ast.AsyncFunctionDef)):
                         out.setdefault(sub.name, []).append(f"{m}.{node.name}")
+                    elif isinstance(sub, ast.AnnAssign) and isinstance(sub.target, ast.Name):  # dataclass fields
+                        out.setdefault(sub.target.id, []).append(f"{m}.{node.name}")
             if isinstance(node, (ast.Assign, ast.AnnAssign)):
                 for t in node.targets if isinstance(node, ast.Assign) else [node.target]:
                     if isinstance(t, ast.Name):
@@ -110,8 +112,8 @@ def _defined_names(mods: dict[str, Path]) -> dict[str, list[str]]:
 
 
 def _twins(names: dict[str, list[str]]) -> list[str]:
-    """Names ending in 6 beside a planar name: the same without the 6 (``wrench6``/``wrench``), or
-    without ``6`` before a final ``_``-part or capital (``Surrogate6Config``/``SurrogateConfig``)."""
+    """Names ending in 6 beside a planar name, the same without the 6 (``wrench6``/``wrench``,
+    ``MODEL_SECTIONS6``/``MODEL_SECTIONS``)."""
     found = []
     for n in names:
         if n.endswith("6") and n[:-1].rstrip("_") in names:

@@ -48,6 +48,7 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from ..errors import ContactError
+from ..wrench import WrenchBatch
 from .fields import Kriging, SurrogateError
 from .model import (
     D_REF,
@@ -209,23 +210,6 @@ def _derivative_coefficients(beta: np.ndarray, exps: np.ndarray) -> list[np.ndar
                 c[k] = up[d] * beta[src]
         out.append(c)
     return out
-
-
-@dataclass(frozen=True)
-class Wrench6Batch:
-    """Surrogate wrenches at n poses: ``total`` (n, 6) [F; M about the femoral origin],
-    ``jacobian`` (n, 6, 6), per region ``regions[name]`` (n, 6) and ``region_jacobians[name]``
-    (n, 6, 6) (both None when not asked for), ``in_domain`` (n,) bool. The totals are the
-    regions' sums, one region after the other in the model's order (:func:`sum_regions`).
-    ``edge_contact[name]`` (n,) bool: the region's F_y above what its design carried without
-    edge contact near there (out of the domain for that reason; empty without an edge record)."""
-
-    total: np.ndarray
-    jacobian: np.ndarray | None
-    regions: dict[str, np.ndarray]
-    in_domain: np.ndarray
-    region_jacobians: dict[str, np.ndarray] | None = None
-    edge_contact: dict[str, np.ndarray] = field(default_factory=dict)
 
 
 def sum_regions(parts) -> np.ndarray:
@@ -399,7 +383,7 @@ class Surrogate6:
         self._hot = _HotPath(list(condyles.values()))
 
     # -- batches
-    def evaluate(self, q: np.ndarray, jacobian: bool = True) -> Wrench6Batch:
+    def evaluate(self, q: np.ndarray, jacobian: bool = True) -> WrenchBatch:
         """Wrenches, Jacobians (unless not ``jacobian``: then None) and per-region wrenches at
         poses q (n, 6)."""
         q = np.atleast_2d(np.asarray(q, float))
@@ -434,10 +418,11 @@ class Surrogate6:
             dg_ds = np.zeros((n, 6, grad.shape[2]))
             dg_ds[:, [0, 2, 3, 4, 5]] = grad[:, 3:8]
             rjac[nm] = g[:, :, None] * dfy_dq[:, None, :] + fy[:, None, None] * (dg_ds @ ds)
+        edge_known = edge if self.domain.edge is not None else None  # None: built before edge contact was recorded
         if not jacobian:
-            return Wrench6Batch(sum_regions(list(regions.values())), None, regions, inside, None, edge)
-        return Wrench6Batch(sum_regions(list(regions.values())), sum_regions(list(rjac.values())), regions, inside,
-                            rjac, edge)
+            return WrenchBatch(sum_regions(list(regions.values())), regions, inside, edge_known)
+        return WrenchBatch(sum_regions(list(regions.values())), regions, inside, edge_known,
+                           sum_regions(list(rjac.values())), rjac)
 
     def _edge_exceeded(self, nm: str, s: np.ndarray, fy: np.ndarray) -> np.ndarray:
         """(n,) bool: condyle ``nm``'s F_y (n,) at its inputs s (n, 5) above its design's edge limits."""
@@ -501,4 +486,4 @@ class Surrogate6:
         check_pose_values(POSE6, q, self.pose_limits)
 
 
-__all__ = ["CONDYLE_FIELDS", "CondyleStack", "PoseBoxDomain", "Surrogate6", "Wrench6Batch", "condyle_inputs"]
+__all__ = ["CONDYLE_FIELDS", "CondyleStack", "PoseBoxDomain", "Surrogate6", "condyle_inputs"]
