@@ -134,7 +134,7 @@ class GaitSimulation:
     z = 0. About (x_t, y_t, 0) their moment is (F_axial z_off, T, 0), constant in the pose;
     about the femoral origin it gains (0, 0, -z_t) x F (:func:`applied_about_origin`):
     M_axial = (F_axial (z_off - z_t), -z_t F_ap, 0). A gait with six-component loads
-    (``gait.loads6``) replaces (F_ap, -F_axial, 0) by its (fx, fy, fz) and (F_axial z_off, T, 0)
+    (``gait.applied_wrench``) replaces (F_ap, -F_axial, 0) by its (fx, fy, fz) and (F_axial z_off, T, 0)
     by its (mx, my, mz), about the same point; the restraints stay. The
     rotational inertias are effective values of the moving fixture, diagonal in the joint
     coordinates; like the translational mass they set time scales far below the gait's, so
@@ -155,7 +155,7 @@ class GaitSimulation:
         if free is None:
             free = FREE if dyn.dof == 6 else PLANE
         plane = all(c in PLANE for c in free)
-        if gait.loads6 is not None and plane:
+        if gait.applied_wrench is not None and plane:
             raise DynamicsError(f"gait '{gait.source}' gives six-component loads (fx, fy, fz, mx, my, mz), which "
                                 "only the six-DOF cycle applies (--dof 6); for a planar run give axial and ap")
         self.control = dyn.control
@@ -163,7 +163,7 @@ class GaitSimulation:
             raise DynamicsError(f"displacement control (dynamics.control) needs the gait's AP translation, but gait "
                                 f"'{gait.source}' prescribes none (read it with control displacement: columns "
                                 "ap_mm and ie_deg, or export-sto's knee_tx and knee_rotation)")
-        if gait.prescribed and gait.loads6 is not None:
+        if gait.prescribed and gait.applied_wrench is not None:
             raise DynamicsError(f"gait '{gait.source}' prescribes {', '.join(gait.prescribed)} and gives six-component "
                                 "loads: displacement control applies the axial force alone")
         if dyn.control == "force" and gait.prescribed:
@@ -226,7 +226,7 @@ class GaitSimulation:
         # ~1 per 10 right-hand sides), and a backend may leave it out then.
         self._backend_wrench = backend.wrench
         self._ie = gait.sampler(ie=True).ie_torque
-        self._loads6 = gait.sampler(loads6=True).extra if gait.loads6 is not None else None
+        self._applied_wrench = gait.sampler(applied_wrench=True).extra if gait.applied_wrench is not None else None
         self._key: tuple[float, ...] = ()
         self._val: tuple[np.ndarray, np.ndarray | None] = (np.zeros(6), np.zeros((6, 6)))
         if self.free == PLANE:
@@ -258,8 +258,8 @@ class GaitSimulation:
     def _applied(self, t: float, q, fap: float, fy_applied: float, ie: float) -> list[float]:
         """The applied wrench on the femur [F; M about the femoral origin] at time t and pose q,
         with AP force ``fap``, applied F_y ``fy_applied`` (minus the axial force) and IE torque ``ie``."""
-        if self._loads6 is not None:
-            f0, f1, f2, m0, m1, m2 = self._loads6(t)
+        if self._applied_wrench is not None:
+            f0, f1, f2, m0, m1, m2 = self._applied_wrench(t)
         else:
             f0, f1, f2, m0, m1, m2 = fap, fy_applied, 0.0, -fy_applied * self.z_off, ie, 0.0
         # Given about the flexion axis's point in the sagittal midplane, (x_t, y_t, 0); about the
@@ -503,8 +503,8 @@ class GaitSimulation:
         self.evaluations += n
         afx, afy = g.applied(t_out)
         applied_ie = np.asarray(g.ie_torque(t_out), float) + np.zeros(n)
-        if g.loads6 is not None:
-            applied = applied_about_origin(np.stack([sp(np.mod(t_out, g.period)) for sp in g.loads6], axis=1),
+        if g.applied_wrench is not None:
+            applied = applied_about_origin(np.stack([sp(np.mod(t_out, g.period)) for sp in g.applied_wrench], axis=1),
                                            q[:, 2])
         elif self.prescribed:
             # The needed AP force and IE torque at each output sample, from its recorded contact
@@ -543,7 +543,7 @@ class GaitSimulation:
             return Trajectory(t_out, q[:, 0], q[:, 1], zr, vel["x_t"], vel["y_t"], vz, wr[:, 0], wr[:, 1], wr[:, 5],
                               afx, afy, info)
         info["axial_offset_m"] = self.z_off
-        info["applied_loads"] = "six-component" if g.loads6 is not None else "load line"
+        info["applied_loads"] = "six-component" if g.applied_wrench is not None else "load line"
         zero = np.zeros(n)
         return Trajectory(t_out, q[:, 0], q[:, 1], zr, vel["x_t"], vel["y_t"], vz,
                           wr[:, 0], wr[:, 1], wr[:, 5], afx, afy, info,
@@ -560,7 +560,7 @@ def applied_about_origin(wrench: np.ndarray, z_t: np.ndarray | float) -> np.ndar
     A knee simulator's loads act on lines fixed in the tibia medio-laterally (ISO 14243-1: the
     axial force 0.07 w medial of the insert's centre, the AP force in its midplane) while they
     follow the femur's flexion axis in AP and height, so about that point they are constant in
-    the pose, and a given load (``gait.loads6``) equals the load-line cycle's exactly."""
+    the pose, and a given load (``gait.applied_wrench``) equals the load-line cycle's exactly."""
     w = np.array(wrench, float)
     z = np.asarray(z_t, float)
     w[..., 3] = w[..., 3] + z * w[..., 1]

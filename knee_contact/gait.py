@@ -96,7 +96,7 @@ class Gait:
     # Six-component loads (fx, fy, fz in N; mx, my, mz in N m): the load applied to the femoral
     # component, insert frame, moments about (x_t, y_t, 0). None: the axial force on its load line,
     # the AP force and the IE torque. With them, axial is -fy, ap is fx and ie is my.
-    loads6: tuple[CubicSpline, ...] | None = None
+    applied_wrench: tuple[CubicSpline, ...] | None = None
     # Displacement control (ISO 14243-3 manner): the coordinates prescribed beside flexion,
     # {"x_t": AP translation (m), "rotation": IE rotation (rad)} in the pose's conventions
     # (knee_contact.pose); empty in force control. Their AP force and IE torque are then outputs
@@ -123,19 +123,20 @@ class Gait:
         tt = np.mod(t, self.period)
         return self.ap(tt), -self.axial(tt)
 
-    def sampler(self, ie: bool = False, loads6: bool = False, motion: bool = False) -> GaitSampler:
+    def sampler(self, ie: bool = False, applied_wrench: bool = False, motion: bool = False) -> GaitSampler:
         """A fast scalar evaluator of the three inputs (the integrator's hot path); with ``ie``
-        also of the IE torque (:meth:`GaitSampler.ie_torque`), with ``loads6`` of the six load
+        also of the IE torque (:meth:`GaitSampler.ie_torque`), with ``applied_wrench`` of the six load
         components (:meth:`GaitSampler.extra`), with ``motion`` of the prescribed coordinates
         and their rates (:meth:`GaitSampler.motion`)."""
-        return GaitSampler(self, ie, loads6, motion)
+        return GaitSampler(self, ie, applied_wrench, motion)
 
     def sample(self, n: int = 201) -> dict[str, np.ndarray]:
         t = np.linspace(0.0, self.period, n)
         out = {"t": t, "flexion_deg": np.degrees(self.z_r(t)), "axial_n": self.axial(t), "ap_n": self.ap(t),
                "ie_torque_nm": np.asarray(self.ie_torque(t), float) + np.zeros_like(t)}
-        if self.loads6 is not None:
-            out.update({f"{r}_{'n' if r[0] == 'f' else 'nm'}": sp(t) for r, sp in zip(SIX, self.loads6, strict=True)})
+        if self.applied_wrench is not None:
+            out.update({f"{r}_{'n' if r[0] == 'f' else 'nm'}": sp(t)
+                        for r, sp in zip(SIX, self.applied_wrench, strict=True)})
         if "x_t" in self.prescribed:
             out["ap_mm"] = self.prescribed["x_t"](t) * 1e3
         if "rotation" in self.prescribed:
@@ -638,7 +639,7 @@ def load_gait(path: str | Path, period: float = 1.0, close: str = "none", fracti
     if six:
         axial = CubicSpline(tt, -values["fy"], bc_type="periodic")
         return Gait(period, splines["flexion"], axial, splines["fx"], source, note, ie=splines["my"],
-                    loads6=tuple(splines[r] for r in SIX))
+                    applied_wrench=tuple(splines[r] for r in SIX))
     return Gait(period, splines["flexion"], splines["axial"], splines["ap"], source, note, ie=splines.get("ie"))
 
 
@@ -681,15 +682,15 @@ class GaitSampler:
     splines to round-off; :meth:`extra` gives the IE torque or the six load components.
     """
 
-    def __init__(self, gait: Gait, ie: bool = False, loads6: bool = False, motion: bool = False):
+    def __init__(self, gait: Gait, ie: bool = False, applied_wrench: bool = False, motion: bool = False):
         self.period = gait.period
         # The extra signals' knots only where they are asked for: they would split the planar
         # inputs' pieces and move their values by round-off.
-        extra = list(gait.loads6 or ()) if loads6 else [gait.ie] if ie and gait.ie is not None else []
-        if loads6 and not extra:
+        extra = list(gait.applied_wrench or ()) if applied_wrench else [gait.ie] if ie and gait.ie is not None else []
+        if applied_wrench and not extra:
             raise GaitError(f"gait '{gait.source}' has no six-component loads")
         self.n_extra = len(extra)
-        self._ie = (SIX.index("my") if loads6 else 0) if extra else None  # which extra signal is the IE torque
+        self._ie = (SIX.index("my") if applied_wrench else 0) if extra else None  # which extra signal is the IE torque
         # The prescribed coordinates after the extra signals, in gait.prescribed's order.
         self.prescribed = tuple(gait.prescribed) if motion else ()
         self._m0 = 3 + len(extra)

@@ -261,10 +261,11 @@ def test_a_six_component_gait_and_the_planar_cycle(tmp_path):
         f"{100 * a!r},{b!r},{c!r},{-d / LBF!r},5,{0.01 * d!r},{e!r},0.5\n"
         for a, b, c, d, e in _rows(s, flex, ap, axial, ie)))
     g = load_gait(f)
-    assert g.loads6 is not None and len(g.loads6) == 6
+    assert g.applied_wrench is not None and len(g.applied_wrench) == 6
     assert float(g.axial(0.3)) == pytest.approx(axial[3], rel=1e-12) and float(g.ap(0.3)) == pytest.approx(ap[3])
-    assert float(g.ie_torque(0.3)) == pytest.approx(ie[3]) and float(g.loads6[3](0.3)) == pytest.approx(0.01 * axial[3])
-    extra = g.sampler(loads6=True).extra(0.3)
+    assert float(g.ie_torque(0.3)) == pytest.approx(ie[3])
+    assert float(g.applied_wrench[3](0.3)) == pytest.approx(0.01 * axial[3])
+    extra = g.sampler(applied_wrench=True).extra(0.3)
     assert extra == pytest.approx([ap[3], -axial[3], 5.0, 0.01 * axial[3], ie[3], 0.5], abs=1e-9)
     with pytest.raises(DynamicsError, match=r"six-component loads .* only the six-DOF cycle applies \(--dof 6\)"):
         GaitSimulation(SpringBackend(4e7, 0.02), g, load_config().dynamics)
