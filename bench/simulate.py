@@ -103,7 +103,7 @@ def six_dof(cfg, gait, n: int, ef_cpu_s: float) -> dict:
 def six_dof_surrogate(cfg, gait, n: int, model6: Path | None, tmp: Path) -> dict:
     """The 3D cycle on the six-DOF Kriging surrogate against the same cycle on the EF, side by
     side: the median CPU of each (``ef6`` runs interleaved with ``kriging6`` runs), the speed-up,
-    the per-evaluation cost of ``wrench6`` (median of timed blocks), and the compare keys."""
+    the per-evaluation cost of ``Surrogate6.wrench`` (median of timed blocks), and the compare keys."""
     import dataclasses
 
     from knee_contact.backends import insert_width
@@ -129,11 +129,11 @@ def six_dof_surrogate(cfg, gait, n: int, model6: Path | None, tmp: Path) -> dict
     for _ in range(9):
         c0 = time.process_time()
         for _ in range(500):
-            sur.wrench6(q)
+            sur.wrench(q)
         blocks.append((time.process_time() - c0) / 500)
         c0 = time.process_time()
         for _ in range(500):
-            sur.wrench6(q, jacobian=False)
+            sur.wrench(q, jacobian=False)
         bare.append((time.process_time() - c0) / 500)
     cmp = compare_records(te, ts)
     return {"kriging6_cpu_s": statistics.median(sur_cpu), "kriging6_ef6_cpu_s": statistics.median(ef_cpu),

@@ -58,7 +58,7 @@ class ContactBackend(Protocol):
 
 
 def refuse_pose(q, limits) -> None:
-    """Raise ContactError for the first coordinate of pose q outside ``limits`` (pose_limits.si6())."""
+    """Raise ContactError for the first coordinate of pose q outside ``limits`` (pose_limits.si())."""
     check_pose(q, limits)
     raise ContactError(f"pose {tuple(q)} is outside contact.pose_limits")
 
@@ -113,7 +113,7 @@ class SurrogateBackend:
     """A fitted surrogate as a backend: planar (:class:`~knee_contact.surrogate.SurrogateContact`,
     ``dof`` 3: one Hertz law for the joint, no regions; F_z, M_x, M_y NaN) or six-DOF
     (:class:`~knee_contact.surrogate.six.Surrogate6`, per condyle). With ``pose_limits``
-    (contact.pose_limits.si6()) a pose outside them is refused, as the EF model refuses it."""
+    (contact.pose_limits.si()) a pose outside them is refused, as the EF model refuses it."""
 
     def __init__(self, surrogate, pose_limits=None):
         self.s = surrogate
@@ -126,7 +126,7 @@ class SurrogateBackend:
         if self.dof == 6:
             self.region_names = tuple(surrogate.names)
             self.edge_basis = EDGE_BASIS_SURROGATE if surrogate.domain.edge is not None else EDGE_BASIS_NONE
-            self._w6 = surrogate.wrench6
+            self._arrays = surrogate.wrench
         else:
             self.region_names = ()
             self.edge_basis = EDGE_BASIS_SURROGATE if surrogate.domain.edge is not None else EDGE_BASIS_NONE
@@ -142,10 +142,10 @@ class SurrogateBackend:
 
     def wrench(self, q: tuple[float, ...], jacobian: bool = False, detail: bool = True) -> Wrench:
         self._check(q)
-        w, j = self._w6(q, jacobian)
+        w, j = self._arrays(q, jacobian)
         if not detail:
             return Wrench(w, j)
-        rw, rj = self.s.wrench6_regions(q)
+        rw, rj = self.s.wrench_regions(q)
         qa = np.array(q, float)[None, :]
         fy = {nm: rw[k:k + 1, 1] for k, nm in enumerate(self.region_names)}
         edge = self.s.edge_exceeded(qa, fy)
@@ -196,7 +196,7 @@ class SurrogateBackend:
 
     def static_y(self, q: tuple[float, ...], load: float) -> float:
         if self.dof == 6:
-            return self.s.static_y6(q, load)
+            return self.s.static_y(q, load)
         # The inverse of F_y = k (y_max - y)^n.
         f = self.s.field_values(np.array([q[0]]), np.array([q[3]]))
         return float(f["y_max"][0] - (load / f["k"][0]) ** (1.0 / f["n"][0]))
@@ -237,7 +237,7 @@ def make_backend(cfg: Config, name: str, model_dir: str | Path | None = None) ->
     model = load_contact(cfg, name, model_dir)
     if name == "ef":
         return EFBackend(model)
-    return SurrogateBackend(model, cfg.contact.pose_limits.si6())
+    return SurrogateBackend(model, cfg.contact.pose_limits.si())
 
 
 def run_gait(cfg: Config, gait_file: str | Path | None = None, loads_file: str | Path | None = None) -> Gait:

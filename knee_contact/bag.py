@@ -162,7 +162,7 @@ def make_messages6(s: Sample6) -> dict[str, Any]:
 
 def trajectory_samples6(traj: Trajectory) -> Iterator[Sample6]:
     """The :class:`Sample6` of each output time of a six-DOF trajectory."""
-    q = traj.pose6()
+    q = traj.pose()
     zero = np.zeros_like(traj.x)
     v = np.stack([traj.vx, traj.vy, zero, traj.vz, zero, zero], axis=1)
     if traj.extra_rates is not None:

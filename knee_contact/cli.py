@@ -311,7 +311,7 @@ def _surrogate6_loads(args: argparse.Namespace, q: tuple[float, ...]) -> tuple[d
         raise KneeContactError(f"--backend {args.backend}: a six-DOF model has the kriging family only "
                                "(--backend kriging)")
     sur = load_surrogate6(args.model, _load(args))  # refuses a model built for another config
-    sur.check_pose6(q)
+    sur.check_pose(q)
     t0 = time.perf_counter()
     b = sur.evaluate(np.array([q]))
     wall = time.perf_counter() - t0

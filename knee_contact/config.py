@@ -213,17 +213,12 @@ class PoseLimitsConfig:
                      "its flexion axis; beyond that the condyles' sides would face the insert)")
 
     def si(self) -> tuple[tuple[str, tuple[float, float], str], ...]:
-        """(pose name, (lo, hi) in SI, unit) for x_t, y_t, z_r."""
-        return (("x_t", (self.x_mm[0] * 1e-3, self.x_mm[1] * 1e-3), "m"),
-                ("y_t", (self.y_mm[0] * 1e-3, self.y_mm[1] * 1e-3), "m"),
-                ("z_r", (math.radians(self.flexion_deg[0]), math.radians(self.flexion_deg[1])), "rad"))
-
-    def si6(self) -> tuple[tuple[str, tuple[float, float], str], ...]:
-        """(name, (lo, hi) in SI, unit) for the six pose coordinates (:data:`knee_contact.pose.POSE6`)."""
-        (x, y, zr) = self.si()
-        deg = [(math.radians(a), math.radians(b)) for a, b in (self.adduction_deg, self.rotation_deg)]
-        return (x, y, ("z_t", (self.z_mm[0] * 1e-3, self.z_mm[1] * 1e-3), "m"),
-                ("flexion", zr[1], "rad"), ("adduction", deg[0], "rad"), ("rotation", deg[1], "rad"))
+        """(name, (lo, hi) in SI, unit) for the six pose coordinates (:data:`knee_contact.pose.POSE6`);
+        the planar pose's three are :func:`knee_contact.pose.planar_limits` of them."""
+        mm = [(a * 1e-3, b * 1e-3) for a, b in (self.x_mm, self.y_mm, self.z_mm)]
+        rad = [(math.radians(a), math.radians(b)) for a, b in (self.flexion_deg, self.adduction_deg, self.rotation_deg)]
+        return (("x_t", mm[0], "m"), ("y_t", mm[1], "m"), ("z_t", mm[2], "m"),
+                ("flexion", rad[0], "rad"), ("adduction", rad[1], "rad"), ("rotation", rad[2], "rad"))
 
 
 def _default_regions() -> dict[str, RegionConfig]:

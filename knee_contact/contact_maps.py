@@ -68,7 +68,7 @@ def region_maps(model: EFModel, x: float, y: float, zr: float,
     """Each region's pressure grid, contact area, peak pressure and centre of pressure at the
     pose (x_t, y_t, z_r) with ``off_plane`` = (z_t, adduction, rotation) of a six-DOF run."""
     z, ad, ro = off_plane
-    p, frac = model.pressures6((x, y, z, zr, ad, ro))
+    p, frac = model.pressures((x, y, z, zr, ad, ro))
     g = model.grid
     maps = []
     start = 0

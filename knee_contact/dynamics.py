@@ -95,7 +95,7 @@ class Trajectory:
     def dof(self) -> int:
         return 3 if self.z_t is None else 6
 
-    def pose6(self) -> np.ndarray:
+    def pose(self) -> np.ndarray:
         """(n, 6) poses (x_t, y_t, z_t, flexion, adduction, rotation); zeros off the plane in planar runs."""
         zero = np.zeros_like(self.x)
         return np.stack([self.x, self.y, zero if self.z_t is None else self.z_t, self.z_r,

@@ -35,7 +35,7 @@ import numpy as np
 from .config import ContactConfig
 from .errors import ContactError, GeometryError
 from .geometry import FemoralSurface, InsertSurface
-from .pose import check_pose, joint_axes, rotation_matrix
+from .pose import PLANAR_INDEX, PLANAR_NAMES, check_pose, joint_axes, rotation_matrix
 from .wrench import RegionWrench, Wrench
 
 MM = 1e-3
@@ -151,15 +151,16 @@ def edge_ring(contact: ContactConfig) -> np.ndarray:
     return np.concatenate(out)
 
 
-class _Restricted:
+class RestrictedModel:
     """An EF model with (z_t, adduction, rotation) held: the planar interface at that pose.
 
     What the static analysis needs (``loads``, ``max_radial_penetration``, ``check_pose``,
-    ``limits``, ``h``), so that one static code path serves planar and 6-DOF analyses.
+    ``limits``, ``h``, each in (x_t, y_t, z_r)), so that one static code path serves planar and
+    6-DOF analyses.
     """
 
     def __init__(self, model: EFModel, z: float, adduction: float, rotation: float):
-        model.check_pose6((0.0, 0.0, z, 0.0, adduction, rotation), only=(2, 4, 5))
+        model.check_pose((0.0, 0.0, z, 0.0, adduction, rotation), only=(2, 4, 5))
         self.model, self.z, self.adduction, self.rotation = model, z, adduction, rotation
         self.limits, self.h = model.limits, model.h
 
@@ -167,10 +168,10 @@ class _Restricted:
         return (x, y, self.z, zr, self.adduction, self.rotation)
 
     def check_pose(self, x: float, y: float, zr: float) -> None:
-        self.model.check_pose6(self._q(x, y, zr))
+        self.model.check_pose(self._q(x, y, zr))
 
     def max_radial_penetration(self, x: float, y: float, zr: float) -> tuple[float, float]:
-        return self.model.max_radial_penetration6(self._q(x, y, zr))
+        return self.model.max_radial_penetration(self._q(x, y, zr))
 
     def loads(self, x: float, y: float, zr: float, jacobian: bool = False, detail: bool = True) -> ContactLoads:
         return self.model.planar_loads(self._q(x, y, zr), jacobian, detail)
@@ -215,7 +216,6 @@ class EFModel:
         self.k_agg = contact.aggregate_modulus
         self.linear = contact.law == "linear"
         self.limits = contact.pose_limits.si()
-        self.limits6 = contact.pose_limits.si6()
         nphi = math.ceil(360.0 / contact.angular_step_deg)
         self._phi = np.linspace(-math.pi, math.pi, nphi + 1)
         self._inv_dphi = nphi / (2 * math.pi)
@@ -288,18 +288,19 @@ class EFModel:
     def n_elements(self) -> int:
         return len(self.grid.areas)
 
-    def at(self, z: float = 0.0, adduction: float = 0.0, rotation: float = 0.0) -> _Restricted:
+    def at(self, z: float = 0.0, adduction: float = 0.0, rotation: float = 0.0) -> RestrictedModel:
         """The planar interface of the model with z_t (m), adduction and rotation (rad) held."""
-        return _Restricted(self, z, adduction, rotation)
+        return RestrictedModel(self, z, adduction, rotation)
 
     # ------------------------------------------------------------------ pose checks
-    def check_pose(self, x: float, y: float, zr: float) -> None:
-        """Refuse NaN, infinite or out-of-limit planar poses with a ContactError."""
-        check_pose((x, y, zr), self.limits)
-
-    def check_pose6(self, q, only: tuple[int, ...] = (0, 1, 2, 3, 4, 5)) -> None:
-        """Refuse a 6-coordinate pose with a NaN, infinite or out-of-limit coordinate."""
-        check_pose(q, self.limits6, only=only)
+    def check_pose(self, q, only: tuple[int, ...] | None = None) -> None:
+        """Refuse a 6-coordinate pose with a NaN, infinite or out-of-limit coordinate (ContactError):
+        the coordinates ``only`` (indices into q), else all six; a pose on the plane is checked
+        in its three planar coordinates and named in them (z_r for flexion)."""
+        if only is None and q[2] == 0.0 and q[4] == 0.0 and q[5] == 0.0:
+            check_pose(q, self.limits, PLANAR_NAMES, PLANAR_INDEX)
+        else:
+            check_pose(q, self.limits, only=only)
 
     # ------------------------------------------------------------------ penetration
     def _femoral_points(self, q, sel=None, dtype=np.float64):
@@ -401,11 +402,7 @@ class EFModel:
             rho_c, rho_step, z0 = np.where(edge, 0.0, rho_c), np.where(edge, 0.0, rho_step), np.where(edge, 0.0, z0)
         return rot, qx, qy, r, rho_c, rho_step, z0
 
-    def max_radial_penetration(self, x: float, y: float, zr: float) -> tuple[float, float]:
-        """Largest radial penetration (m, negative = gap) and its d/dy_t there, planar pose."""
-        return self.max_radial_penetration6((x, y, 0.0, zr, 0.0, 0.0))
-
-    def max_radial_penetration6(self, q) -> tuple[float, float]:
+    def max_radial_penetration(self, q) -> tuple[float, float]:
         """Largest radial penetration (m, negative = gap) and its d/dy_t at a 6-coordinate pose.
 
         With the cell_x quadrature a cell touches as soon as its edge does, so the
@@ -568,10 +565,7 @@ class EFModel:
 
     def _elements(self, q):
         """The elements in contact at pose q and what the load sums need (None: no contact)."""
-        if q[2] == 0.0 and q[4] == 0.0 and q[5] == 0.0:
-            self.check_pose(q[0], q[1], q[3])
-        else:
-            self.check_pose6(q)
+        self.check_pose(q)
         delta, ok, _, pre = self._preselect(q)
         # A table cell that spans the end of the surface (rho = 0 on one side) ramps from
         # no surface to the surface within 0.05 deg: that ramp is no surface either, and its
@@ -616,15 +610,12 @@ class EFModel:
         w = np.stack([c[:, 0] - q[0], c[:, 1] - q[1], c[:, 2] - q[2]], axis=1)
         return idx, p, dp, frac, dmax, mx, my, mz, denom, w, d, (hw if self.cell_x else None)
 
-    def pressures(self, x: float, y: float, zr: float) -> tuple[np.ndarray, np.ndarray]:
-        """Per-element pressure and contact fraction at a planar pose (:meth:`pressures6`)."""
-        return self.pressures6((x, y, 0.0, zr, 0.0, 0.0))
+    def pressures(self, q) -> tuple[np.ndarray, np.ndarray]:
+        """Per-element pressure (Pa) and contact fraction at the 6-coordinate pose q (a planar
+        one: :func:`knee_contact.pose.planar`), zero out of contact.
 
-    def pressures6(self, q) -> tuple[np.ndarray, np.ndarray]:
-        """Per-element pressure (Pa) and contact fraction at the pose, zero out of contact.
-
-        The pressure is what :meth:`loads` integrates (the cell mean with the cell_x
-        quadrature), so its maximum is ``loads(...).peak_pressure`` and ``sum(p * areas)``
+        The pressure is what :meth:`wrench` integrates (the cell mean with the cell_x
+        quadrature), so its maximum is ``wrench(q).peak_pressure`` and ``sum(p * areas)``
         over the elements' normals gives the loads. For figures; not used in the hot path.
         """
         p_all = np.zeros(self.n_elements)
@@ -636,7 +627,7 @@ class EFModel:
             frac_all[idx] = frac
         return p_all, frac_all
 
-    def elastic_energy6(self, q) -> float:
+    def elastic_energy(self, q) -> float:
         """Elastic energy stored in the layer at pose q (J): sum of A_i times the integral of
         p over the penetration, with the same quadrature as the loads. The loads are (up to
         the tangent-plane distance's own change with the pose) minus its gradient: what the

@@ -34,6 +34,9 @@ import numpy as np
 POSE6 = ("x_t", "y_t", "z_t", "flexion", "adduction", "rotation")
 POSE6_UNITS = ("m", "m", "m", "rad", "rad", "rad")
 WRENCH6 = ("fx", "fy", "fz", "mx", "my", "mz")
+# The planar pose's coordinates in q (x_t, y_t, flexion) and their planar names.
+PLANAR_INDEX = (0, 1, 3)
+PLANAR_NAMES = ("x_t", "y_t", "z_r")
 
 
 def limit_problem(v: float, lo: float, hi: float, unit: str) -> str:
@@ -49,17 +52,18 @@ def limit_problem(v: float, lo: float, hi: float, unit: str) -> str:
 
 def check_pose(values, limits=None, names=None, only=None) -> None:
     """Raise :class:`~knee_contact.errors.ContactError` for the first coordinate of a pose that is
-    not finite or (given ``limits``, entries ``(name, (lo, hi), unit)`` of
-    ``contact.pose_limits.si()``/``si6()``) outside its limits. ``names``, if given, name the
-    coordinates in the message instead of the limits' names; ``only``: the indices to check."""
+    not finite or (given ``limits``, entries ``(name, (lo, hi), unit)`` as
+    ``contact.pose_limits.si()`` gives them, one per coordinate of ``values``) outside its limits.
+    ``only``: the indices to check (default all); ``names``, if given, name the checked
+    coordinates (in ``only``'s order) in the message instead of the limits' names."""
     from .errors import ContactError
 
-    for i in range(len(values)) if only is None else only:
+    for k, i in enumerate(range(len(values)) if only is None else only):
         if limits is not None:
             name, (lo, hi), unit = limits[i]
         else:
             name, lo, hi, unit = "", -math.inf, math.inf, ""
-        name = names[i] if names is not None else name
+        name = names[k] if names is not None else name
         why = limit_problem(values[i], lo, hi, unit)
         if why:
             raise ContactError(f"pose {name} {why}")
@@ -68,6 +72,12 @@ def check_pose(values, limits=None, names=None, only=None) -> None:
 def planar(x: float, y: float, zr: float) -> tuple[float, float, float, float, float, float]:
     """The 6-coordinate pose of a planar one."""
     return (x, y, 0.0, zr, 0.0, 0.0)
+
+
+def planar_limits(limits: tuple) -> tuple:
+    """The entries of six-coordinate pose limits (``contact.pose_limits.si()``) for the planar
+    pose (x_t, y_t, z_r), in its names."""
+    return tuple((name, limits[i][1], limits[i][2]) for name, i in zip(PLANAR_NAMES, PLANAR_INDEX, strict=True))
 
 
 def rotation_matrix(flexion: float, adduction: float, rotation: float) -> np.ndarray:

@@ -155,11 +155,9 @@ class PressurePatch:
             y = np.where(np.isfinite(y), y, np.nanmax(y) if np.any(np.isfinite(y)) else 0.0)
             self.corners.append(np.stack([xx, y.reshape(xx.shape) + LIFT, zz], axis=-1))
 
-    def pressures(self, x: float, y: float, zr: float) -> np.ndarray:
-        return self.model.pressures(x, y, zr)[0]
-
-    def pressures6(self, q: tuple[float, ...]) -> np.ndarray:
-        return self.model.pressures6(q)[0]
+    def pressures(self, q: tuple[float, ...]) -> np.ndarray:
+        """Per-element EF pressure (Pa) at the 6-coordinate pose q."""
+        return self.model.pressures(q)[0]
 
     def triangles(self, p: np.ndarray, p_max: float) -> tuple[np.ndarray, np.ndarray]:
         """(points (6k, 3), colours (6k, 4)) of the k cells with pressure > 0."""
@@ -199,11 +197,11 @@ def scene_messages(traj: Trajectory, cfg: Config, rate_hz: float = MARKER_RATE_H
     if unknown:
         raise ValueError(f"scene topic {unknown[0]!r}: expected one of {', '.join(SCENE_TOPICS)}")
     out: list[tuple[str, int, Any]] = []
-    q6 = traj.pose6()
+    q = traj.pose()
     if TOPIC_TF in topics:
         for i in range(len(traj.t)):
             t = float(traj.t[i])
-            x, y, z, fl, ad, ro = (float(v) for v in q6[i])
+            x, y, z, fl, ad, ro = (float(v) for v in q[i])
             out.append((TOPIC_TF, round(t * 1e9), transform_message(t, x, y, fl, z, ad, ro)))
     if TOPIC_MARKERS in topics:
         meshes, *patches = _marker_messages(traj, cfg, rate_hz, pressure)
@@ -227,7 +225,7 @@ def _marker_messages(traj: Trajectory, cfg: Config, rate_hz: float = MARKER_RATE
         (TOPIC_MARKERS, round(t0 * 1e9), marker_array([
             marker(t0, FRAME_FEMUR, NS_FEMUR, triangles(femur_mesh), FEMUR_RGBA),
             marker(t0, FRAME, NS_INSERT, triangles(insert_mesh), INSERT_RGBA)]))]
-    q6 = traj.pose6()
+    q = traj.pose()
     if pressure and rate_hz > 0:
         from .ef import ef_model_from_config
 
@@ -235,7 +233,7 @@ def _marker_messages(traj: Trajectory, cfg: Config, rate_hz: float = MARKER_RATE
         period = float(traj.t[-1] - traj.t[0])
         times = t0 + np.arange(0.0, period + 1e-9, 1.0 / rate_hz)
         idx = np.unique(np.abs(traj.t[None, :] - times[:, None]).argmin(axis=1))
-        ps = [patch.pressures6(tuple(float(v) for v in q6[i])) for i in idx]
+        ps = [patch.pressures(tuple(float(v) for v in q[i])) for i in idx]
         p_max = max(float(p.max()) for p in ps)
         for i, p in zip(idx, ps, strict=True):
             t = float(traj.t[i])

@@ -16,7 +16,7 @@ import numpy as np
 from .backends import load_contact
 from .config import Config
 from .errors import KneeContactError
-from .pose import limit_problem
+from .pose import limit_problem, planar_limits
 
 OUTPUTS = ("fx", "fy", "mz", "dfx_dx", "dfx_dy", "dfy_dx", "dfy_dy")
 # ComputeWrench's arrays (knee_contact_interfaces/srv/ComputeWrench.srv), with their shapes
@@ -47,8 +47,8 @@ class LoadService:
     def __init__(self, cfg: Config, backend: str, model_dir: str | Path | None = None,
                  max_batch: int | None = None):
         self.cfg = cfg
-        self._limits = cfg.contact.pose_limits.si()
-        self._limits6 = cfg.contact.pose_limits.si6()
+        self._limits6 = cfg.contact.pose_limits.si()
+        self._limits = planar_limits(self._limits6)
         self.backend_name = backend
         self.max_batch = int(max_batch or cfg.ros.max_batch)
         self.error = ""
@@ -83,7 +83,7 @@ class LoadService:
         return self._check_batch(self._limits, (x, y, z))
 
     def _check_batch(self, limits, arrays) -> str:
-        """Why a batch of poses (one array per coordinate, ``limits`` as pose_limits.si()) is
+        """Why a batch of poses (one array per coordinate, ``limits`` entries as pose_limits.si()'s) is
         refused: unequal or no lengths, too many poses, or its first bad coordinate; else ''."""
         names = [name for name, _, _ in limits]
         lengths = [len(a) for a in arrays]
@@ -218,7 +218,7 @@ class LoadService:
 
     # ------------------------------------------------------------------ six-DOF surrogate
     def _six_one(self, pose: tuple[float, ...]) -> tuple[str, np.ndarray, np.ndarray, bool]:
-        """One pose of the six-DOF surrogate in its scalar form (:meth:`Surrogate6.wrench6`, as
+        """One pose of the six-DOF surrogate in its scalar form (:meth:`Surrogate6.wrench`, as
         the in-process dynamics evaluate it): (why refused or '', wrench (6,), Jacobian (6, 6),
         in_domain)."""
         why, rw, rj, inside = self._six_regions_one(pose)
@@ -229,7 +229,7 @@ class LoadService:
     def _six_regions_one(self, pose: tuple[float, ...]):
         """Per-region wrenches (1, R, 6), Jacobians (1, R, 6, 6) and in_domain (1,) at one pose."""
         with np.errstate(all="ignore"):  # a load far outside the fitted domain: refused below
-            w, j = self.surrogate6.wrench6_regions(pose)
+            w, j = self.surrogate6.wrench_regions(pose)
         rw, rj = w[None], j[None]
         if not (np.all(np.isfinite(rw)) and np.all(np.isfinite(rj))):
             return "pose 0 is far outside the surrogate's domain: its wrench is not finite", rw, rj, None

@@ -16,7 +16,7 @@ from dataclasses import dataclass
 
 from scipy.optimize import brentq
 
-from .ef import EFModel, LayerExhaustedError
+from .ef import EFModel, LayerExhaustedError, RestrictedModel
 from .errors import StaticAnalysisError
 
 # Largest step of F_y across the load (relative) accepted as the solution of a static analysis.
@@ -47,9 +47,16 @@ class StaticResult:
         return dict(vars(self))
 
 
-def contact_onset(model: EFModel, x: float, zr: float, y0: float | None = None,
+def _held(model: EFModel | RestrictedModel) -> RestrictedModel:
+    """The planar interface (x_t, y_t, z_r) of an EF model: as given if it is one with the other
+    three coordinates held (:meth:`EFModel.at`), else the model on the plane."""
+    return model.at() if isinstance(model, EFModel) else model
+
+
+def contact_onset(model: EFModel | RestrictedModel, x: float, zr: float, y0: float | None = None,
                   tol: float = 1e-10, newton_iter: int = 12) -> tuple[float, int]:
-    """The y_t (m) at which the femur first touches the insert, and evaluations used.
+    """The y_t (m) at which the femur first touches the insert, and evaluations used, for an EF
+    model on the plane or one with z_t, adduction and rotation held (:meth:`EFModel.at`).
 
     g(y) = the largest penetration (negative: the gap) is negative far above the insert
     and positive once the femur is in it. Newton steps on g (fast where g is smooth) only
@@ -60,6 +67,7 @@ def contact_onset(model: EFModel, x: float, zr: float, y0: float | None = None,
     insert within ``contact.pose_limits``. The y_t returned is the bracket's clear end, so
     F_y there is 0, and F_y > 0 within ``tol`` below it.
     """
+    model = _held(model)
     lo, hi = model.limits[1][1]
     model.check_pose(x, hi, zr)
     evals = [0]
@@ -147,9 +155,11 @@ def _scan_for_contact(g, lo: float, hi: float, seen: list[tuple[float, float]],
     return []
 
 
-def static_analysis(model: EFModel, x: float, zr: float, loads: Sequence[float],
+def static_analysis(model: EFModel | RestrictedModel, x: float, zr: float, loads: Sequence[float],
                     xtol: float = 1e-12) -> list[StaticResult]:
-    """Equilibria for the applied axial loads (N, > 0) at fixed x_t (m) and z_r (rad)."""
+    """Equilibria for the applied axial loads (N, > 0) at fixed x_t (m) and z_r (rad), for an EF
+    model on the plane or one with z_t, adduction and rotation held (:meth:`EFModel.at`)."""
+    model = _held(model)
     for load in loads:
         if not (math.isfinite(load) and load > 0):
             raise StaticAnalysisError(f"applied load {load!r} N: expected a finite load > 0 N")

@@ -189,14 +189,14 @@ def surrogate6_model(tmp_path_factory):
 
 def surrogate6_poses(sur, n: int, seed: int, loads=(200.0, 2500.0)):
     """(n, 6) poses of a Surrogate6's box, each at the y_t where it carries a random load
-    (N, the surrogate's own static_y6): in contact, mostly in the domain."""
+    (N, the surrogate's own static_y): in contact, mostly in the domain."""
     import numpy as np
 
     rng = np.random.default_rng(seed)
     q = np.zeros((n, 6))
     q[:, [0, 2, 3, 4, 5]] = rng.uniform(sur.domain.lo, sur.domain.hi, (n, 5))
     for i in range(n):
-        q[i, 1] = sur.static_y6(tuple(q[i]), float(rng.uniform(*loads)))
+        q[i, 1] = sur.static_y(tuple(q[i]), float(rng.uniform(*loads)))
     return q
 
 

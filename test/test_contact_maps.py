@@ -17,6 +17,7 @@ from knee_contact.config import load_config
 from knee_contact.contact_maps import region_maps
 from knee_contact.dynamics import simulate
 from knee_contact.ef import ef_model_from_config
+from knee_contact.pose import planar
 from knee_contact.surrogate.build import build_surrogate
 
 SMALL = SMALL_SCENE
@@ -42,7 +43,7 @@ def test_pressures_integrate_to_the_loads(default_model):
     m = default_model
     for pose in [(0.0, 0.0199, 0.3), (-0.002, 0.0196, 0.05), (0.001, 0.0197, 0.9)]:
         ref = m.loads(*pose)
-        p, frac = m.pressures(*pose)
+        p, frac = m.pressures(planar(*pose))
         f = p * m.grid.areas
         assert ref.peak_pressure > 0
         assert p.max() == ref.peak_pressure
@@ -53,7 +54,7 @@ def test_pressures_integrate_to_the_loads(default_model):
         for rm in maps:
             assert rm.peak_pressure == ref.regions[rm.name].peak_pressure
             assert rm.contact_area == pytest.approx(ref.regions[rm.name].contact_area, rel=1e-12)
-    assert not np.any(m.pressures(0.0, 0.03, 0.3)[0])  # lifted off: no pressure anywhere
+    assert not np.any(m.pressures(planar(0.0, 0.03, 0.3))[0])  # lifted off: no pressure anywhere
 
 
 def test_printed_peak_is_the_runs_peak_pressure_and_cop_is_in_the_patch(runs):

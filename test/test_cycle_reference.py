@@ -42,4 +42,4 @@ def test_the_six_dof_cycle_is_unchanged(stored, backend):
     model = REF / "six_model" if backend != "ef" else None
     tr = simulate(make_backend(cfg, backend, model), run_gait(cfg), cfg.dynamics, insert_width(cfg))
     assert tr.dof == 6
-    assert np.max(np.abs(tr.pose6() - stored[f"six_{backend}_q"])) <= TOL
+    assert np.max(np.abs(tr.pose() - stored[f"six_{backend}_q"])) <= TOL

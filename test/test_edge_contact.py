@@ -331,14 +331,14 @@ def test_six_dof_design_reports_edge_contact_per_condyle_and_flags_its_answers(t
                 q[1] = res.y  # the six-DOF wrench at the equilibrium: its region's share is past the threshold
                 assert one.wrench(tuple(q)).regions[nm].edge_share > cfg.contact.edge_share, (nm, load)
             if p["dropped"]:  # every answer near a dropped point is out of the domain
-                q[1] = sur.static_y6(tuple(q), 800.0)
+                q[1] = sur.static_y(tuple(q), 800.0)
                 b = sur.evaluate(np.array([q]), jacobian=False)
                 assert b.edge_contact[nm][0] and not b.in_domain[0]
                 checked += 1
     assert checked
     # The 3D cycle on it: the run info's fraction is that of the answers beyond the nearest site's limit.
     tr = simulate(make_backend(cfg, "kriging", tmp_path / "m"), run_gait(cfg), cfg.dynamics, insert_width(cfg))
-    q = tr.pose6()
+    q = tr.pose()
     per = {}
     for nm, (zc, st) in sur.condyles.items():
         u = (condyle_inputs(q, zc)[0] - st.centre) / st.half

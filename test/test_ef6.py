@@ -238,7 +238,7 @@ def _energy_gradient(model: EFModel, q, steps=(1e-7, 1e-6)) -> np.ndarray:
         qp, qn = list(q), list(q)
         qp[j] += s
         qn[j] -= s
-        g[j] = -(model.elastic_energy6(qp) - model.elastic_energy6(qn)) / (2 * s)
+        g[j] = -(model.elastic_energy(qp) - model.elastic_energy(qn)) / (2 * s)
     return g
 
 
@@ -423,7 +423,7 @@ def test_bad_six_dof_poses_are_refused_naming_the_coordinate(default_model):
         with pytest.raises(ContactError, match=rf"pose {POSE6[k]} = {value:.6g} .* outside contact.pose_limits"):
             default_model.wrench(q, jacobian=True)
         with pytest.raises(ContactError, match=rf"pose {POSE6[k]} = "):
-            default_model.elastic_energy6(q)
+            default_model.elastic_energy(q)
     # The planar interface with the three held: refused when it is made.
     with pytest.raises(ContactError, match="pose adduction = nan"):
         default_model.at(0.0, math.nan, 0.0)

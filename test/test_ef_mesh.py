@@ -158,7 +158,7 @@ def test_open_shell_off_the_plane_matches_a_ray_cast(open_shell):
     for x, fl, z, ad, ro, load in OPEN_SHELL_POSES:
         (res,) = static_analysis(model.at(z * MM, ad * DEG, ro * DEG), x * MM, fl * DEG, [load])
         q = (x * MM, res.y, z * MM, fl * DEG, ad * DEG, ro * DEG)
-        p, _ = model.pressures6(q)
+        p, _ = model.pressures(q)
         d_model = p / k_over_h
         d_ray = _ray_cast_depth(femur, model, q)
         # Measured 2.9-9.7 um (a facet edge between two table rows: dz |slope jump| / 8), against

@@ -254,7 +254,7 @@ def service6(surrogate6_model):
 
 
 # Any pose within the default contact.pose_limits (far outside the surrogate's domain too).
-LIMITS6 = load_config().contact.pose_limits.si6()
+LIMITS6 = load_config().contact.pose_limits.si()
 pose6 = st.tuples(*[st.floats(lo, hi) for _, (lo, hi), _ in LIMITS6])
 
 

@@ -194,7 +194,7 @@ def check_tf(path, traj) -> None:
 
     ts = typestore()
     got = [ts.deserialize_cdr(d, m) for topic, _, d, m in iter_raw(path) if topic == TOPIC_TF]
-    q6 = traj.pose6()
+    q6 = traj.pose()
     assert len(got) == len(q6)
     for i in (0, 125, 250, SAMPLES - 1):
         want = transform_message(float(traj.t[i]), q6[i, 0], q6[i, 1], q6[i, 3], q6[i, 2], q6[i, 4], q6[i, 5])
@@ -277,7 +277,7 @@ def test_replay_republishes_a_six_dof_bag(ros, env, tmp_path):
                     {"backend": "test", "dof": 6}, z_t=1e-4 * t, adduction=0.01 * t, rotation=-0.02 * t, fz=z,
                     mx=z, my=0.1 * t, applied_ie=z, regions=regions, extra_rates=np.zeros((101, 3)))
     tf = [(TOPIC_TF, "tf2_msgs/msg/TFMessage", round(float(ti) * 1e9),
-           transform_message(float(ti), *q[:2], q[3], q[2], q[4], q[5])) for ti, q in zip(t, tr.pose6(), strict=True)]
+           transform_message(float(ti), *q[:2], q[3], q[2], q[4], q[5])) for ti, q in zip(t, tr.pose(), strict=True)]
     write_trajectory(tmp_path / "bag", tr, tr.info, tf)
     n, ex = ros
     got: dict[str, list] = {"js": [], "medial": [], "lateral": [], "tf": []}

@@ -42,7 +42,7 @@ def served(env, surrogate6_model, tmp_path_factory):
 
 def test_compute_wrench_of_the_six_dof_surrogate_is_its_evaluation(ros, served):
     """16 seeded poses (one outside the sampled box) are Surrogate6.evaluate's to the bit; a bad
-    pose is refused in one line and the next, one pose, is Surrogate6.wrench6's; ComputeLoads
+    pose is refused in one line and the next, one pose, is Surrogate6.wrench's; ComputeLoads
     on the same node answers the plane."""
     from knee_contact.backends import make_backend
     from knee_contact.ros.client import LoadsClient, ServiceError
@@ -73,7 +73,7 @@ def test_compute_wrench_of_the_six_dof_surrogate_is_its_evaluation(ros, served):
             client.wrench(pose)
         assert why in str(e.value) and "\n" not in str(e.value), str(e.value)
     one = client.wrench(q[5:6])
-    w, j = sur.wrench6(tuple(q[5]))
+    w, j = sur.wrench(tuple(q[5]))
     assert np.array_equal(one["wrench"][0], w) and np.array_equal(one["jacobian"][0], j)
     # ComputeLoads: the plane (z_t, adduction, rotation 0), as the SurrogateBackend in process.
     planar = LoadsClient(ros[0], SVC, timeout_s=30.0, retry_s=30.0)

@@ -20,6 +20,7 @@ from knee_contact.bag import iter_raw, read_run, typestore
 from knee_contact.config import load_config
 from knee_contact.ef import ef_model_from_config
 from knee_contact.geometry import load_implant
+from knee_contact.pose import planar
 from knee_contact.scene import FRAME_FEMUR, NS_FEMUR, NS_INSERT, NS_PRESSURE, TOPIC_MARKERS, TOPIC_TF, PressurePatch
 
 EXE = str(Path(sys.executable).parent / "knee-contact")
@@ -106,10 +107,10 @@ def test_ef_insert_colours_are_the_ef_pressure(bags):
     model = ef_model_from_config(cfg)
     patch = PressurePatch(model, load_implant(cfg.geometry).insert)
     index = {round(t * 1e9): i for i, t in enumerate(run.t)}
-    peaks = [model.pressures(run.x[index[t]], run.y[index[t]], run.z_r[index[t]])[0].max() for t, _ in msgs]
+    peaks = [model.pressures(planar(run.x[index[t]], run.y[index[t]], run.z_r[index[t]]))[0].max() for t, _ in msgs]
     k = int(np.argmax(peaks))
     t, m = msgs[k]
-    p = model.pressures(run.x[index[t]], run.y[index[t]], run.z_r[index[t]])[0]
+    p = model.pressures(planar(run.x[index[t]], run.y[index[t]], run.z_r[index[t]]))[0]
     pts, cols = patch.triangles(p, max(peaks))
     assert len(m.points) == len(m.colors) == len(pts) == 6 * np.count_nonzero(p)
     got = np.array([(c.r, c.g, c.b, c.a) for c in m.colors])

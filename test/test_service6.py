@@ -58,7 +58,7 @@ def test_compute6_names_the_first_bad_value(service):
 
 def test_compute6_of_a_six_dof_surrogate_is_its_evaluation(surrogate6_model):
     """Totals, Jacobians, regions and in_domain of a batch are Surrogate6.evaluate's to the bit;
-    one pose is Surrogate6.wrench6's (the in-process dynamics' path); each region's Jacobian
+    one pose is Surrogate6.wrench's (the in-process dynamics' path); each region's Jacobian
     is its wrench's derivative (central differences); the EF-only outputs are NaN."""
     from knee_contact.surrogate.six import load_surrogate6
 
@@ -91,7 +91,7 @@ def test_compute6_of_a_six_dof_surrogate_is_its_evaluation(surrogate6_model):
             assert np.all(np.abs(fd - jac) <= 1e-5 * np.abs(jac).max(axis=1, keepdims=True) + 1e-3), (i, name)
     for i in (0, 1):
         one = svc.compute6(*q[i:i + 1].T)
-        w, j = sur.wrench6(tuple(q[i]))
+        w, j = sur.wrench(tuple(q[i]))
         assert np.array_equal(one.arrays["wrench"][0], w) and np.array_equal(one.arrays["jacobian"][0], j)
         assert one.in_domain.tolist() == [bool(b.in_domain[i])]
     lean = svc.compute6(*q[:4].T, jacobian=False, regions=False)

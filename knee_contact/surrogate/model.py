@@ -48,7 +48,7 @@ import numpy as np
 from ..config import Config, KrigingConfig, PolyFourierConfig, check_model_binding
 from ..ef import ContactLoads
 from ..errors import KneeContactError
-from ..pose import check_pose
+from ..pose import PLANAR_INDEX, PLANAR_NAMES, check_pose, planar
 from .fields import Kriging, PolyFourier, SurrogateError, monomial_exponents
 
 FORMAT = "knee_contact.surrogate"
@@ -507,7 +507,7 @@ class SurrogateContact:
         self.model_hash = model_hash  # SHA-256 of this family's array file
         self.content_hash = content_hash  # of model.json, which holds every file's SHA-256
         self.binding_hash = binding_hash  # Config.model_hash of the configuration it was built for
-        self.pose_limits = pose_limits  # contact.pose_limits.si() of the configuration in use
+        self.pose_limits = pose_limits  # contact.pose_limits.si() (six coordinates) of the configuration in use
         models = [fields[f] for f in FIELDS]
         self._stack = _KrigingStack(models) if family == "kriging" else _PolyFourierStack(models)  # type: ignore[arg-type]
         self._dudx = domain.dudx
@@ -567,8 +567,8 @@ class SurrogateContact:
         return (ratio * fy, fy, arm * fy, dratio * fy + ratio * dfy_dx, -ratio * dfy_dd, dfy_dx, -dfy_dd)
 
     def check_pose(self, x: float, y: float, zr: float) -> None:
-        """Refuse NaN, infinite and (given the configuration's limits) out-of-limit poses."""
-        check_pose_values(("x_t", "y_t", "z_r"), (x, y, zr), self.pose_limits)
+        """Refuse NaN, infinite and (given the configuration's limits) out-of-limit planar poses."""
+        check_pose(planar(x, y, zr), self.pose_limits, PLANAR_NAMES, PLANAR_INDEX)
 
     def loads(self, x: float, y: float, zr: float, jacobian: bool = False, detail: bool = True) -> ContactLoads:
         """Single-pose loads with the same interface as the EF model's."""
@@ -579,12 +579,6 @@ class SurrogateContact:
         nan = math.nan
         return ContactLoads(fx=float(b.fx[0]), fy=float(b.fy[0]), mz=float(b.mz[0]), contact_area=nan,
                             peak_pressure=nan, max_penetration=nan, elements_in_contact=0, **jac)
-
-
-def check_pose_values(names, values, pose_limits) -> None:
-    """Refuse a pose (``values`` named ``names``) with a NaN or infinite coordinate, or, given
-    ``pose_limits`` (``contact.pose_limits.si()``/``si6()``), one outside its limits."""
-    check_pose(values, pose_limits, names)
 
 
 # ----------------------------------------------------------------------------- files

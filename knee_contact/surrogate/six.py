@@ -50,12 +50,12 @@ import numpy as np
 
 from ..config import Config, check_model_binding
 from ..errors import ContactError, KneeContactError
+from ..pose import POSE6, check_pose
 from .fields import Kriging, SurrogateError
 from .model import (
     D_REF,
     LOAD_MARGIN,
     EdgeLimits,
-    check_pose_values,
     checked_file,
     read_arrays,
     read_edge_limits,
@@ -244,7 +244,7 @@ def sum_regions(parts) -> np.ndarray:
 
 
 class _HotPath:
-    """:meth:`Surrogate6.wrench6` for the dynamics: one pose, all condyles in a few array
+    """:meth:`Surrogate6.wrench` for the dynamics: one pose, all condyles in a few array
     operations (each numpy call costs ~1 us here, so the count of calls is what matters)."""
 
     def __init__(self, condyles: list[tuple[float, CondyleStack]]):
@@ -455,19 +455,20 @@ class Surrogate6:
                 for nm, (zc, _) in self.condyles.items()}
 
     # -- one pose (the dynamics' hot path)
-    def wrench6(self, q: tuple[float, ...], jacobian: bool = True) -> tuple[np.ndarray, np.ndarray | None]:
+    def wrench(self, q: tuple[float, ...], jacobian: bool = True) -> tuple[np.ndarray, np.ndarray | None]:
         """Wrench (6,) and its Jacobian (6, 6) (None unless ``jacobian``; the wrench is the same
-        to the bit either way) at one pose: :meth:`evaluate`'s formulas on small arrays over
+        to the bit either way) at one pose, as arrays (the backend's :class:`~knee_contact.wrench.Wrench`
+        is :class:`~knee_contact.backends.SurrogateBackend`'s): :meth:`evaluate`'s formulas on small arrays over
         the condyles (no batch bookkeeping)."""
         wr, jr = self._hot(q, jacobian)
         return sum_regions(wr), (sum_regions(jr) if jacobian else None)
 
-    def wrench6_regions(self, q: tuple[float, ...]) -> tuple[np.ndarray, np.ndarray]:
+    def wrench_regions(self, q: tuple[float, ...]) -> tuple[np.ndarray, np.ndarray]:
         """Per-region wrenches (c, 6) and Jacobians (c, 6, 6) at one pose, in :attr:`names`'
-        order; :meth:`wrench6` is their :func:`sum_regions`."""
+        order; :meth:`wrench` is their :func:`sum_regions`."""
         return self._hot(q)
 
-    def static_y6(self, q: tuple[float, ...], load: float) -> float:
+    def static_y(self, q: tuple[float, ...], load: float) -> float:
         """y_t (m) at which the condyles together carry ``load`` (N) at the rest of pose q.
 
         Newton on log F_y(y_t) = log load from just below the first contact: log F_y is
@@ -482,7 +483,7 @@ class Surrogate6:
         y = onset - 1e-6
         for _ in range(200):
             qq[1] = y
-            w, j = self.wrench6(tuple(qq))
+            w, j = self.wrench(tuple(qq))
             if w[1] <= 0.0 or j[1, 1] >= 0.0:
                 y -= 1e-6
                 continue
@@ -492,11 +493,9 @@ class Surrogate6:
                 return y
         raise ContactError(f"no y_t carries {load:g} N at pose {tuple(q)} with the six-DOF surrogate")
 
-    def check_pose6(self, q) -> None:
+    def check_pose(self, q) -> None:
         """Refuse NaN, infinite and (given the configuration's limits) out-of-limit poses."""
-        from ..pose import POSE6
-
-        check_pose_values(POSE6, q, self.pose_limits)
+        check_pose(q, self.pose_limits, POSE6)
 
 
 # ------------------------------------------------------------------------------ design
@@ -545,7 +544,7 @@ def load_surrogate6(model_dir: str | Path, cfg: Config | None = None) -> Surroga
         raise SurrogateError(f"model in '{model_dir}' is malformed: {type(e).__name__}: {e}") from None
     return Surrogate6(domain, condyles, model_hash=meta["files"]["kriging"]["sha256"],
                       content_hash=meta["content_hash"], binding_hash=binding_hash,
-                      pose_limits=cfg.contact.pose_limits.si6() if cfg is not None else None)
+                      pose_limits=cfg.contact.pose_limits.si() if cfg is not None else None)
 
 
 def model_dof(model_dir: str | Path) -> int:
