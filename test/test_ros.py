@@ -200,7 +200,7 @@ def test_compute_wrench_of_a_surrogate_says_it_is_planar_and_both_services_keep_
     try:
         p.wait_for("serving")
         client = LoadsClient(ros[0], svc, timeout_s=30.0, retry_s=30.0, service6=svc6)
-        assert client.wait(30.0) and client.wait6(30.0)
+        assert client.wait(30.0) and client.wait(30.0, dof=6)
         r = client.call(ComputeWrench.Request(x_t=[0.0], y_t=[0.0199], z_t=[0.0], flexion=[0.5], adduction=[0.0],
                                               rotation=[0.0]), client.six)
         assert not r.success and "backend 'kriging' is planar (x_t, y_t, z_r)" in r.message, r.message

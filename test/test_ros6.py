@@ -55,7 +55,7 @@ def client6(ros, svc: str, timeout: float = 30.0):
     from knee_contact.ros.client import LoadsClient
 
     c = LoadsClient(ros[0], "/unused/compute_loads", timeout_s=timeout, retry_s=timeout, service6=svc)
-    assert c.wait6(timeout), f"{svc} not discovered"
+    assert c.wait(timeout, dof=6), f"{svc} not discovered"
     return c
 
 

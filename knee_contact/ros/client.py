@@ -5,9 +5,9 @@ For any node that asks a contact node for loads (dynamics_node, the benchmarks, 
 own node)::
 
     client = LoadsClient(node, "/knee_contact/compute_loads", service6="/knee_contact/compute_wrench")
-    client.wait(10.0)
+    client.wait(10.0)                    # ComputeLoads
     out = client.loads(x, y, z)          # dict of (n,) arrays: fx, fy, mz, dfx_dx, ...
-    client.wait6(10.0)
+    client.wait(10.0, dof=6)             # ComputeWrench
     w = client.wrench(q)                 # q (n, 6); dict: wrench (n, 6), jacobian (n, 6, 6), ...
 
 Why re-send: a service response can be lost without any error on either side when the
@@ -80,8 +80,13 @@ class LoadsClient:
         self.calls = 0  # answered requests
         self.retries = 0  # requests sent again
 
-    def wait(self, timeout: float) -> bool:
-        return self.client.wait_for_service(timeout_sec=timeout)
+    def wait(self, timeout: float, dof: int = 3) -> bool:
+        """Whether the service of poses of ``dof`` coordinates is there within ``timeout`` s:
+        ComputeLoads (3, the plane) or ComputeWrench on ``service6`` (6)."""
+        if dof not in (3, 6):
+            raise ServiceError(f"dof {dof!r}: expected 3 (ComputeLoads) or 6 (ComputeWrench)")
+        ch = self.six if dof == 6 else self._planar
+        return ch.client.wait_for_service(timeout_sec=timeout)
 
     @property
     def six(self) -> _Channel:
@@ -91,9 +96,6 @@ class LoadsClient:
                 raise ServiceError("no six-DOF service: give LoadsClient(..., service6=NAME)")
             self._six = _Channel(self.node, ComputeWrench, self.service6, self._use_lean)
         return self._six
-
-    def wait6(self, timeout: float) -> bool:
-        return self.six.client.wait_for_service(timeout_sec=timeout)
 
     def call(self, req, channel: _Channel | None = None):
         """One answered request (success or not) on the ComputeLoads service, or on

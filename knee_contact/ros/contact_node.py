@@ -66,8 +66,8 @@ class ContactNode(Node):
             self.get_logger().error(f"backend not available, every request will be refused: {self.loads.error}")
         self.requests = 0
         self.dropped = 0  # responses the middleware could not deliver
-        self.srv = self.create_service(ComputeLoads, service, self._on_request, qos_profile=SERVICE_QOS)
-        self.srv6 = self.create_service(ComputeWrench, service6, self._on_request6, qos_profile=SERVICE_QOS)
+        self.srv_loads = self.create_service(ComputeLoads, service, self._on_compute_loads, qos_profile=SERVICE_QOS)
+        self.srv_wrench = self.create_service(ComputeWrench, service6, self._on_compute_wrench, qos_profile=SERVICE_QOS)
 
     def serve(self, stop: StopFlag) -> int:
         """Answer requests until stopped: lean waits on the ComputeLoads and ComputeWrench
@@ -75,8 +75,8 @@ class ContactNode(Node):
         services) when idle and at least every 64 requests."""
         ex = SingleThreadedExecutor()
         ex.add_node(self)
-        w = lean.ServiceWait(self.srv, self.context, more=(self.srv6,)) if lean.available() else None
-        handlers = ((self._on_request, ComputeLoads.Response), (self._on_request6, ComputeWrench.Response))
+        w = lean.ServiceWait(self.srv_loads, self.context, more=(self.srv_wrench,)) if lean.available() else None
+        handlers = ((self._on_compute_loads, ComputeLoads.Response), (self._on_compute_wrench, ComputeWrench.Response))
         busy = 0
         while rclpy.ok() and not stop.stopped:
             if w is None:
@@ -103,7 +103,7 @@ class ContactNode(Node):
                 busy = 0
         return 0
 
-    def _on_request(self, req: ComputeLoads.Request, resp: ComputeLoads.Response) -> ComputeLoads.Response:
+    def _on_compute_loads(self, req: ComputeLoads.Request, resp: ComputeLoads.Response) -> ComputeLoads.Response:
         self.requests += 1
         try:
             if len(req.x_t) == len(req.y_t) == len(req.z_r) == 1:
@@ -136,7 +136,8 @@ class ContactNode(Node):
         return resp
 
 
-    def _on_request6(self, req: ComputeWrench.Request, resp: ComputeWrench.Response) -> ComputeWrench.Response:
+    def _on_compute_wrench(self, req: ComputeWrench.Request,
+                           resp: ComputeWrench.Response) -> ComputeWrench.Response:
         self.requests += 1
         try:
             ans = self.loads.compute6(np.asarray(req.x_t), np.asarray(req.y_t), np.asarray(req.z_t),

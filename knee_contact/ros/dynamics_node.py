@@ -105,10 +105,10 @@ class ServiceBackend:
         self.name = "service"
         self.model_hash = ""
         self.model_binding = ""
-        self._one = ComputeLoads.Request(x_t=[0.0], y_t=[0.0], z_r=[0.0])
-        self._req6 = {(j, r): ComputeWrench.Request(x_t=[0.0], y_t=[0.0], z_t=[0.0], flexion=[0.0], adduction=[0.0],
-                                                    rotation=[0.0], jacobian=j, regions=r)
-                      for j in (False, True) for r in (False, True)}
+        self._loads_req = ComputeLoads.Request(x_t=[0.0], y_t=[0.0], z_r=[0.0])
+        self._wrench_req = {(j, r): ComputeWrench.Request(x_t=[0.0], y_t=[0.0], z_t=[0.0], flexion=[0.0],
+                                                          adduction=[0.0], rotation=[0.0], jacobian=j, regions=r)
+                            for j in (False, True) for r in (False, True)}
 
     @property
     def calls(self) -> int:
@@ -119,7 +119,7 @@ class ServiceBackend:
         return self.client.retries
 
     def wait(self, timeout: float) -> bool:
-        return self.client.wait6(timeout) if self.dof == 6 else self.client.wait(timeout)
+        return self.client.wait(timeout, self.dof)
 
     def _call(self, req, channel=None):
         r = self.client.call(req, channel)
@@ -130,13 +130,17 @@ class ServiceBackend:
 
     def wrench(self, q: tuple[float, ...], jacobian: bool = False, detail: bool = True) -> Wrench:
         if self.dof == 6:
-            return self._wrench6(q, jacobian, detail)
+            return self._compute_wrench(q, jacobian, detail)
+        return self._compute_loads(q, jacobian, detail)
+
+    def _compute_loads(self, q: tuple[float, ...], jacobian: bool, detail: bool) -> Wrench:
+        """One planar pose over ComputeLoads: F_x, F_y, M_z and the plane's block of the Jacobian."""
         x, y, z, zr, a, r = q
         if z != 0.0 or a != 0.0 or r != 0.0:
             refuse_off_plane(f"{self.name} over {self.service}", q)
         # One request object reused: its arrays are changed in place (call_async has
         # serialised the previous request already), which skips the message's setters.
-        req = self._one
+        req = self._loads_req
         req.x_t[0], req.y_t[0], req.z_r[0] = x, y, zr
         ans = self._call(req)
         total = np.array([ans.fx[0], ans.fy[0], math.nan, math.nan, math.nan, ans.mz[0]])
@@ -146,9 +150,10 @@ class ServiceBackend:
             jac[0, 0], jac[0, 1], jac[1, 0], jac[1, 1] = ans.dfx_dx[0], ans.dfx_dy[0], ans.dfy_dx[0], ans.dfy_dy[0]
         return Wrench(total, jac, {}, bool(ans.in_domain[0]) if detail else None)
 
-    def _wrench6(self, q: tuple[float, ...], jacobian: bool, detail: bool) -> Wrench:
-        req = self._req6[(jacobian, detail)]
-        # The one-pose arrays are changed in place, as in wrench.
+    def _compute_wrench(self, q: tuple[float, ...], jacobian: bool, detail: bool) -> Wrench:
+        """One pose over ComputeWrench: the wrench, with ``detail`` per region."""
+        req = self._wrench_req[(jacobian, detail)]
+        # The one-pose arrays are changed in place, as in _compute_loads.
         req.x_t[0], req.y_t[0], req.z_t[0], req.flexion[0], req.adduction[0], req.rotation[0] = q
         ans = self._call(req, self.client.six)
         if not detail:
