@@ -34,7 +34,8 @@ import numpy as np
 POSE6 = ("x_t", "y_t", "z_t", "flexion", "adduction", "rotation")
 POSE6_UNITS = ("m", "m", "m", "rad", "rad", "rad")
 WRENCH6 = ("fx", "fy", "fz", "mx", "my", "mz")
-# The planar pose's coordinates in q (x_t, y_t, flexion) and their planar names.
+# The planar pose's coordinates: their indices into q (x_t, y_t, flexion of POSE6) and the names
+# the planar interfaces give them (ComputeLoads, Trajectory: flexion is z_r there).
 PLANAR_INDEX = (0, 1, 3)
 PLANAR_NAMES = ("x_t", "y_t", "z_r")
 

@@ -91,7 +91,7 @@ def test_compute_wrench_equals_the_in_process_ef_to_the_bit(ros, env, small6, tm
             in_contact += w.force[1] > 0
         assert in_contact >= 12  # the poses test loads, not only empty contacts
         # In requests of 10 poses (3 of them): the same arrays.
-        client.CHUNK6 = 10
+        client.WRENCH_CHUNK = 10
         chunked = client.wrench(q)
         assert chunked.keys() == out.keys() and chunked["region_names"] == names
         for k, v in out.items():

@@ -197,7 +197,7 @@ class LoadsClient:
     # Poses per ComputeWrench request in wrench(): an EF answer takes 0.5-2 ms a pose, so a
     # request of this many comes back within the first time-out (0.25 s) and is not re-sent
     # while it is still being computed (1000 poses in one request were sent four times).
-    CHUNK6 = 32
+    WRENCH_CHUNK = 32
 
     def wrench(self, q, jacobian: bool = True, regions: bool = True) -> dict:
         """Six-DOF loads at poses q (n, 6) = (x_t, y_t, z_t, flexion, adduction, rotation)
@@ -207,18 +207,18 @@ class LoadsClient:
         ``region_wrench`` (n, R, 6), ``region_jacobian`` (n, R, 6, 6), ``center_of_pressure``
         (n, R, 3), ``region_contact_area`` and ``region_peak_pressure`` (n, R); ``in_domain``
         (n,). ``jacobian``/``regions`` False leave those arrays out. Sent as requests of
-        :attr:`CHUNK6` poses; raises ServiceError for a request the service refused, with
+        :attr:`WRENCH_CHUNK` poses; raises ServiceError for a request the service refused, with
         its message (pose numbers in it count from the start of that request)."""
         q = np.asarray(q, dtype=np.float64).reshape(-1, 6)
         parts = []
-        for a in range(0, max(len(q), 1), self.CHUNK6):
-            part = q[a:a + self.CHUNK6]
+        for a in range(0, max(len(q), 1), self.WRENCH_CHUNK):
+            part = q[a:a + self.WRENCH_CHUNK]
             req = ComputeWrench.Request(jacobian=bool(jacobian), regions=bool(regions))
             req.x_t, req.y_t, req.z_t, req.flexion, req.adduction, req.rotation = (
                 float_array(part[:, k]) for k in range(6))
             r = self.call(req, self.six)
             if not r.success:
-                where = f" (poses {a}..{a + len(part) - 1} of {len(q)})" if len(q) > self.CHUNK6 else ""
+                where = f" (poses {a}..{a + len(part) - 1} of {len(q)})" if len(q) > self.WRENCH_CHUNK else ""
                 raise ServiceError(f"contact service {self.service6} refused a request{where}: {r.message}")
             parts.append(wrench_arrays(r, len(part)))
         if len(parts) == 1:

@@ -175,7 +175,7 @@ class ServiceBackend:
     def wrenches(self, q: np.ndarray) -> WrenchBatch:
         q = np.atleast_2d(np.asarray(q, float))
         if self.dof == 6:
-            # In requests of LoadsClient.CHUNK6 poses, without Jacobians.
+            # In requests of LoadsClient.WRENCH_CHUNK poses, without Jacobians.
             a = self.client.wrench(q, jacobian=False, regions=True)
             regions = {name: a["region_wrench"][:, k] for k, name in enumerate(a["region_names"])}
             return WrenchBatch(a["wrench"], regions, a["in_domain"], None)
