@@ -178,7 +178,7 @@ def make_messages(s: Sample) -> dict[str, Any]:
 
 
 def pose_rates(traj: Trajectory) -> np.ndarray:
-    """(n, 6) rates of :meth:`~knee_contact.dynamics.Trajectory.pose6`'s coordinates; zero off
+    """(n, 6) rates of :meth:`~knee_contact.dynamics.Trajectory.pose`'s coordinates; zero off
     the plane in planar runs."""
     zero = np.zeros_like(traj.x)
     v = np.stack([traj.vx, traj.vy, zero, traj.vz, zero, zero], axis=1)
@@ -190,7 +190,7 @@ def pose_rates(traj: Trajectory) -> np.ndarray:
 def trajectory_samples(traj: Trajectory) -> Iterator[Sample]:
     """The :class:`Sample` of each output time of a trajectory, planar or six-DOF (a planar
     trajectory's off-plane coordinates, rates and loads are zero)."""
-    q, v = traj.pose6(), pose_rates(traj)
+    q, v = traj.pose(), pose_rates(traj)
     zero = np.zeros_like(traj.x)
     w = np.stack([traj.fx, traj.fy, *(zero if c is None else c for c in (traj.fz, traj.mx, traj.my)), traj.mz],
                  axis=1)

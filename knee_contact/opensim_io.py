@@ -76,7 +76,7 @@ def _table(name: str, in_degrees: bool, columns: list[str], data: np.ndarray) ->
 def coordinates_table(run: Trajectory) -> str:
     """The joint coordinates of a run, planar or six-DOF (angles in degrees), and their speeds."""
     deg = np.vectorize(math.degrees, otypes=[float])
-    q, v = run.pose6(), pose_rates(run)
+    q, v = run.pose(), pose_rates(run)
     coords = _coordinates(run.dof)
     data = np.column_stack([run.t, *(deg(a[:, i]) if i >= 3 else a[:, i] for a in (q, v) for _, i in coords)])
     return _table("knee_contact_coordinates", True, ["time", *COORD_COLUMNS[run.dof]], data)

@@ -55,7 +55,7 @@ def client6(ros, svc: str, timeout: float = 30.0):
     from knee_contact.ros.client import LoadsClient
 
     c = LoadsClient(ros[0], "/unused/compute_loads", timeout_s=timeout, retry_s=timeout, service6=svc)
-    assert c.wait6(timeout), f"{svc} not discovered"
+    assert c.wait(timeout, dof=6), f"{svc} not discovered"
     return c
 
 
@@ -91,7 +91,7 @@ def test_compute_wrench_equals_the_in_process_ef_to_the_bit(ros, env, small6, tm
             in_contact += w.force[1] > 0
         assert in_contact >= 12  # the poses test loads, not only empty contacts
         # In requests of 10 poses (3 of them): the same arrays.
-        client.CHUNK6 = 10
+        client.WRENCH_CHUNK = 10
         chunked = client.wrench(q)
         assert chunked.keys() == out.keys() and chunked["region_names"] == names
         for k, v in out.items():
@@ -194,7 +194,7 @@ def check_tf(path, traj) -> None:
 
     ts = typestore()
     got = [ts.deserialize_cdr(d, m) for topic, _, d, m in iter_raw(path) if topic == TOPIC_TF]
-    q6 = traj.pose6()
+    q6 = traj.pose()
     assert len(got) == len(q6)
     for i in (0, 125, 250, SAMPLES - 1):
         want = transform_message(float(traj.t[i]), q6[i, 0], q6[i, 1], q6[i, 3], q6[i, 2], q6[i, 4], q6[i, 5])
@@ -277,7 +277,7 @@ def test_replay_republishes_a_six_dof_bag(ros, env, tmp_path):
                     {"backend": "test", "dof": 6}, z_t=1e-4 * t, adduction=0.01 * t, rotation=-0.02 * t, fz=z,
                     mx=z, my=0.1 * t, applied_ie=z, regions=regions, extra_rates=np.zeros((101, 3)))
     tf = [(TOPIC_TF, "tf2_msgs/msg/TFMessage", round(float(ti) * 1e9),
-           transform_message(float(ti), *q[:2], q[3], q[2], q[4], q[5])) for ti, q in zip(t, tr.pose6(), strict=True)]
+           transform_message(float(ti), *q[:2], q[3], q[2], q[4], q[5])) for ti, q in zip(t, tr.pose(), strict=True)]
     write_trajectory(tmp_path / "bag", tr, tr.info, tf)
     n, ex = ros
     got: dict[str, list] = {"js": [], "medial": [], "lateral": [], "tf": []}

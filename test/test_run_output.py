@@ -125,7 +125,7 @@ def test_a_six_dof_bag_reads_back_as_its_trajectory(written):
     for kind in ("six", "six_load_line"):
         traj, rec = synthetic_run(kind), read_run(written[kind][0] / "bag")
         assert rec.dof == 6
-        assert np.array_equal(rec.pose6(), traj.pose6()), kind
+        assert np.array_equal(rec.pose(), traj.pose()), kind
         for f in ("vx", "vy", "vz", "extra_rates", "fx", "fy", "fz", "mx", "my", "mz"):
             assert np.array_equal(getattr(rec, f), getattr(traj, f)), (kind, f)
         assert (rec.regions or {}).keys() == (traj.regions or {}).keys()

@@ -5,9 +5,9 @@ For any node that asks a contact node for loads (dynamics_node, the benchmarks, 
 own node)::
 
     client = LoadsClient(node, "/knee_contact/compute_loads", service6="/knee_contact/compute_wrench")
-    client.wait(10.0)
+    client.wait(10.0)                    # ComputeLoads
     out = client.loads(x, y, z)          # dict of (n,) arrays: fx, fy, mz, dfx_dx, ...
-    client.wait6(10.0)
+    client.wait(10.0, dof=6)             # ComputeWrench
     w = client.wrench(q)                 # q (n, 6); dict: wrench (n, 6), jacobian (n, 6, 6), ...
 
 Why re-send: a service response can be lost without any error on either side when the
@@ -80,8 +80,13 @@ class LoadsClient:
         self.calls = 0  # answered requests
         self.retries = 0  # requests sent again
 
-    def wait(self, timeout: float) -> bool:
-        return self.client.wait_for_service(timeout_sec=timeout)
+    def wait(self, timeout: float, dof: int = 3) -> bool:
+        """Whether the service of poses of ``dof`` coordinates is there within ``timeout`` s:
+        ComputeLoads (3, the plane) or ComputeWrench on ``service6`` (6)."""
+        if dof not in (3, 6):
+            raise ServiceError(f"dof {dof!r}: expected 3 (ComputeLoads) or 6 (ComputeWrench)")
+        ch = self.six if dof == 6 else self._planar
+        return ch.client.wait_for_service(timeout_sec=timeout)
 
     @property
     def six(self) -> _Channel:
@@ -91,9 +96,6 @@ class LoadsClient:
                 raise ServiceError("no six-DOF service: give LoadsClient(..., service6=NAME)")
             self._six = _Channel(self.node, ComputeWrench, self.service6, self._use_lean)
         return self._six
-
-    def wait6(self, timeout: float) -> bool:
-        return self.six.client.wait_for_service(timeout_sec=timeout)
 
     def call(self, req, channel: _Channel | None = None):
         """One answered request (success or not) on the ComputeLoads service, or on
@@ -195,7 +197,7 @@ class LoadsClient:
     # Poses per ComputeWrench request in wrench(): an EF answer takes 0.5-2 ms a pose, so a
     # request of this many comes back within the first time-out (0.25 s) and is not re-sent
     # while it is still being computed (1000 poses in one request were sent four times).
-    CHUNK6 = 32
+    WRENCH_CHUNK = 32
 
     def wrench(self, q, jacobian: bool = True, regions: bool = True) -> dict:
         """Six-DOF loads at poses q (n, 6) = (x_t, y_t, z_t, flexion, adduction, rotation)
@@ -205,18 +207,18 @@ class LoadsClient:
         ``region_wrench`` (n, R, 6), ``region_jacobian`` (n, R, 6, 6), ``center_of_pressure``
         (n, R, 3), ``region_contact_area`` and ``region_peak_pressure`` (n, R); ``in_domain``
         (n,). ``jacobian``/``regions`` False leave those arrays out. Sent as requests of
-        :attr:`CHUNK6` poses; raises ServiceError for a request the service refused, with
+        :attr:`WRENCH_CHUNK` poses; raises ServiceError for a request the service refused, with
         its message (pose numbers in it count from the start of that request)."""
         q = np.asarray(q, dtype=np.float64).reshape(-1, 6)
         parts = []
-        for a in range(0, max(len(q), 1), self.CHUNK6):
-            part = q[a:a + self.CHUNK6]
+        for a in range(0, max(len(q), 1), self.WRENCH_CHUNK):
+            part = q[a:a + self.WRENCH_CHUNK]
             req = ComputeWrench.Request(jacobian=bool(jacobian), regions=bool(regions))
             req.x_t, req.y_t, req.z_t, req.flexion, req.adduction, req.rotation = (
                 float_array(part[:, k]) for k in range(6))
             r = self.call(req, self.six)
             if not r.success:
-                where = f" (poses {a}..{a + len(part) - 1} of {len(q)})" if len(q) > self.CHUNK6 else ""
+                where = f" (poses {a}..{a + len(part) - 1} of {len(q)})" if len(q) > self.WRENCH_CHUNK else ""
                 raise ServiceError(f"contact service {self.service6} refused a request{where}: {r.message}")
             parts.append(wrench_arrays(r, len(part)))
         if len(parts) == 1:

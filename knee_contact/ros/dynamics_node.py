@@ -104,10 +104,10 @@ class ServiceBackend:
         self.name = "service"
         self.model_hash = ""
         self.model_binding = ""
-        self._one = ComputeLoads.Request(x_t=[0.0], y_t=[0.0], z_r=[0.0])
-        self._req6 = {(j, r): ComputeWrench.Request(x_t=[0.0], y_t=[0.0], z_t=[0.0], flexion=[0.0], adduction=[0.0],
-                                                    rotation=[0.0], jacobian=j, regions=r)
-                      for j in (False, True) for r in (False, True)}
+        self._loads_req = ComputeLoads.Request(x_t=[0.0], y_t=[0.0], z_r=[0.0])
+        self._wrench_req = {(j, r): ComputeWrench.Request(x_t=[0.0], y_t=[0.0], z_t=[0.0], flexion=[0.0],
+                                                          adduction=[0.0], rotation=[0.0], jacobian=j, regions=r)
+                            for j in (False, True) for r in (False, True)}
 
     @property
     def calls(self) -> int:
@@ -118,7 +118,7 @@ class ServiceBackend:
         return self.client.retries
 
     def wait(self, timeout: float) -> bool:
-        return self.client.wait6(timeout) if self.dof == 6 else self.client.wait(timeout)
+        return self.client.wait(timeout, self.dof)
 
     def _call(self, req, channel=None):
         r = self.client.call(req, channel)
@@ -129,13 +129,17 @@ class ServiceBackend:
 
     def wrench(self, q: tuple[float, ...], jacobian: bool = False, detail: bool = True) -> Wrench:
         if self.dof == 6:
-            return self._wrench_six_dof(q, jacobian, detail)
+            return self._compute_wrench(q, jacobian, detail)
+        return self._compute_loads(q, jacobian, detail)
+
+    def _compute_loads(self, q: tuple[float, ...], jacobian: bool, detail: bool) -> Wrench:
+        """One planar pose over ComputeLoads: F_x, F_y, M_z and the plane's block of the Jacobian."""
         x, y, z, zr, a, r = q
         if z != 0.0 or a != 0.0 or r != 0.0:
             refuse_off_plane(f"{self.name} over {self.service}", q)
         # One request object reused: its arrays are changed in place (call_async has
         # serialised the previous request already), which skips the message's setters.
-        req = self._one
+        req = self._loads_req
         req.x_t[0], req.y_t[0], req.z_r[0] = x, y, zr
         ans = self._call(req)
         total = np.array([ans.fx[0], ans.fy[0], math.nan, math.nan, math.nan, ans.mz[0]])
@@ -145,12 +149,13 @@ class ServiceBackend:
         jac[0, 0], jac[0, 1], jac[1, 0], jac[1, 1] = ans.dfx_dx[0], ans.dfx_dy[0], ans.dfy_dx[0], ans.dfy_dy[0]
         return Wrench(total, jac, {}, bool(ans.in_domain[0]) if detail else None)
 
-    def _wrench_six_dof(self, q: tuple[float, ...], jacobian: bool, detail: bool) -> Wrench:
+    def _compute_wrench(self, q: tuple[float, ...], jacobian: bool, detail: bool) -> Wrench:
+        """One pose over ComputeWrench: the wrench, with ``detail`` per region."""
         # Without detail one request answers both: the Jacobian comes along even when not asked for
         # (the round trip, not the evaluation, is the cost here).
         jacobian = jacobian or not detail
-        req = self._req6[(jacobian, detail)]
-        # The one-pose arrays are changed in place, as in wrench.
+        req = self._wrench_req[(jacobian, detail)]
+        # The one-pose arrays are changed in place, as in _compute_loads.
         req.x_t[0], req.y_t[0], req.z_t[0], req.flexion[0], req.adduction[0], req.rotation[0] = q
         ans = self._call(req, self.client.six)
         if not detail:
@@ -172,7 +177,7 @@ class ServiceBackend:
     def wrenches(self, q: np.ndarray) -> WrenchBatch:
         q = np.atleast_2d(np.asarray(q, float))
         if self.dof == 6:
-            # In requests of LoadsClient.CHUNK6 poses, without Jacobians.
+            # In requests of LoadsClient.WRENCH_CHUNK poses, without Jacobians.
             a = self.client.wrench(q, jacobian=False, regions=True)
             regions = {name: a["region_wrench"][:, k] for k, name in enumerate(a["region_names"])}
             return WrenchBatch(a["wrench"], regions, a["in_domain"], None)

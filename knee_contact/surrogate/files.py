@@ -74,7 +74,7 @@ def load_surrogate(model_dir: str | Path, family: str = "kriging",
               "binding_hash": binding_hash}
     if dof == 6:
         return Surrogate6(domain6, condyles, **hashes,
-                          pose_limits=cfg.contact.pose_limits.si6() if cfg is not None else None)
+                          pose_limits=cfg.contact.pose_limits.si() if cfg is not None else None)
     return SurrogateContact(family, domain, fields, **hashes,
                             pose_limits=cfg.contact.pose_limits.si() if cfg is not None else None)
 

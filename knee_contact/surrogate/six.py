@@ -48,13 +48,13 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from ..errors import ContactError
+from ..pose import POSE6, check_pose
 from ..wrench import WrenchBatch
 from .fields import Kriging, SurrogateError
 from .model import (
     D_REF,
     LOAD_MARGIN,
     EdgeLimits,
-    check_pose_values,
 )
 
 CONDYLE_FIELDS = ("log_f", "n", "y_max", "ratio_x", "ratio_z", "arm_x", "arm_y", "arm_z")
@@ -230,7 +230,7 @@ def _exp(v: float) -> float:
 
 
 class _HotPath:
-    """:meth:`Surrogate6.wrench6` for the dynamics: one pose, all condyles in a few array
+    """:meth:`Surrogate6.wrench` for the dynamics: one pose, all condyles in a few array
     operations (each numpy call costs ~1 us here, so the count of calls is what matters)."""
 
     def __init__(self, condyles: list[tuple[float, CondyleStack]]):
@@ -442,19 +442,20 @@ class Surrogate6:
                 for nm, (zc, _) in self.condyles.items()}
 
     # -- one pose (the dynamics' hot path)
-    def wrench6(self, q: tuple[float, ...], jacobian: bool = True) -> tuple[np.ndarray, np.ndarray | None]:
+    def wrench(self, q: tuple[float, ...], jacobian: bool = True) -> tuple[np.ndarray, np.ndarray | None]:
         """Wrench (6,) and its Jacobian (6, 6) (None unless ``jacobian``; the wrench is the same
-        to the bit either way) at one pose: :meth:`evaluate`'s formulas on small arrays over
+        to the bit either way) at one pose, as arrays (the backend's :class:`~knee_contact.wrench.Wrench`
+        is :class:`~knee_contact.backends.SurrogateBackend`'s): :meth:`evaluate`'s formulas on small arrays over
         the condyles (no batch bookkeeping)."""
         wr, jr = self._hot(q, jacobian)
         return sum_regions(wr), (sum_regions(jr) if jacobian else None)
 
-    def wrench6_regions(self, q: tuple[float, ...]) -> tuple[np.ndarray, np.ndarray]:
+    def wrench_regions(self, q: tuple[float, ...]) -> tuple[np.ndarray, np.ndarray]:
         """Per-region wrenches (c, 6) and Jacobians (c, 6, 6) at one pose, in :attr:`names`'
-        order; :meth:`wrench6` is their :func:`sum_regions`."""
+        order; :meth:`wrench` is their :func:`sum_regions`."""
         return self._hot(q)
 
-    def static_y6(self, q: tuple[float, ...], load: float) -> float:
+    def static_y(self, q: tuple[float, ...], load: float) -> float:
         """y_t (m) at which the condyles together carry ``load`` (N) at the rest of pose q.
 
         Newton on log F_y(y_t) = log load from just below the first contact: log F_y is
@@ -469,7 +470,7 @@ class Surrogate6:
         y = onset - 1e-6
         for _ in range(200):
             qq[1] = y
-            w, j = self.wrench6(tuple(qq))
+            w, j = self.wrench(tuple(qq))
             if w[1] <= 0.0 or j[1, 1] >= 0.0:
                 y -= 1e-6
                 continue
@@ -479,11 +480,9 @@ class Surrogate6:
                 return y
         raise ContactError(f"no y_t carries {load:g} N at pose {tuple(q)} with the six-DOF surrogate")
 
-    def check_pose6(self, q) -> None:
+    def check_pose(self, q) -> None:
         """Refuse NaN, infinite and (given the configuration's limits) out-of-limit poses."""
-        from ..pose import POSE6
-
-        check_pose_values(POSE6, q, self.pose_limits)
+        check_pose(q, self.pose_limits, POSE6)
 
 
 __all__ = ["CONDYLE_FIELDS", "CondyleStack", "PoseBoxDomain", "Surrogate6", "condyle_inputs"]
