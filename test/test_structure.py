@@ -90,7 +90,8 @@ def test_no_private_name_is_imported_from_another_module():
 
 def _defined_names(mods: dict[str, Path]) -> dict[str, list[str]]:
     """Every class, function, method and module-level constant defined in the package: name ->
-    where ('module' or 'module.Class')."""
+    where ('module' or 'module.Class'). Configuration keys (dataclass fields, the YAML's
+    vocabulary: ``surrogate6``, ``ros.service6``) are the users' names and not code paths."""
     out: dict[str, list[str]] = {}
     for m, f in mods.items():
         tree = ast.parse(f.read_text())
@@ -102,8 +103,6 @@ def _defined_names(mods: dict[str, Path]) -> dict[str, list[str]]:
                 for sub in node.body:
                     if isinstance(sub, (ast.FunctionDef, ast.AsyncFunctionDef)):
                         out.setdefault(sub.name, []).append(f"{m}.{node.name}")
-                    elif isinstance(sub, ast.AnnAssign) and isinstance(sub.target, ast.Name):  # dataclass fields
-                        out.setdefault(sub.target.id, []).append(f"{m}.{node.name}")
             if isinstance(node, (ast.Assign, ast.AnnAssign)):
                 for t in node.targets if isinstance(node, ast.Assign) else [node.target]:
                     if isinstance(t, ast.Name):
