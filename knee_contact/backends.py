@@ -106,7 +106,6 @@ class EFBackend:
 
 # A planar answer knows the plane's block of the Jacobian only.
 _PLANE_JACOBIAN = np.full((6, 6), math.nan)
-_OFF_PLANE = (math.nan, math.nan, math.nan)
 
 
 class SurrogateBackend:
@@ -123,14 +122,22 @@ class SurrogateBackend:
         self.model_binding = surrogate.binding_hash
         self._limits = pose_limits
         self._box = [tuple(lim[1]) for lim in pose_limits] if pose_limits is not None else None
+        # The plane's bounds on x_t, y_t and flexion, and whether the plane (0) is inside those of
+        # z_t, adduction, rotation; no limits: all of it.
+        inf = math.inf
+        box = self._box or [(-inf, inf)] * 6
+        (self._x0, self._x1), (self._y0, self._y1), (self._z0, self._z1) = box[0], box[1], box[3]
+        if not all(lo <= 0.0 <= hi for lo, hi in (box[2], box[4], box[5])):
+            self._x0 = math.inf  # every planar pose goes to _check, which names the coordinate
+        self.edge_basis = EDGE_BASIS_SURROGATE if surrogate.domain.edge is not None else EDGE_BASIS_NONE
         if self.dof == 6:
             self.region_names = tuple(surrogate.names)
-            self.edge_basis = EDGE_BASIS_SURROGATE if surrogate.domain.edge is not None else EDGE_BASIS_NONE
             self._arrays = surrogate.wrench
         else:
             self.region_names = ()
-            self.edge_basis = EDGE_BASIS_SURROGATE if surrogate.domain.edge is not None else EDGE_BASIS_NONE
             self._force = surrogate.force
+            self._cx = self._cy = self._cz = math.nan
+            self._c: tuple[float, ...] = ()
             self.wrench = self._wrench_plane  # type: ignore[method-assign]
 
     def _check(self, q) -> None:
@@ -161,12 +168,20 @@ class SurrogateBackend:
         return Wrench(w, j, regions, inside)
 
     def _wrench_plane(self, q: tuple[float, ...], jacobian: bool = False, detail: bool = True) -> Wrench:
+        # The dynamics' hot path: float comparisons, not a loop (NaN fails them too).
         x, y, z, zr, a, r = q
-        if z != 0.0 or a != 0.0 or r != 0.0:
+        if not (z == 0.0 and a == 0.0 and r == 0.0):
             refuse_off_plane(self.name, q)
-        self._check(q)
-        c = self._force(x, y, zr)
-        total = np.array([c[0], c[1], *_OFF_PLANE, c[2]])
+        if not (self._x0 <= x <= self._x1 and self._y0 <= y <= self._y1 and self._z0 <= zr <= self._z1):
+            self._check(q)
+        # The evaluation gives the plane's Jacobian too; the last one is kept, so that the
+        # integrator's Jacobian at the pose of its last right-hand side costs no second one.
+        if x == self._cx and y == self._cy and zr == self._cz:
+            c = self._c
+        else:
+            c = self._c = self._force(x, y, zr)
+            self._cx, self._cy, self._cz = x, y, zr
+        total = np.array((c[0], c[1], math.nan, math.nan, math.nan, c[2]))
         jac = None
         if jacobian:
             jac = _PLANE_JACOBIAN.copy()

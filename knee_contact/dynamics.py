@@ -234,6 +234,9 @@ class GaitSimulation:
             # the same bits): a planar cycle's evaluation costs ~10 us, and numpy calls ~1 us each.
             self.rhs = self._rhs_plane  # type: ignore[method-assign]
             self.jac = self._jac_plane  # type: ignore[method-assign]
+            self._px = self._py = self._pz = math.nan
+            self._pf: tuple[float, float] = (math.nan, math.nan)
+            self._pj: np.ndarray | None = None
 
     # ---------------------------------------------------------------- generalized forces
     def _pose(self, t: float, qf, drive: tuple[float, float] | None = None
@@ -281,24 +284,37 @@ class GaitSimulation:
         return self._val
 
     # ------------------------------------------------- the planar restriction (x_t, y_t free)
+    def _plane(self, x: float, y: float, zr: float, jacobian: bool) -> None:
+        """Evaluate the backend at the planar pose unless it was the last one (with its Jacobian if
+        asked): F_x, F_y kept as floats in ``_pf``, the Jacobian in ``_pj`` (None if not given)."""
+        if x != self._px or y != self._py or zr != self._pz or (jacobian and self._pj is None):
+            a = self._backend_wrench((x, y, 0.0, zr, 0.0, 0.0), jacobian, False)
+            f0, f1 = a.total.item(0), a.total.item(1)
+            if not math.isfinite(f0 + f1):  # a NaN or an infinity makes the sum non-finite
+                raise DynamicsError(f"backend {self.backend.name} gave a non-finite load {a.total.tolist()} at "
+                                    f"pose {(x, y, 0.0, zr, 0.0, 0.0)}")
+            self._px, self._py, self._pz, self._pf, self._pj = x, y, zr, (f0, f1), a.jacobian
+            self.evaluations += 1
+
     def _rhs_plane(self, t: float, s) -> list[float]:
         self.t_last = t
         zr, _, fap, fay = self._sampler(t)
         x, y, vx, vy = s.tolist()
-        w = self._wrench((x, y, 0.0, zr, 0.0, 0.0), False)[0]
-        f0, f1 = float(w[0]), float(w[1])
+        self._plane(x, y, zr, False)
+        f0, f1 = self._pf
         return [vx, vy, (f0 + fap - self.k_ap * (x - self.x0) - self._cx * vx) / self.m,
                 (f1 + fay - self._cy * vy) / self.m]
 
     def _jac_plane(self, t: float, s) -> list[list[float]]:
         zr = self._sampler(t)[0]
         x, y = s[:2].tolist()
-        j = self._wrench((x, y, 0.0, zr, 0.0, 0.0), True)[1]
+        self._plane(x, y, zr, True)
+        (j00, j01), (j10, j11) = self._pj[:2, :2].tolist()
         m = self.m
         return [[0.0, 0.0, 1.0, 0.0],
                 [0.0, 0.0, 0.0, 1.0],
-                [(float(j[0, 0]) - self.k_ap) / m, float(j[0, 1]) / m, -self._cx / m, 0.0],
-                [float(j[1, 0]) / m, float(j[1, 1]) / m, 0.0, -self._cy / m]]
+                [(j00 - self.k_ap) / m, j01 / m, -self._cx / m, 0.0],
+                [j10 / m, j11 / m, 0.0, -self._cy / m]]
 
     def generalized(self, t: float, qf, jacobian: bool = True) -> tuple[np.ndarray, np.ndarray | None]:
         """Generalized forces on the free coordinates (nf,) and their Jacobian (nf, nf) at time t

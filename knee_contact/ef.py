@@ -151,6 +151,29 @@ def edge_ring(contact: ContactConfig) -> np.ndarray:
     return np.concatenate(out)
 
 
+@dataclass(slots=True)
+class ContactElements:
+    """The elements in contact at one pose and what the load sums need, arrays (k,) over them:
+    ``idx`` into the grid, pressure ``p`` (Pa) and its slope ``dp`` (Pa/m), the contact fraction
+    ``frac`` (1.0 without the cell_x quadrature), the penetration's gradient ``mx``, ``my``, ``mz``
+    and tangent-plane factor ``denom``, lever arms ``w`` (k, 3) from the femoral origin (m), the
+    penetration ``d`` (m) and its half-width across the cell ``hw`` (None without cell_x), and the
+    largest penetration ``dmax`` (m)."""
+
+    idx: np.ndarray
+    p: np.ndarray
+    dp: np.ndarray
+    frac: np.ndarray | float
+    dmax: float
+    mx: np.ndarray
+    my: np.ndarray
+    mz: np.ndarray
+    denom: np.ndarray
+    w: np.ndarray
+    d: np.ndarray
+    hw: np.ndarray | None
+
+
 class RestrictedModel:
     """An EF model with (z_t, adduction, rotation) held: the planar interface at that pose.
 
@@ -216,6 +239,8 @@ class EFModel:
         self.k_agg = contact.aggregate_modulus
         self.linear = contact.law == "linear"
         self.limits = contact.pose_limits.si()
+        self._last_key: tuple = ()
+        self._last_elements: ContactElements | None = None
         nphi = math.ceil(360.0 / contact.angular_step_deg)
         self._phi = np.linspace(-math.pi, math.pi, nphi + 1)
         self._inv_dphi = nphi / (2 * math.pi)
@@ -464,7 +489,7 @@ class EFModel:
         e = self._elements(q)
         if e is None:
             return self._empty(jacobian)
-        idx, p, dp, frac, dmax, mx, my, _, denom, w = e[:10]
+        idx, p, dp, frac, dmax, mx, my, denom, w = e.idx, e.p, e.dp, e.frac, e.dmax, e.mx, e.my, e.denom, e.w
         nx, ny = self._nx[idx], self._ny[idx]
         a = self.grid.areas[idx]
         f = p * a
@@ -511,7 +536,7 @@ class EFModel:
         e = self._elements(q)
         if e is None:
             return self._empty_wrench(jacobian)
-        idx, p, dp, frac, dmax, mx, my, mz, denom, w = e[:10]
+        idx, p, dp, frac, dmax, mx, my, mz, denom, w = e.idx, e.p, e.dp, e.frac, e.dmax, e.mx, e.my, e.mz, e.denom, e.w
         area = self.grid.areas[idx]
         f = p * area
         wx, wy, wz = w[:, 0], w[:, 1], w[:, 2]
@@ -521,14 +546,16 @@ class EFModel:
         # Totals by the planar loads' own reductions (products summed by numpy, not BLAS): at a
         # planar pose F_x, F_y, M_z agree to the bit, and so do the planar and the restricted
         # six-DOF cycles.
-        totals = np.array([(f * arm[j]).sum() for j in range(6)])
+        # One product and one reduction per row over the last axis: numpy sums each contiguous row
+        # pairwise, as it sums one row alone: the bits of six separate sums (the stored cycles check it).
+        totals = (f * arm).sum(axis=1)
         jac_total = ddelta = gd = None
         if jacobian:
             axes = joint_axes(*q[3:])
             wxm = np.stack([wy * mz - wz * my, wz * mx - wx * mz, wx * my - wy * mx], axis=1)
             ddelta = np.concatenate([np.stack([mx, my, mz]), axes @ wxm.T])  # (6, k): d delta / dq
             ga = (dp * area / denom) * arm  # (6, k): d(element wrench) / d delta
-            jac_total = np.array([[(ga[j] * ddelta[k]).sum() for k in range(6)] for j in range(6)])
+            jac_total = (ga[:, None, :] * ddelta[None, :, :]).sum(axis=2)  # (6, 6): the same row sums
             # Moving the reference point (the femoral origin) with t: dM/dt_k = -e_k x F.
             jac_total[3:, :3] -= _cross_matrix_of_unit_columns(totals[:3])
             gd = ga
@@ -540,16 +567,20 @@ class EFModel:
         a_eff = area * frac
         share = self._edge_shares(idx, reg, f)
         out_regions = {}
+        # The grid is region after region and idx ascending, so each region's elements are one
+        # slice (views, not the copies a selection by mask makes).
+        bounds = np.searchsorted(reg, np.arange(len(self.grid.names) + 1)).tolist()
         for i, name in enumerate(self.grid.names):
-            sel = np.flatnonzero(reg == i)
-            fr = arm[:, sel] @ f[sel]
+            sel = slice(bounds[i], bounds[i + 1])
+            fsel = f[sel]
+            fr = arm[:, sel] @ fsel
             jr = None
             if jacobian:
                 jr = gd[:, sel] @ ddelta[:, sel].T
                 jr[3:, :3] -= _cross_matrix_of_unit_columns(fr[:3])
-            fs = float(f[sel].sum())
-            cop = (f[sel] @ cents[sel]) / fs if fs > 0 else np.full(3, math.nan)
-            pk = float(p[sel].max()) if sel.size else 0.0
+            fs = float(fsel.sum())
+            cop = (fsel @ cents[sel]) / fs if fs > 0 else np.full(3, math.nan)
+            pk = float(p[sel].max()) if bounds[i + 1] > bounds[i] else 0.0
             out_regions[name] = RegionWrench(fr[:3], fr[3:], cop, float(a_eff[sel].sum()), pk, jr,
                                              float(share[i]), bool(share[i] > self.edge_share))
         return Wrench(totals, jac_total, out_regions, True, float(a_eff.sum()), float(p.max()), dmax, int(idx.size))
@@ -563,8 +594,22 @@ class EFModel:
         ring = np.bincount(reg, f * self._ring[idx], nreg)
         return np.divide(ring, total, out=np.zeros(nreg), where=total > 0)
 
-    def _elements(self, q):
-        """The elements in contact at pose q and what the load sums need (None: no contact)."""
+    def _elements(self, q) -> ContactElements | None:
+        """The elements in contact at pose q (None: no contact), kept for the last pose asked: the
+        integrator asks for the Jacobian at the pose of its last right-hand side, which needs no
+        Jacobian, and the sums for it then cost no second pass over the grid (the arrays are
+        read-only, shared by both answers)."""
+        key = tuple(q)
+        if key == self._last_key:
+            return self._last_elements
+        e = self._contact_elements(q)
+        if e is not None:
+            for a in (e.idx, e.p, e.dp, e.mx, e.my, e.mz, e.denom, e.w, e.d):
+                a.flags.writeable = False
+        self._last_key, self._last_elements = key, e
+        return e
+
+    def _contact_elements(self, q) -> ContactElements | None:
         self.check_pose(q)
         delta, ok, _, pre = self._preselect(q)
         # A table cell that spans the end of the surface (rho = 0 on one side) ramps from
@@ -608,7 +653,7 @@ class EFModel:
         # Lever arms from the femoral origin, w = P - t (k, 3), for the moments.
         c = self.grid.centroids[idx]
         w = np.stack([c[:, 0] - q[0], c[:, 1] - q[1], c[:, 2] - q[2]], axis=1)
-        return idx, p, dp, frac, dmax, mx, my, mz, denom, w, d, (hw if self.cell_x else None)
+        return ContactElements(idx, p, dp, frac, dmax, mx, my, mz, denom, w, d, hw if self.cell_x else None)
 
     def pressures(self, q) -> tuple[np.ndarray, np.ndarray]:
         """Per-element pressure (Pa) and contact fraction at the 6-coordinate pose q (a planar
@@ -622,7 +667,7 @@ class EFModel:
         frac_all = np.zeros(self.n_elements)
         e = self._elements(q)
         if e is not None:
-            idx, p, _, frac = e[:4]
+            idx, p, frac = e.idx, e.p, e.frac
             p_all[idx] = p
             frac_all[idx] = frac
         return p_all, frac_all
@@ -635,7 +680,7 @@ class EFModel:
         e = self._elements(q)
         if e is None:
             return 0.0
-        idx, d, hw = e[0], e[10], e[11]
+        idx, d, hw = e.idx, e.d, e.hw
         area = self.grid.areas[idx]
         if not self.cell_x:
             return float(np.dot(area, self._antiderivative(d)))

@@ -42,6 +42,7 @@ blended out over the cycle's last ``fraction`` with a C2 smooth step, and the ga
 
 from __future__ import annotations
 
+import bisect
 import csv
 import math
 from collections.abc import Mapping
@@ -703,13 +704,20 @@ class GaitSampler:
             d = [sp(left, nu) for nu in range(4)]  # value and derivatives at each piece's left end
             rows.append(np.stack([d[3] / 6.0, d[2] / 2.0, d[1], d[0]], axis=1))
         self.coef = np.stack(rows, axis=1).tolist()  # [piece][signal][c3, c2, c1, c0]
+        self._last = 0
+
+    def _piece(self, tt: float) -> int:
+        """The piece of time tt in [0, period): the last one asked for when it still holds (the
+        integrator's times move little between calls), else by bisection."""
+        i, k = self._last, self.knots
+        if not k[i] <= tt < k[i + 1]:
+            i = self._last = min(max(bisect.bisect_right(k, tt) - 1, 0), len(self.coef) - 1)
+        return i
 
     def __call__(self, t: float) -> tuple[float, float, float, float]:
         """(z_r rad, dz_r/dt rad/s, applied F_x N, applied F_y N) at time t."""
-        import bisect
-
         tt = t % self.period
-        i = min(max(bisect.bisect_right(self.knots, tt) - 1, 0), len(self.coef) - 1)
+        i = self._piece(tt)
         h = tt - self.knots[i]
         (a3, a2, a1, a0), (b3, b2, b1, b0), (c3, c2, c1, c0) = self.coef[i][:3]
         zr = ((a3 * h + a2) * h + a1) * h + a0
@@ -721,20 +729,16 @@ class GaitSampler:
     def extra(self, t: float) -> list[float]:
         """The extra signals at time t: [IE torque (N m)], or the six load components
         [fx, fy, fz (N), mx, my, mz (N m)]; [] without any."""
-        import bisect
-
         tt = t % self.period
-        i = min(max(bisect.bisect_right(self.knots, tt) - 1, 0), len(self.coef) - 1)
+        i = self._piece(tt)
         h = tt - self.knots[i]
         return [((d3 * h + d2) * h + d1) * h + d0 for d3, d2, d1, d0 in self.coef[i][3:self._m0]]
 
     def motion(self, t: float) -> list[tuple[float, float, float]]:
         """(value, rate, acceleration) of each prescribed coordinate at time t (m or rad, per s,
         per s^2), from the splines' own derivatives."""
-        import bisect
-
         tt = t % self.period
-        i = min(max(bisect.bisect_right(self.knots, tt) - 1, 0), len(self.coef) - 1)
+        i = self._piece(tt)
         h = tt - self.knots[i]
         return [(((d3 * h + d2) * h + d1) * h + d0, (3.0 * d3 * h + 2.0 * d2) * h + d1, 6.0 * d3 * h + 2.0 * d2)
                 for d3, d2, d1, d0 in self.coef[i][self._m0:]]
