@@ -128,11 +128,11 @@ def six_dof_surrogate(cfg, gait, n: int, model6: Path | None, tmp: Path) -> dict
     for _ in range(9):
         c0 = time.process_time()
         for _ in range(500):
-            sur.wrench(q)
+            sur.wrench(q, jacobian=True, detail=False)
         blocks.append((time.process_time() - c0) / 500)
         c0 = time.process_time()
         for _ in range(500):
-            sur.wrench(q, jacobian=False)
+            sur.wrench(q, jacobian=False, detail=False)
         bare.append((time.process_time() - c0) / 500)
     cmp = compare_records(te, ts)
     return {"kriging6_cpu_s": statistics.median(sur_cpu), "kriging6_ef6_cpu_s": statistics.median(ef_cpu),

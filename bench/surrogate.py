@@ -51,7 +51,7 @@ def main() -> None:
             for _ in range(args.repeat):
                 t0 = time.perf_counter()
                 for i in range(n):
-                    sur.force(x[i], y[i], zr[i])
+                    sur.wrench((x[i], y[i], 0.0, zr[i], 0.0, 0.0), True, False)
                 single.append((time.perf_counter() - t0) / n)
             batch = []
             for _ in range(args.repeat):

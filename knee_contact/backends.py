@@ -23,8 +23,8 @@ import numpy as np
 from .config import Config
 from .errors import ContactError, KneeContactError
 from .gait import Gait, default_displacement_gait, default_gait, load_gait
-from .pose import POSE6, check_pose
-from .wrench import RegionWrench, Wrench, WrenchBatch
+from .pose import check_pose, refuse_off_plane
+from .wrench import Wrench, WrenchBatch
 
 # How a backend knows edge contact (the run info's edge_contact_basis).
 EDGE_BASIS_EF = "ef: a region's boundary ring carries more than contact.edge_share of its force at the output pose"
@@ -63,13 +63,6 @@ def refuse_pose(q, limits) -> None:
     raise ContactError(f"pose {tuple(q)} is outside contact.pose_limits")
 
 
-def refuse_off_plane(name: str, q) -> None:
-    """A planar backend's one line for a pose off the plane."""
-    off = ", ".join(f"{POSE6[i]} = {q[i]!r}" for i in (2, 4, 5) if q[i] != 0.0)
-    raise ContactError(f"backend '{name}' is planar: it answers poses with z_t, adduction and rotation 0, "
-                       f"not {off} (a six-DOF backend: the EF, or a model of build-surrogate --dof 6)")
-
-
 def _batch_of(answers: list[Wrench], names: tuple[str, ...]) -> WrenchBatch:
     n = len(answers)
     total = np.array([w.total for w in answers]).reshape(n, 6)
@@ -104,15 +97,12 @@ class EFBackend:
         return static_analysis(self.model.at(q[2], q[4], q[5]), q[0], q[3], [load])[0].y
 
 
-# A planar answer knows the plane's block of the Jacobian only.
-_PLANE_JACOBIAN = np.full((6, 6), math.nan)
-
-
 class SurrogateBackend:
     """A fitted surrogate as a backend: planar (:class:`~knee_contact.surrogate.SurrogateContact`,
     ``dof`` 3: one Hertz law for the joint, no regions; F_z, M_x, M_y NaN) or six-DOF
-    (:class:`~knee_contact.surrogate.six.Surrogate6`, per condyle). With ``pose_limits``
-    (contact.pose_limits.si()) a pose outside them is refused, as the EF model refuses it."""
+    (:class:`~knee_contact.surrogate.six.Surrogate6`, per condyle); each answers the protocol's
+    ``wrench`` itself. With ``pose_limits`` (contact.pose_limits.si()) a pose outside them is
+    refused, as the EF model refuses it."""
 
     def __init__(self, surrogate, pose_limits=None):
         self.s = surrogate
@@ -120,76 +110,37 @@ class SurrogateBackend:
         self.dof = int(getattr(surrogate, "dof", 3))
         self.model_hash = surrogate.model_hash
         self.model_binding = surrogate.binding_hash
+        self.edge_basis = EDGE_BASIS_SURROGATE if surrogate.domain.edge is not None else EDGE_BASIS_NONE
+        self.region_names = tuple(surrogate.names) if self.dof == 6 else ()
+        self._answer = surrogate.wrench
         self._limits = pose_limits
-        self._box = [tuple(lim[1]) for lim in pose_limits] if pose_limits is not None else None
-        # The plane's bounds on x_t, y_t and flexion, and whether the plane (0) is inside those of
-        # z_t, adduction, rotation; no limits: all of it.
         inf = math.inf
-        box = self._box or [(-inf, inf)] * 6
+        box = [tuple(lim[1]) for lim in pose_limits] if pose_limits is not None else [(-inf, inf)] * 6
+        self._box = box
+        # The plane's bounds on x_t, y_t and flexion, unrolled for the hot path; a pose limit that
+        # leaves out 0 in z_t, adduction or rotation sends every planar pose to the full check.
         (self._x0, self._x1), (self._y0, self._y1), (self._z0, self._z1) = box[0], box[1], box[3]
         if not all(lo <= 0.0 <= hi for lo, hi in (box[2], box[4], box[5])):
-            self._x0 = math.inf  # every planar pose goes to _check, which names the coordinate
-        self.edge_basis = EDGE_BASIS_SURROGATE if surrogate.domain.edge is not None else EDGE_BASIS_NONE
-        if self.dof == 6:
-            self.region_names = tuple(surrogate.names)
-            self._arrays = surrogate.wrench
-        else:
-            self.region_names = ()
-            self._force = surrogate.force
-            self._cx = self._cy = self._cz = math.nan
-            self._c: tuple[float, ...] = ()
+            self._x0 = inf
+        if self.dof == 3:
             self.wrench = self._wrench_plane  # type: ignore[method-assign]
 
     def _check(self, q) -> None:
         # Twelve float comparisons (well under a microsecond against the surrogate's ~10 us): NaN fails them too.
-        if self._box is not None:
-            for v, (lo, hi) in zip(q, self._box, strict=True):
-                if not lo <= v <= hi:
-                    refuse_pose(q, self._limits)
+        for v, (lo, hi) in zip(q, self._box, strict=True):
+            if not lo <= v <= hi:
+                refuse_pose(q, self._limits)
 
     def wrench(self, q: tuple[float, ...], jacobian: bool = False, detail: bool = True) -> Wrench:
         self._check(q)
-        w, j = self._arrays(q, jacobian)
-        if not detail:
-            return Wrench(w, j)
-        rw, rj = self.s.wrench_regions(q)
-        qa = np.array(q, float)[None, :]
-        fy = {nm: rw[k:k + 1, 1] for k, nm in enumerate(self.region_names)}
-        edge = self.s.edge_exceeded(qa, fy)
-        nan3 = np.full(3, math.nan)
-        regions = {nm: RegionWrench(rw[k, :3].copy(), rw[k, 3:].copy(), nan3.copy(), math.nan, math.nan,
-                                    rj[k] if jacobian else None, math.nan,
-                                    bool(edge[nm][0]) if edge is not None else False)
-                   for k, nm in enumerate(self.region_names)}
-        dom = self.s.domain
-        inside = bool(dom.contains(qa)[0]) and all(rw[k, 1] <= dom.fy_limit(nm)
-                                                    for k, nm in enumerate(self.region_names))
-        inside = inside and not (edge is not None and any(bool(f[0]) for f in edge.values()))
-        return Wrench(w, j, regions, inside)
+        return self._answer(q, jacobian, detail)
 
     def _wrench_plane(self, q: tuple[float, ...], jacobian: bool = False, detail: bool = True) -> Wrench:
-        # The dynamics' hot path: float comparisons, not a loop (NaN fails them too).
-        x, y, z, zr, a, r = q
-        if not (z == 0.0 and a == 0.0 and r == 0.0):
-            refuse_off_plane(self.name, q)
-        if not (self._x0 <= x <= self._x1 and self._y0 <= y <= self._y1 and self._z0 <= zr <= self._z1):
+        # The dynamics' hot path: the plane's bounds as float comparisons, not a loop (NaN fails
+        # them too); an off-plane pose is the model's to refuse, naming it.
+        if not (self._x0 <= q[0] <= self._x1 and self._y0 <= q[1] <= self._y1 and self._z0 <= q[3] <= self._z1):
             self._check(q)
-        # The evaluation gives the plane's Jacobian too; the last one is kept, so that the
-        # integrator's Jacobian at the pose of its last right-hand side costs no second one.
-        if x == self._cx and y == self._cy and zr == self._cz:
-            c = self._c
-        else:
-            c = self._c = self._force(x, y, zr)
-            self._cx, self._cy, self._cz = x, y, zr
-        total = np.array((c[0], c[1], math.nan, math.nan, math.nan, c[2]))
-        jac = None
-        if jacobian:
-            jac = _PLANE_JACOBIAN.copy()
-            jac[0, 0], jac[0, 1], jac[1, 0], jac[1, 1] = c[3], c[4], c[5], c[6]
-        if not detail:
-            return Wrench(total, jac)
-        return Wrench(total, jac, {}, bool(self.s.domain.in_domain(np.array([x]), np.array([zr]),
-                                                                       np.array([c[1]]))[0]))
+        return self._answer(q, jacobian, detail)
 
     def wrenches(self, q: np.ndarray) -> WrenchBatch:
         q = np.atleast_2d(np.asarray(q, float))

@@ -70,6 +70,15 @@ def check_pose(values, limits=None, names=None, only=None) -> None:
             raise ContactError(f"pose {name} {why}")
 
 
+def refuse_off_plane(name: str, q) -> None:
+    """A planar model's one line for pose q off the plane (z_t, adduction or rotation not 0)."""
+    from .errors import ContactError
+
+    off = ", ".join(f"{POSE6[i]} = {q[i]!r}" for i in (2, 4, 5) if q[i] != 0.0)
+    raise ContactError(f"backend '{name}' is planar: it answers poses with z_t, adduction and rotation 0, "
+                       f"not {off} (a six-DOF backend: the EF, or a model of build-surrogate --dof 6)")
+
+
 def planar(x: float, y: float, zr: float) -> tuple[float, float, float, float, float, float]:
     """The 6-coordinate pose of a planar one."""
     return (x, y, 0.0, zr, 0.0, 0.0)

@@ -117,10 +117,12 @@ class LoadService:
                 return why, (), False
             return "", (w[0], w[1], w[5], j[0, 0], j[0, 1], j[1, 0], j[1, 1]), inside
         if self.surrogate is not None:
-            vals = self.surrogate.force(x, y, z)  # LOADS_OUTPUTS' order
+            a = self.surrogate.wrench((x, y, 0.0, z, 0.0, 0.0), jacobian=True)
+            t, j = a.total, a.jacobian
+            vals = (t[0], t[1], t[5], j[0, 0], j[0, 1], j[1, 0], j[1, 1])  # LOADS_OUTPUTS' order
             if not all(map(math.isfinite, vals)):
                 return "pose 0 is far outside the surrogate's domain: its loads are not finite", (), False
-            return "", vals, bool(self.surrogate.domain.in_domain(x, z, vals[1]))
+            return "", vals, bool(a.in_domain)
         try:
             o = self.model.loads(x, y, z, jacobian=True, detail=False)
         except KneeContactError as e:

@@ -73,7 +73,8 @@ def test_compute_wrench_of_the_six_dof_surrogate_is_its_evaluation(ros, served):
             client.wrench(pose)
         assert why in str(e.value) and "\n" not in str(e.value), str(e.value)
     one = client.wrench(q[5:6])
-    w, j = sur.wrench(tuple(q[5]))
+    a = sur.wrench(tuple(q[5]), jacobian=True, detail=False)
+    w, j = a.total, a.jacobian
     assert np.array_equal(one["wrench"][0], w) and np.array_equal(one["jacobian"][0], j)
     # ComputeLoads: the plane (z_t, adduction, rotation 0), as the SurrogateBackend in process.
     planar = LoadsClient(ros[0], SVC, timeout_s=30.0, retry_s=30.0)

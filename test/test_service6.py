@@ -91,7 +91,8 @@ def test_compute6_of_a_six_dof_surrogate_is_its_evaluation(surrogate6_model):
             assert np.all(np.abs(fd - jac) <= 1e-5 * np.abs(jac).max(axis=1, keepdims=True) + 1e-3), (i, name)
     for i in (0, 1):
         one = svc.compute_wrench(*q[i:i + 1].T)
-        w, j = sur.wrench(tuple(q[i]))
+        a = sur.wrench(tuple(q[i]), jacobian=True, detail=False)
+        w, j = a.total, a.jacobian
         assert np.array_equal(one.arrays["wrench"][0], w) and np.array_equal(one.arrays["jacobian"][0], j)
         assert one.in_domain.tolist() == [bool(b.in_domain[i])]
     lean = svc.compute_wrench(*q[:4].T, jacobian=False, regions=False)

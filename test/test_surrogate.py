@@ -8,6 +8,7 @@ import zipfile
 
 import numpy as np
 import pytest
+from conftest import plane_answer
 from scipy.stats import qmc
 
 from knee_contact.config import KrigingConfig, PolyFourierConfig, load_config
@@ -182,7 +183,7 @@ def test_backend_jacobian_matches_finite_differences(small_model, family):
                      (b.dfy_dy, (py.fy - my.fy) / (2 * h)), (b.dfx_dy, (py.fx - my.fx) / (2 * h))):
         assert np.allclose(ana, num, rtol=1e-4, atol=1e-3 * np.abs(b.dfy_dy).max() * 1e-3)
     # The scalar hot path gives the batch's numbers.
-    one = np.array([s.force(a, c, d) for a, c, d in zip(x, y, zr, strict=True)])
+    one = np.array([plane_answer(s, a, c, d) for a, c, d in zip(x, y, zr, strict=True)])
     ref = np.stack([b.fx, b.fy, b.mz, b.dfx_dx, b.dfx_dy, b.dfy_dx, b.dfy_dy], axis=1)
     assert np.allclose(one, ref, rtol=1e-9, atol=1e-9)
 
@@ -236,7 +237,7 @@ def test_batched_and_single_pose_paths_equal_the_fields_predict(small_model, fam
     y = pred["y_max"] - rng.uniform(1e-5, 2e-4, len(x))
     fy = np.exp(pred["log_f"]) * ((pred["y_max"] - y) / D_REF) ** pred["n"]
     b = s.evaluate(x, y, zr)
-    one = np.array([s.force(a, c, e) for a, c, e in zip(x, y, zr, strict=True)])
+    one = np.array([plane_answer(s, a, c, e) for a, c, e in zip(x, y, zr, strict=True)])
     for got in (b.fy, one[:, 1]):  # exp and log in another order: round-off of ~1e-12 relative
         assert np.allclose(got, fy, rtol=1e-10, atol=0)
     assert np.allclose(one[:, 0], pred["ratio"] * fy, rtol=1e-10) and np.allclose(b.mz, pred["arm"] * fy, rtol=1e-10)

@@ -75,7 +75,8 @@ def test_hot_path_equals_the_batch_and_its_jacobian_the_derivative(small6):
     q = _poses(12, 5, sur)
     b = sur.evaluate(q)
     for i in range(len(q)):
-        w, j = sur.wrench(tuple(q[i]))
+        a = sur.wrench(tuple(q[i]), jacobian=True, detail=False)
+        w, j = a.total, a.jacobian
         assert np.allclose(w, b.total[i], rtol=1e-12, atol=1e-9)
         assert np.allclose(j, b.jacobian[i], rtol=1e-10, atol=1e-6 * np.abs(j).max())
         steps = (1e-7, 1e-7, 1e-7, 1e-5, 1e-5, 1e-5)
@@ -84,7 +85,7 @@ def test_hot_path_equals_the_batch_and_its_jacobian_the_derivative(small6):
             qp, qm = q[i].copy(), q[i].copy()
             qp[k] += h
             qm[k] -= h
-            num[:, k] = (sur.wrench(tuple(qp))[0] - sur.wrench(tuple(qm))[0]) / (2 * h)
+            num[:, k] = (sur.wrench(tuple(qp)).total - sur.wrench(tuple(qm)).total) / (2 * h)
         if b.total[i, 1] > 50:
             assert np.abs(num - j).max() <= 1e-5 * np.abs(j).max()
 
@@ -128,9 +129,9 @@ def test_static_y_inverts_the_axial_force(small6):
         y = sur.static_y(tuple(q), load)
         qq = q.copy()
         qq[1] = y
-        assert sur.wrench(tuple(qq))[0][1] == pytest.approx(load, rel=1e-9)
+        assert sur.wrench(tuple(qq)).total[1] == pytest.approx(load, rel=1e-9)
         qq[1] = y + 1e-6
-        assert sur.wrench(tuple(qq))[0][1] < load  # higher up, less load
+        assert sur.wrench(tuple(qq)).total[1] < load  # higher up, less load
 
 
 def test_out_of_box_and_overload_are_flagged(small6):
@@ -220,7 +221,7 @@ def test_the_3d_cycle_runs_on_the_surrogate_and_its_planar_restriction(small6):
     share = traj.regions["medial"][stance, 1].sum() / traj.fy[stance].sum()
     assert 0.55 < share < 0.72  # the 0.07 w medial load line (the EF cycle: 63 %)
     w = backend.wrench((1e-3, 0.0199, 0.0, 0.4, 0.0, 0.0), jacobian=True)
-    assert np.array_equal(w.total, backend.s.wrench((1e-3, 0.0199, 0.0, 0.4, 0.0, 0.0))[0])
+    assert np.array_equal(w.total, backend.s.wrench((1e-3, 0.0199, 0.0, 0.4, 0.0, 0.0), detail=False).total)
     assert w.in_domain in (True, False) and set(w.regions) == {"medial", "lateral"}
     assert np.array_equal(w.regions["medial"].total + w.regions["lateral"].total, w.total)
     with pytest.raises(KneeContactError, match="rotation"):
@@ -279,7 +280,7 @@ def test_without_the_jacobian_the_wrench_is_the_same_to_the_bit(small6, default_
     b, bj = sur.evaluate(q, jacobian=False), sur.evaluate(q)
     assert b.jacobian is None and np.array_equal(b.total, bj.total)
     for p in q:
-        w, j = sur.wrench(tuple(p), jacobian=False)
-        assert j is None and np.array_equal(w, sur.wrench(tuple(p))[0])
+        a = sur.wrench(tuple(p), jacobian=False, detail=False)
+        assert a.jacobian is None and np.array_equal(a.total, sur.wrench(tuple(p), jacobian=True).total)
         a, c = default_model.wrench(tuple(p), jacobian=False), default_model.wrench(tuple(p), jacobian=True)
         assert np.array_equal(a.force, c.force) and np.array_equal(a.moment, c.moment)

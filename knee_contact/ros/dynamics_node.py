@@ -58,7 +58,7 @@ from std_msgs.msg import String
 from knee_contact_interfaces.msg import ContactModel
 from knee_contact_interfaces.srv import ComputeLoads, ComputeWrench
 
-from ..backends import EDGE_BASIS_NONE, insert_width, refuse_off_plane, run_gait
+from ..backends import EDGE_BASIS_NONE, insert_width, run_gait
 from ..bag import (
     TOPIC_APPLIED,
     TOPIC_CONTACT,
@@ -72,6 +72,7 @@ from ..config import load_config
 from ..dynamics import DynamicsError, simulation
 from ..errors import ConfigError, KneeContactError
 from ..model_bundle import build_backend
+from ..pose import refuse_off_plane
 from ..scene import MARKER_RATE_HZ, TOPIC_MARKERS, TOPIC_TF, cdr_messages, check_marker_rate, scene_messages
 from ..wrench import RegionWrench, Wrench, WrenchBatch
 from .client import LoadsClient, ServiceError, wrench_arrays

@@ -48,7 +48,8 @@ import numpy as np
 
 from ..config import MODEL_SECTIONS
 from ..ef import ContactLoads
-from ..pose import PLANAR_INDEX, PLANAR_NAMES, check_pose, planar
+from ..pose import PLANAR_INDEX, PLANAR_NAMES, check_pose, planar, refuse_off_plane
+from ..wrench import Wrench
 from .fields import Kriging, PolyFourier, SurrogateError, monomial_exponents
 
 FORMAT = "knee_contact.surrogate"
@@ -493,6 +494,10 @@ class _PolyFourierStack:
         return val, dval
 
 
+# A planar answer knows the plane's block of the Jacobian only.
+_PLANE_JACOBIAN = np.full((6, 6), math.nan)
+
+
 class SurrogateContact:
     """Hertzian-form contact loads from fitted fields (one family)."""
 
@@ -514,6 +519,8 @@ class SurrogateContact:
         self._cx = 0.5 * (domain.x[0] + domain.x[1])
         self._cz = 0.5 * (domain.z_r[0] + domain.z_r[1])
         self._dvdz = 2.0 / (domain.z_r[1] - domain.z_r[0])
+        self._last_x = self._last_y = self._last_z = math.nan
+        self._last: tuple[float, ...] = ()
 
     def field_values(self, x: np.ndarray, zr: np.ndarray) -> dict[str, np.ndarray]:
         """The fields at (x_t, z_r), with k (not log k) added."""
@@ -548,11 +555,34 @@ class SurrogateContact:
                           dfy_dx=dfy_dx, dfy_dy=dfy_dy,
                           in_domain=self.domain.in_domain(x, zr, fy))
 
-    def force(self, x: float, y: float, zr: float) -> tuple[float, float, float, float, float, float, float]:
-        """(F_x, F_y, M_z, dF_x/dx, dF_x/dy, dF_y/dx, dF_y/dy) at one pose (the dynamics' hot path).
+    def wrench(self, q: tuple[float, ...], jacobian: bool = False, detail: bool = True) -> Wrench:
+        """The answer at a planar pose q (six coordinates, z_t = adduction = rotation = 0; another
+        is refused in one line): total [F_x, F_y, NaN, NaN, NaN, M_z] -- one Hertz law for the
+        joint knows no F_z, M_x, M_y -- and, with ``jacobian``, the 6 x 6 Jacobian whose plane
+        block (F_x, F_y by x_t, y_t) alone is known (NaN elsewhere); with ``detail`` in_domain.
+        The dynamics' hot path: :meth:`evaluate`'s formulas in scalar arithmetic. The last
+        evaluation is kept (with its Jacobian, which comes with it): the integrator's Jacobian at
+        the pose of its last right-hand side costs no second one."""
+        x, y, z, zr, a, r = q
+        if not (z == 0.0 and a == 0.0 and r == 0.0):
+            refuse_off_plane(self.family, q)
+        if x == self._last_x and y == self._last_y and zr == self._last_z:
+            c = self._last
+        else:
+            c = self._last = self._force(x, y, zr)
+            self._last_x, self._last_y, self._last_z = x, y, zr
+        total = np.array((c[0], c[1], math.nan, math.nan, math.nan, c[2]))
+        jac = None
+        if jacobian:
+            jac = _PLANE_JACOBIAN.copy()
+            jac[0, 0], jac[0, 1], jac[1, 0], jac[1, 1] = c[3], c[4], c[5], c[6]
+        if not detail:
+            return Wrench(total, jac)
+        inside = self.domain.in_domain(np.array([x]), np.array([zr]), np.array([c[1]]))
+        return Wrench(total, jac, {}, bool(inside[0]))
 
-        The same formulas as :meth:`evaluate`, in scalar arithmetic.
-        """
+    def _force(self, x: float, y: float, zr: float) -> tuple[float, float, float, float, float, float, float]:
+        """(F_x, F_y, M_z, dF_x/dx, dF_x/dy, dF_y/dx, dF_y/dy) at one pose, in scalar arithmetic."""
         vals, dvals = self._stack.single((x - self._cx) * self._dudx, (zr - self._cz) * self._dvdz)
         logf, n, ymax, ratio, arm = vals
         k = self._dudx

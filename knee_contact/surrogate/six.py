@@ -49,7 +49,7 @@ import numpy as np
 
 from ..errors import ContactError
 from ..pose import POSE6, check_pose
-from ..wrench import WrenchBatch
+from ..wrench import RegionWrench, Wrench, WrenchBatch
 from .fields import Kriging, SurrogateError
 from .model import (
     D_REF,
@@ -442,13 +442,27 @@ class Surrogate6:
                 for nm, (zc, _) in self.condyles.items()}
 
     # -- one pose (the dynamics' hot path)
-    def wrench(self, q: tuple[float, ...], jacobian: bool = True) -> tuple[np.ndarray, np.ndarray | None]:
-        """Wrench (6,) and its Jacobian (6, 6) (None unless ``jacobian``; the wrench is the same
-        to the bit either way) at one pose, as arrays (the backend's :class:`~knee_contact.wrench.Wrench`
-        is :class:`~knee_contact.backends.SurrogateBackend`'s): :meth:`evaluate`'s formulas on small arrays over
-        the condyles (no batch bookkeeping)."""
-        wr, jr = self._hot(q, jacobian)
-        return sum_regions(wr), (sum_regions(jr) if jacobian else None)
+    def wrench(self, q: tuple[float, ...], jacobian: bool = False, detail: bool = True) -> Wrench:
+        """The answer at one pose: the total wrench (6,), with ``jacobian`` its 6 x 6 Jacobian (the
+        total the same bits either way), with ``detail`` each condyle's wrench (its Jacobian too
+        with ``jacobian``; no pressure field: centres of pressure, areas, peaks NaN), its edge
+        contact (above its design's edge limits) and in_domain. :meth:`evaluate`'s formulas on
+        small arrays over the condyles (no batch bookkeeping): the dynamics' hot path."""
+        if not detail:
+            wr, jr = self._hot(q, jacobian)
+            return Wrench(sum_regions(wr), sum_regions(jr) if jacobian else None)
+        rw, rj = self._hot(q)
+        qa = np.array(q, float)[None, :]
+        edge = self.edge_exceeded(qa, {nm: rw[k:k + 1, 1] for k, nm in enumerate(self.names)})
+        nan3 = np.full(3, math.nan)
+        regions = {nm: RegionWrench(rw[k, :3].copy(), rw[k, 3:].copy(), nan3.copy(), math.nan, math.nan,
+                                    rj[k] if jacobian else None, math.nan,
+                                    bool(edge[nm][0]) if edge is not None else False)
+                   for k, nm in enumerate(self.names)}
+        inside = bool(self.domain.contains(qa)[0]) and all(rw[k, 1] <= self.domain.fy_limit(nm)
+                                                            for k, nm in enumerate(self.names))
+        inside = inside and not (edge is not None and any(bool(f[0]) for f in edge.values()))
+        return Wrench(sum_regions(rw), sum_regions(rj) if jacobian else None, regions, inside)
 
     def wrench_regions(self, q: tuple[float, ...]) -> tuple[np.ndarray, np.ndarray]:
         """Per-region wrenches (c, 6) and Jacobians (c, 6, 6) at one pose, in :attr:`names`'
@@ -470,7 +484,8 @@ class Surrogate6:
         y = onset - 1e-6
         for _ in range(200):
             qq[1] = y
-            w, j = self.wrench(tuple(qq))
+            a = self.wrench(tuple(qq), jacobian=True, detail=False)
+            w, j = a.total, a.jacobian
             if w[1] <= 0.0 or j[1, 1] >= 0.0:
                 y -= 1e-6
                 continue
