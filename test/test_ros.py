@@ -284,8 +284,11 @@ def test_dynamics_survives_a_contact_node_restart_with_the_same_trajectory(env, 
         runs[name] = read_run(tmp_path / name)
     assert runs[name].info["contact_mode"] == mode
     if mode == "service":
+        # The killed node's pending request was sent again. (The uninterrupted run may resend too
+        # when a loaded machine answers a request later than the first 0.25 s wait: that is
+        # timing, not behaviour, so it is not asserted; both runs end on the same trajectory.)
         assert "sending the request again" in (tmp_path / "d_restart.log").read_text()
-        assert runs["restart"].info["service_retries"] >= 1 and runs["plain"].info["service_retries"] == 0
+        assert runs["restart"].info["service_retries"] >= 1
     else:
         assert runs["restart"].info["service_calls"] == 0
     for key in ("x", "y", "fx", "fy"):
