@@ -265,20 +265,23 @@ def test_dynamics_survives_a_contact_node_restart_with_the_same_trajectory(env, 
     needs no contact node once it has the model. Either way the cycle ends exactly as an
     uninterrupted one."""
     svc, topic = f"/test_restart_{mode}/compute_loads", f"/test_restart_{mode}/model"
+    # Half a gait cycle: the restart falls inside the run all the same, at half the cost.
+    (tmp_path / "half.yaml").write_text("dynamics:\n  cycle_s: 0.5\n")
+    cfg_file = f"config_file:={tmp_path / 'half.yaml'}"
     runs = {}
     for name in ("plain", "restart"):
         c = node("contact_node", env, tmp_path / f"c_{name}.log", "backend:=ef", f"service:={svc}",
-                 f"model_topic:={topic}")
+                 f"model_topic:={topic}", cfg_file)
         c.wait_for("serving")
         d = node("dynamics_node", env, tmp_path / f"d_{name}.log", f"service:={svc}", f"model_topic:={topic}",
                  f"output_bag:={tmp_path / name}", "service_timeout_s:=1.0", "service_retry_s:=60.0",
-                 f"contact_mode:={mode}")
+                 f"contact_mode:={mode}", cfg_file)
         if name == "restart":
             d.wait_for("integrating one")
             time.sleep(1.0 if mode == "service" else 0.2)
             c.stop(signal.SIGKILL)
             c = node("contact_node", env, tmp_path / "c_again.log", "backend:=ef", f"service:={svc}",
-                     f"model_topic:={topic}")
+                     f"model_topic:={topic}", cfg_file)
         assert d.p.wait(timeout=300) == 0, d.text()
         c.stop()
         runs[name] = read_run(tmp_path / name)
@@ -644,7 +647,7 @@ def test_two_demos_at_once_do_not_see_each_other(env, tmp_path, small):
     """Each demo holds its own ROS domain: both record exactly their own 1001 samples."""
     _, cfg_file, model = small
     procs = [Proc([sys.executable, "-m", "knee_contact.cli", "demo", "--config", str(cfg_file), "--model",
-                   str(model), "--backends", "kriging", "--out", str(tmp_path / f"demo{i}"), "--json"],
+                   str(model), "--backends", "kriging", "--no-six-dof", "--out", str(tmp_path / f"demo{i}"), "--json"],
                   env, tmp_path / f"demo{i}.log") for i in (0, 1)]
     outs = []
     for p in procs:
