@@ -23,7 +23,7 @@ import numpy as np
 from .config import Config
 from .errors import ContactError, KneeContactError
 from .gait import Gait, default_displacement_gait, default_gait, load_gait
-from .pose import check_pose, refuse_off_plane
+from .pose import check_pose
 from .wrench import Wrench, WrenchBatch
 
 # How a backend knows edge contact (the run info's edge_contact_basis).
@@ -101,8 +101,8 @@ class SurrogateBackend:
     """A fitted surrogate as a backend: planar (:class:`~knee_contact.surrogate.SurrogateContact`,
     ``dof`` 3: one Hertz law for the joint, no regions; F_z, M_x, M_y NaN) or six-DOF
     (:class:`~knee_contact.surrogate.six.Surrogate6`, per condyle); each answers the protocol's
-    ``wrench`` itself. With ``pose_limits`` (contact.pose_limits.si()) a pose outside them is
-    refused, as the EF model refuses it."""
+    ``wrench``, ``wrenches`` and ``static_y`` itself. With ``pose_limits`` (contact.pose_limits.si())
+    a pose outside them is refused, as the EF model refuses it."""
 
     def __init__(self, surrogate, pose_limits=None):
         self.s = surrogate
@@ -143,27 +143,10 @@ class SurrogateBackend:
         return self._answer(q, jacobian, detail)
 
     def wrenches(self, q: np.ndarray) -> WrenchBatch:
-        q = np.atleast_2d(np.asarray(q, float))
-        if self.dof == 6:
-            return self.s.evaluate(q, jacobian=False)
-        off = np.flatnonzero(np.any(q[:, [2, 4, 5]] != 0.0, axis=1))
-        if off.size:
-            refuse_off_plane(self.name, q[off[0]])
-        x, y, zr = q[:, 0], q[:, 1], q[:, 3]
-        b = self.s.evaluate(x, y, zr)
-        total = np.full((len(q), 6), math.nan)
-        total[:, 0], total[:, 1], total[:, 5] = b.fx, b.fy, b.mz
-        dom = self.s.domain
-        # A model built before edge contact was recorded does not know it (None).
-        edge = dom.edge_exceeded(x, zr, b.fy) if dom.edge is not None else None
-        return WrenchBatch(total, {}, dom.in_domain(x, zr, b.fy), edge)
+        return self.s.wrenches(q)
 
     def static_y(self, q: tuple[float, ...], load: float) -> float:
-        if self.dof == 6:
-            return self.s.static_y(q, load)
-        # The inverse of F_y = k (y_max - y)^n.
-        f = self.s.field_values(np.array([q[0]]), np.array([q[3]]))
-        return float(f["y_max"][0] - (load / f["k"][0]) ** (1.0 / f["n"][0]))
+        return self.s.static_y(q, load)
 
 
 BACKENDS = ("ef", "kriging", "polyfourier")

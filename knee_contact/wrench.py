@@ -104,6 +104,21 @@ class Wrench:
         return d
 
 
+_PLANE_JACOBIAN = np.full((6, 6), math.nan)
+
+
+def plane_wrench(fx: float, fy: float, mz: float, dfx_dx: float, dfx_dy: float, dfy_dx: float, dfy_dy: float,
+                 jacobian: bool = True, in_domain: bool | None = None) -> Wrench:
+    """The answer of a planar model (one law for the joint, at a planar pose): what it knows is
+    F_x, F_y, M_z and the plane's block of the Jacobian (F_x, F_y by x_t, y_t); F_z, M_x, M_y and
+    the rest of the Jacobian are NaN, not zero. ``jacobian`` False leaves the Jacobian out."""
+    jac = None
+    if jacobian:
+        jac = _PLANE_JACOBIAN.copy()
+        jac[0, 0], jac[0, 1], jac[1, 0], jac[1, 1] = dfx_dx, dfx_dy, dfy_dx, dfy_dy
+    return Wrench(np.array((fx, fy, math.nan, math.nan, math.nan, mz)), jac, {}, in_domain)
+
+
 @dataclass(slots=True)
 class WrenchBatch:
     """Answers at n poses (a backend's ``wrenches``, a surrogate's ``evaluate``): ``total`` (n, 6),
@@ -120,4 +135,4 @@ class WrenchBatch:
     region_jacobians: dict[str, np.ndarray] | None = None
 
 
-__all__ = ["RegionWrench", "Wrench", "WrenchBatch"]
+__all__ = ["RegionWrench", "Wrench", "WrenchBatch", "plane_wrench"]

@@ -74,7 +74,7 @@ from ..errors import ConfigError, KneeContactError
 from ..model_bundle import build_backend
 from ..pose import refuse_off_plane
 from ..scene import MARKER_RATE_HZ, TOPIC_MARKERS, TOPIC_TF, cdr_messages, check_marker_rate, scene_messages
-from ..wrench import RegionWrench, Wrench, WrenchBatch
+from ..wrench import RegionWrench, Wrench, WrenchBatch, plane_wrench
 from .client import LoadsClient, ServiceError, wrench_arrays
 from .common import LATCHED, RELIABLE_ALL, StopFlag, node_config, run_node
 from .convert import MarkerArray, TFMessage, model_bundle, sample_messages, tf_message
@@ -143,12 +143,10 @@ class ServiceBackend:
         req = self._loads_req
         req.x_t[0], req.y_t[0], req.z_r[0] = x, y, zr
         ans = self._call(req)
-        total = np.array([ans.fx[0], ans.fy[0], math.nan, math.nan, math.nan, ans.mz[0]])
         # The answer carries the plane's block always: given even when not asked for, so that the
         # integrator's Jacobian at the point of its last right-hand side costs no second round trip.
-        jac = np.full((6, 6), math.nan)
-        jac[0, 0], jac[0, 1], jac[1, 0], jac[1, 1] = ans.dfx_dx[0], ans.dfx_dy[0], ans.dfy_dx[0], ans.dfy_dy[0]
-        return Wrench(total, jac, {}, bool(ans.in_domain[0]) if detail else None)
+        return plane_wrench(ans.fx[0], ans.fy[0], ans.mz[0], ans.dfx_dx[0], ans.dfx_dy[0], ans.dfy_dx[0],
+                            ans.dfy_dy[0], in_domain=bool(ans.in_domain[0]) if detail else None)
 
     def _compute_wrench(self, q: tuple[float, ...], jacobian: bool, detail: bool) -> Wrench:
         """One pose over ComputeWrench: the wrench, with ``detail`` per region."""

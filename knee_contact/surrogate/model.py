@@ -49,7 +49,7 @@ import numpy as np
 from ..config import MODEL_SECTIONS
 from ..ef import ContactLoads
 from ..pose import PLANAR_INDEX, PLANAR_NAMES, check_pose, planar, refuse_off_plane
-from ..wrench import Wrench
+from ..wrench import Wrench, WrenchBatch, plane_wrench
 from .fields import Kriging, PolyFourier, SurrogateError, monomial_exponents
 
 FORMAT = "knee_contact.surrogate"
@@ -494,10 +494,6 @@ class _PolyFourierStack:
         return val, dval
 
 
-# A planar answer knows the plane's block of the Jacobian only.
-_PLANE_JACOBIAN = np.full((6, 6), math.nan)
-
-
 class SurrogateContact:
     """Hertzian-form contact loads from fitted fields (one family)."""
 
@@ -571,15 +567,30 @@ class SurrogateContact:
         else:
             c = self._last = self._force(x, y, zr)
             self._last_x, self._last_y, self._last_z = x, y, zr
-        total = np.array((c[0], c[1], math.nan, math.nan, math.nan, c[2]))
-        jac = None
-        if jacobian:
-            jac = _PLANE_JACOBIAN.copy()
-            jac[0, 0], jac[0, 1], jac[1, 0], jac[1, 1] = c[3], c[4], c[5], c[6]
         if not detail:
-            return Wrench(total, jac)
+            return plane_wrench(*c, jacobian=jacobian)
         inside = self.domain.in_domain(np.array([x]), np.array([zr]), np.array([c[1]]))
-        return Wrench(total, jac, {}, bool(inside[0]))
+        return plane_wrench(*c, jacobian=jacobian, in_domain=bool(inside[0]))
+
+    def wrenches(self, q: np.ndarray) -> WrenchBatch:
+        """Answers at planar poses q (n, 6) (an off-plane one is refused in one line): totals
+        [F_x, F_y, NaN, NaN, NaN, M_z] by :meth:`evaluate`, in_domain, and edge contact for the
+        joint ((n,) bool; None for a model built before edge contact was recorded)."""
+        q = np.atleast_2d(np.asarray(q, float))
+        off = np.flatnonzero(np.any(q[:, [2, 4, 5]] != 0.0, axis=1))
+        if off.size:
+            refuse_off_plane(self.family, q[off[0]])
+        x, y, zr = q[:, 0], q[:, 1], q[:, 3]
+        b = self.evaluate(x, y, zr)
+        total = np.full((len(q), 6), math.nan)
+        total[:, 0], total[:, 1], total[:, 5] = b.fx, b.fy, b.mz
+        edge = self.domain.edge_exceeded(x, zr, b.fy) if self.domain.edge is not None else None
+        return WrenchBatch(total, {}, self.domain.in_domain(x, zr, b.fy), edge)
+
+    def static_y(self, q: tuple[float, ...], load: float) -> float:
+        """y_t (m) carrying ``load`` (N) at q's x_t and flexion: the inverse of F_y = k (y_max - y)^n."""
+        f = self.field_values(np.array([q[0]]), np.array([q[3]]))
+        return float(f["y_max"][0] - (load / f["k"][0]) ** (1.0 / f["n"][0]))
 
     def _force(self, x: float, y: float, zr: float) -> tuple[float, float, float, float, float, float, float]:
         """(F_x, F_y, M_z, dF_x/dx, dF_x/dy, dF_y/dx, dF_y/dy) at one pose, in scalar arithmetic."""

@@ -424,6 +424,10 @@ class Surrogate6:
         return WrenchBatch(sum_regions(list(regions.values())), regions, inside, edge_known,
                            sum_regions(list(rjac.values())), rjac)
 
+    def wrenches(self, q: np.ndarray) -> WrenchBatch:
+        """:meth:`evaluate` at poses q (n, 6) without the Jacobians: the protocol's batch."""
+        return self.evaluate(q, jacobian=False)
+
     def _edge_exceeded(self, nm: str, s: np.ndarray, fy: np.ndarray) -> np.ndarray:
         """(n,) bool: condyle ``nm``'s F_y (n,) at its inputs s (n, 5) above its design's edge limits."""
         lim = (self.domain.edge or {}).get(nm)
