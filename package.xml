@@ -26,6 +26,7 @@
   <exec_depend>python3-matplotlib</exec_depend>
   <exec_depend>python3-tqdm</exec_depend>
   <exec_depend>python3-threadpoolctl</exec_depend>
+  <exec_depend>python3-numba</exec_depend>
   <!-- Not in rosdep: trimesh, embreex, rosbags, mcap, mcap-ros2-support, dask, distributed.
        `pip install -r requirements.txt` brings them (README, "ROS 2"). -->
 

@@ -30,12 +30,11 @@ FD_STEP = (1e-7, 1e-7, 1e-7, 1e-5, 1e-5, 1e-5)  # m, m, m, rad, rad, rad
 
 PLANAR = ("kriging", "polyfourier", "service")
 BACKENDS = ("ef", "kriging", "polyfourier", "kriging6", "service", "service6")
-# The surrogates' batch (Surrogate*.evaluate: numpy over the poses, BLAS products) and their
-# one-pose hot path (scalar arithmetic on small arrays) do the same algebra in another order
-# (the services answer a batch by the first, one pose by the second):
-# they differ by up to ~6e-10 N (a few ulp of the loads), so the cycle's output grid is not
-# bitwise the integrator's evaluation. One evaluator behind both paths is what closes it.
-NOT_YET_BITWISE = {"kriging", "polyfourier", "kriging6", "service", "service6"}
+# The surrogates' batch (numpy over the poses) and their one-pose hot path (scalar arithmetic)
+# share the fields' evaluator for Kriging (one compiled kernel), but not the Hertz law around it
+# (numpy's exp and log against math's) and, for poly-Fourier, not the fields either: they differ by
+# up to ~1e-10 N (a few ulp of the loads). The services answer both from one path.
+NOT_YET_BITWISE = {"kriging", "polyfourier", "kriging6"}
 
 
 @pytest.fixture(scope="module")

@@ -5,6 +5,15 @@ six-DOF Kriging) and the configurations they were built for, so these references
 on a refit: the planar EF, Kriging and poly-Fourier cycles and the six-DOF EF and Kriging cycles
 must stay within 1e-9 m (and 1e-9 rad) of what commit 4fe8af0 computed. (The planar EF cycle's
 own reference, older still, is test/data/planar_cycle_reference.npz, checked in test_dynamics6.)
+
+The Kriging cycles miss that bar since the fields have one compiled evaluator
+(knee_contact/surrogate/evaluate.py): its sums run in another order than the BLAS products
+before it, so the fields differ in the last bits (1e-15 relative), and the stiff integrator turns
+that into 1.0e-8 m (planar x_t) and 3.7e-7 rad (six-DOF rotation). That is the cycles' rounding
+floor, not a change of model: scaling the old evaluator's loads by (1 + 1e-15) moves the cycles
+by 1.2e-8 m and 4.3e-7 rad (docs/design.md, section 6). The 1e-9 bar is kept for them as a
+strict xfail, beside a bound (ROUNDING_TOL) far above that floor and far below any error of
+the model (its bars are 5 um and more).
 """
 
 from __future__ import annotations
@@ -19,7 +28,17 @@ from knee_contact.config import load_config
 from knee_contact.dynamics import simulate
 
 REF = Path(__file__).parent / "data" / "cycle_reference"
-TOL = 1e-9  # m and rad: issue 20's bar for a change of structure
+TOL = 1e-9  # m and rad: the bar for a change of structure
+ROUNDING_TOL = 1e-6  # m and rad: the Kriging cycles since their evaluator changed (see above)
+NEW_EVALUATOR = {"planar_kriging", "six_kriging"}
+
+
+def _unchanged(key: str, err: float, request) -> None:
+    """err within TOL; for a cycle of the new evaluator within ROUNDING_TOL, and TOL a strict xfail."""
+    if key in NEW_EVALUATOR:
+        assert err <= ROUNDING_TOL, (key, err)
+        request.node.add_marker(pytest.mark.xfail(strict=True, reason=f"{key} moved {err:.2g} by rounding"))
+    assert err <= TOL, (key, err)
 
 
 @pytest.fixture(scope="module")
@@ -28,18 +47,18 @@ def stored():
 
 
 @pytest.mark.parametrize("family", ["kriging", "polyfourier"])
-def test_the_planar_surrogate_cycle_is_unchanged(stored, family):
+def test_the_planar_surrogate_cycle_is_unchanged(stored, family, request):
     cfg = load_config(REF / "planar.yaml")
     tr = simulate(make_backend(cfg, family, REF / "planar_model"), run_gait(cfg), cfg.dynamics)
     assert tr.dof == 3
-    assert np.max(np.abs(tr.x - stored[f"planar_{family}_x"])) <= TOL
-    assert np.max(np.abs(tr.y - stored[f"planar_{family}_y"])) <= TOL
+    err = max(np.max(np.abs(tr.x - stored[f"planar_{family}_x"])), np.max(np.abs(tr.y - stored[f"planar_{family}_y"])))
+    _unchanged(f"planar_{family}", float(err), request)
 
 
 @pytest.mark.parametrize("backend", ["ef", "kriging"])
-def test_the_six_dof_cycle_is_unchanged(stored, backend):
+def test_the_six_dof_cycle_is_unchanged(stored, backend, request):
     cfg = load_config(REF / "six.yaml")
     model = REF / "six_model" if backend != "ef" else None
     tr = simulate(make_backend(cfg, backend, model), run_gait(cfg), cfg.dynamics, insert_width(cfg))
     assert tr.dof == 6
-    assert np.max(np.abs(tr.pose() - stored[f"six_{backend}_q"])) <= TOL
+    _unchanged(f"six_{backend}", float(np.max(np.abs(tr.pose() - stored[f"six_{backend}_q"]))), request)

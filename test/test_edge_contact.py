@@ -341,8 +341,8 @@ def test_six_dof_design_reports_edge_contact_per_condyle_and_flags_its_answers(t
     tr = simulate(make_backend(cfg, "kriging", tmp_path / "m"), run_gait(cfg), cfg.dynamics, insert_width(cfg))
     q = tr.pose()
     per = {}
-    for nm, (zc, st) in sur.condyles.items():
-        u = (condyle_inputs(q, zc)[0] - st.centre) / st.half
+    for nm, cd in sur.condyles.items():
+        u = (condyle_inputs(q, cd.z_c)[0] - cd.centre) / cd.half
         lim = sur.domain.edge[nm]
         nearest = np.argmin(((u[:, None, :] - lim.sites[None, :, :]) ** 2).sum(axis=2), axis=1)
         per[nm] = tr.regions[nm][:, 1] > lim.fy_clean[nearest]

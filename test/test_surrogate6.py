@@ -97,14 +97,14 @@ def test_regions_sum_to_the_total_and_fy_is_the_hertz_form(small6):
     assert np.allclose(sum(b.regions.values()), b.total, rtol=1e-13, atol=1e-9)
     # Along y_t the axial force of a condyle grows as a power of the approach: log F vs log d linear.
     zc = region_centres(small6[0])["medial"]
-    st = sur.condyles["medial"][1]
-    val, _ = st(condyle_inputs(q[:1], zc)[0])
-    onset = val[0, 2] + zc * math.sin(q[0, 4])
+    k = sur.names.index("medial")
+    val, _ = sur.stack(sur._inputs(q[:1])[0], gradient=False)
+    onset = val[0, k, 2] + zc * math.sin(q[0, 4])
     ys = onset - np.array([2e-5, 5e-5, 1e-4])
     qq = np.repeat(q[:1], 3, axis=0)
     qq[:, 1] = ys
     f = sur.evaluate(qq).regions["medial"][:, 1]
-    assert np.log(f[2] / f[0]) / np.log(5.0) == pytest.approx(val[0, 1], rel=1e-10)
+    assert np.log(f[2] / f[0]) / np.log(5.0) == pytest.approx(val[0, k, 1], rel=1e-10)
 
 
 def test_design_points_are_reproduced(small6):

@@ -52,7 +52,7 @@ from .engine import Engine, Result, Task
 from .fields import Kriging, SurrogateError, kriging_variance, monomials, single_threaded_blas
 from .fit import HoldoutData, edge_limits, field_values, fit_condyle, fit_kriging, make_domain, point_fits, rel_rms
 from .model import D_REF, SurrogateContact
-from .six import CondyleStack, condyle_inputs
+from .six import Condyle, condyle_inputs, condyle_stack
 
 
 @dataclass
@@ -256,9 +256,9 @@ def _condyle_holdout(fit: dict[str, Any], htasks: list[Task], hres: list[Result]
     q = np.array([[htasks[i].x, hres[i].rows[0][1], htasks[i].z, htasks[i].z_r, htasks[i].adduction,
                    htasks[i].rotation] for i in idx])
     ref = np.array([hres[i].rows[0][3] for i in idx])
-    st = CondyleStack(fit["models"], fit["centre"], fit["half"])
+    st = condyle_stack([Condyle(fit["z_c"], tuple(fit["models"]), fit["centre"], fit["half"])], gradient=False)
     s, cy = condyle_inputs(q, fit["z_c"])
-    val, _ = st(s)
+    val = st(s, gradient=False)[0][:, 0]
     d = val[:, 2] - cy
     with np.errstate(over="ignore", invalid="ignore", divide="ignore"):
         fy = np.where(d > 0, np.exp(val[:, 0] + val[:, 1] * np.log(np.maximum(d, 1e-300) / D_REF)), 0.0)

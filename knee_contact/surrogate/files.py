@@ -25,7 +25,7 @@ from .model import (
     read_edge_limits,
     read_metadata,
 )
-from .six import CONDYLE_FIELDS, CONDYLE_INPUTS, CondyleStack, PoseBoxDomain, Surrogate6
+from .six import CONDYLE_FIELDS, CONDYLE_INPUTS, Condyle, PoseBoxDomain, Surrogate6
 
 
 def model_dof(model_dir: str | Path) -> int:
@@ -113,7 +113,7 @@ def _planar(model_dir: Path, meta: dict, arrays: dict[str, np.ndarray],
 
 
 def _six_dof(model_dir: Path, meta: dict,
-             arrays: dict[str, np.ndarray]) -> tuple[PoseBoxDomain, dict[str, tuple[float, CondyleStack]]]:
+             arrays: dict[str, np.ndarray]) -> tuple[PoseBoxDomain, dict[str, Condyle]]:
     """The six-DOF model's pose box and, per condyle, z_c and its fields."""
     k = meta["config"]["surrogate6"]["kriging"]
     opts = Kriging6Config(trend_degree=int(k["trend_degree"]), theta0=float(k["theta0"]),
@@ -133,8 +133,8 @@ def _six_dof(model_dir: Path, meta: dict,
             pre = f"{nm}.{name}."
             arrays[pre + "exps"] = arrays[pre + "exps"].astype(np.int64)
             models.append(Kriging.from_arrays(arrays, pre, opts))
-        condyles[nm] = (float(c["z_c"]), CondyleStack(models, np.array(c["centre"], float),
-                                                       np.array(c["half"], float)))
+        condyles[nm] = Condyle(float(c["z_c"]), tuple(models), np.array(c["centre"], float),
+                               np.array(c["half"], float))
     return domain, condyles
 
 

@@ -20,7 +20,7 @@ from .engine import Result, Task
 from .fields import Kriging, PolyFourier, SurrogateError, monomial_exponents, single_threaded_blas
 from .hertz import fit_hertz
 from .model import D_REF, FAMILIES, FIELDS, MIN_FIT_LOADS, Domain, EdgeLimits, clean_rows
-from .six import CONDYLE_FIELDS, CONDYLE_INPUTS, CondyleStack, PoseBoxDomain, Surrogate6, condyle_inputs
+from .six import CONDYLE_FIELDS, CONDYLE_INPUTS, Condyle, PoseBoxDomain, Surrogate6, condyle_inputs
 
 
 def make_domain(cfg: Config, fy_max: float) -> Domain:
@@ -274,7 +274,7 @@ def surrogate_from_fits(cfg: Config, fits: dict[str, Any]) -> Surrogate6:
     lo, hi = design_box(cfg, 6)
     dom = PoseBoxDomain(tuple(lo.tolist()), tuple(hi.tolist()), {nm: f["fy_max"] for nm, f in fits.items()},
                   {nm: f["edge"] for nm, f in fits.items()})
-    return Surrogate6(dom, {nm: (f["z_c"], CondyleStack(f["models"], f["centre"], f["half"]))
+    return Surrogate6(dom, {nm: Condyle(f["z_c"], tuple(f["models"]), f["centre"], f["half"])
                             for nm, f in fits.items()})
 
 

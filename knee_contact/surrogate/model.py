@@ -50,6 +50,7 @@ from ..config import MODEL_SECTIONS
 from ..ef import ContactLoads
 from ..pose import PLANAR_INDEX, PLANAR_NAMES, check_pose, planar, refuse_off_plane
 from ..wrench import Wrench, WrenchBatch, plane_wrench
+from .evaluate import KrigingStack
 from .fields import Kriging, PolyFourier, SurrogateError, monomial_exponents
 
 FORMAT = "knee_contact.surrogate"
@@ -238,134 +239,40 @@ def _trend(uv: np.ndarray, eu: np.ndarray, ev: np.ndarray, deg: int) -> tuple[np
     return mono, dmono
 
 
-# Batches are evaluated in chunks small enough for the (fields x chunk x points)
-# intermediates to stay in cache; larger chunks only add memory traffic.
-_CHUNK = 256
-
-
-class _KrigingStack:
-    """All fields' Kriging predictors evaluated together (they share the design)."""
+class _PlanarKriging:
+    """The planar model's Kriging fields in :data:`FIELDS` order, by the one evaluator
+    (:class:`~knee_contact.surrogate.evaluate.KrigingStack`; a block per group of fields fitted
+    with shared length scales), at scaled inputs u = (x_t, z_r) mapped to [-1, 1]^2, with d/du."""
 
     def __init__(self, models: list[Kriging]):
-        self.xt = models[0].x  # (m, 2)
-        for k in models[1:]:
-            if k.x.shape != self.xt.shape or not np.array_equal(k.x, self.xt):
-                raise SurrogateError("kriging fields must share their training points")
-        self.theta = np.stack([k.theta for k in models])  # (f, 2)
-        gamma = np.stack([k.gamma for k in models])  # (f, m)
-        # Fields fitted with a shared theta share their correlation exponentials: group
-        # them, and give each group a (m, 2 * slots) block of [gamma, gamma * u] columns.
         groups: list[list[int]] = []
-        for f, th in enumerate(self.theta):
+        for f, k in enumerate(models):
             for g in groups:
-                if np.array_equal(self.theta[g[0]], th):
+                if np.array_equal(models[g[0]].theta, k.theta) and np.array_equal(models[g[0]].x, k.x):
                     g.append(f)
                     break
             else:
                 groups.append([f])
-        slots = max(len(g) for g in groups)
-        m = len(self.xt)
-        g2 = np.zeros((len(groups), m, 2 * slots))
-        self.f_group = np.empty(len(models), np.intp)
-        self.f_col = np.empty(len(models), np.intp)
-        for gi, g in enumerate(groups):
-            for sj, f in enumerate(g):
-                g2[gi, :, 2 * sj] = gamma[f]
-                g2[gi, :, 2 * sj + 1] = gamma[f] * self.xt[:, 0]
-                self.f_group[f], self.f_col[f] = gi, 2 * sj
-        self.g2 = g2
-        self.neg_theta = -np.stack([self.theta[g[0]] for g in groups])  # (groups, 2)
-        self.beta = np.stack([k.beta for k in models], axis=1)  # (p, f)
-        self.exps = models[0].exps
-        self.mean = np.array([k.mean for k in models])
-        self.std = np.array([k.std for k in models])
-        e = self.exps
-        self.eu, self.ev = e[:, 0], e[:, 1]
-        self.ux, self.vx = np.ascontiguousarray(self.xt[:, 0]), np.ascontiguousarray(self.xt[:, 1])
-        self.deg = int(e.sum(axis=1).max()) if len(e) else 0
-        self.two_theta_u = 2.0 * self.theta[:, 0]
-        self._x2 = np.empty((2, m))
-        self.exps_list = [(int(i), int(j)) for i, j in e]
-        nf = len(models)
-        w1 = np.zeros((len(groups) * m, 3 * nf))
-        for f in range(nf):
-            rows = slice(self.f_group[f] * m, (self.f_group[f] + 1) * m)
-            w1[rows, f] = gamma[f]
-            w1[rows, nf + f] = -2.0 * self.theta[f, 0] * gamma[f]
-            w1[rows, 2 * nf + f] = 2.0 * self.theta[f, 0] * gamma[f] * self.xt[:, 0]
-        # single(): exponent weights over (u^2, u, v^2, v, 1) per group and training point,
-        # and one weight matrix for [exponentials, monomials, d/du monomials].
-        tu = np.repeat(self.neg_theta[:, 0], m)[:, None]  # -theta_u per row
-        tv = np.repeat(self.neg_theta[:, 1], m)[:, None]
-        uu, vv = np.tile(self.ux, len(groups))[:, None], np.tile(self.vx, len(groups))[:, None]
-        self.w_exp = np.ascontiguousarray(np.hstack([tu, -2 * tu * uu, tv, -2 * tv * vv, tu * uu**2 + tv * vv**2]))
-        p = len(e)
-        gm = len(groups) * m
-        # Rows: exponentials (gm), then monomials (p). Columns: value, u-part and constant
-        # part of d/du, per field; scaled to physical units, the mean on the constant term.
-        w_all = np.zeros((gm + p, 3 * nf))
-        w_all[:gm] = w1
-        w_all[gm:, :nf] = self.beta
-        w_all[gm:, 2 * nf:] = _du_coefficients(self.beta, e)
-        w_all *= np.concatenate([self.std, self.std, self.std])
-        const = self.exps_list.index((0, 0))
-        w_all[gm + const, :nf] += self.mean
-        self.w_all_t = np.ascontiguousarray(w_all.T)  # row-major (3 f, rows): the faster product
-        self._nf = nf
-        self._gm = gm
-        self._z = np.empty(gm + p)
+        self.stack = KrigingStack([[models[f] for f in g] for g in groups], np.zeros(2), np.ones(2), (0,))
+        self.block = np.array([next(b for b, g in enumerate(groups) if f in g) for f in range(len(models))])
+        self.col = np.array([groups[self.block[f]].index(f) for f in range(len(models))])
+        self.one_block = len(groups) == 1
+        self._pair = np.empty((len(groups), 2))
 
     def __call__(self, u: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        """Field values (n, f) and d/du (n, f) at scaled inputs u (n, 2)."""
-        n = len(u)
-        val = np.empty((n, len(self.mean)))
-        dval = np.empty_like(val)
-        ng, m = self.neg_theta.shape[0], len(self.ux)
-        cmax = min(n, _CHUNK)
-        sq = np.empty((2, cmax * m))
-        arg = np.empty((ng, cmax * m))
-        fg, fc = self.f_group, self.f_col
-        for a in range(0, n, _CHUNK):
-            uc = u[a:a + _CHUNK]
-            c = len(uc)
-            x2 = sq[:, : c * m].reshape(2, c, m)
-            # Squared distances to the training points, then theta-weighted sums for all
-            # groups in one matrix product: arg[g] = -theta_gu du^2 - theta_gv dv^2.
-            np.subtract(uc[:, 0:1], self.ux, out=x2[0])
-            np.subtract(uc[:, 1:2], self.vx, out=x2[1])
-            np.multiply(x2, x2, out=x2)
-            r = arg[:, : c * m]
-            np.matmul(self.neg_theta, sq[:, : c * m], out=r)
-            # exp(-60) ~ 1e-26 of a weight: negligible, and it keeps exp off its slow
-            # path for the large arguments of far-away training points.
-            np.maximum(r, -60.0, out=r)
-            np.exp(r, out=r)
-            rg = np.matmul(r.reshape(ng, c, m), self.g2)  # (groups, c, 2 * slots)
-            rv, ru = rg[fg, :, fc].T, rg[fg, :, fc + 1].T  # (c, f)
-            mono, dmono = _trend(uc, self.eu, self.ev, self.deg)
-            val[a:a + c] = mono @ self.beta + rv
-            dval[a:a + c] = dmono @ self.beta - self.two_theta_u * (uc[:, 0:1] * rv - ru)
-        return self.mean + self.std * val, self.std * dval
+        """Fields (n, f) and d/du (n, f) at scaled inputs u (n, 2)."""
+        s = np.repeat(np.asarray(u, float)[:, None, :], self.stack.blocks, axis=1)
+        val, grad = self.stack(s)
+        return val[:, self.block, self.col], grad[:, self.block, self.col, 0]
 
-    def single(self, u: float, v: float) -> tuple[np.ndarray, np.ndarray]:
-        """Field values (f,) and d/du (f,) at one scaled input (the dynamics' hot path).
-
-        The Kriging sums are one product with the stacked weights ``w1``:
-        value = sum r gamma, d/du = u sum r (-2 theta_u gamma) + sum r (2 theta_u gamma U).
-        """
-        # Exponents of all groups as one product over the features (u^2, u, v^2, v, 1),
-        # exponentials written into the head of z, the monomials into its tail; then one
-        # product with the stacked, pre-scaled weights gives the fields and both parts
-        # of their u-derivative in physical units.
-        z = self._z
-        arg = z[: self._gm]
-        np.matmul(self.w_exp, np.array([u * u, u, v * v, v, 1.0]), out=arg)
-        np.maximum(arg, -60.0, out=arg)
-        np.exp(arg, out=arg)
-        z[self._gm:] = _scalar_monomials(u, v, self.exps_list, self.deg)
-        t = np.dot(self.w_all_t, z).tolist()  # (3 f,)
-        nf = self._nf
-        return t[:nf], [u * a + b for a, b in zip(t[nf:2 * nf], t[2 * nf:], strict=True)]
+    def single(self, u: float, v: float) -> tuple[list[float], list[float]]:
+        """Fields (f,) and d/du (f,) at one scaled input (the dynamics' hot path)."""
+        pair = self._pair
+        pair[:, 0], pair[:, 1] = u, v
+        val, grad = self.stack.point(pair)
+        if self.one_block:
+            return val[0].tolist(), grad[0, :, 0].tolist()
+        return val[self.block, self.col].tolist(), grad[self.block, self.col, 0].tolist()
 
 
 def _scalar_monomials(u: float, v: float, exps: list[tuple[int, int]], deg: int) -> list[float]:
@@ -510,7 +417,7 @@ class SurrogateContact:
         self.binding_hash = binding_hash  # Config.model_hash of the configuration it was built for
         self.pose_limits = pose_limits  # contact.pose_limits.si() (six coordinates) of the configuration in use
         models = [fields[f] for f in FIELDS]
-        self._stack = _KrigingStack(models) if family == "kriging" else _PolyFourierStack(models)  # type: ignore[arg-type]
+        self._stack = _PlanarKriging(models) if family == "kriging" else _PolyFourierStack(models)  # type: ignore[arg-type]
         self._dudx = domain.dudx
         self._cx = 0.5 * (domain.x[0] + domain.x[1])
         self._cz = 0.5 * (domain.z_r[0] + domain.z_r[1])

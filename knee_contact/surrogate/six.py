@@ -36,8 +36,9 @@ gradients (Kriging) through ds_c/dq and the approach's dC_y/dq.
 Why not the planar surrogate restricted: the planar family is kept as it is (its fields
 are over (x_t, flexion) of the whole joint, and its models, hashes and figures stay valid);
 the six-DOF family is per condyle, with its own design section (``surrogate6``) and model
-files, and the two share the fitting code (:class:`~knee_contact.surrogate.fields.Kriging`),
-the Hertz fit, the engine and the model-file format.
+files, and the two share the fitting code (:class:`~knee_contact.surrogate.fields.Kriging`), the
+one evaluator of its fields (:class:`~knee_contact.surrogate.evaluate.KrigingStack`, a block per
+condyle), the Hertz fit, the engine and the model-file format.
 """
 
 from __future__ import annotations
@@ -50,6 +51,7 @@ import numpy as np
 from ..errors import ContactError
 from ..pose import POSE6, check_pose
 from ..wrench import RegionWrench, Wrench, WrenchBatch
+from .evaluate import KrigingStack
 from .fields import Kriging, SurrogateError
 from .model import (
     D_REF,
@@ -121,95 +123,28 @@ def _input_jacobian(q: np.ndarray, z_c: float) -> tuple[np.ndarray, np.ndarray]:
     return ds, dy
 
 
-class CondyleStack:
-    """One condyle's eight Kriging fields (one design, one theta) evaluated together.
+@dataclass(frozen=True)
+class Condyle:
+    """One condyle's part of a six-DOF model: z_c (m) of its reference point, its fields'
+    Kriging models in :data:`CONDYLE_FIELDS` order (one design, one theta), and the scaling of
+    its inputs s (5,) to the fit's u = (s - centre) / half."""
 
-    Inputs are scaled as u = (s - centre) / half. With r_j = exp(-sum_d theta_d (u_d - U_jd)^2):
-    field = mean + std (f(u)^T beta + r^T gamma), and d field / du_d = std (f_d(u)^T beta
-    + 2 theta_d r^T (gamma U_d) - 2 theta_d u_d r^T gamma). The products are one matrix
-    product with pre-scaled weights over [r, monomials] (physical units, per unit of s).
-    """
-
-    def __init__(self, models: list[Kriging], centre: np.ndarray, half: np.ndarray):
-        k0 = models[0]
-        for k in models[1:]:
-            if not (np.array_equal(k.x, k0.x) and np.array_equal(k.theta, k0.theta)):
-                raise SurrogateError("a condyle's kriging fields must share their points and length scales")
-        self.centre, self.half = np.asarray(centre, float), np.asarray(half, float)
-        xt, th = k0.x, k0.theta  # (m, dim), (dim,)
-        m, dim = xt.shape
-        self.theta = th
-        self.exps = k0.exps
-        self.deg = int(self.exps.sum(axis=1).max())
-        gamma = np.stack([k.gamma for k in models], axis=1)  # (m, f)
-        beta = np.stack([k.beta for k in models], axis=1)  # (p, f)
-        self.mean = np.array([k.mean for k in models])
-        self.std = np.array([k.std for k in models])
-        nf = len(models)
-        self.nf = nf
-        # Exponent of r_j as one product: features [u_1^2 .. u_dim^2, u_1 .. u_dim, 1].
-        self.w_exp = np.ascontiguousarray(np.hstack([np.tile(-th, (m, 1)), 2.0 * th * xt,
-                                                     -(xt**2) @ th[:, None]]))
-        p = len(self.exps)
-        ds = 1.0 / self.half  # du/ds
-        w = np.zeros((m + p, nf * (2 + dim)))
-        w[:m, :nf] = gamma
-        w[m:, :nf] = beta
-        w[:m, nf:2 * nf] = gamma
-        dcoef = _derivative_coefficients(beta, self.exps)
-        for d in range(dim):
-            cols = slice((2 + d) * nf, (3 + d) * nf)
-            w[:m, cols] = 2.0 * th[d] * gamma * xt[:, d:d + 1] * ds[d]
-            w[m:, cols] = dcoef[d] * ds[d]
-        w[:, : nf] *= self.std
-        w[:, nf:] *= np.tile(self.std, 1 + dim)
-        const = [tuple(e) for e in self.exps.tolist()].index((0,) * dim)
-        w[m + const, :nf] += self.mean
-        self.w_t = np.ascontiguousarray(w.T)
-        self.two_theta_ds = 2.0 * th * ds  # for -2 theta_d u_d S0, per unit of s
-        self.m, self.p, self.dim = m, p, dim
-        # Monomials from a power table: flat indices of u_d^e_d in the (dim, deg + 1) table.
-        self.pidx = [d * (self.deg + 1) + self.exps[:, d] for d in range(dim)]
-
-    def __call__(self, s: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        """Fields (n, f) and their gradients d/ds (n, f, dim) at condyle inputs s (n, dim)."""
-        u = (np.atleast_2d(s) - self.centre) / self.half
-        n = len(u)
-        feat = np.hstack([u * u, u, np.ones((n, 1))])
-        arg = feat @ self.w_exp.T  # (n, m)
-        np.maximum(arg, -60.0, out=arg)  # exp(-60) of a weight is negligible, and keeps exp fast
-        r = np.exp(arg)
-        pw = np.ones((n, self.dim, self.deg + 1))
-        if self.deg:
-            pw[:, :, 1:] = u[:, :, None]
-            np.cumprod(pw[:, :, 1:], axis=2, out=pw[:, :, 1:])
-        pw = pw.reshape(n, -1)
-        mono = pw[:, self.pidx[0]]
-        for idx in self.pidx[1:]:
-            mono = mono * pw[:, idx]
-        t = np.hstack([r, mono]) @ self.w_t.T  # (n, f (2 + dim))
-        nf = self.nf
-        val = t[:, :nf]
-        s0 = t[:, nf:2 * nf]
-        grad = t[:, 2 * nf:].reshape(n, self.dim, nf) - (self.two_theta_ds * u)[:, :, None] * s0[:, None, :]
-        return val, grad.transpose(0, 2, 1)
+    z_c: float
+    models: tuple[Kriging, ...]
+    centre: np.ndarray
+    half: np.ndarray
 
 
-def _derivative_coefficients(beta: np.ndarray, exps: np.ndarray) -> list[np.ndarray]:
-    """Per input d, the coefficients (p, f) of d/du_d of sum_k beta_k u^e_k on the same
-    monomials (a total-degree set is closed under differentiation)."""
-    index = {tuple(int(v) for v in e): k for k, e in enumerate(exps)}
-    out = []
-    for d in range(exps.shape[1]):
-        c = np.zeros_like(beta)
-        for k, e in enumerate(exps):
-            up = list(int(v) for v in e)
-            up[d] += 1
-            src = index.get(tuple(up))
-            if src is not None:
-                c[k] = up[d] * beta[src]
-        out.append(c)
-    return out
+def condyle_stack(condyles: list[Condyle], gradient: bool = True) -> KrigingStack:
+    """The condyles' fields as one :class:`KrigingStack` (a block per condyle), with the
+    derivatives by every input unless not ``gradient``."""
+    for c in condyles:
+        if len(c.models) != len(CONDYLE_FIELDS) or c.models[0].x.shape[1] != len(CONDYLE_INPUTS):
+            raise SurrogateError(f"a six-DOF condyle has {len(CONDYLE_FIELDS)} fields over "
+                                 f"{len(CONDYLE_INPUTS)} inputs, got {len(c.models)} over {c.models[0].x.shape[1]}")
+    axes = range(len(CONDYLE_INPUTS)) if gradient else ()
+    return KrigingStack([c.models for c in condyles], np.stack([c.centre for c in condyles]),
+                        np.stack([c.half for c in condyles]), tuple(axes))
 
 
 def sum_regions(parts) -> np.ndarray:
@@ -229,158 +164,28 @@ def _exp(v: float) -> float:
         return math.inf
 
 
-class _HotPath:
-    """:meth:`Surrogate6.wrench` for the dynamics: one pose, all condyles in a few array
-    operations (each numpy call costs ~1 us here, so the count of calls is what matters)."""
-
-    def __init__(self, condyles: list[tuple[float, CondyleStack]]):
-        self.zc = np.array([zc for zc, _ in condyles])
-        self.stacks = [st for _, st in condyles]
-        st0 = self.stacks[0]
-        self.dim, self.deg, self.nf = st0.dim, st0.deg, st0.nf
-        if self.dim != len(CONDYLE_INPUTS) or self.nf != len(CONDYLE_FIELDS):
-            raise SurrogateError(f"a six-DOF condyle has {len(CONDYLE_FIELDS)} fields over "
-                                 f"{len(CONDYLE_INPUTS)} inputs, got {self.nf} over {self.dim}")
-        for st in self.stacks[1:]:
-            if (st.dim, st.deg, st.nf) != (self.dim, self.deg, self.nf) or not np.array_equal(st.exps, st0.exps):
-                raise SurrogateError("the condyles' kriging fields must have the same trend")
-        nc = len(condyles)
-        self.centre = np.stack([st.centre for st in self.stacks])  # (c, dim)
-        self.inv = 1.0 / np.stack([st.half for st in self.stacks])
-        self.tt = np.stack([st.two_theta_ds for st in self.stacks])  # (c, dim)
-        # Flat indices of u_{c,d}^e into the (c, dim, deg + 1) power table, per monomial.
-        k = self.deg + 1
-        self.pidx = [(np.arange(nc)[:, None] * self.dim * k + d * k + st0.exps[:, d][None, :]).ravel()
-                     for d in range(self.dim)]
-        self.m = [st.m for st in self.stacks]
-        self.p = st0.p
-        self.z = [np.empty(st.m + st.p) for st in self.stacks]
-        self.w_exp = [st.w_exp for st in self.stacks]
-        # The values' rows and the gradients' rows as two products, so that a value is the same
-        # product (and the same bits) whether or not the Jacobian is asked for.
-        self.w_val = [np.ascontiguousarray(st.w_t[: st.nf]) for st in self.stacks]
-        self.w_grad = [np.ascontiguousarray(st.w_t[st.nf:]) for st in self.stacks]
-        self.ones = np.ones((nc, 1))
-        self.pw = np.ones((nc, self.dim, k))
-        self._scal = [(float(zc), tuple(self.centre[c].tolist()), tuple(self.inv[c].tolist()))
-                      for c, zc in enumerate(self.zc)]
-
-    def _monomials(self, u: np.ndarray) -> np.ndarray:
-        """The trend's monomials (c, p) at scaled inputs u (c, dim), from a power table."""
-        pw = self.pw
-        pw[:, :, 1:] = u[:, :, None]
-        np.cumprod(pw[:, :, 1:], axis=2, out=pw[:, :, 1:])
-        flat = pw.ravel()
-        mono = flat[self.pidx[0]]
-        for idx in self.pidx[1:]:
-            mono *= flat[idx]
-        return mono.reshape(len(u), -1)
-
-    def _values(self, q: tuple[float, ...]) -> np.ndarray:
-        """Per-region wrenches (c, 6) alone: the same products as with the Jacobian (the same
-        bits), the few scalars around them in plain floats."""
-        x, y, z, fl, a, r = q
-        ca, sa, cr, sr = math.cos(a), math.sin(a), math.cos(r), math.sin(r)
-        rows = []
-        for zc, (c0, c1, c2, c3, c4), (i0, i1, i2, i3, i4) in self._scal:
-            rows.append(((x + zc * (ca * sr) - c0) * i0, (z + zc * (ca * cr - 1.0) - c1) * i1, (fl - c2) * i2,
-                         (a - c3) * i3, (r - c4) * i4))
-        u = np.array(rows)
-        mono = self._monomials(u)
-        out = []
-        for c, (zc, _, _) in enumerate(self._scal):
-            zz, m = self.z[c], self.m[c]
-            u0, u1, u2, u3, u4 = rows[c]
-            np.dot(self.w_exp[c], np.array([u0 * u0, u1 * u1, u2 * u2, u3 * u3, u4 * u4, u0, u1, u2, u3, u4, 1.0]),
-                   out=zz[:m])
-            np.maximum(zz[:m], -60.0, out=zz[:m])
-            np.exp(zz[:m], out=zz[:m])
-            zz[m:] = mono[c]
-            logf, n, ymax, rx, rz, ax, ay, az = (self.w_val[c] @ zz).tolist()
-            d = ymax - (y - zc * sa)
-            if d <= 0.0:
-                out.append((0.0,) * 6)
-                continue
-            fy = _exp(logf + n * math.log(d * (1.0 / D_REF)))
-            out.append((rx * fy, fy, rz * fy, ax * fy, ay * fy, az * fy))
-        return np.array(out)
-
-    def __call__(self, q: tuple[float, ...], jacobian: bool = True) -> tuple[np.ndarray, np.ndarray | None]:
-        """Per-region wrenches (c, 6) and Jacobians (c, 6, 6) (None unless ``jacobian``) at one pose."""
-        if not jacobian:
-            return self._values(q), None
-        x, y, z, fl, a, r = q
-        ca, sa, cr, sr = math.cos(a), math.sin(a), math.cos(r), math.sin(r)
-        zc = self.zc
-        nf, dim, nc = self.nf, self.dim, len(zc)
-        s = np.empty((nc, dim))
-        s[:, 0] = x + zc * (ca * sr)
-        s[:, 1] = z + zc * (ca * cr - 1.0)
-        s[:, 2], s[:, 3], s[:, 4] = fl, a, r
-        u = (s - self.centre) * self.inv
-        feat = np.hstack([u * u, u, self.ones])
-        mono = self._monomials(u)
-        val = np.empty((nc, nf))
-        t = np.empty((nc, nf * (1 + dim)))
-        for c in range(nc):
-            zz, m = self.z[c], self.m[c]
-            np.dot(self.w_exp[c], feat[c], out=zz[:m])
-            np.maximum(zz[:m], -60.0, out=zz[:m])
-            np.exp(zz[:m], out=zz[:m])
-            zz[m:] = mono[c]
-            np.dot(self.w_val[c], zz, out=val[c])
-            np.dot(self.w_grad[c], zz, out=t[c])
-        d = val[:, 2] - (y - zc * sa)
-        touch = d > 0.0
-        if not touch.any():
-            return np.zeros((nc, 6)), np.zeros((nc, 6, 6))
-        dd = np.where(touch, d, 1.0)
-        # math's log and exp, as in _values (numpy's may differ from them in the last bit).
-        lr = np.array([math.log(v * (1.0 / D_REF)) for v in dd.tolist()])
-        fy = np.array([_exp(f + n * v) if t else 0.0
-                       for f, n, v, t in zip(val[:, 0].tolist(), val[:, 1].tolist(), lr.tolist(), touch.tolist(),
-                                             strict=True)])
-        g = np.empty((nc, 6))
-        g[:, 0], g[:, 1], g[:, 2:] = val[:, 3], 1.0, val[:, 4:8]
-        grad = t[:, nf:].reshape(nc, dim, nf) - (self.tt * u)[:, :, None] * t[:, None, :nf]  # (c, dim, f)
-        dfy_dd = fy * val[:, 1] / dd
-        dfs = fy[:, None] * (grad[:, :, 0] + lr[:, None] * grad[:, :, 1]) + dfy_dd[:, None] * grad[:, :, 2]  # (c, dim)
-        # ds/dq and dC_y/dq (c, dim, 6): the nonzero entries.
-        ds = np.zeros((nc, dim, 6))
-        ds[:, 0, 0] = 1.0
-        ds[:, 0, 4] = -zc * (sa * sr)
-        ds[:, 0, 5] = zc * (ca * cr)
-        ds[:, 1, 2] = 1.0
-        ds[:, 1, 4] = -zc * (sa * cr)
-        ds[:, 1, 5] = -zc * (ca * sr)
-        ds[:, 2, 3] = ds[:, 3, 4] = ds[:, 4, 5] = 1.0
-        # One batched product: rows [dF/ds; F dg/ds] (c, 7, dim) times ds/dq (c, dim, 6).
-        a7 = np.zeros((nc, 7, dim))
-        a7[:, 0] = dfs
-        a7[:, 1] = grad[:, :, 3]
-        a7[:, 3:] = grad[:, :, 4:8].transpose(0, 2, 1)
-        a7[:, 1:] *= fy[:, None, None]
-        prod = a7 @ ds  # (c, 7, 6)
-        dfq = prod[:, 0]
-        dfq[:, 1] -= dfy_dd
-        dfq[:, 4] += dfy_dd * zc * ca
-        return fy[:, None] * g, g[:, :, None] * dfq[:, None, :] + prod[:, 1:]
-
-
 class Surrogate6:
     """The six-DOF Kriging surrogate of one model directory (:func:`~knee_contact.surrogate.files.load_surrogate`)."""
 
     dof = 6
     family = "kriging"
 
-    def __init__(self, domain: PoseBoxDomain, condyles: dict[str, tuple[float, CondyleStack]], model_hash: str = "",
+    def __init__(self, domain: PoseBoxDomain, condyles: dict[str, Condyle], model_hash: str = "",
                  content_hash: str = "", binding_hash: str = "", pose_limits: tuple | None = None):
         self.domain = domain
-        self.condyles = condyles  # name -> (z_c, stack)
+        self.condyles = condyles
         self.names = tuple(condyles)
         self.model_hash, self.content_hash, self.binding_hash = model_hash, content_hash, binding_hash
         self.pose_limits = pose_limits
-        self._hot = _HotPath(list(condyles.values()))
+        self.stack = condyle_stack(list(condyles.values()))
+        self._zc = np.array([c.z_c for c in condyles.values()])
+        self._zc_list = self._zc.tolist()
+        self._ones = np.ones(len(condyles))
+
+    def _inputs(self, q: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """Every condyle's inputs s (n, c, 5) and approach C_y (n, c) at poses q (n, 6)."""
+        parts = [condyle_inputs(q, zc) for zc in self._zc_list]
+        return np.stack([p[0] for p in parts], axis=1), np.stack([p[1] for p in parts], axis=1)
 
     # -- batches
     def evaluate(self, q: np.ndarray, jacobian: bool = True) -> WrenchBatch:
@@ -392,9 +197,10 @@ class Surrogate6:
         n = len(q)
         regions, rjac, edge = {}, {}, {}
         inside = self.domain.contains(q)
-        for nm, (zc, st) in self.condyles.items():
-            s, cy = condyle_inputs(q, zc)
-            val, grad = st(s)  # (n, f), (n, f, dim)
+        sall, cyall = self._inputs(q)
+        vall, gall = self.stack(sall, gradient=jacobian)  # (n, c, f), (n, c, f, dim)
+        for k, (nm, cd) in enumerate(self.condyles.items()):
+            zc, s, cy, val = cd.z_c, sall[:, k], cyall[:, k], vall[:, k]
             logf, nn, ymax = val[:, 0], val[:, 1], val[:, 2]
             d = ymax - cy
             touch = d > 0
@@ -410,6 +216,7 @@ class Surrogate6:
                 inside &= ~edge[nm]
             if not jacobian:
                 continue
+            grad = gall[:, k]  # (n, f, dim)
             dfy_dd = np.where(touch, nn * fy / dd, 0.0)
             ds, dcy = _input_jacobian(q, zc)
             # dF/ds through log_f, n and y_max; dF/dq = dF/ds ds/dq - dF/dd dC_y/dq.
@@ -433,8 +240,8 @@ class Surrogate6:
         lim = (self.domain.edge or {}).get(nm)
         if lim is None:
             return np.zeros(len(fy), bool)
-        st = self.condyles[nm][1]
-        return lim.exceeded((s - st.centre) / st.half, fy)
+        cd = self.condyles[nm]
+        return lim.exceeded((s - cd.centre) / cd.half, fy)
 
     def edge_exceeded(self, q: np.ndarray, fy: dict[str, np.ndarray]) -> dict[str, np.ndarray] | None:
         """Per condyle (n,) bool: its F_y ``fy[name]`` (n,) at poses q (n, 6) above what its design
@@ -442,8 +249,8 @@ class Surrogate6:
         if self.domain.edge is None:
             return None
         q = np.atleast_2d(np.asarray(q, float))
-        return {nm: self._edge_exceeded(nm, condyle_inputs(q, zc)[0], np.asarray(fy[nm], float))
-                for nm, (zc, _) in self.condyles.items()}
+        return {nm: self._edge_exceeded(nm, condyle_inputs(q, cd.z_c)[0], np.asarray(fy[nm], float))
+                for nm, cd in self.condyles.items()}
 
     # -- one pose (the dynamics' hot path)
     def wrench(self, q: tuple[float, ...], jacobian: bool = False, detail: bool = True) -> Wrench:
@@ -453,9 +260,9 @@ class Surrogate6:
         contact (above its design's edge limits) and in_domain. :meth:`evaluate`'s formulas on
         small arrays over the condyles (no batch bookkeeping): the dynamics' hot path."""
         if not detail:
-            wr, jr = self._hot(q, jacobian)
+            wr, jr = self._regions(q, jacobian)
             return Wrench(sum_regions(wr), sum_regions(jr) if jacobian else None)
-        rw, rj = self._hot(q)
+        rw, rj = self._regions(q)
         qa = np.array(q, float)[None, :]
         edge = self.edge_exceeded(qa, {nm: rw[k:k + 1, 1] for k, nm in enumerate(self.names)})
         nan3 = np.full(3, math.nan)
@@ -471,7 +278,7 @@ class Surrogate6:
     def wrench_regions(self, q: tuple[float, ...]) -> tuple[np.ndarray, np.ndarray]:
         """Per-region wrenches (c, 6) and Jacobians (c, 6, 6) at one pose, in :attr:`names`'
         order; :meth:`wrench` is their :func:`sum_regions`."""
-        return self._hot(q)
+        return self._regions(q)
 
     def static_y(self, q: tuple[float, ...], load: float) -> float:
         """y_t (m) at which the condyles together carry ``load`` (N) at the rest of pose q.
@@ -482,8 +289,8 @@ class Surrogate6:
         if not (math.isfinite(load) and load > 0):
             raise ContactError(f"applied load {load!r} N: expected a finite load > 0 N")
         qa = np.array(q, float)[None, :]
-        onset = max(float(st(condyle_inputs(qa, zc)[0])[0][0, 2]) + zc * math.sin(q[4])
-                    for zc, st in self.condyles.values())
+        val, _ = self.stack(self._inputs(qa)[0], gradient=False)
+        onset = max(float(val[0, k, 2]) + zc * math.sin(q[4]) for k, zc in enumerate(self._zc_list))
         qq = list(q)
         y = onset - 1e-6
         for _ in range(200):
@@ -499,9 +306,64 @@ class Surrogate6:
                 return y
         raise ContactError(f"no y_t carries {load:g} N at pose {tuple(q)} with the six-DOF surrogate")
 
+    def _regions(self, q: tuple[float, ...], jacobian: bool = True) -> tuple[np.ndarray, np.ndarray | None]:
+        """Per-region wrenches (c, 6) and Jacobians (c, 6, 6) (None unless ``jacobian``) at one
+        pose: :meth:`evaluate`'s formulas on small arrays over the condyles, the few scalars
+        around them in plain floats (each numpy call costs ~1 us here: their count is what matters)."""
+        x, y, z, fl, a, r = q
+        ca, sa, cr, sr = math.cos(a), math.sin(a), math.cos(r), math.sin(r)
+        s = np.array([(x + zc * (ca * sr), z + zc * (ca * cr - 1.0), fl, a, r) for zc in self._zc_list])
+        val, grad = self.stack.point(s, jacobian)  # (c, f), (c, f, dim)
+        if not jacobian:
+            out = []
+            for zc, (logf, n, ymax, rx, rz, ax, ay, az) in zip(self._zc_list, val.tolist(), strict=True):
+                d = ymax - (y - zc * sa)
+                if d <= 0.0:
+                    out.append((0.0,) * 6)
+                    continue
+                fy = _exp(logf + n * math.log(d * (1.0 / D_REF)))
+                out.append((rx * fy, fy, rz * fy, ax * fy, ay * fy, az * fy))
+            return np.array(out), None
+        zc = self._zc
+        nc, dim = len(zc), s.shape[1]
+        d = val[:, 2] - (y - zc * sa)
+        touch = d > 0.0
+        if not touch.any():
+            return np.zeros((nc, 6)), np.zeros((nc, 6, 6))
+        dd = np.where(touch, d, 1.0)
+        # math's log and exp, as without the Jacobian (numpy's may differ from them in the last bit).
+        lr = np.array([math.log(v * (1.0 / D_REF)) for v in dd.tolist()])
+        fy = np.array([_exp(f + n * v) if t else 0.0
+                       for f, n, v, t in zip(val[:, 0].tolist(), val[:, 1].tolist(), lr.tolist(), touch.tolist(),
+                                             strict=True)])
+        g = np.empty((nc, 6))
+        g[:, 0], g[:, 1], g[:, 2:] = val[:, 3], 1.0, val[:, 4:8]
+        dfy_dd = fy * val[:, 1] / dd
+        dfs = fy[:, None] * (grad[:, 0] + lr[:, None] * grad[:, 1]) + dfy_dd[:, None] * grad[:, 2]  # (c, dim)
+        # ds/dq and dC_y/dq (c, dim, 6): the nonzero entries.
+        ds = np.zeros((nc, dim, 6))
+        ds[:, 0, 0] = 1.0
+        ds[:, 0, 4] = -zc * (sa * sr)
+        ds[:, 0, 5] = zc * (ca * cr)
+        ds[:, 1, 2] = 1.0
+        ds[:, 1, 4] = -zc * (sa * cr)
+        ds[:, 1, 5] = -zc * (ca * sr)
+        ds[:, 2, 3] = ds[:, 3, 4] = ds[:, 4, 5] = 1.0
+        # One batched product: rows [dF/ds; F dg/ds] (c, 7, dim) times ds/dq (c, dim, 6).
+        a7 = np.zeros((nc, 7, dim))
+        a7[:, 0] = dfs
+        a7[:, 1] = grad[:, 3]
+        a7[:, 3:] = grad[:, 4:8]
+        a7[:, 1:] *= fy[:, None, None]
+        prod = a7 @ ds  # (c, 7, 6)
+        dfq = prod[:, 0]
+        dfq[:, 1] -= dfy_dd
+        dfq[:, 4] += dfy_dd * zc * ca
+        return fy[:, None] * g, g[:, :, None] * dfq[:, None, :] + prod[:, 1:]
+
     def check_pose(self, q) -> None:
         """Refuse NaN, infinite and (given the configuration's limits) out-of-limit poses."""
         check_pose(q, self.pose_limits, POSE6)
 
 
-__all__ = ["CONDYLE_FIELDS", "CondyleStack", "PoseBoxDomain", "Surrogate6", "condyle_inputs"]
+__all__ = ["CONDYLE_FIELDS", "Condyle", "PoseBoxDomain", "Surrogate6", "condyle_inputs", "condyle_stack"]

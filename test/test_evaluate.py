@@ -1,0 +1,90 @@
+"""The one Kriging evaluator (KrigingStack) against the fitted models' own predict and
+predict_gradient: blocks of unequal size with their own length scales and input scaling, in two
+and five inputs; a batch equal to its points one by one to the bit; bad inputs refused."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+from scipy.stats import qmc
+
+from knee_contact.config import KrigingConfig
+from knee_contact.surrogate import Kriging, SurrogateError
+from knee_contact.surrogate.evaluate import KrigingStack
+from knee_contact.surrogate.fields import monomials
+
+EPS = np.finfo(float).eps
+
+
+def _bounds(k: Kriging, u: np.ndarray, axes: tuple[int, ...]) -> tuple[np.ndarray, np.ndarray]:
+    """Rounding bounds (n,), (n, A) of the value and the gradient (in u) at u (n, dim): a sum of
+    N terms evaluated in any order is within N eps sum |term| of the exact (Higham, ch. 4); the
+    gradient's site terms as the evaluator sums them, r gamma U_a and u_a r gamma."""
+    r = np.exp(-((u[:, None, :] - k.x[None]) ** 2) @ k.theta)  # (n, m)
+    n_terms = len(k.x) + len(k.exps)
+    val = n_terms * EPS * k.std * (np.abs(monomials(u, k.exps)) @ np.abs(k.beta) + r @ np.abs(k.gamma))
+    grad = np.empty((len(u), len(axes)))
+    for j, a in enumerate(axes):
+        e = k.exps.copy()
+        coef = e[:, a].astype(float)
+        e[:, a] = np.maximum(e[:, a] - 1, 0)
+        dmono = np.abs(coef * monomials(u, e)) @ np.abs(k.beta)
+        dr = (2.0 * k.theta[a] * (np.abs(u[:, None, a]) + np.abs(k.x[None, :, a])) * r) @ np.abs(k.gamma)
+        grad[:, j] = 4 * n_terms * EPS * k.std * (dmono + dr)
+    return val + EPS * np.abs(k.mean), grad
+
+
+def _block(dim: int, fields: int, seed: int, degree: int) -> list[Kriging]:
+    """Fields over one LHS design (m, dim) in [-1, 1], fitted with shared length scales."""
+    x = 2.0 * qmc.LatinHypercube(d=dim, rng=np.random.default_rng(seed)).random(40 if dim == 2 else 70) - 1.0
+    rng = np.random.default_rng(seed + 1)
+    ys = [np.sin(x @ rng.normal(size=dim)) + 0.3 * (x @ rng.normal(size=dim)) ** 2 for _ in range(fields)]
+    return Kriging.fit_shared(x, ys, KrigingConfig(trend_degree=degree, starts=1))
+
+
+@pytest.fixture(scope="module", params=[2, 5], ids=["two inputs", "five inputs"])
+def stack(request):
+    dim = request.param
+    degree = 3 if dim == 2 else 2
+    blocks = [_block(dim, 3, 1, degree), _block(dim, 2, 7, degree)]
+    rng = np.random.default_rng(3)
+    centre, half = rng.normal(size=(2, dim)), rng.uniform(0.5, 2.0, (2, dim))
+    axes = tuple(range(dim)) if dim == 5 else (0,)
+    return blocks, centre, half, axes, KrigingStack(blocks, centre, half, axes)
+
+
+def test_fields_and_gradients_equal_the_models_own(stack):
+    blocks, centre, half, axes, st = stack
+    dim = centre.shape[1]
+    s = centre + half * np.random.default_rng(4).uniform(-1.3, 1.3, (25, 2, dim))  # a little outside too
+    val, grad = st(s)
+    assert val.shape == (25, 2, 3) and grad.shape == (25, 2, 3, len(axes))
+    for b, models in enumerate(blocks):
+        u = (s[:, b] - centre[b]) / half[b]
+        for f, k in enumerate(models):
+            ref, dref = k.predict(u), k.predict_gradient(u)[:, list(axes)] / half[b, list(axes)]
+            bv, bg = _bounds(k, u, axes)  # both sides round: twice the bound
+            assert np.all(np.abs(val[:, b, f] - ref) <= 2 * bv)
+            assert np.all(np.abs(grad[:, b, f] - dref) <= 2 * bg / half[b, list(axes)])
+        assert np.all(val[:, b, len(models):] == 0.0)  # a smaller block's missing fields
+
+
+def test_a_batch_is_its_points_one_by_one_to_the_bit(stack):
+    *_, centre, half, _, st = stack
+    s = centre + half * np.random.default_rng(5).uniform(-1.0, 1.0, (12, 2, centre.shape[1]))
+    val, grad = st(s)
+    for i in range(len(s)):
+        v1, g1 = st.point(np.ascontiguousarray(s[i]))
+        assert np.array_equal(v1, val[i]) and np.array_equal(g1, grad[i])
+        v0, g0 = st.point(np.ascontiguousarray(s[i]), gradient=False)
+        assert g0 is None and np.array_equal(v0, val[i])  # the values do not depend on the gradient's being asked
+
+
+def test_bad_inputs_are_refused(stack):
+    blocks, centre, half, _, st = stack
+    with pytest.raises(SurrogateError, match=r"expected shape \(n, 2, "):
+        st(np.zeros((4, 3, centre.shape[1])))
+    with pytest.raises(SurrogateError, match="derivative inputs"):
+        KrigingStack(blocks, centre, half, (centre.shape[1],))
+    with pytest.raises(SurrogateError, match="share their sites"):
+        KrigingStack([blocks[0] + blocks[1]], centre[:1], half[:1], ())
