@@ -30,11 +30,6 @@ FD_STEP = (1e-7, 1e-7, 1e-7, 1e-5, 1e-5, 1e-5)  # m, m, m, rad, rad, rad
 
 PLANAR = ("kriging", "polyfourier", "service")
 BACKENDS = ("ef", "kriging", "polyfourier", "kriging6", "service", "service6")
-# The surrogates' batch (numpy over the poses) and their one-pose hot path (scalar arithmetic)
-# share the fields' evaluator for Kriging (one compiled kernel), but not the Hertz law around it
-# (numpy's exp and log against math's) and, for poly-Fourier, not the fields either: they differ by
-# up to ~1e-10 N (a few ulp of the loads). The services answer both from one path.
-NOT_YET_BITWISE = {"kriging", "polyfourier", "kriging6"}
 
 
 @pytest.fixture(scope="module")
@@ -154,8 +149,8 @@ def test_jacobian_matches_central_differences(case):
         assert np.all(np.isfinite(a[:, known])) and np.all(np.isnan(a[:, ~known]))
 
 
-def test_a_batch_equals_its_poses_one_by_one_to_the_bit(case, request):
-    name, backend, _, q = case
+def test_a_batch_equals_its_poses_one_by_one_to_the_bit(case):
+    _, backend, _, q = case
     single = [backend.wrench(tuple(p)) for p in q]
     batch = backend.wrenches(q)
     assert batch.total.shape == (len(q), 6) and batch.in_domain.shape == (len(q),)
@@ -164,9 +159,6 @@ def test_a_batch_equals_its_poses_one_by_one_to_the_bit(case, request):
     # The total is the same bits with and without the Jacobian, and with and without detail.
     for p, w in zip(q, single, strict=True):
         assert np.array_equal(backend.wrench(tuple(p), jacobian=True, detail=False).total, w.total, equal_nan=True)
-    if name in NOT_YET_BITWISE:
-        err = float(np.nanmax(np.abs(batch.total - np.array([w.total for w in single]))))
-        request.node.add_marker(pytest.mark.xfail(strict=True, reason=f"batch and hot path differ by {err:.2g} N"))
     assert np.array_equal(batch.total, np.array([w.total for w in single]), equal_nan=True)
     for nm in batch.regions:
         assert np.array_equal(batch.regions[nm], np.array([w.regions[nm].total for w in single]))

@@ -6,14 +6,15 @@ on a refit: the planar EF, Kriging and poly-Fourier cycles and the six-DOF EF an
 must stay within 1e-9 m (and 1e-9 rad) of what commit 4fe8af0 computed. (The planar EF cycle's
 own reference, older still, is test/data/planar_cycle_reference.npz, checked in test_dynamics6.)
 
-The Kriging cycles miss that bar since the fields have one compiled evaluator
-(knee_contact/surrogate/evaluate.py): its sums run in another order than the BLAS products
-before it, so the fields differ in the last bits (1e-15 relative), and the stiff integrator turns
-that into 1.0e-8 m (planar x_t) and 3.7e-7 rad (six-DOF rotation). That is the cycles' rounding
-floor, not a change of model: scaling the old evaluator's loads by (1 + 1e-15) moves the cycles
-by 1.2e-8 m and 4.3e-7 rad (docs/design.md, section 6). The 1e-9 bar is kept for them as a
-strict xfail, beside a bound (ROUNDING_TOL) far above that floor and far below any error of
-the model (its bars are 5 um and more).
+The surrogate cycles miss that bar since the surrogates have one compiled evaluator
+(knee_contact/surrogate/evaluate.py): its sums run in another order than the BLAS products and
+numpy expressions before it, so the loads differ in the last bits (1e-15 relative), and the stiff
+integrator turns that into 1.3e-8 m (planar Kriging), 2.6e-8 m (poly-Fourier) and 3.8e-7 rad
+(six-DOF rotation). That is the cycles' rounding floor, not a change of model: scaling the old
+evaluators' loads by (1 + 1e-15) moves the cycles by 1.2e-8 m, 2.3e-8 m and 4.3e-7 rad
+(docs/design.md, section 6). The 1e-9 bar is kept for them as a strict xfail, beside a bound
+(ROUNDING_TOL) far above that floor and far below any error of the model (its bars are 5 um and
+more).
 """
 
 from __future__ import annotations
@@ -29,8 +30,8 @@ from knee_contact.dynamics import simulate
 
 REF = Path(__file__).parent / "data" / "cycle_reference"
 TOL = 1e-9  # m and rad: the bar for a change of structure
-ROUNDING_TOL = 1e-6  # m and rad: the Kriging cycles since their evaluator changed (see above)
-NEW_EVALUATOR = {"planar_kriging", "six_kriging"}
+ROUNDING_TOL = 1e-6  # m and rad: the surrogate cycles since their evaluator changed (see above)
+NEW_EVALUATOR = {"planar_kriging", "planar_polyfourier", "six_kriging"}
 
 
 def _unchanged(key: str, err: float, request) -> None:

@@ -68,8 +68,8 @@ def test_blended_field_round_trips_through_arrays():
 
 
 def test_fast_paths_equal_the_fields_predict():
-    """_PolyFourierStack (batch and single pose) against each field's own predict and
-    predict_gradient, with blended and global fields in one stack."""
+    """The compiled poly-Fourier evaluator (batch and single pose) against each field's own
+    predict and predict_gradient, with blended and global fields in one model."""
     x = _lhs(120)
     targets = {"log_f": 7.0 + 0.1 * _kinked(x), "n": 2.0 + 0.01 * np.sin(2 * x[:, 0]) * x[:, 1],
                "y_max": 0.02 + 1e-4 * _kinked(x, 0.1, -0.5), "ratio": 0.05 * x[:, 0] + 0.01 * np.cos(3 * x[:, 1]),
@@ -79,17 +79,19 @@ def test_fast_paths_equal_the_fields_predict():
     assert forms == {"global", "blended"}
     sur = SurrogateContact("polyfourier", Domain(x=(-6e-3, 3e-3), z_r=(-0.03, 1.08)), fields)
     test = np.random.default_rng(8).uniform(-1.2, 1.2, (60, 2))  # also a little outside
-    vals, dvals = sur._stack(test)
+    dom = sur.domain
+    hx, hz = 0.5 * (dom.x[1] - dom.x[0]), 0.5 * (dom.z_r[1] - dom.z_r[0])
+    x, zr = 0.5 * (dom.x[0] + dom.x[1]) + hx * test[:, 0], 0.5 * (dom.z_r[0] + dom.z_r[1]) + hz * test[:, 1]
+    vals, dvals = sur._fields.fields(x, zr)  # d/dx_t
     for i, n in enumerate(FIELDS):
         ref = fields[n].predict(test)
         dref = fields[n].predict_gradient(test)[:, 0]
         scale = np.max(np.abs(ref))
         assert np.max(np.abs(vals[:, i] - ref)) <= 1e-12 * scale, n
-        assert np.max(np.abs(dvals[:, i] - dref)) <= 1e-12 * max(np.max(np.abs(dref)), scale), n
-        for k, (u, v) in enumerate(test):
-            one, done = sur._stack.single(float(u), float(v))
-            assert abs(one[i] - ref[k]) <= 1e-12 * scale, n
-            assert abs(done[i] - dref[k]) <= 1e-12 * max(np.max(np.abs(dref)), scale), n
+        assert np.max(np.abs(dvals[:, i] * hx - dref)) <= 1e-12 * max(np.max(np.abs(dref)), scale), n
+    for k in range(len(test)):  # one pose is the batch's row, to the bit
+        one, done = sur._fields.fields(x[k:k + 1], zr[k:k + 1])
+        assert np.array_equal(one[0], vals[k]) and np.array_equal(done[0], dvals[k])
 
 
 # ----------------------------------------------------------------------- whole builds

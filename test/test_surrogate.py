@@ -212,8 +212,9 @@ def test_surrogate_agrees_with_ef_at_a_static_pose(small_model):
 # ----------------------------------------------------------------------- model files
 @pytest.mark.parametrize("family", ["kriging", "polyfourier"])
 def test_batched_and_single_pose_paths_equal_the_fields_predict(small_model, family):
-    """The backend's two evaluation paths (vectorised stack, scalar hot path) against the
-    field classes' own predict and predict_gradient, at poses in and out of the domain."""
+    """The backend's fields against the field classes' own predict and predict_gradient, and its
+    loads, one pose (the hot path) and a batch, against the Hertz law on them, at poses in and
+    out of the domain."""
     _, out, _ = small_model
     s = load_surrogate(out, family)
     rng = np.random.default_rng(5)
@@ -223,16 +224,12 @@ def test_batched_and_single_pose_paths_equal_the_fields_predict(small_model, fam
     pred = {f: s.fields[f].predict(u) for f in FIELDS}
     grad = {f: s.fields[f].predict_gradient(u)[:, 0] for f in FIELDS}
     batch = s.field_values(x, zr)
-    _, dvals = s._stack(u)  # the batched stack's d/du (its values are field_values')
+    _, dvals = s._fields.fields(x, zr)  # the fields' d/dx_t (their values are field_values')
+    dudx = s.domain.dudx
     for i, f in enumerate(FIELDS):
         tol = 1e-12 * max(1.0, float(np.max(np.abs(pred[f]))))
         assert np.max(np.abs(batch[f] - pred[f])) < tol, f
-        assert np.max(np.abs(dvals[:, i] - grad[f])) < 1e-12 * max(1.0, float(np.max(np.abs(grad[f])))), f
-    for j in range(len(x)):
-        one, done = s._stack.single(float(u[j, 0]), float(u[j, 1]))  # the scalar path of force()
-        for i, f in enumerate(FIELDS):
-            assert abs(one[i] - pred[f][j]) < 1e-12 * max(1.0, abs(pred[f][j])), (f, j)
-            assert abs(done[i] - grad[f][j]) < 1e-12 * max(1.0, abs(grad[f][j])), (f, j)
+        assert np.max(np.abs(dvals[:, i] / dudx - grad[f])) < 1e-12 * max(1.0, float(np.max(np.abs(grad[f])))), f
     # And the loads built on them: F_y = exp(log_f) (d / d_ref)^n, F_x = ratio F_y, M_z = arm F_y.
     y = pred["y_max"] - rng.uniform(1e-5, 2e-4, len(x))
     fy = np.exp(pred["log_f"]) * ((pred["y_max"] - y) / D_REF) ** pred["n"]

@@ -98,7 +98,7 @@ def test_regions_sum_to_the_total_and_fy_is_the_hertz_form(small6):
     # Along y_t the axial force of a condyle grows as a power of the approach: log F vs log d linear.
     zc = region_centres(small6[0])["medial"]
     k = sur.names.index("medial")
-    val, _ = sur.stack(sur._inputs(q[:1])[0], gradient=False)
+    val, _ = sur.stack(sur._kernel(q[:1], False)[0], gradient=False)
     onset = val[0, k, 2] + zc * math.sin(q[0, 4])
     ys = onset - np.array([2e-5, 5e-5, 1e-4])
     qq = np.repeat(q[:1], 3, axis=0)

@@ -1,4 +1,6 @@
-"""The one fast evaluator of the Kriging fields: :class:`KrigingStack`.
+"""The surrogates' compiled evaluators: the Kriging fields (:class:`KrigingStack`), the loads
+built on them (:func:`planar_kernel`, :func:`condyle_kernel`) and the planar poly-Fourier model
+(:func:`polyfourier_kernel`), each the one code path of one pose and of a batch.
 
 Every Kriging surrogate evaluates its fields here, one pose or many: the planar model's five
 fields over (x_t, flexion) and each six-DOF condyle's eight over its inputs. A *block* is a
@@ -22,6 +24,7 @@ negligible, and it keeps exp off its slow path).
 
 from __future__ import annotations
 
+import math
 from collections.abc import Sequence
 
 import numpy as np
@@ -89,6 +92,181 @@ def _kriging_kernel(s, centre, inv, sites, nsites, theta, wsite, wtrend, exps, d
                     ua = u[ax]
                     for f in range(nf):
                         grad[i, b, f, a] = tacc[(1 + a) * nf + f] + c2 * (acc[(1 + a) * nf + f] - ua * acc[f])
+
+
+@njit(cache=True, nogil=True)
+def condyle_kernel(q, zc, centre, inv, sites, nsites, theta, wsite, wtrend, exps, deg, axes, d_ref, want_jac,
+                    s, cy, val, grad, w, jac):  # pragma: no cover - compiled; tested through Surrogate6
+    """The six-DOF surrogate at poses q (n, 6): every condyle's inputs s (n, c, 5) and approach
+    cy (n, c), its fields val (n, c, 8) (and, with ``want_jac``, grad (n, c, 8, 5)), its wrench
+    w (n, c, 6) and Jacobian jac (n, c, 6, 6), for the condyles at z_c ``zc`` (c,); the rest as
+    :func:`_kriging_kernel`. One pose or a batch, the same operations per pose."""
+    n = q.shape[0]
+    nc = zc.shape[0]
+    for i in range(n):
+        ca, sa = math.cos(q[i, 4]), math.sin(q[i, 4])
+        cr, sr = math.cos(q[i, 5]), math.sin(q[i, 5])
+        for k in range(nc):
+            s[i, k, 0] = q[i, 0] + zc[k] * (ca * sr)
+            s[i, k, 1] = q[i, 2] + zc[k] * (ca * cr - 1.0)
+            s[i, k, 2] = q[i, 3]
+            s[i, k, 3] = q[i, 4]
+            s[i, k, 4] = q[i, 5]
+            cy[i, k] = q[i, 1] - zc[k] * sa
+    _kriging_kernel(s, centre, inv, sites, nsites, theta, wsite, wtrend, exps, deg, axes, want_jac, val, grad)
+    ds = np.zeros((5, 6))
+    dfs = np.empty(5)
+    dfq = np.empty(6)
+    g = np.empty(6)
+    comp_field = (0, 3), (2, 4), (3, 5), (4, 6), (5, 7)  # wrench component, its ratio/arm field
+    for i in range(n):
+        ca, sa = math.cos(q[i, 4]), math.sin(q[i, 4])
+        cr, sr = math.cos(q[i, 5]), math.sin(q[i, 5])
+        for k in range(nc):
+            d = val[i, k, 2] - cy[i, k]
+            if not d > 0.0:  # no contact (and a NaN approach: none either, as the batch's d > 0 had it)
+                for c in range(6):
+                    w[i, k, c] = 0.0
+                if want_jac:
+                    for c in range(6):
+                        for j in range(6):
+                            jac[i, k, c, j] = 0.0
+                continue
+            lr = math.log(d * (1.0 / d_ref))
+            fy = math.exp(val[i, k, 0] + val[i, k, 1] * lr)
+            g[0], g[1], g[2] = val[i, k, 3], 1.0, val[i, k, 4]
+            g[3], g[4], g[5] = val[i, k, 5], val[i, k, 6], val[i, k, 7]
+            for c in range(6):
+                w[i, k, c] = g[c] * fy
+            if not want_jac:
+                continue
+            z = zc[k]
+            dfy_dd = fy * val[i, k, 1] / d
+            for a in range(5):
+                dfs[a] = fy * (grad[i, k, 0, a] + lr * grad[i, k, 1, a]) + dfy_dd * grad[i, k, 2, a]
+            # ds/dq (5, 6): the nonzero entries.
+            ds[0, 0] = 1.0
+            ds[0, 4] = -z * (sa * sr)
+            ds[0, 5] = z * (ca * cr)
+            ds[1, 2] = 1.0
+            ds[1, 4] = -z * (sa * cr)
+            ds[1, 5] = -z * (ca * sr)
+            ds[2, 3] = 1.0
+            ds[3, 4] = 1.0
+            ds[4, 5] = 1.0
+            for j in range(6):
+                t = 0.0
+                for a in range(5):
+                    t += dfs[a] * ds[a, j]
+                dfq[j] = t
+            dfq[1] -= dfy_dd
+            dfq[4] += dfy_dd * z * ca
+            for j in range(6):
+                jac[i, k, 1, j] = dfq[j]
+            for c, f in comp_field:
+                for j in range(6):
+                    t = 0.0
+                    for a in range(5):
+                        t += grad[i, k, f, a] * ds[a, j]
+                    jac[i, k, c, j] = g[c] * dfq[j] + fy * t
+
+
+@njit(cache=True, nogil=True)
+def planar_kernel(x, y, zr, centre, inv, sites, nsites, theta, wsite, wtrend, exps, deg, axes, block, col, d_ref,
+                   s, val, grad, out):  # pragma: no cover - compiled; tested through SurrogateContact
+    """The planar Kriging surrogate at poses (x_t, y_t, z_r) (n,): fields at s = (x_t, z_r) of
+    every block, then out (n, 7) = (F_x, F_y, M_z, dF_x/dx, dF_x/dy, dF_y/dx, dF_y/dy), the fields
+    log_f, n, y_max, ratio, arm taken from (block[f], col[f]). One pose or a batch, the same
+    operations per pose."""
+    n = x.shape[0]
+    nb = s.shape[1]
+    for i in range(n):
+        for b in range(nb):
+            s[i, b, 0] = x[i]
+            s[i, b, 1] = zr[i]
+    _kriging_kernel(s, centre, inv, sites, nsites, theta, wsite, wtrend, exps, deg, axes, True, val, grad)
+    for i in range(n):
+        hertz_plane(val[i, block[0], col[0]], val[i, block[1], col[1]], val[i, block[2], col[2]],
+                    val[i, block[3], col[3]], val[i, block[4], col[4]], grad[i, block[0], col[0], 0],
+                    grad[i, block[1], col[1], 0], grad[i, block[2], col[2], 0], grad[i, block[3], col[3], 0],
+                    y[i], d_ref, out[i])
+
+
+@njit(cache=True, nogil=True)
+def hertz_plane(logf, nn, ymax, ratio, arm, dlogf, dn, dymax, dratio, y, d_ref, out):  # pragma: no cover
+    """The planar Hertz law at one pose: out (7,) = (F_x, F_y, M_z, dF_x/dx, dF_x/dy, dF_y/dx,
+    dF_y/dy) from the fields log_f, n, y_max, ratio, arm and the d/dx_t of the first four, at y_t."""
+    d = ymax - y
+    if d <= 0.0:
+        for c in range(7):
+            out[c] = 0.0
+        return
+    lr = math.log(d / d_ref)
+    fy = math.exp(logf + nn * lr)
+    dfy_dd = nn * fy / d
+    dfy_dx = fy * (dlogf + lr * dn) + dfy_dd * dymax
+    out[0] = ratio * fy
+    out[1] = fy
+    out[2] = arm * fy
+    out[3] = dratio * fy + ratio * dfy_dx
+    out[4] = -ratio * dfy_dd
+    out[5] = dfy_dx
+    out[6] = -dfy_dd
+
+
+@njit(cache=True, nogil=True)
+def polyfourier_kernel(x, y, zr, centre, inv, tab, exps, deg, blend, blended, harm, omega, d_ref, want_loads,
+                       val, grad, out):  # pragma: no cover - compiled; tested through SurrogateContact
+    """The planar poly-Fourier surrogate at poses (x_t, y_t, z_r) (n,): fields val (n, f) and their
+    d/dx_t grad (n, f) at u = (s - centre) * inv, and with ``want_loads`` out (n, 7) as
+    :func:`hertz_plane`. Per field, over one monomial set (exps (p, 2), deg): ``A + w B`` from tab
+    (p, 4 f) = [A, dA/du, B, dB/du] (std-scaled, the mean on A's constant), a blended field's
+    step w = (1 + tanh((v - c u - s_0) / delta)) / 2 with blend (f, 3) = (c, s_0, delta), and a
+    global field's harmonics harm (H, 8, f) (std-scaled) at frequencies h omega (f, 2)."""
+    n = x.shape[0]
+    nf = blend.shape[0]
+    p = exps.shape[0]
+    nh = harm.shape[0]
+    pu = np.empty(deg + 1)
+    pv = np.empty(deg + 1)
+    t = np.empty(4 * nf)
+    for i in range(n):
+        u = (x[i] - centre[0]) * inv[0]
+        v = (zr[i] - centre[1]) * inv[1]
+        pu[0] = 1.0
+        pv[0] = 1.0
+        for e in range(1, deg + 1):
+            pu[e] = pu[e - 1] * u
+            pv[e] = pv[e - 1] * v
+        for c in range(4 * nf):
+            t[c] = 0.0
+        for k in range(p):
+            m = pu[exps[k, 0]] * pv[exps[k, 1]]
+            for c in range(4 * nf):
+                t[c] += m * tab[k, c]
+        for f in range(nf):
+            a, da = t[f], t[nf + f]
+            if blended[f]:
+                c0, s0, delta = blend[f, 0], blend[f, 1], blend[f, 2]
+                th = math.tanh((v - c0 * u - s0) / delta)
+                w = 0.5 * (1.0 + th)
+                b = t[2 * nf + f]
+                a += w * b
+                da += w * t[3 * nf + f] - 0.5 * c0 / delta * (1.0 - th * th) * b
+            else:
+                for h in range(1, nh + 1):
+                    wu, wv = h * omega[f, 0], h * omega[f, 1]
+                    cu, su, cv, sv = math.cos(wu * u), math.sin(wu * u), math.cos(wv * v), math.sin(wv * v)
+                    k8 = harm[h - 1, :, f]
+                    pp = k8[0] + k8[4] * cv + k8[5] * sv
+                    qq = k8[1] + k8[6] * cv + k8[7] * sv
+                    a += cu * pp + su * qq + k8[2] * cv + k8[3] * sv
+                    da += wu * (cu * qq - su * pp)
+            val[i, f] = a
+            grad[i, f] = da * inv[0]
+        if want_loads:
+            hertz_plane(val[i, 0], val[i, 1], val[i, 2], val[i, 3], val[i, 4], grad[i, 0], grad[i, 1], grad[i, 2],
+                        grad[i, 3], y[i], d_ref, out[i])
 
 
 def _derivative_coefficients(beta: np.ndarray, exps: np.ndarray, axis: int) -> np.ndarray:
@@ -162,6 +340,12 @@ class KrigingStack:
         self.inv = 1.0 / self.half
         self.nfields = nf
 
+    def arrays(self) -> tuple:
+        """The kernel's arguments after the inputs: centre, inv, sites, nsites, theta, wsite,
+        wtrend, exps, deg, axes (for the compiled loads built on the fields)."""
+        return (self.centre, self.inv, self.sites, self.nsites, self.theta, self.wsite, self.wtrend, self.exps,
+                self.deg, self.axes)
+
     @property
     def blocks(self) -> int:
         return len(self.counts)
@@ -195,4 +379,4 @@ class KrigingStack:
         return val[0], grad[0] if gradient else None
 
 
-__all__ = ["KrigingStack"]
+__all__ = ["KrigingStack", "condyle_kernel", "hertz_plane", "planar_kernel", "polyfourier_kernel"]

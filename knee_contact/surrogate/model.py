@@ -50,7 +50,7 @@ from ..config import MODEL_SECTIONS
 from ..ef import ContactLoads
 from ..pose import PLANAR_INDEX, PLANAR_NAMES, check_pose, planar, refuse_off_plane
 from ..wrench import Wrench, WrenchBatch, plane_wrench
-from .evaluate import KrigingStack
+from .evaluate import KrigingStack, planar_kernel, polyfourier_kernel
 from .fields import Kriging, PolyFourier, SurrogateError, monomial_exponents
 
 FORMAT = "knee_contact.surrogate"
@@ -220,31 +220,13 @@ class BatchLoads:
     in_domain: np.ndarray
 
 
-def _powers(col: np.ndarray, degree: int) -> np.ndarray:
-    """Columns 1, c, c^2, ..., c^degree of a column vector c (n, 1): (n, degree + 1)."""
-    out = np.empty((len(col), degree + 1))
-    out[:, 0] = 1.0
-    if degree:
-        out[:, 1:] = col
-        np.cumprod(out[:, 1:], axis=1, out=out[:, 1:])
-    return out
-
-
-def _trend(uv: np.ndarray, eu: np.ndarray, ev: np.ndarray, deg: int) -> tuple[np.ndarray, np.ndarray]:
-    """Monomials u^i v^j (n, p) and their d/du (n, p), from power tables."""
-    pu = _powers(uv[:, 0:1], deg)
-    pv = _powers(uv[:, 1:2], deg)
-    mono = pu[:, eu] * pv[:, ev]
-    dmono = (eu * pu[:, np.maximum(eu - 1, 0)]) * pv[:, ev]
-    return mono, dmono
-
-
 class _PlanarKriging:
-    """The planar model's Kriging fields in :data:`FIELDS` order, by the one evaluator
+    """The planar model's Kriging fields and loads by the one evaluator
     (:class:`~knee_contact.surrogate.evaluate.KrigingStack`; a block per group of fields fitted
-    with shared length scales), at scaled inputs u = (x_t, z_r) mapped to [-1, 1]^2, with d/du."""
+    with shared length scales, its inputs (x_t, z_r) scaled as the fit's [-1, 1]^2): fields with
+    d/dx_t, and the loads of one pose or a batch, by the same compiled kernel (the same bits)."""
 
-    def __init__(self, models: list[Kriging]):
+    def __init__(self, models: list[Kriging], domain: Domain):
         groups: list[list[int]] = []
         for f, k in enumerate(models):
             for g in groups:
@@ -253,36 +235,38 @@ class _PlanarKriging:
                     break
             else:
                 groups.append([f])
-        self.stack = KrigingStack([[models[f] for f in g] for g in groups], np.zeros(2), np.ones(2), (0,))
+        centre = (0.5 * (domain.x[0] + domain.x[1]), 0.5 * (domain.z_r[0] + domain.z_r[1]))
+        half = (0.5 * (domain.x[1] - domain.x[0]), 0.5 * (domain.z_r[1] - domain.z_r[0]))
+        self.stack = KrigingStack([[models[f] for f in g] for g in groups], np.array(centre), np.array(half), (0,))
         self.block = np.array([next(b for b, g in enumerate(groups) if f in g) for f in range(len(models))])
         self.col = np.array([groups[self.block[f]].index(f) for f in range(len(models))])
-        self.one_block = len(groups) == 1
-        self._pair = np.empty((len(groups), 2))
+        nb, nf = self.stack.blocks, self.stack.nfields
+        self._s, self._val, self._grad = np.empty((1, nb, 2)), np.empty((1, nb, nf)), np.empty((1, nb, nf, 1))
+        self._out = np.empty((1, 7))
 
-    def __call__(self, u: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        """Fields (n, f) and d/du (n, f) at scaled inputs u (n, 2)."""
-        s = np.repeat(np.asarray(u, float)[:, None, :], self.stack.blocks, axis=1)
+    def fields(self, x: np.ndarray, zr: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """Fields (n, f) and d/dx_t (n, f) at x_t (n,) m, z_r (n,) rad."""
+        s = np.repeat(np.stack([x, zr], axis=-1)[:, None, :], self.stack.blocks, axis=1)
         val, grad = self.stack(s)
         return val[:, self.block, self.col], grad[:, self.block, self.col, 0]
 
-    def single(self, u: float, v: float) -> tuple[list[float], list[float]]:
-        """Fields (f,) and d/du (f,) at one scaled input (the dynamics' hot path)."""
-        pair = self._pair
-        pair[:, 0], pair[:, 1] = u, v
-        val, grad = self.stack.point(pair)
-        if self.one_block:
-            return val[0].tolist(), grad[0, :, 0].tolist()
-        return val[self.block, self.col].tolist(), grad[self.block, self.col, 0].tolist()
+    def loads(self, x: np.ndarray, y: np.ndarray, zr: np.ndarray) -> np.ndarray:
+        """(F_x, F_y, M_z, dF_x/dx, dF_x/dy, dF_y/dx, dF_y/dy) (n, 7) at poses (n,) each."""
+        n, st = len(x), self.stack
+        out = np.empty((n, 7))
+        planar_kernel(np.ascontiguousarray(x, dtype=float), np.ascontiguousarray(y, dtype=float),
+                      np.ascontiguousarray(zr, dtype=float), *st.arrays(), self.block, self.col, D_REF,
+                      np.empty((n, st.blocks, 2)), np.empty((n, st.blocks, st.nfields)),
+                      np.empty((n, st.blocks, st.nfields, 1)), out)
+        return out
 
-
-def _scalar_monomials(u: float, v: float, exps: list[tuple[int, int]], deg: int) -> list[float]:
-    """[u^i v^j for (i, j)] at one point."""
-    pu = [1.0]
-    pv = [1.0]
-    for _ in range(deg):
-        pu.append(pu[-1] * u)
-        pv.append(pv[-1] * v)
-    return [pu[i] * pv[j] for i, j in exps]
+    def one(self, x: float, y: float, zr: float) -> tuple[float, ...]:
+        """:meth:`loads` at one pose (the dynamics' hot path): the same kernel, the same bits."""
+        st = self.stack
+        out = self._out
+        planar_kernel(np.array((x,)), np.array((y,)), np.array((zr,)), *st.arrays(), self.block, self.col, D_REF,
+                      self._s, self._val, self._grad, out)
+        return tuple(out[0].tolist())
 
 
 def _du_coefficients(beta: np.ndarray, exps: np.ndarray) -> np.ndarray:
@@ -298,8 +282,10 @@ def _du_coefficients(beta: np.ndarray, exps: np.ndarray) -> np.ndarray:
     return out
 
 
-class _PolyFourierStack:
-    """All fields' poly-Fourier models evaluated together (each has its own frequencies).
+class _PlanarPolyFourier:
+    """The planar model's poly-Fourier fields and loads, by one compiled kernel for one pose and
+    for a batch (:func:`~knee_contact.surrogate.evaluate.polyfourier_kernel`; each field has its
+    own frequencies).
 
     Every field is written on one monomial set (the larger of the global and the piece
     degree) as ``A + w B`` plus its harmonics: a global field has B = 0 (and w unused), a
@@ -307,7 +293,7 @@ class _PolyFourierStack:
     ``(1 - w) P_1 + w P_2`` rearranged.
     """
 
-    def __init__(self, models: list[PolyFourier]):
+    def __init__(self, models: list[PolyFourier], domain: Domain):
         self.models = models
         p0 = models[0]
         nf = len(models)
@@ -315,7 +301,6 @@ class _PolyFourierStack:
         deg = max(p0.options.poly_degree, p0.options.piece_degree)
         self.exps = monomial_exponents(deg)
         e = self.exps
-        self.eu, self.ev = e[:, 0], e[:, 1]
         self.deg = deg
         self.exps_list = [(int(i), int(j)) for i, j in e]
         index = {t: k for k, t in enumerate(self.exps_list)}
@@ -337,68 +322,48 @@ class _PolyFourierStack:
                 a_coef[rows, f] = m.coef[: len(rows)]
                 if self.harmonics:
                     self.harm[:, :, f] = m.coef[len(rows):].reshape(self.harmonics, 8)
-        self.w = np.concatenate([a_coef, b_coef], axis=1)  # (p, 2 f)
         self.omega = np.stack([m.omega for m in models])  # (f, 2)
         self.mean = np.array([m.mean for m in models])
         self.std = np.array([m.std for m in models])
-        self._nf = nf
-        # single(): weights for [A, dA/du, B, dB/du] in physical units (mean on A's
-        # constant term); the step and harmonic parameters per field as plain floats.
+        # Weights for [A, dA/du, B, dB/du] in physical units (the mean on A's constant term), and
+        # the harmonics' coefficients in them too.
         std = self.std
         tab = np.concatenate([a_coef * std, _du_coefficients(a_coef, e) * std,
                               b_coef * std, _du_coefficients(b_coef, e) * std], axis=1)
         tab[self.exps_list.index((0, 0)), :nf] += self.mean
-        self.tab_t = np.ascontiguousarray(tab.T)
-        self.blend_list = [(f, *map(float, self.blend[f])) for f in range(nf) if self.blended[f]]
-        self.harm_list = [(f, [(h * self.omega[f, 0], h * self.omega[f, 1],
-                                *(std[f] * self.harm[h - 1][:, f]).tolist())
-                               for h in range(1, self.harmonics + 1)])
-                          for f in range(nf) if not self.blended[f] and self.harmonics]
+        self.tab = np.ascontiguousarray(tab)
+        self.harm_scaled = np.ascontiguousarray(self.harm * std)
+        self.blended_arr = np.array(self.blended, dtype=np.bool_)
+        self.exps = np.ascontiguousarray(self.exps, dtype=np.int64)
+        self.centre = np.array([0.5 * (domain.x[0] + domain.x[1]), 0.5 * (domain.z_r[0] + domain.z_r[1])])
+        self.inv = 1.0 / np.array([0.5 * (domain.x[1] - domain.x[0]), 0.5 * (domain.z_r[1] - domain.z_r[0])])
+        self._val, self._grad, self._out = np.empty((1, nf)), np.empty((1, nf)), np.empty((1, 7))
 
-    def __call__(self, u: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        uu, vv = u[:, 0:1], u[:, 1:2]
-        nf = self._nf
-        mono, dmono = _trend(u, self.eu, self.ev, self.deg)
-        mv, dmv = mono @ self.w, dmono @ self.w
-        c, s0, delta = self.blend.T
-        t = np.tanh((vv - c * uu - s0) / delta)  # (n, f)
-        w = 0.5 * (1.0 + t)
-        dw = (-0.5 * c / delta) * (1.0 - t * t)
-        bv = mv[:, nf:]
-        val = mv[:, :nf] + w * bv
-        dval = dmv[:, :nf] + w * dmv[:, nf:] + dw * bv
-        for h in range(1, self.harmonics + 1):
-            wu, wv = h * self.omega[:, 0], h * self.omega[:, 1]  # (f,)
-            au, av = uu * wu, vv * wv  # (n, f)
-            cu, su, cv, sv = np.cos(au), np.sin(au), np.cos(av), np.sin(av)
-            k = self.harm[h - 1]  # (8, f)
-            val = val + (cu * k[0] + su * k[1] + cv * k[2] + sv * k[3]
-                         + cu * cv * k[4] + cu * sv * k[5] + su * cv * k[6] + su * sv * k[7])
-            dval = dval + wu * (-su * k[0] + cu * k[1] - su * cv * k[4] - su * sv * k[5]
-                                + cu * cv * k[6] + cu * sv * k[7])
-        return self.mean + self.std * val, self.std * dval
+    def _run(self, x: np.ndarray, y: np.ndarray, zr: np.ndarray, loads: bool, val: np.ndarray, grad: np.ndarray,
+             out: np.ndarray) -> None:
+        polyfourier_kernel(x, y, zr, self.centre, self.inv, self.tab, self.exps, self.deg, self.blend,
+                           self.blended_arr, self.harm_scaled, self.omega, D_REF, loads, val, grad, out)
 
-    def single(self, u: float, v: float) -> tuple[list[float], list[float]]:
-        """Fields and d/du (physical units) at one scaled input: the polynomials as one
-        product, the steps and harmonics in scalar arithmetic."""
-        t = np.dot(self.tab_t, np.array(_scalar_monomials(u, v, self.exps_list, self.deg))).tolist()
-        nf = self._nf
-        val, dval = t[:nf], t[nf:2 * nf]
-        for f, c, s0, delta in self.blend_list:
-            th = math.tanh((v - c * u - s0) / delta)
-            w = 0.5 * (1.0 + th)
-            bv = t[2 * nf + f]
-            val[f] += w * bv
-            dval[f] += w * t[3 * nf + f] - 0.5 * c / delta * (1.0 - th * th) * bv
-        cos, sin = math.cos, math.sin
-        for f, terms in self.harm_list:
-            for wu, wv, c0, c1, c2, c3, c4, c5, c6, c7 in terms:
-                cu, su, cv, sv = cos(wu * u), sin(wu * u), cos(wv * v), sin(wv * v)
-                p = c0 + c4 * cv + c5 * sv
-                q = c1 + c6 * cv + c7 * sv
-                val[f] += cu * p + su * q + c2 * cv + c3 * sv
-                dval[f] += wu * (cu * q - su * p)
-        return val, dval
+    def fields(self, x: np.ndarray, zr: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """Fields (n, f) and d/dx_t (n, f) at x_t (n,) m, z_r (n,) rad."""
+        x = np.ascontiguousarray(x, dtype=float)
+        n, nf = len(x), len(self.mean)
+        val, grad = np.empty((n, nf)), np.empty((n, nf))
+        self._run(x, x, np.ascontiguousarray(zr, dtype=float), False, val, grad, np.empty((1, 7)))
+        return val, grad
+
+    def loads(self, x: np.ndarray, y: np.ndarray, zr: np.ndarray) -> np.ndarray:
+        """(F_x, F_y, M_z, dF_x/dx, dF_x/dy, dF_y/dx, dF_y/dy) (n, 7) at poses (n,) each."""
+        n, nf = len(x), len(self.mean)
+        out = np.empty((n, 7))
+        self._run(np.ascontiguousarray(x, dtype=float), np.ascontiguousarray(y, dtype=float),
+                  np.ascontiguousarray(zr, dtype=float), True, np.empty((n, nf)), np.empty((n, nf)), out)
+        return out
+
+    def one(self, x: float, y: float, zr: float) -> tuple[float, ...]:
+        """:meth:`loads` at one pose (the dynamics' hot path): the same kernel, the same bits."""
+        self._run(np.array((x,)), np.array((y,)), np.array((zr,)), True, self._val, self._grad, self._out)
+        return tuple(self._out[0].tolist())
 
 
 class SurrogateContact:
@@ -417,17 +382,14 @@ class SurrogateContact:
         self.binding_hash = binding_hash  # Config.model_hash of the configuration it was built for
         self.pose_limits = pose_limits  # contact.pose_limits.si() (six coordinates) of the configuration in use
         models = [fields[f] for f in FIELDS]
-        self._stack = _PlanarKriging(models) if family == "kriging" else _PolyFourierStack(models)  # type: ignore[arg-type]
-        self._dudx = domain.dudx
-        self._cx = 0.5 * (domain.x[0] + domain.x[1])
-        self._cz = 0.5 * (domain.z_r[0] + domain.z_r[1])
-        self._dvdz = 2.0 / (domain.z_r[1] - domain.z_r[0])
+        self._fields = (_PlanarKriging(models, domain) if family == "kriging"  # type: ignore[arg-type]
+                        else _PlanarPolyFourier(models, domain))  # type: ignore[arg-type]
         self._last_x = self._last_y = self._last_z = math.nan
         self._last: tuple[float, ...] = ()
 
     def field_values(self, x: np.ndarray, zr: np.ndarray) -> dict[str, np.ndarray]:
         """The fields at (x_t, z_r), with k (not log k) added."""
-        vals, _ = self._stack(self.domain.scale(np.atleast_1d(x), np.atleast_1d(zr)))
+        vals, _ = self._fields.fields(np.atleast_1d(np.asarray(x, float)), np.atleast_1d(np.asarray(zr, float)))
         out = {f: vals[:, i] for i, f in enumerate(FIELDS)}
         with np.errstate(over="ignore"):  # far outside the domain the extrapolation may overflow
             out["k"] = np.exp(out["log_f"] - out["n"] * math.log(D_REF))
@@ -440,22 +402,8 @@ class SurrogateContact:
         zr = np.atleast_1d(np.asarray(zr, float))
         if not (x.shape == y.shape == zr.shape and x.ndim == 1):
             raise SurrogateError(f"poses need equal 1-D arrays, got shapes {x.shape}, {y.shape}, {zr.shape}")
-        vals, dvals = self._stack(self.domain.scale(x, zr))
-        dvals = dvals * self._dudx
-        logf, n, ymax, ratio, arm = vals.T
-        dlogf, dn, dymax, dratio, _darm = dvals.T
-        d = ymax - y
-        touch = d > 0
-        lr = np.log(np.where(touch, d, 1.0) / D_REF)
-        with np.errstate(over="ignore"):  # only far outside the domain (flagged by in_domain)
-            pw = np.exp(logf + n * lr)  # k d^n = F_ref (d / d_ref)^n
-        fy = np.where(touch, pw, 0.0)
-        dfy_dd = np.where(touch, n * pw / np.where(touch, d, 1.0), 0.0)
-        dfy_dy = -dfy_dd
-        dfy_dx = np.where(touch, fy * (dlogf + lr * dn), 0.0) + dfy_dd * dymax
-        return BatchLoads(fx=ratio * fy, fy=fy, mz=arm * fy,
-                          dfx_dx=dratio * fy + ratio * dfy_dx, dfx_dy=ratio * dfy_dy,
-                          dfy_dx=dfy_dx, dfy_dy=dfy_dy,
+        fx, fy, mz, dfx_dx, dfx_dy, dfy_dx, dfy_dy = self._fields.loads(x, y, zr).T
+        return BatchLoads(fx=fx, fy=fy, mz=mz, dfx_dx=dfx_dx, dfx_dy=dfx_dy, dfy_dx=dfy_dx, dfy_dy=dfy_dy,
                           in_domain=self.domain.in_domain(x, zr, fy))
 
     def wrench(self, q: tuple[float, ...], jacobian: bool = False, detail: bool = True) -> Wrench:
@@ -501,21 +449,7 @@ class SurrogateContact:
 
     def _force(self, x: float, y: float, zr: float) -> tuple[float, float, float, float, float, float, float]:
         """(F_x, F_y, M_z, dF_x/dx, dF_x/dy, dF_y/dx, dF_y/dy) at one pose, in scalar arithmetic."""
-        vals, dvals = self._stack.single((x - self._cx) * self._dudx, (zr - self._cz) * self._dvdz)
-        logf, n, ymax, ratio, arm = vals
-        k = self._dudx
-        dlogf, dn, dymax, dratio = dvals[0] * k, dvals[1] * k, dvals[2] * k, dvals[3] * k
-        d = ymax - y
-        if d <= 0.0:
-            return 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0
-        lr = math.log(d / D_REF)
-        try:
-            fy = math.exp(logf + n * lr)
-        except OverflowError:  # far outside the domain: infinite, as the batch's np.exp gives it
-            fy = math.inf
-        dfy_dd = n * fy / d
-        dfy_dx = fy * (dlogf + lr * dn) + dfy_dd * dymax
-        return (ratio * fy, fy, arm * fy, dratio * fy + ratio * dfy_dx, -ratio * dfy_dd, dfy_dx, -dfy_dd)
+        return self._fields.one(x, y, zr)
 
     def check_pose(self, x: float, y: float, zr: float) -> None:
         """Refuse NaN, infinite and (given the configuration's limits) out-of-limit planar poses."""

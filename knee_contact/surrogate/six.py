@@ -51,7 +51,7 @@ import numpy as np
 from ..errors import ContactError
 from ..pose import POSE6, check_pose
 from ..wrench import RegionWrench, Wrench, WrenchBatch
-from .evaluate import KrigingStack
+from .evaluate import KrigingStack, condyle_kernel
 from .fields import Kriging, SurrogateError
 from .model import (
     D_REF,
@@ -100,27 +100,6 @@ def condyle_inputs(q: np.ndarray, z_c: float) -> tuple[np.ndarray, np.ndarray]:
     cr, sr = np.cos(q[:, 5]), np.sin(q[:, 5])
     s = np.stack([q[:, 0] + z_c * ca * sr, q[:, 2] + z_c * (ca * cr - 1.0), q[:, 3], q[:, 4], q[:, 5]], axis=1)
     return s, q[:, 1] - z_c * sa
-
-
-def _input_jacobian(q: np.ndarray, z_c: float) -> tuple[np.ndarray, np.ndarray]:
-    """ds/dq (n, 5, 6) and dC_y/dq (n, 6) of :func:`condyle_inputs`."""
-    n = len(q)
-    ca, sa = np.cos(q[:, 4]), np.sin(q[:, 4])
-    cr, sr = np.cos(q[:, 5]), np.sin(q[:, 5])
-    ds = np.zeros((n, 5, 6))
-    ds[:, 0, 0] = 1.0
-    ds[:, 0, 4] = -z_c * sa * sr
-    ds[:, 0, 5] = z_c * ca * cr
-    ds[:, 1, 2] = 1.0
-    ds[:, 1, 4] = -z_c * sa * cr
-    ds[:, 1, 5] = -z_c * ca * sr
-    ds[:, 2, 3] = 1.0
-    ds[:, 3, 4] = 1.0
-    ds[:, 4, 5] = 1.0
-    dy = np.zeros((n, 6))
-    dy[:, 1] = 1.0
-    dy[:, 4] = -z_c * ca
-    return ds, dy
 
 
 @dataclass(frozen=True)
@@ -180,12 +159,18 @@ class Surrogate6:
         self.stack = condyle_stack(list(condyles.values()))
         self._zc = np.array([c.z_c for c in condyles.values()])
         self._zc_list = self._zc.tolist()
-        self._ones = np.ones(len(condyles))
 
-    def _inputs(self, q: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        """Every condyle's inputs s (n, c, 5) and approach C_y (n, c) at poses q (n, 6)."""
-        parts = [condyle_inputs(q, zc) for zc in self._zc_list]
-        return np.stack([p[0] for p in parts], axis=1), np.stack([p[1] for p in parts], axis=1)
+    def _kernel(self, q: np.ndarray, jacobian: bool) -> tuple[np.ndarray, np.ndarray, np.ndarray | None]:
+        """Condyle inputs s (n, c, 5), wrenches (n, c, 6) and Jacobians (n, c, 6, 6) (None unless
+        ``jacobian``) at poses q (n, 6): one compiled kernel, for one pose as for a batch."""
+        st, n, nc = self.stack, len(q), len(self._zc)
+        nf, na = st.nfields, len(st.axes)
+        s, w = np.empty((n, nc, na)), np.empty((n, nc, 6))
+        jac = np.empty((n, nc, 6, 6) if jacobian else (1, 1, 6, 6))
+        grad = np.empty((n, nc, nf, na) if jacobian else (1, 1, 1, 1))
+        condyle_kernel(np.ascontiguousarray(q, dtype=float), self._zc, *st.arrays(), D_REF, jacobian, s,
+                       np.empty((n, nc)), np.empty((n, nc, nf)), grad, w, jac)
+        return s, w, jac if jacobian else None
 
     # -- batches
     def evaluate(self, q: np.ndarray, jacobian: bool = True) -> WrenchBatch:
@@ -194,37 +179,18 @@ class Surrogate6:
         q = np.atleast_2d(np.asarray(q, float))
         if q.ndim != 2 or q.shape[1] != 6:
             raise SurrogateError(f"poses need shape (n, 6), got {q.shape}")
-        n = len(q)
         regions, rjac, edge = {}, {}, {}
         inside = self.domain.contains(q)
-        sall, cyall = self._inputs(q)
-        vall, gall = self.stack(sall, gradient=jacobian)  # (n, c, f), (n, c, f, dim)
-        for k, (nm, cd) in enumerate(self.condyles.items()):
-            zc, s, cy, val = cd.z_c, sall[:, k], cyall[:, k], vall[:, k]
-            logf, nn, ymax = val[:, 0], val[:, 1], val[:, 2]
-            d = ymax - cy
-            touch = d > 0
-            dd = np.where(touch, d, 1.0)
-            lr = np.log(dd / D_REF)
-            with np.errstate(over="ignore"):  # only far outside the domain (flagged)
-                fy = np.where(touch, np.exp(logf + nn * lr), 0.0)
-            g = np.stack([val[:, 3], np.ones(n), val[:, 4], val[:, 5], val[:, 6], val[:, 7]], axis=1)  # (n, 6)
-            regions[nm] = g * fy[:, None]
+        sall, w, jac = self._kernel(q, jacobian)
+        for k, nm in enumerate(self.names):
+            fy = w[:, k, 1]
+            regions[nm] = np.ascontiguousarray(w[:, k])
             inside &= fy <= self.domain.fy_limit(nm)
             if self.domain.edge is not None:
-                edge[nm] = self._edge_exceeded(nm, s, fy)
+                edge[nm] = self._edge_exceeded(nm, sall[:, k], fy)
                 inside &= ~edge[nm]
-            if not jacobian:
-                continue
-            grad = gall[:, k]  # (n, f, dim)
-            dfy_dd = np.where(touch, nn * fy / dd, 0.0)
-            ds, dcy = _input_jacobian(q, zc)
-            # dF/ds through log_f, n and y_max; dF/dq = dF/ds ds/dq - dF/dd dC_y/dq.
-            dfy_ds = fy[:, None] * (grad[:, 0] + lr[:, None] * grad[:, 1]) + dfy_dd[:, None] * grad[:, 2]
-            dfy_dq = np.einsum("nk,nkj->nj", dfy_ds, ds) - dfy_dd[:, None] * dcy
-            dg_ds = np.zeros((n, 6, grad.shape[2]))
-            dg_ds[:, [0, 2, 3, 4, 5]] = grad[:, 3:8]
-            rjac[nm] = g[:, :, None] * dfy_dq[:, None, :] + fy[:, None, None] * (dg_ds @ ds)
+            if jacobian:
+                rjac[nm] = np.ascontiguousarray(jac[:, k])
         edge_known = edge if self.domain.edge is not None else None  # None: built before edge contact was recorded
         if not jacobian:
             return WrenchBatch(sum_regions(list(regions.values())), regions, inside, edge_known)
@@ -257,23 +223,26 @@ class Surrogate6:
         """The answer at one pose: the total wrench (6,), with ``jacobian`` its 6 x 6 Jacobian (the
         total the same bits either way), with ``detail`` each condyle's wrench (its Jacobian too
         with ``jacobian``; no pressure field: centres of pressure, areas, peaks NaN), its edge
-        contact (above its design's edge limits) and in_domain. :meth:`evaluate`'s formulas on
-        small arrays over the condyles (no batch bookkeeping): the dynamics' hot path."""
+        contact (above its design's edge limits) and in_domain: :meth:`evaluate`'s kernel at one
+        pose (the same bits), without its batch bookkeeping (the dynamics' hot path)."""
         if not detail:
             wr, jr = self._regions(q, jacobian)
             return Wrench(sum_regions(wr), sum_regions(jr) if jacobian else None)
-        rw, rj = self._regions(q)
-        qa = np.array(q, float)[None, :]
-        edge = self.edge_exceeded(qa, {nm: rw[k:k + 1, 1] for k, nm in enumerate(self.names)})
+        qa = np.array((q,), dtype=float)
+        s, w, j = self._kernel(qa, jacobian)
+        rw, rj = w[0], j[0] if j is not None else None
+        edge = None
+        if self.domain.edge is not None:
+            edge = {nm: self._edge_exceeded(nm, s[:, k], w[:, k, 1]) for k, nm in enumerate(self.names)}
         nan3 = np.full(3, math.nan)
         regions = {nm: RegionWrench(rw[k, :3].copy(), rw[k, 3:].copy(), nan3.copy(), math.nan, math.nan,
-                                    rj[k] if jacobian else None, math.nan,
+                                    rj[k] if rj is not None else None, math.nan,
                                     bool(edge[nm][0]) if edge is not None else False)
                    for k, nm in enumerate(self.names)}
         inside = bool(self.domain.contains(qa)[0]) and all(rw[k, 1] <= self.domain.fy_limit(nm)
                                                             for k, nm in enumerate(self.names))
         inside = inside and not (edge is not None and any(bool(f[0]) for f in edge.values()))
-        return Wrench(sum_regions(rw), sum_regions(rj) if jacobian else None, regions, inside)
+        return Wrench(sum_regions(rw), sum_regions(rj) if rj is not None else None, regions, inside)
 
     def wrench_regions(self, q: tuple[float, ...]) -> tuple[np.ndarray, np.ndarray]:
         """Per-region wrenches (c, 6) and Jacobians (c, 6, 6) at one pose, in :attr:`names`'
@@ -289,7 +258,7 @@ class Surrogate6:
         if not (math.isfinite(load) and load > 0):
             raise ContactError(f"applied load {load!r} N: expected a finite load > 0 N")
         qa = np.array(q, float)[None, :]
-        val, _ = self.stack(self._inputs(qa)[0], gradient=False)
+        val, _ = self.stack(self._kernel(qa, False)[0], gradient=False)
         onset = max(float(val[0, k, 2]) + zc * math.sin(q[4]) for k, zc in enumerate(self._zc_list))
         qq = list(q)
         y = onset - 1e-6
@@ -308,58 +277,9 @@ class Surrogate6:
 
     def _regions(self, q: tuple[float, ...], jacobian: bool = True) -> tuple[np.ndarray, np.ndarray | None]:
         """Per-region wrenches (c, 6) and Jacobians (c, 6, 6) (None unless ``jacobian``) at one
-        pose: :meth:`evaluate`'s formulas on small arrays over the condyles, the few scalars
-        around them in plain floats (each numpy call costs ~1 us here: their count is what matters)."""
-        x, y, z, fl, a, r = q
-        ca, sa, cr, sr = math.cos(a), math.sin(a), math.cos(r), math.sin(r)
-        s = np.array([(x + zc * (ca * sr), z + zc * (ca * cr - 1.0), fl, a, r) for zc in self._zc_list])
-        val, grad = self.stack.point(s, jacobian)  # (c, f), (c, f, dim)
-        if not jacobian:
-            out = []
-            for zc, (logf, n, ymax, rx, rz, ax, ay, az) in zip(self._zc_list, val.tolist(), strict=True):
-                d = ymax - (y - zc * sa)
-                if d <= 0.0:
-                    out.append((0.0,) * 6)
-                    continue
-                fy = _exp(logf + n * math.log(d * (1.0 / D_REF)))
-                out.append((rx * fy, fy, rz * fy, ax * fy, ay * fy, az * fy))
-            return np.array(out), None
-        zc = self._zc
-        nc, dim = len(zc), s.shape[1]
-        d = val[:, 2] - (y - zc * sa)
-        touch = d > 0.0
-        if not touch.any():
-            return np.zeros((nc, 6)), np.zeros((nc, 6, 6))
-        dd = np.where(touch, d, 1.0)
-        # math's log and exp, as without the Jacobian (numpy's may differ from them in the last bit).
-        lr = np.array([math.log(v * (1.0 / D_REF)) for v in dd.tolist()])
-        fy = np.array([_exp(f + n * v) if t else 0.0
-                       for f, n, v, t in zip(val[:, 0].tolist(), val[:, 1].tolist(), lr.tolist(), touch.tolist(),
-                                             strict=True)])
-        g = np.empty((nc, 6))
-        g[:, 0], g[:, 1], g[:, 2:] = val[:, 3], 1.0, val[:, 4:8]
-        dfy_dd = fy * val[:, 1] / dd
-        dfs = fy[:, None] * (grad[:, 0] + lr[:, None] * grad[:, 1]) + dfy_dd[:, None] * grad[:, 2]  # (c, dim)
-        # ds/dq and dC_y/dq (c, dim, 6): the nonzero entries.
-        ds = np.zeros((nc, dim, 6))
-        ds[:, 0, 0] = 1.0
-        ds[:, 0, 4] = -zc * (sa * sr)
-        ds[:, 0, 5] = zc * (ca * cr)
-        ds[:, 1, 2] = 1.0
-        ds[:, 1, 4] = -zc * (sa * cr)
-        ds[:, 1, 5] = -zc * (ca * sr)
-        ds[:, 2, 3] = ds[:, 3, 4] = ds[:, 4, 5] = 1.0
-        # One batched product: rows [dF/ds; F dg/ds] (c, 7, dim) times ds/dq (c, dim, 6).
-        a7 = np.zeros((nc, 7, dim))
-        a7[:, 0] = dfs
-        a7[:, 1] = grad[:, 3]
-        a7[:, 3:] = grad[:, 4:8]
-        a7[:, 1:] *= fy[:, None, None]
-        prod = a7 @ ds  # (c, 7, 6)
-        dfq = prod[:, 0]
-        dfq[:, 1] -= dfy_dd
-        dfq[:, 4] += dfy_dd * zc * ca
-        return fy[:, None] * g, g[:, :, None] * dfq[:, None, :] + prod[:, 1:]
+        pose: :meth:`evaluate`'s kernel (the same bits)."""
+        _, w, jac = self._kernel(np.array((q,), dtype=float), jacobian)
+        return w[0], jac[0] if jac is not None else None
 
     def check_pose(self, q) -> None:
         """Refuse NaN, infinite and (given the configuration's limits) out-of-limit poses."""
