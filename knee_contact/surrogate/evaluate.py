@@ -38,7 +38,7 @@ def _kriging_kernel(s, centre, inv, sites, nsites, theta, wsite, wtrend, exps, d
                     val, grad):  # pragma: no cover - compiled; tested through KrigingStack
     """Fields val (n, B, F) and, when ``want_grad``, d/ds grad (n, B, F, A) at inputs s (n, B, dim).
 
-    Per block b: centre, inv = 1 / half (B, dim); sites (B, M, dim) (the first nsites[b] used);
+    Per block b: centre, inv = 1 / half (B, dim); sites (B, dim, M) (the first nsites[b] used);
     theta (B, dim); wsite (B, M, (1 + A) F): per site [gamma, gamma U_a for a in axes], and
     wtrend (B, P, (1 + A) F): per monomial [beta, d/ds_a coefficients], all scaled by std (the
     trend's derivatives by std / half_a, the mean on the constant monomial); exps (P, dim) of the
@@ -53,7 +53,7 @@ def _kriging_kernel(s, centre, inv, sites, nsites, theta, wsite, wtrend, exps, d
     cols = nf * (1 + na) if want_grad else nf
     u = np.empty(dim)
     pw = np.empty((dim, deg + 1))
-    r = np.empty(sites.shape[1])
+    r = np.empty(sites.shape[2])
     acc = np.empty(wsite.shape[2])
     tacc = np.empty(wtrend.shape[2])
     for i in range(n):
@@ -65,12 +65,17 @@ def _kriging_kernel(s, centre, inv, sites, nsites, theta, wsite, wtrend, exps, d
                 for e in range(1, deg + 1):
                     pw[d, e] = pw[d, e - 1] * ud
             m = nsites[b]
+            # Site by site in passes over contiguous arrays (sites (B, dim, M)), which the compiler
+            # vectorises: the exponents, then the exponentials, then the products.
             for j in range(m):
-                arg = 0.0
-                for d in range(dim):
-                    dx = u[d] - sites[b, j, d]
-                    arg -= theta[b, d] * dx * dx
-                r[j] = np.exp(max(arg, -60.0))
+                r[j] = 0.0
+            for d in range(dim):
+                ud, th = u[d], theta[b, d]
+                for j in range(m):
+                    dx = ud - sites[b, d, j]
+                    r[j] -= th * dx * dx
+            for j in range(m):
+                r[j] = np.exp(max(r[j], -60.0))
             acc[:cols] = 0.0
             for j in range(m):
                 rj = r[j]
@@ -96,11 +101,13 @@ def _kriging_kernel(s, centre, inv, sites, nsites, theta, wsite, wtrend, exps, d
 
 @njit(cache=True, nogil=True)
 def condyle_kernel(q, zc, centre, inv, sites, nsites, theta, wsite, wtrend, exps, deg, axes, d_ref, want_jac,
-                    s, cy, val, grad, w, jac):  # pragma: no cover - compiled; tested through Surrogate6
+                   s, cy, val, grad, w, jac, total, total_jac):  # pragma: no cover - compiled; via Surrogate6
     """The six-DOF surrogate at poses q (n, 6): every condyle's inputs s (n, c, 5) and approach
     cy (n, c), its fields val (n, c, 8) (and, with ``want_jac``, grad (n, c, 8, 5)), its wrench
-    w (n, c, 6) and Jacobian jac (n, c, 6, 6), for the condyles at z_c ``zc`` (c,); the rest as
-    :func:`_kriging_kernel`. One pose or a batch, the same operations per pose."""
+    w (n, c, 6) and Jacobian jac (n, c, 6, 6), for the condyles at z_c ``zc`` (c,), and their sums
+    total (n, 6) and total_jac (n, 6, 6), from zero one condyle after the other (the order of
+    :func:`~knee_contact.surrogate.six.sum_regions`); the rest as :func:`_kriging_kernel`. One
+    pose or a batch, the same operations per pose."""
     n = q.shape[0]
     nc = zc.shape[0]
     for i in range(n):
@@ -169,6 +176,17 @@ def condyle_kernel(q, zc, centre, inv, sites, nsites, theta, wsite, wtrend, exps
                     for a in range(5):
                         t += grad[i, k, f, a] * ds[a, j]
                     jac[i, k, c, j] = g[c] * dfq[j] + fy * t
+        for c in range(6):
+            t = 0.0
+            for k in range(nc):
+                t = t + w[i, k, c]
+            total[i, c] = t
+            if want_jac:
+                for j in range(6):
+                    t = 0.0
+                    for k in range(nc):
+                        t = t + jac[i, k, c, j]
+                    total_jac[i, c, j] = t
 
 
 @njit(cache=True, nogil=True)
@@ -339,11 +357,12 @@ class KrigingStack:
             self.wtrend[b, :, :f] = beta
         self.inv = 1.0 / self.half
         self.nfields = nf
+        self._sites_t = np.ascontiguousarray(self.sites.transpose(0, 2, 1))  # (B, dim, M): the kernel's layout
 
     def arrays(self) -> tuple:
         """The kernel's arguments after the inputs: centre, inv, sites, nsites, theta, wsite,
         wtrend, exps, deg, axes (for the compiled loads built on the fields)."""
-        return (self.centre, self.inv, self.sites, self.nsites, self.theta, self.wsite, self.wtrend, self.exps,
+        return (self.centre, self.inv, self._sites_t, self.nsites, self.theta, self.wsite, self.wtrend, self.exps,
                 self.deg, self.axes)
 
     @property
@@ -364,7 +383,7 @@ class KrigingStack:
         n = len(s)
         val = np.empty((n, self.blocks, self.nfields))
         grad = np.empty((n, self.blocks, self.nfields, len(self.axes)) if gradient else (1, 1, 1, 1))
-        _kriging_kernel(s, self.centre, self.inv, self.sites, self.nsites, self.theta, self.wsite, self.wtrend,
+        _kriging_kernel(s, self.centre, self.inv, self._sites_t, self.nsites, self.theta, self.wsite, self.wtrend,
                         self.exps, self.deg, self.axes, gradient, val, grad)
         return val, grad if gradient else None
 
@@ -374,7 +393,7 @@ class KrigingStack:
         nb, nf = self.blocks, self.nfields
         val = np.empty((1, nb, nf))
         grad = np.empty((1, nb, nf, len(self.axes)) if gradient else (1, 1, 1, 1))
-        _kriging_kernel(s[None], self.centre, self.inv, self.sites, self.nsites, self.theta, self.wsite,
+        _kriging_kernel(s[None], self.centre, self.inv, self._sites_t, self.nsites, self.theta, self.wsite,
                         self.wtrend, self.exps, self.deg, self.axes, gradient, val, grad)
         return val[0], grad[0] if gradient else None
 

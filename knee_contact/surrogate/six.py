@@ -159,18 +159,30 @@ class Surrogate6:
         self.stack = condyle_stack(list(condyles.values()))
         self._zc = np.array([c.z_c for c in condyles.values()])
         self._zc_list = self._zc.tolist()
+        self._one = {flag: self._buffers(1, flag) for flag in (False, True)}
 
-    def _kernel(self, q: np.ndarray, jacobian: bool) -> tuple[np.ndarray, np.ndarray, np.ndarray | None]:
-        """Condyle inputs s (n, c, 5), wrenches (n, c, 6) and Jacobians (n, c, 6, 6) (None unless
-        ``jacobian``) at poses q (n, 6): one compiled kernel, for one pose as for a batch."""
-        st, n, nc = self.stack, len(q), len(self._zc)
+    def _buffers(self, n: int, jacobian: bool) -> tuple[np.ndarray, ...]:
+        """The kernel's arrays for n poses: s, cy, val, grad, w, jac, total, total_jac."""
+        st, nc = self.stack, len(self._zc)
         nf, na = st.nfields, len(st.axes)
-        s, w = np.empty((n, nc, na)), np.empty((n, nc, 6))
-        jac = np.empty((n, nc, 6, 6) if jacobian else (1, 1, 6, 6))
-        grad = np.empty((n, nc, nf, na) if jacobian else (1, 1, 1, 1))
-        condyle_kernel(np.ascontiguousarray(q, dtype=float), self._zc, *st.arrays(), D_REF, jacobian, s,
-                       np.empty((n, nc)), np.empty((n, nc, nf)), grad, w, jac)
-        return s, w, jac if jacobian else None
+        return (np.empty((n, nc, na)), np.empty((n, nc)), np.empty((n, nc, nf)),
+                np.empty((n, nc, nf, na) if jacobian else (1, 1, 1, 1)), np.empty((n, nc, 6)),
+                np.empty((n, nc, 6, 6) if jacobian else (1, 1, 6, 6)), np.empty((n, 6)),
+                np.empty((n, 6, 6) if jacobian else (1, 6, 6)))
+
+    def _kernel(self, q: np.ndarray, jacobian: bool) -> tuple[np.ndarray, ...]:
+        """Condyle inputs s (n, c, 5), wrenches (n, c, 6), Jacobians (n, c, 6, 6), their totals
+        (n, 6) and (n, 6, 6) (the Jacobians None unless ``jacobian``) at poses q (n, 6): one
+        compiled kernel, for one pose as for a batch. One pose's arrays are kept and reused (the
+        hot path; the answers built on them copy what they keep), so an instance is not to be
+        shared across threads."""
+        if len(q) == 1:
+            buf = self._one[jacobian]
+        else:
+            buf = self._buffers(len(q), jacobian)
+        condyle_kernel(np.ascontiguousarray(q, dtype=float), self._zc, *self.stack.arrays(), D_REF, jacobian, *buf)
+        s, w, jac, total, tjac = buf[0], buf[4], buf[5], buf[6], buf[7]
+        return (s, w, jac, total, tjac) if jacobian else (s, w, None, total, None)
 
     # -- batches
     def evaluate(self, q: np.ndarray, jacobian: bool = True) -> WrenchBatch:
@@ -181,21 +193,20 @@ class Surrogate6:
             raise SurrogateError(f"poses need shape (n, 6), got {q.shape}")
         regions, rjac, edge = {}, {}, {}
         inside = self.domain.contains(q)
-        sall, w, jac = self._kernel(q, jacobian)
+        sall, w, jac, total, tjac = self._kernel(q, jacobian)
         for k, nm in enumerate(self.names):
             fy = w[:, k, 1]
-            regions[nm] = np.ascontiguousarray(w[:, k])
+            regions[nm] = w[:, k].copy()  # copies: one pose's arrays are the kernel's, reused
             inside &= fy <= self.domain.fy_limit(nm)
             if self.domain.edge is not None:
                 edge[nm] = self._edge_exceeded(nm, sall[:, k], fy)
                 inside &= ~edge[nm]
             if jacobian:
-                rjac[nm] = np.ascontiguousarray(jac[:, k])
+                rjac[nm] = jac[:, k].copy()
         edge_known = edge if self.domain.edge is not None else None  # None: built before edge contact was recorded
         if not jacobian:
-            return WrenchBatch(sum_regions(list(regions.values())), regions, inside, edge_known)
-        return WrenchBatch(sum_regions(list(regions.values())), regions, inside, edge_known,
-                           sum_regions(list(rjac.values())), rjac)
+            return WrenchBatch(total.copy(), regions, inside, edge_known)
+        return WrenchBatch(total.copy(), regions, inside, edge_known, tjac.copy(), rjac)
 
     def wrenches(self, q: np.ndarray) -> WrenchBatch:
         """:meth:`evaluate` at poses q (n, 6) without the Jacobians: the protocol's batch."""
@@ -225,24 +236,23 @@ class Surrogate6:
         with ``jacobian``; no pressure field: centres of pressure, areas, peaks NaN), its edge
         contact (above its design's edge limits) and in_domain: :meth:`evaluate`'s kernel at one
         pose (the same bits), without its batch bookkeeping (the dynamics' hot path)."""
-        if not detail:
-            wr, jr = self._regions(q, jacobian)
-            return Wrench(sum_regions(wr), sum_regions(jr) if jacobian else None)
         qa = np.array((q,), dtype=float)
-        s, w, j = self._kernel(qa, jacobian)
+        s, w, j, total, tjac = self._kernel(qa, jacobian)
+        if not detail:
+            return Wrench(total[0].copy(), tjac[0].copy() if tjac is not None else None)
         rw, rj = w[0], j[0] if j is not None else None
         edge = None
         if self.domain.edge is not None:
             edge = {nm: self._edge_exceeded(nm, s[:, k], w[:, k, 1]) for k, nm in enumerate(self.names)}
         nan3 = np.full(3, math.nan)
         regions = {nm: RegionWrench(rw[k, :3].copy(), rw[k, 3:].copy(), nan3.copy(), math.nan, math.nan,
-                                    rj[k] if rj is not None else None, math.nan,
+                                    rj[k].copy() if rj is not None else None, math.nan,
                                     bool(edge[nm][0]) if edge is not None else False)
                    for k, nm in enumerate(self.names)}
         inside = bool(self.domain.contains(qa)[0]) and all(rw[k, 1] <= self.domain.fy_limit(nm)
                                                             for k, nm in enumerate(self.names))
         inside = inside and not (edge is not None and any(bool(f[0]) for f in edge.values()))
-        return Wrench(sum_regions(rw), sum_regions(rj) if rj is not None else None, regions, inside)
+        return Wrench(total[0].copy(), tjac[0].copy() if tjac is not None else None, regions, inside)
 
     def wrench_regions(self, q: tuple[float, ...]) -> tuple[np.ndarray, np.ndarray]:
         """Per-region wrenches (c, 6) and Jacobians (c, 6, 6) at one pose, in :attr:`names`'
@@ -278,8 +288,8 @@ class Surrogate6:
     def _regions(self, q: tuple[float, ...], jacobian: bool = True) -> tuple[np.ndarray, np.ndarray | None]:
         """Per-region wrenches (c, 6) and Jacobians (c, 6, 6) (None unless ``jacobian``) at one
         pose: :meth:`evaluate`'s kernel (the same bits)."""
-        _, w, jac = self._kernel(np.array((q,), dtype=float), jacobian)
-        return w[0], jac[0] if jac is not None else None
+        _, w, jac, _, _ = self._kernel(np.array((q,), dtype=float), jacobian)
+        return w[0].copy(), jac[0].copy() if jac is not None else None
 
     def check_pose(self, q) -> None:
         """Refuse NaN, infinite and (given the configuration's limits) out-of-limit poses."""
