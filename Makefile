@@ -17,7 +17,7 @@ demo: $(STAMP)
 
 test: $(STAMP)
 	$(VENV)/bin/ruff check knee_contact test bench
-	$(VENV)/bin/python -m pytest -q -p no:cacheprovider -n auto --dist loadfile test
+	$(VENV)/bin/python -m pytest -q -p no:cacheprovider -n auto --dist loadfile --durations=15 test
 
 bench: $(STAMP)
 	$(PY) bench/ef.py

@@ -25,14 +25,21 @@ interleaved), ``kriging6_wrench6_us`` (one evaluation with its Jacobian; ``_no_j
 without, as the right-hand side asks), and ``kriging6_rms`` /
 ``kriging6_max`` against the EF cycle (the compare keys). ``--only-six-dof-surrogate`` runs
 just that part; ``--no-six-dof-surrogate`` leaves it out.
+
+The compiled surrogate kernels' first-call cost, in a new process: ``surrogate_first_call_compile_s``
+(an empty compilation cache: the kernels are compiled) and ``surrogate_first_call_cached_s`` (they
+are loaded from the cache that run wrote), both the first answers of every surrogate.
 """
 
 from __future__ import annotations
 
 import argparse
 import json
+import os
 import shutil
 import statistics
+import subprocess
+import sys
 import tempfile
 import time
 from pathlib import Path
@@ -150,6 +157,36 @@ def six_dof_surrogate(cfg, gait, n: int, model6: Path | None, tmp: Path) -> dict
             "kriging6_runs": len(sur_cpu), "kriging6_ef6_runs": len(ef_cpu)}
 
 
+# One process's first surrogate answers (planar Kriging and poly-Fourier, six-DOF Kriging; one
+# pose with its Jacobian and a batch each): the compiled kernels' first-call cost.
+FIRST_CALL = r"""
+import dataclasses, sys, time
+from knee_contact.backends import make_backend
+from knee_contact.config import load_config
+cfg = load_config()
+cfg6 = dataclasses.replace(cfg, dynamics=dataclasses.replace(cfg.dynamics, dof=6))
+backends = [make_backend(cfg, "kriging", sys.argv[1]), make_backend(cfg, "polyfourier", sys.argv[1])]
+if sys.argv[2]:
+    backends.append(make_backend(cfg6, "kriging", sys.argv[2]))
+t0 = time.perf_counter()
+for b in backends:
+    q = (-1e-3, -1e-4, 0.0, 0.3, 0.0, 0.0)
+    b.wrench(q, jacobian=True)
+    b.wrenches([q])
+print(time.perf_counter() - t0)
+"""
+
+
+def first_call(model: Path, model6: Path | None) -> dict:
+    """The surrogates' first answers in a new process, with an empty compilation cache (the kernels
+    are compiled) and then with the cache that run left (they are loaded)."""
+    with tempfile.TemporaryDirectory() as cache:
+        env = dict(os.environ, NUMBA_CACHE_DIR=cache)
+        runs = [float(subprocess.run([sys.executable, "-c", FIRST_CALL, str(model), str(model6 or "")], env=env,
+                                     check=True, capture_output=True, text=True).stdout) for _ in range(2)]
+    return {"surrogate_first_call_compile_s": runs[0], "surrogate_first_call_cached_s": runs[1]}
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__)
     ap.add_argument("--repeat", type=int, default=11, help="runs of each surrogate (EF: a third, at least 3)")
@@ -207,6 +244,8 @@ def main() -> None:
         if not args.no_six_dof_surrogate:
             out.update(six_dof_surrogate(cfg, gait, max(3, args.repeat // 3),
                                          Path(args.model6) if args.model6 else None, Path(tmp)))
+        six_model = None if args.no_six_dof_surrogate else Path(args.model6) if args.model6 else Path(tmp) / "model6"
+        out.update(first_call(model, six_model))
         out["repeat"] = args.repeat
     print(json.dumps(out, indent=2))
 
