@@ -127,20 +127,13 @@ def condyle_stack(condyles: list[Condyle], gradient: bool = True) -> KrigingStac
 
 
 def sum_regions(parts) -> np.ndarray:
-    """The sum of per-region arrays one region after the other from zero: the one order both
-    of the surrogate's paths and its consumers (the ROS service) use, so totals agree to the bit."""
+    """The sum of per-region arrays one region after the other from zero: the order in which the
+    compiled kernel sums the condyles too, and its consumers (the ROS service) use, so totals
+    agree to the bit."""
     total = np.zeros_like(parts[0])
     for p in parts:
         total = total + p
     return total
-
-
-def _exp(v: float) -> float:
-    """math.exp, infinite where it overflows (far outside the domain), as numpy's exp gives it."""
-    try:
-        return math.exp(v)
-    except OverflowError:
-        return math.inf
 
 
 class Surrogate6:
