@@ -243,6 +243,9 @@ class _PlanarKriging:
         nb, nf = self.stack.blocks, self.stack.nfields
         self._s, self._val, self._grad = np.empty((1, nb, 2)), np.empty((1, nb, nf)), np.empty((1, nb, nf, 1))
         self._out = np.empty((1, 7))
+        # Compile (or load from numba's cache) the kernels now, not in the first cycle's timing.
+        self.one(centre[0], 0.0, centre[1])
+        self.fields(np.array([centre[0]]), np.array([centre[1]]))
 
     def fields(self, x: np.ndarray, zr: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """Fields (n, f) and d/dx_t (n, f) at x_t (n,) m, z_r (n,) rad."""
@@ -338,6 +341,7 @@ class _PlanarPolyFourier:
         self.centre = np.array([0.5 * (domain.x[0] + domain.x[1]), 0.5 * (domain.z_r[0] + domain.z_r[1])])
         self.inv = 1.0 / np.array([0.5 * (domain.x[1] - domain.x[0]), 0.5 * (domain.z_r[1] - domain.z_r[0])])
         self._val, self._grad, self._out = np.empty((1, nf)), np.empty((1, nf)), np.empty((1, 7))
+        self.one(float(self.centre[0]), 0.0, float(self.centre[1]))  # compile or load the kernel now
 
     def _run(self, x: np.ndarray, y: np.ndarray, zr: np.ndarray, loads: bool, val: np.ndarray, grad: np.ndarray,
              out: np.ndarray) -> None:

@@ -153,6 +153,9 @@ class Surrogate6:
         self._zc = np.array([c.z_c for c in condyles.values()])
         self._zc_list = self._zc.tolist()
         self._one = {flag: self._buffers(1, flag) for flag in (False, True)}
+        # Compile (or load from numba's cache) the kernels now, not in the first cycle's timing.
+        self._kernel(np.zeros((1, 6)), True)
+        self.stack.point(self.stack.centre.copy(), False)
 
     def _buffers(self, n: int, jacobian: bool) -> tuple[np.ndarray, ...]:
         """The kernel's arrays for n poses: s, cy, val, grad, w, jac, total, total_jac."""
