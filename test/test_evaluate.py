@@ -88,3 +88,34 @@ def test_bad_inputs_are_refused(stack):
         KrigingStack(blocks, centre, half, (centre.shape[1],))
     with pytest.raises(SurrogateError, match="share their sites"):
         KrigingStack([blocks[0] + blocks[1]], centre[:1], half[:1], ())
+
+
+def test_a_planar_model_with_several_length_scale_groups():
+    """The planar surrogate's fields in groups of their own length scales (shared_length_scales
+    other than one group): each field is its own model's prediction, and one pose's loads are the
+    batch's to the bit."""
+    from knee_contact.surrogate import FIELDS, SurrogateContact
+    from knee_contact.surrogate.model import Domain
+
+    x = 2.0 * qmc.LatinHypercube(d=2, rng=np.random.default_rng(11)).random(40) - 1.0
+    targets = {"log_f": 7.0 + 0.2 * np.sin(2 * x[:, 0]), "n": 1.5 + 0.05 * x[:, 1] ** 2,
+               "y_max": 0.02 + 1e-4 * x[:, 0] * x[:, 1], "ratio": 0.05 * x[:, 0], "arm": 1e-3 * np.cos(x[:, 1])}
+    opts = KrigingConfig(trend_degree=2, starts=1)
+    fields = dict(zip(("log_f", "n"), Kriging.fit_shared(x, [targets["log_f"], targets["n"]], opts), strict=True))
+    fields.update({f: Kriging(opts).fit(x, targets[f]) for f in ("y_max", "ratio", "arm")})
+    sur = SurrogateContact("kriging", Domain(x=(-6e-3, 3e-3), z_r=(-0.03, 1.08)), {f: fields[f] for f in FIELDS})
+    assert sur._fields.stack.blocks == 4  # (log_f, n), then one block each
+    rng = np.random.default_rng(12)
+    xt, zr = rng.uniform(-6e-3, 3e-3, 30), rng.uniform(-0.03, 1.08, 30)
+    got = sur.field_values(xt, zr)
+    u = sur.domain.scale(xt, zr)
+    for f in FIELDS:
+        ref = fields[f].predict(u)
+        bv, _ = _bounds(fields[f], u, (0,))
+        assert np.all(np.abs(got[f] - ref) <= 2 * bv), f
+    y = got["y_max"] - rng.uniform(1e-5, 2e-4, 30)
+    batch = sur.evaluate(xt, y, zr)
+    for i in range(30):
+        one = sur._force(float(xt[i]), float(y[i]), float(zr[i]))
+        assert one == (batch.fx[i], batch.fy[i], batch.mz[i], batch.dfx_dx[i], batch.dfx_dy[i], batch.dfy_dx[i],
+                       batch.dfy_dy[i])
