@@ -110,6 +110,11 @@ def condyle_kernel(q, zc, centre, inv, sites, nsites, theta, wsite, wtrend, exps
     pose or a batch, the same operations per pose."""
     n = q.shape[0]
     nc = zc.shape[0]
+    ds = np.zeros((5, 6))
+    dfs = np.empty(5)
+    dfq = np.empty(6)
+    g = np.empty(6)
+    comp_field = (0, 3), (2, 4), (3, 5), (4, 6), (5, 7)  # wrench component, its ratio/arm field
     for i in range(n):
         ca, sa = math.cos(q[i, 4]), math.sin(q[i, 4])
         cr, sr = math.cos(q[i, 5]), math.sin(q[i, 5])
@@ -120,15 +125,9 @@ def condyle_kernel(q, zc, centre, inv, sites, nsites, theta, wsite, wtrend, exps
             s[i, k, 3] = q[i, 4]
             s[i, k, 4] = q[i, 5]
             cy[i, k] = q[i, 1] - zc[k] * sa
-    _kriging_kernel(s, centre, inv, sites, nsites, theta, wsite, wtrend, exps, deg, axes, want_jac, val, grad)
-    ds = np.zeros((5, 6))
-    dfs = np.empty(5)
-    dfq = np.empty(6)
-    g = np.empty(6)
-    comp_field = (0, 3), (2, 4), (3, 5), (4, 6), (5, 7)  # wrench component, its ratio/arm field
-    for i in range(n):
-        ca, sa = math.cos(q[i, 4]), math.sin(q[i, 4])
-        cr, sr = math.cos(q[i, 5]), math.sin(q[i, 5])
+        gi = grad[i:i + 1] if want_jac else grad
+        _kriging_kernel(s[i:i + 1], centre, inv, sites, nsites, theta, wsite, wtrend, exps, deg, axes, want_jac,
+                        val[i:i + 1], gi)
         for k in range(nc):
             d = val[i, k, 2] - cy[i, k]
             if not d > 0.0:  # no contact (and a NaN approach: none either, as the batch's d > 0 had it)
@@ -326,7 +325,6 @@ class KrigingStack:
         self.deg = int(self.exps.sum(axis=1).max()) if len(self.exps) else 0
         nb, mmax, nf = len(blocks), max(len(b[0].x) for b in blocks), max(len(b) for b in blocks)
         p, na = len(self.exps), len(self.axes)
-        self.counts = tuple(len(b) for b in blocks)
         self.nsites = np.array([len(b[0].x) for b in blocks], dtype=np.int64)
         self.sites = np.zeros((nb, mmax, dim))
         self.theta = np.zeros((nb, dim))
@@ -367,7 +365,7 @@ class KrigingStack:
 
     @property
     def blocks(self) -> int:
-        return len(self.counts)
+        return len(self.nsites)
 
     def __call__(self, s: np.ndarray, gradient: bool = True) -> tuple[np.ndarray, np.ndarray | None]:
         """Fields (n, B, F) and, with ``gradient``, their derivatives d/ds (n, B, F, A) at block

@@ -297,22 +297,19 @@ class _PlanarPolyFourier:
     """
 
     def __init__(self, models: list[PolyFourier], domain: Domain):
-        self.models = models
         p0 = models[0]
         nf = len(models)
-        self.harmonics = p0.options.harmonics
-        deg = max(p0.options.poly_degree, p0.options.piece_degree)
-        self.exps = monomial_exponents(deg)
-        e = self.exps
-        self.deg = deg
-        self.exps_list = [(int(i), int(j)) for i, j in e]
-        index = {t: k for k, t in enumerate(self.exps_list)}
+        harmonics = p0.options.harmonics
+        self.deg = max(p0.options.poly_degree, p0.options.piece_degree)
+        e = monomial_exponents(self.deg)
+        exps_list = [(int(i), int(j)) for i, j in e]
+        index = {t: k for k, t in enumerate(exps_list)}
         p = len(e)
         a_coef = np.zeros((p, nf))
         b_coef = np.zeros((p, nf))
-        self.harm = np.zeros((self.harmonics, 8, nf))
+        harm = np.zeros((harmonics, 8, nf))
         self.blend = np.tile([0.0, 0.0, 1.0], (nf, 1))  # (c, s_0, delta) per field
-        self.blended = [m.form == "blended" for m in models]
+        self.blended = np.array([m.form == "blended" for m in models], dtype=np.bool_)
         for f, m in enumerate(models):
             if m.form == "blended":
                 r1, r2 = ([index[(int(i), int(j))] for i, j in monomial_exponents(int(d))] for d in m.blend[3:])
@@ -323,21 +320,20 @@ class _PlanarPolyFourier:
             else:
                 rows = [index[(int(i), int(j))] for i, j in m.exps]
                 a_coef[rows, f] = m.coef[: len(rows)]
-                if self.harmonics:
-                    self.harm[:, :, f] = m.coef[len(rows):].reshape(self.harmonics, 8)
+                if harmonics:
+                    harm[:, :, f] = m.coef[len(rows):].reshape(harmonics, 8)
         self.omega = np.stack([m.omega for m in models])  # (f, 2)
         self.mean = np.array([m.mean for m in models])
         self.std = np.array([m.std for m in models])
         # Weights for [A, dA/du, B, dB/du] in physical units (the mean on A's constant term), and
-        # the harmonics' coefficients in them too.
+        # the harmonics' coefficients (std-scaled, as the kernel takes them) in them too.
         std = self.std
         tab = np.concatenate([a_coef * std, _du_coefficients(a_coef, e) * std,
                               b_coef * std, _du_coefficients(b_coef, e) * std], axis=1)
-        tab[self.exps_list.index((0, 0)), :nf] += self.mean
+        tab[exps_list.index((0, 0)), :nf] += self.mean
         self.tab = np.ascontiguousarray(tab)
-        self.harm_scaled = np.ascontiguousarray(self.harm * std)
-        self.blended_arr = np.array(self.blended, dtype=np.bool_)
-        self.exps = np.ascontiguousarray(self.exps, dtype=np.int64)
+        self.harm = np.ascontiguousarray(harm * std)
+        self.exps = np.ascontiguousarray(e, dtype=np.int64)
         self.centre = np.array([0.5 * (domain.x[0] + domain.x[1]), 0.5 * (domain.z_r[0] + domain.z_r[1])])
         self.inv = 1.0 / np.array([0.5 * (domain.x[1] - domain.x[0]), 0.5 * (domain.z_r[1] - domain.z_r[0])])
         self._val, self._grad, self._out = np.empty((1, nf)), np.empty((1, nf)), np.empty((1, 7))
@@ -346,7 +342,7 @@ class _PlanarPolyFourier:
     def _run(self, x: np.ndarray, y: np.ndarray, zr: np.ndarray, loads: bool, val: np.ndarray, grad: np.ndarray,
              out: np.ndarray) -> None:
         polyfourier_kernel(x, y, zr, self.centre, self.inv, self.tab, self.exps, self.deg, self.blend,
-                           self.blended_arr, self.harm_scaled, self.omega, D_REF, loads, val, grad, out)
+                           self.blended, self.harm, self.omega, D_REF, loads, val, grad, out)
 
     def fields(self, x: np.ndarray, zr: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """Fields (n, f) and d/dx_t (n, f) at x_t (n,) m, z_r (n,) rad."""

@@ -45,6 +45,7 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass, field
+from typing import NamedTuple
 
 import numpy as np
 
@@ -136,6 +137,17 @@ def sum_regions(parts) -> np.ndarray:
     return total
 
 
+class _KernelOut(NamedTuple):
+    """:meth:`Surrogate6._kernel`'s arrays at n poses over c condyles."""
+
+    s: np.ndarray  # (n, c, 5) the condyles' inputs
+    val: np.ndarray  # (n, c, 8) their fields
+    w: np.ndarray  # (n, c, 6) their wrenches
+    jac: np.ndarray | None  # (n, c, 6, 6), with the Jacobian
+    total: np.ndarray  # (n, 6)
+    total_jac: np.ndarray | None  # (n, 6, 6), with the Jacobian
+
+
 class Surrogate6:
     """The six-DOF Kriging surrogate of one model directory (:func:`~knee_contact.surrogate.files.load_surrogate`)."""
 
@@ -153,9 +165,7 @@ class Surrogate6:
         self._zc = np.array([c.z_c for c in condyles.values()])
         self._zc_list = self._zc.tolist()
         self._one = {flag: self._buffers(1, flag) for flag in (False, True)}
-        # Compile (or load from numba's cache) the kernels now, not in the first cycle's timing.
-        self._kernel(np.zeros((1, 6)), True)
-        self.stack.point(self.stack.centre.copy(), False)
+        self._kernel(np.zeros((1, 6)), True)  # compile (or load from numba's cache) the kernel now
 
     def _buffers(self, n: int, jacobian: bool) -> tuple[np.ndarray, ...]:
         """The kernel's arrays for n poses: s, cy, val, grad, w, jac, total, total_jac."""
@@ -166,19 +176,18 @@ class Surrogate6:
                 np.empty((n, nc, 6, 6) if jacobian else (1, 1, 6, 6)), np.empty((n, 6)),
                 np.empty((n, 6, 6) if jacobian else (1, 6, 6)))
 
-    def _kernel(self, q: np.ndarray, jacobian: bool) -> tuple[np.ndarray, ...]:
-        """Condyle inputs s (n, c, 5), wrenches (n, c, 6), Jacobians (n, c, 6, 6), their totals
-        (n, 6) and (n, 6, 6) (the Jacobians None unless ``jacobian``) at poses q (n, 6): one
-        compiled kernel, for one pose as for a batch. One pose's arrays are kept and reused (the
-        hot path; the answers built on them copy what they keep), so an instance is not to be
-        shared across threads."""
+    def _kernel(self, q: np.ndarray, jacobian: bool) -> _KernelOut:
+        """The condyles' inputs, fields, wrenches and their total at poses q (n, 6), with the
+        Jacobians if ``jacobian``: one compiled kernel, for one pose as for a batch. One pose's
+        arrays are kept and reused (the hot path; the answers built on them copy what they keep),
+        so an instance is not to be shared across threads."""
         if len(q) == 1:
             buf = self._one[jacobian]
         else:
             buf = self._buffers(len(q), jacobian)
         condyle_kernel(np.ascontiguousarray(q, dtype=float), self._zc, *self.stack.arrays(), D_REF, jacobian, *buf)
-        s, w, jac, total, tjac = buf[0], buf[4], buf[5], buf[6], buf[7]
-        return (s, w, jac, total, tjac) if jacobian else (s, w, None, total, None)
+        s, _, val, _, w, jac, total, tjac = buf
+        return _KernelOut(s, val, w, jac if jacobian else None, total, tjac if jacobian else None)
 
     # -- batches
     def evaluate(self, q: np.ndarray, jacobian: bool = True) -> WrenchBatch:
@@ -189,20 +198,20 @@ class Surrogate6:
             raise SurrogateError(f"poses need shape (n, 6), got {q.shape}")
         regions, rjac, edge = {}, {}, {}
         inside = self.domain.contains(q)
-        sall, w, jac, total, tjac = self._kernel(q, jacobian)
+        out = self._kernel(q, jacobian)
         for k, nm in enumerate(self.names):
-            fy = w[:, k, 1]
-            regions[nm] = w[:, k].copy()  # copies: one pose's arrays are the kernel's, reused
+            fy = out.w[:, k, 1]
+            regions[nm] = out.w[:, k].copy()  # copies: one pose's arrays are the kernel's, reused
             inside &= fy <= self.domain.fy_limit(nm)
             if self.domain.edge is not None:
-                edge[nm] = self._edge_exceeded(nm, sall[:, k], fy)
+                edge[nm] = self._edge_exceeded(nm, out.s[:, k], fy)
                 inside &= ~edge[nm]
-            if jacobian:
-                rjac[nm] = jac[:, k].copy()
+            if out.jac is not None:
+                rjac[nm] = out.jac[:, k].copy()
         edge_known = edge if self.domain.edge is not None else None  # None: built before edge contact was recorded
-        if not jacobian:
-            return WrenchBatch(total.copy(), regions, inside, edge_known)
-        return WrenchBatch(total.copy(), regions, inside, edge_known, tjac.copy(), rjac)
+        if out.total_jac is None:
+            return WrenchBatch(out.total.copy(), regions, inside, edge_known)
+        return WrenchBatch(out.total.copy(), regions, inside, edge_known, out.total_jac.copy(), rjac)
 
     def wrenches(self, q: np.ndarray) -> WrenchBatch:
         """:meth:`evaluate` at poses q (n, 6) without the Jacobians: the protocol's batch."""
@@ -216,15 +225,6 @@ class Surrogate6:
         cd = self.condyles[nm]
         return lim.exceeded((s - cd.centre) / cd.half, fy)
 
-    def edge_exceeded(self, q: np.ndarray, fy: dict[str, np.ndarray]) -> dict[str, np.ndarray] | None:
-        """Per condyle (n,) bool: its F_y ``fy[name]`` (n,) at poses q (n, 6) above what its design
-        carried without edge contact near there; None for a model without an edge record."""
-        if self.domain.edge is None:
-            return None
-        q = np.atleast_2d(np.asarray(q, float))
-        return {nm: self._edge_exceeded(nm, condyle_inputs(q, cd.z_c)[0], np.asarray(fy[nm], float))
-                for nm, cd in self.condyles.items()}
-
     # -- one pose (the dynamics' hot path)
     def wrench(self, q: tuple[float, ...], jacobian: bool = False, detail: bool = True) -> Wrench:
         """The answer at one pose: the total wrench (6,), with ``jacobian`` its 6 x 6 Jacobian (the
@@ -233,13 +233,14 @@ class Surrogate6:
         contact (above its design's edge limits) and in_domain: :meth:`evaluate`'s kernel at one
         pose (the same bits), without its batch bookkeeping (the dynamics' hot path)."""
         qa = np.array((q,), dtype=float)
-        s, w, j, total, tjac = self._kernel(qa, jacobian)
+        out = self._kernel(qa, jacobian)
+        tjac = out.total_jac[0].copy() if out.total_jac is not None else None
         if not detail:
-            return Wrench(total[0].copy(), tjac[0].copy() if tjac is not None else None)
-        rw, rj = w[0], j[0] if j is not None else None
+            return Wrench(out.total[0].copy(), tjac)
+        rw, rj = out.w[0], out.jac[0] if out.jac is not None else None
         edge = None
         if self.domain.edge is not None:
-            edge = {nm: self._edge_exceeded(nm, s[:, k], w[:, k, 1]) for k, nm in enumerate(self.names)}
+            edge = {nm: self._edge_exceeded(nm, out.s[:, k], out.w[:, k, 1]) for k, nm in enumerate(self.names)}
         nan3 = np.full(3, math.nan)
         regions = {nm: RegionWrench(rw[k, :3].copy(), rw[k, 3:].copy(), nan3.copy(), math.nan, math.nan,
                                     rj[k].copy() if rj is not None else None, math.nan,
@@ -248,7 +249,7 @@ class Surrogate6:
         inside = bool(self.domain.contains(qa)[0]) and all(rw[k, 1] <= self.domain.fy_limit(nm)
                                                             for k, nm in enumerate(self.names))
         inside = inside and not (edge is not None and any(bool(f[0]) for f in edge.values()))
-        return Wrench(total[0].copy(), tjac[0].copy() if tjac is not None else None, regions, inside)
+        return Wrench(out.total[0].copy(), tjac, regions, inside)
 
     def wrench_regions(self, q: tuple[float, ...]) -> tuple[np.ndarray, np.ndarray]:
         """Per-region wrenches (c, 6) and Jacobians (c, 6, 6) at one pose, in :attr:`names`'
@@ -264,7 +265,7 @@ class Surrogate6:
         if not (math.isfinite(load) and load > 0):
             raise ContactError(f"applied load {load!r} N: expected a finite load > 0 N")
         qa = np.array(q, float)[None, :]
-        val, _ = self.stack(self._kernel(qa, False)[0], gradient=False)
+        val = self._kernel(qa, False).val
         onset = max(float(val[0, k, 2]) + zc * math.sin(q[4]) for k, zc in enumerate(self._zc_list))
         qq = list(q)
         y = onset - 1e-6
@@ -284,8 +285,8 @@ class Surrogate6:
     def _regions(self, q: tuple[float, ...], jacobian: bool = True) -> tuple[np.ndarray, np.ndarray | None]:
         """Per-region wrenches (c, 6) and Jacobians (c, 6, 6) (None unless ``jacobian``) at one
         pose: :meth:`evaluate`'s kernel (the same bits)."""
-        _, w, jac, _, _ = self._kernel(np.array((q,), dtype=float), jacobian)
-        return w[0].copy(), jac[0].copy() if jac is not None else None
+        out = self._kernel(np.array((q,), dtype=float), jacobian)
+        return out.w[0].copy(), out.jac[0].copy() if out.jac is not None else None
 
     def check_pose(self, q) -> None:
         """Refuse NaN, infinite and (given the configuration's limits) out-of-limit poses."""
