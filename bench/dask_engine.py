@@ -20,7 +20,7 @@ import time
 
 from knee_contact.config import load_config
 from knee_contact.surrogate.build import model_config_hash
-from knee_contact.surrogate.design import design, point_tasks
+from knee_contact.surrogate.design import design, planar_poses, region_tasks
 from knee_contact.surrogate.engine import Engine
 
 
@@ -33,9 +33,11 @@ def main() -> None:
     loads = cfg.surrogate.loads_n
     # Other points in each repeat: a task of a key seen before might be served from memory.
     pts = design(cfg, args.points * args.repeat)
-    runs = [point_tasks(pts[r * args.points:(r + 1) * args.points], loads) for r in range(args.repeat)]
-    out: dict = {"cpus": os.cpu_count(), "points": args.points, "loads": len(loads),
-                 "analyses_per_run": args.points * len(loads), "repeat": args.repeat}
+    regions = list(cfg.contact.regions)
+    runs = [region_tasks(planar_poses(pts[r * args.points:(r + 1) * args.points]), regions, loads)
+            for r in range(args.repeat)]
+    out: dict = {"cpus": os.cpu_count(), "points": args.points, "loads": len(loads), "regions": len(regions),
+                 "analyses_per_run": args.points * len(loads) * len(regions), "repeat": args.repeat}
     for workers in (1, 2):
         t0 = time.perf_counter()
         # No journal: every repeat computes every analysis.

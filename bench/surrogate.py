@@ -1,7 +1,7 @@
 #!/usr/bin/env python3
 """Benchmark of the surrogate: build (DOE + static analyses + fits) and evaluation speed.
 
-Builds the default model (2 x 100 x 100 grid, 150 points x 7 loads) into a temporary
+Builds the default model (2 x 100 x 100 grid, 150 points x 7 loads x 2 condyles) into a temporary
 directory, then times, for each family, one single-pose evaluation (the dynamics' hot
 path, ``force``) and a batch of 1000 poses (``evaluate``). Medians of repeated runs;
 prints JSON. Run: .venv/bin/python bench/surrogate.py [--repeat N] [--model DIR]
@@ -46,7 +46,8 @@ def main() -> None:
         zr = np.radians(rng.uniform(s.flexion_range_deg[0], s.flexion_range_deg[1], n))
         for fam in FAMILIES:
             sur = load_surrogate(model_dir, fam)
-            y = sur.field_values(x, zr)["y_max"] - rng.uniform(0, 2e-4, n)
+            onset = np.max([f["y_max"] for f in sur.field_values(x, zr).values()], axis=0)  # the first condyle's
+            y = onset - rng.uniform(0, 2e-4, n)
             single = []
             for _ in range(args.repeat):
                 t0 = time.perf_counter()

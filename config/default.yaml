@@ -69,7 +69,7 @@ surrogate:
     initial_points: 16      # Latin hypercube to start from (seed `seed`; > the Kriging trend's terms)
     batch_points: 5         # points per batch, where the Kriging predictive variance is largest
     tolerance_fy_rel: 0.0075  # stop when the Kriging hold-out F_y rel RMS is at most this...
-    max_analyses: 350       # ...or before the next batch would exceed this many static analyses
+    max_analyses: 700       # ...or before the next batch would exceed this many static analyses (both condyles)
     candidates: 2048        # scrambled Halton candidates the batches are chosen from
     in_flight: 2            # batches computing at once: the older is fitted while the newer computes
     loads_n: [10.0, 1510.0, 3010.0]  # fewer loads per point, more points (the Hertz fit needs 3); null: loads_n

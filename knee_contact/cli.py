@@ -406,25 +406,33 @@ def _surrogate_loads(args: argparse.Namespace, x: float, y: float, zr: float) ->
     t0 = time.perf_counter()
     b = sur.evaluate(np.array([x]), np.array([y]), np.array([zr]))
     wall = time.perf_counter() - t0
-    fields = {k: float(v[0]) for k, v in sur.field_values(np.array([x]), np.array([zr])).items()}
+    fields = {nm: {k: float(v[0]) for k, v in f.items()}
+              for nm, f in sur.field_values(np.array([x]), np.array([zr])).items()}
     keys = ("fx", "fy", "mz", "dfx_dx", "dfx_dy", "dfy_dx", "dfy_dy")
+    fy_r = np.array([[b.regions[nm][0, 1] for nm in sur.regions]])
+    edge = None if sur.domain.edge is None else sur.domain.edge_exceeded(np.array([x]), np.array([zr]), fy_r)[0]
+    regions = {nm: {**{k: float(b.regions[nm][0, i]) for i, k in enumerate(keys)},
+                    "edge_contact": None if edge is None else bool(edge[r]), "fields": fields[nm]}
+               for r, nm in enumerate(sur.regions)}
     obj = {"backend": args.backend, "model": str(args.model), "pose": {"x_t": x, "y_t": y, "z_r": zr},
            **{k: float(getattr(b, k)[0]) for k in keys}, "in_domain": bool(b.in_domain[0]),
-           "edge_contact": (None if sur.domain.edge is None
-                            else bool(sur.domain.edge_exceeded(np.array([x]), np.array([zr]), b.fy)[0])),
+           "edge_contact": None if edge is None else bool(edge.any()), "regions": regions,
            "domain": {"x": list(sur.domain.x), "z_r": list(sur.domain.z_r), "fy_max": sur.domain.fy_max,
-                      "fy_limit": sur.domain.fy_limit, "edge_recorded": sur.domain.edge is not None},
-           "fields": fields, "model_design": design_record(args.model), "eval_wall_s": wall}
+                      "fy_limit": {nm: sur.domain.fy_limit(nm) for nm in sur.regions},
+                      "edge_recorded": sur.domain.edge is not None},
+           "model_design": design_record(args.model), "eval_wall_s": wall}
     lines = [_pose_line(args.backend, args),
-             f"  F_x = {obj['fx']:10.3f} N   F_y = {obj['fy']:10.3f} N   M_z = {obj['mz']:9.4f} N*m",
-             f"  k = {fields['k']:.4g} N/m^n, n = {fields['n']:.4f}, y_max = {fields['y_max'] * 1e3:.5f} mm, "
-             f"ratio = {fields['ratio']:.5f}"]
+             f"  F_x = {obj['fx']:10.3f} N   F_y = {obj['fy']:10.3f} N   M_z = {obj['mz']:9.4f} N*m"]
+    for nm, f in fields.items():
+        lines.append(f"  {nm}: F_y = {regions[nm]['fy']:10.3f} N, k = {f['k']:.4g} N/m^n, n = {f['n']:.4f}, "
+                     f"y_max = {f['y_max'] * 1e3:.5f} mm, ratio = {f['ratio']:.5f}")
     if not obj["in_domain"]:
-        lines.append("  OUTSIDE the sampled domain: " + _outside_reason(sur.domain, x, zr, obj["fy"]))
+        lines.append("  OUTSIDE the sampled domain: " + _outside_reason(sur.domain, x, zr, fy_r))
     return obj, lines
 
 
-def _outside_reason(domain, x: float, zr: float, fy: float) -> str:
+def _outside_reason(domain, x: float, zr: float, fy: Any) -> str:
+    """Why an answer with region forces fy (1, R) at (x_t, z_r) is outside the domain."""
     import numpy as np
 
     from .surrogate.model import LOAD_MARGIN
@@ -433,12 +441,14 @@ def _outside_reason(domain, x: float, zr: float, fy: float) -> str:
     if not bool(domain.contains(np.array([x]), np.array([zr]))[0]):
         why.append(f"the pose is outside the design box x_t [{domain.x[0] * 1e3:g}, {domain.x[1] * 1e3:g}] mm, "
                    f"flexion [{math.degrees(domain.z_r[0]):g}, {math.degrees(domain.z_r[1]):g}] deg")
-    if fy > domain.fy_limit:
-        why.append(f"F_y is above the sampled load range (at most {domain.fy_limit:.6g} N: the heaviest sample "
-                   f"{domain.fy_max:.6g} N plus {LOAD_MARGIN:.0%})")
-    if bool(domain.edge_exceeded(np.array([x]), np.array([zr]), np.array([fy]))[0]):
-        why.append("edge contact: the nearest design point had its patch cut by a region's boundary below this F_y "
-                   "(not fitted there)")
+    cut = domain.edge_exceeded(np.array([x]), np.array([zr]), fy)[0]
+    for r, nm in enumerate(domain.regions):
+        if fy[0, r] > domain.fy_limit(nm):
+            why.append(f"{nm} F_y is above its sampled load range (at most {domain.fy_limit(nm):.6g} N: its heaviest "
+                       f"sample {domain.fy_max[nm]:.6g} N plus {LOAD_MARGIN:.0%})")
+        if cut[r]:
+            why.append(f"{nm} edge contact: the nearest design point had its patch cut by a region's boundary below "
+                       "this F_y (not fitted there)")
     return "; ".join(why) + " -- the answer is an extrapolation"
 
 

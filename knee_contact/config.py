@@ -331,7 +331,7 @@ class AdaptiveConfig:
     initial_points: int = 16
     batch_points: int = 5
     tolerance_fy_rel: float = 0.0075
-    max_analyses: int = 350
+    max_analyses: int = 700  # both condyles: 6 analyses a point with 3 loads
     candidates: int = 2048
     # Batches on the workers at once: 2 fits the older while the newer computes (a batch is then
     # chosen from a fit one batch old); 1 waits for each batch before choosing the next.

@@ -161,7 +161,7 @@ def test_a_batch_equals_its_poses_one_by_one_to_the_bit(case):
         assert np.array_equal(backend.wrench(tuple(p), jacobian=True, detail=False).total, w.total, equal_nan=True)
     assert np.array_equal(batch.total, np.array([w.total for w in single]), equal_nan=True)
     for nm in batch.regions:
-        assert np.array_equal(batch.regions[nm], np.array([w.regions[nm].total for w in single]))
+        assert np.array_equal(batch.regions[nm], np.array([w.regions[nm].total for w in single]), equal_nan=True)
 
 
 def test_in_domain_is_the_validated_domain(case):

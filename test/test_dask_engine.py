@@ -76,7 +76,7 @@ def test_build_killed_then_resumed_computes_every_analysis_once_and_refuses_anot
         _kill_group(proc)
     assert still_running and not (out / "model.json").exists()
     _, before = _journal(out)
-    assert 8 <= len(before) < points
+    assert 8 <= len(before) < 2 * points
 
     # Another configuration may not take over the interrupted build: both hashes named.
     other = _config(tmp_path, "b.yaml", points=points, loads_n=[10.0, 1510.0, 3010.0], workers=1)
@@ -92,10 +92,11 @@ def test_build_killed_then_resumed_computes_every_analysis_once_and_refuses_anot
     rep = r.json()
     resumed_points = sum(1 for rec in before if len(rec["loads"]) == len(LOADS))
     assert rep["resumed_analyses"] == resumed_points * len(LOADS) > 0
-    assert rep["static_analyses"] + rep["resumed_analyses"] == points * len(LOADS) == rep["design_analyses"]
+    # Each design point is analysed per condyle (2), alone.
+    assert rep["static_analyses"] + rep["resumed_analyses"] == 2 * points * len(LOADS) == rep["design_analyses"]
     _, after = _journal(out)
-    keys = [(rec["x"], rec["z_r"], tuple(rec["loads"])) for rec in after]
-    assert len(keys) == len(set(keys)) == points + 5  # each design point and hold-out pose once
+    keys = [(rec["x"], rec["z_r"], tuple(rec["loads"]), rec.get("region", "")) for rec in after]
+    assert len(keys) == len(set(keys)) == 2 * points + 5  # each design point per condyle and hold-out pose once
     assert after[:len(before)] == before  # appended to, never rewritten
 
     # The resumed model is the one an uninterrupted build makes.
@@ -163,12 +164,13 @@ def test_build_on_a_separately_started_scheduler_survives_a_killed_worker(cli, t
         assert build.returncode == 0, stderr
         rep = json.loads(stdout)
         assert rep["engine"]["kind"] == "dask-scheduler" and rep["engine"]["scheduler"] == address
-        assert rep["static_analyses"] == points * len(LOADS) and rep["resumed_analyses"] == 0
-        # Both workers computed, and each built the EF model once for all its tasks.
-        assert rep["engine"]["worker_processes"] == 2 and rep["engine"]["ef_models_built"] == 2
+        assert rep["static_analyses"] == 2 * points * len(LOADS) and rep["resumed_analyses"] == 0
+        # Both workers computed, and each built each EF model it used (a condyle's, the joint's for
+        # the hold-out) once for all its tasks.
+        assert rep["engine"]["worker_processes"] == 2 and 4 <= rep["engine"]["ef_models_built"] <= 2 * 3
         _, recs = _journal(out)
-        keys = [(rec["x"], rec["z_r"], tuple(rec["loads"])) for rec in recs]
-        assert len(keys) == len(set(keys)) == points + 5
+        keys = [(rec["x"], rec["z_r"], tuple(rec["loads"]), rec.get("region", "")) for rec in recs]
+        assert len(keys) == len(set(keys)) == 2 * points + 5
     finally:
         if build is not None:
             _kill_group(build)
@@ -185,7 +187,7 @@ def test_unreachable_scheduler_is_refused(cli, tmp_path):
 
 
 def test_adaptive_build_learning_curve_and_budget(cli, tmp_path):
-    budget = 120
+    budget = 240  # 6 analyses a point: 3 loads x 2 condyles
     cfg = _config(tmp_path, "d.yaml", design="adaptive", workers=1, holdout_poses=20,
                   adaptive={"initial_points": 20, "batch_points": 5, "max_analyses": budget,
                             "tolerance_fy_rel": 1e-6, "candidates": 400})
@@ -195,16 +197,16 @@ def test_adaptive_build_learning_curve_and_budget(cli, tmp_path):
     rep = r.json()
     assert rep["design"] == "adaptive" and rep["adaptive"]["stopped_by"] == "budget"
     assert rep["design_analyses"] == rep["static_analyses"] <= budget
-    assert rep["design_analyses"] > budget - 5 * 3  # spent up to the last batch that fits
+    assert rep["design_analyses"] > budget - 5 * 6  # spent up to the last batch that fits
     curve = json.loads((out / "learning_curve.json").read_text())
     sizes = [n for n, _ in curve["adaptive"]]
-    assert sizes == sorted(set(sizes)) and sizes[0] == 20 * 3 and sizes[-1] == rep["design_analyses"]
+    assert sizes == sorted(set(sizes)) and sizes[0] == 20 * 6 and sizes[-1] == rep["design_analyses"]
     assert curve["adaptive"] == rep["learning_curve"]
-    assert [n for n, _ in curve["lhs"]] == [n for n in sizes if n // 3 > 15]
+    assert [n for n, _ in curve["lhs"]] == [n for n in sizes if n // 6 > 15]
     assert curve["adaptive"][-1][1] == pytest.approx(rep["holdout"]["kriging"]["fy_rel_rms"])
     assert (out / "learning_curve.png").read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
     pts = np.load(out / "samples.npz")["design"]
-    assert len(pts) * 3 == rep["design_analyses"] and len(np.unique(pts, axis=0)) == len(pts)  # none twice
+    assert len(pts) * 6 == rep["design_analyses"] and len(np.unique(pts, axis=0)) == len(pts)  # none twice
     # The model answers with a configuration that does not repeat how its design was chosen (the
     # same implant and contact law, the default LHS design keys), and says how it was chosen.
     base = _config(tmp_path, "base.yaml")
@@ -260,7 +262,7 @@ def test_python_api_in_process_and_local_cluster_give_the_same_model(tmp_path):
     a = build_surrogate(cfg, tmp_path / "a", progress=False)
     b = build_surrogate(cfg, tmp_path / "b", progress=False, in_process=True)
     assert a["engine"]["kind"] == "dask-local" and b["engine"]["kind"] == "in-process"
-    assert a["engine"]["ef_models_built"] <= 2
+    assert a["engine"]["ef_models_built"] <= 2 * 2  # per worker, one per condyle
     ka, kb = np.load(tmp_path / "a" / "kriging.npz"), np.load(tmp_path / "b" / "kriging.npz")
     assert all(np.array_equal(ka[k], kb[k]) for k in ka.files)
 

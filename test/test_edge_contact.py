@@ -167,21 +167,28 @@ def test_the_design_reports_its_edge_contact_and_fits_without_it(cut_model):
     assert e["points"] >= 2 and e["analyses"] >= e["points"]
     model = ef_model_from_config(cfg)
     smp = np.load(d / "model" / "samples.npz", allow_pickle=False)
-    # Each sample's recorded share is the EF's at its equilibrium, read through the six-DOF wrench.
-    for i in range(0, len(smp["x"]), 7):
-        w = model.wrench((smp["x"][i], smp["y"][i], 0.0, smp["z_r"][i], 0.0, 0.0))
-        assert smp["edge_share"][i] == pytest.approx(max(r.edge_share for r in w.regions.values()), rel=1e-12)
-    flagged = smp["edge_share"] > cfg.contact.edge_share
-    assert flagged.sum() == e["analyses"]
-    where = {(p["x_t"], p["z_r"]): p for p in e["where"]}
-    for x, z in {(float(a), float(b)) for a, b in zip(smp["x"][flagged], smp["z_r"][flagged], strict=True)}:
-        assert (x, z) in where
+    where = {(p["region"], p["x_t"], p["z_r"]): p for p in e["where"]}
     dropped = {k for k, p in where.items() if p["dropped"]}
-    assert rep["fitted_points"] == 40 - len(dropped) - len(rep["failed_fits"])
-    fitted = set(zip(smp["field.x"].tolist(), smp["field.z_r"].tolist(), strict=True))
-    assert not fitted & dropped
+    flagged_total = 0
+    for nm in ("medial", "lateral"):
+        x, y, zr, share = (smp[f"{nm}.{k}"] for k in ("x", "y", "z_r", "edge_share"))
+        # Each sample's recorded share (the condyle analysed alone) is the EF's at its equilibrium,
+        # read through the six-DOF wrench of both condyles: a condyle's pressure is its own.
+        for i in range(0, len(x), 7):
+            w = model.wrench((x[i], y[i], 0.0, zr[i], 0.0, 0.0))
+            assert share[i] == pytest.approx(w.regions[nm].edge_share, rel=1e-12)
+        flagged = share > cfg.contact.edge_share
+        flagged_total += int(flagged.sum())
+        for a, b in zip(x[flagged], zr[flagged], strict=True):
+            assert (nm, float(a), float(b)) in where
+        fitted = {(nm, a, b) for a, b in zip(smp[f"{nm}.field.x"].tolist(), smp[f"{nm}.field.z_r"].tolist(),
+                                              strict=True)}
+        assert not fitted & dropped
+    assert flagged_total == e["analyses"]
+    assert rep["fitted_points"] == 2 * 40 - len(dropped) - len(rep["failed_fits"])
     meta = json.loads((d / "model" / "model.json").read_text())
-    assert meta["edge_contact"]["points"] == e["points"] and "edge.sites" in smp.files
+    assert meta["edge_contact"]["points"] == e["points"]
+    assert any(f"{p['region']}.edge.sites" in smp.files for p in where.values())
     # The hold-out leaves out its poses with edge contact, and says how many.
     assert rep["holdout"]["kriging"] and rep["holdout"]["edge_contact"] + rep["holdout"]["poses"] \
         + rep["holdout"]["failed"] == 12
@@ -241,16 +248,18 @@ def test_surrogate_answers_near_edge_contact_are_out_of_domain(cli, cut_model):
         s = load_surrogate(d / "model", fam, cfg)
         x = np.array([p["x_t"] for p in dropped])
         zr = np.array([p["z_r"] for p in dropped])
-        y = s.field_values(x, zr)["y_max"] - 5e-5
+        y = np.array([s.field_values(x[i:i + 1], zr[i:i + 1])[p["region"]]["y_max"][0]
+                      for i, p in enumerate(dropped)]) - 5e-5
         b = s.evaluate(x, y, zr)
-        assert not b.in_domain.any() and s.domain.edge_exceeded(x, zr, b.fy).all()
+        fy = np.stack([b.regions[nm][:, 1] for nm in s.regions], axis=1)
+        assert not b.in_domain.any() and s.domain.edge_exceeded(x, zr, fy).any(axis=1).all()
         # Far from them, at a moderate load, answers stay in the domain.
-        far = s.evaluate(np.array([-3e-3]), s.field_values(np.array([-3e-3]), np.array([0.7]))["y_max"] - 5e-5,
-                         np.array([0.7]))
+        onset = max(f["y_max"][0] for f in s.field_values(np.array([-3e-3]), np.array([0.7])).values())
+        far = s.evaluate(np.array([-3e-3]), np.array([onset - 5e-5]), np.array([0.7]))
         assert far.in_domain.all() and 0 < far.fy[0] < 3000
     p = dropped[0]
     y_mm = float(load_surrogate(d / "model", "kriging", cfg).field_values(
-        np.array([p["x_t"]]), np.array([p["z_r"]]))["y_max"][0] - 5e-5) * 1e3
+        np.array([p["x_t"]]), np.array([p["z_r"]]))[p["region"]]["y_max"][0] - 5e-5) * 1e3
     r = cli("loads", "--backend", "kriging", "--model", str(d / "model"), "--config", str(d / "cut.yaml"),
             "--x-mm", repr(p["x_t"] * 1e3), "--y-mm", repr(y_mm), "--flexion-deg", repr(math.degrees(p["z_r"])),
             "--json")
@@ -290,13 +299,18 @@ def test_run_info_counts_the_cycle_with_edge_contact(cli, cut_model):
     # The Kriging surrogate of the same design, over the same gait.
     tr = simulate(make_backend(cfg, "kriging", d / "model"), run_gait(cfg), cfg.dynamics)
     s = load_surrogate(d / "model", "kriging", cfg)
-    sites, fy_clean = s.domain.edge.sites, s.domain.edge.fy_clean
     u = s.domain.scale(tr.x, tr.z_r)
-    nearest = np.argmin(((u[:, None, :] - sites[None, :, :]) ** 2).sum(axis=2), axis=1)
-    expect = tr.fy > fy_clean[nearest]
+    ans = s.wrenches(tr.pose())  # each condyle's F_y at the recorded poses
+    per = {}
+    for nm in s.regions:  # brute force: the nearest design site's limit of each condyle
+        lim = s.domain.edge[nm]
+        nearest = np.argmin(((u[:, None, :] - lim.sites[None, :, :]) ** 2).sum(axis=2), axis=1)
+        per[nm] = ans.regions[nm][:, 1] > lim.fy_clean[nearest]
+    expect = np.any(list(per.values()), axis=0)
     assert expect.any()
     assert tr.info["edge_contact_fraction"] == pytest.approx(expect.mean(), abs=1e-12)
-    assert tr.info["edge_contact_basis"].startswith("surrogate") and tr.info["edge_contact_regions"] == {}
+    assert tr.info["edge_contact_basis"].startswith("surrogate")
+    assert tr.info["edge_contact_regions"] == pytest.approx({nm: f.mean() for nm, f in per.items()}, abs=1e-12)
     assert tr.info["in_domain_fraction"] <= 1.0 - expect.mean() + 1e-12
 
 

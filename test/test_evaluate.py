@@ -103,19 +103,26 @@ def test_a_planar_model_with_several_length_scale_groups():
     opts = KrigingConfig(trend_degree=2, starts=1)
     fields = dict(zip(("log_f", "n"), Kriging.fit_shared(x, [targets["log_f"], targets["n"]], opts), strict=True))
     fields.update({f: Kriging(opts).fit(x, targets[f]) for f in ("y_max", "ratio", "arm")})
-    sur = SurrogateContact("kriging", Domain(x=(-6e-3, 3e-3), z_r=(-0.03, 1.08)), {f: fields[f] for f in FIELDS})
-    assert sur._fields.stack.blocks == 4  # (log_f, n), then one block each
+    # Two condyles: the second's log_f, n (one block with the first's), and its own y_max.
+    second = {**fields, "y_max": Kriging(opts).fit(x, targets["y_max"] - 5e-5 * x[:, 0])}
+    per = {"medial": fields, "lateral": second}
+    sur = SurrogateContact("kriging", Domain(x=(-6e-3, 3e-3), z_r=(-0.03, 1.08), fy_max=dict.fromkeys(per, 3010.0)),
+                           {nm: {f: m[f] for f in FIELDS} for nm, m in per.items()})
+    assert sur._fields.stack.blocks == 5  # (log_f, n) of both, then one block each
     rng = np.random.default_rng(12)
     xt, zr = rng.uniform(-6e-3, 3e-3, 30), rng.uniform(-0.03, 1.08, 30)
     got = sur.field_values(xt, zr)
     u = sur.domain.scale(xt, zr)
-    for f in FIELDS:
-        ref = fields[f].predict(u)
-        bv, _ = _bounds(fields[f], u, (0,))
-        assert np.all(np.abs(got[f] - ref) <= 2 * bv), f
-    y = got["y_max"] - rng.uniform(1e-5, 2e-4, 30)
+    for nm, m in per.items():
+        for f in FIELDS:
+            ref = m[f].predict(u)
+            bv, _ = _bounds(m[f], u, (0,))
+            assert np.all(np.abs(got[nm][f] - ref) <= 2 * bv), f
+    y = np.maximum(got["medial"]["y_max"], got["lateral"]["y_max"]) - rng.uniform(1e-5, 2e-4, 30)
     batch = sur.evaluate(xt, y, zr)
     for i in range(30):
-        one = sur._force(float(xt[i]), float(y[i]), float(zr[i]))
+        one = sur.wrench((float(xt[i]), float(y[i]), 0.0, float(zr[i]), 0.0, 0.0), jacobian=True, detail=False)
+        j = one.jacobian
+        one = (one.total[0], one.total[1], one.total[5], j[0, 0], j[0, 1], j[1, 0], j[1, 1])
         assert one == (batch.fx[i], batch.fy[i], batch.mz[i], batch.dfx_dx[i], batch.dfx_dy[i], batch.dfy_dx[i],
                        batch.dfy_dy[i])

@@ -27,6 +27,15 @@ SMALL = {
 }
 
 
+REGIONS = ("medial", "lateral")
+
+
+def _onset(s, x, zr, pick=np.max):
+    """A planar surrogate's contact onset at (x_t, z_r): the first condyle's (np.max) or the
+    last's (np.min) y_max."""
+    return pick([f["y_max"] for f in s.field_values(x, zr).values()], axis=0)
+
+
 def _lhs(n: int, seed: int = 3) -> np.ndarray:
     return qmc.LatinHypercube(d=2, rng=np.random.default_rng(seed)).random(n) * 2 - 1
 
@@ -142,20 +151,22 @@ def small_model(tmp_path_factory):
 
 def test_build_reports_analyses_fits_and_holdout(small_model):
     _, out, rep = small_model
-    assert rep["static_analyses"] == 40 * 4
+    assert rep["static_analyses"] == 40 * 4 * 2  # each condyle alone
     assert rep["failed_fits"] == []
-    assert rep["fitted_points"] == 40
+    assert rep["fitted_points"] == 40 * 2 and all(rep["regions"][nm]["fitted_points"] == 40 for nm in REGIONS)
     for fam in ("kriging", "polyfourier"):
         h = rep["holdout"][fam]
         assert 0 <= h["fy_rel_rms"] < 1 and 0 <= h["fx_rel_rms"]
-        assert set(rep["loo"][fam]) == set(FIELDS)
+        assert set(rep["loo"][fam]) == {f"{nm}.{f}" for nm in REGIONS for f in FIELDS}
     samples = np.load(out / "samples.npz", allow_pickle=False)
-    assert samples["fy"] == pytest.approx(samples["load"], rel=1e-6)
+    for nm in REGIONS:  # each condyle carried every load on its own
+        assert samples[f"{nm}.fy"] == pytest.approx(samples[f"{nm}.load"], rel=1e-6)
     meta = json.loads((out / "model.json").read_text())
+    assert meta["version"] == 3 and meta["regions"] == list(REGIONS)
     assert meta["binding"]["hash"] == load_config(overrides=SMALL).model_hash()
     assert set(meta["binding"]["sections"]) == {"geometry", "contact", "surrogate"}
     assert meta["versions"]["numpy"] == np.__version__
-    assert meta["domain"]["fy_max"] == pytest.approx(3010.0, rel=1e-6)  # the heaviest sampled load
+    assert meta["domain"]["fy_max"] == pytest.approx({nm: 3010.0 for nm in REGIONS}, rel=1e-6)  # the heaviest
 
 
 def test_build_reuses_a_matching_directory_and_rebuilds_on_change(small_model, tmp_path):
@@ -164,7 +175,7 @@ def test_build_reuses_a_matching_directory_and_rebuilds_on_change(small_model, t
     assert again["reused"] and again["static_analyses"] == rep["static_analyses"]
     changed = load_config(overrides={**SMALL, "surrogate": {**SMALL["surrogate"], "points": 30}})
     new = build_surrogate(changed, tmp_path / "m2", progress=False)
-    assert not new["reused"] and new["static_analyses"] == 30 * 4
+    assert not new["reused"] and new["static_analyses"] == 30 * 4 * 2
 
 
 @pytest.mark.parametrize("family", ["kriging", "polyfourier"])
@@ -174,7 +185,7 @@ def test_backend_jacobian_matches_finite_differences(small_model, family):
     rng = np.random.default_rng(11)
     x = rng.uniform(-5e-3, 2e-3, 30)
     zr = np.radians(rng.uniform(0, 60, 30))
-    y = s.field_values(x, zr)["y_max"] - rng.uniform(2e-5, 2e-4, 30)
+    y = _onset(s, x, zr, np.min) - rng.uniform(2e-5, 2e-4, 30)  # both condyles in contact: no kink
     b = s.evaluate(x, y, zr)
     h = 1e-8
     px, mx = s.evaluate(x + h, y, zr), s.evaluate(x - h, y, zr)
@@ -192,7 +203,7 @@ def test_backend_zero_out_of_contact_and_domain_flag(small_model):
     _, out, _ = small_model
     s = load_surrogate(out, "kriging")
     x, zr = np.array([0.0, 0.0, 0.05]), np.radians([30.0, 30.0, 30.0])
-    ymax = s.field_values(x, zr)["y_max"]
+    ymax = _onset(s, x, zr)
     b = s.evaluate(x, ymax + np.array([1e-4, -1e-4, -1e-4]), zr)
     assert b.fy[0] == 0 and b.fx[0] == 0 and b.dfy_dy[0] == 0
     assert b.fy[1] > 0 and b.dfy_dy[1] < 0
@@ -221,23 +232,37 @@ def test_batched_and_single_pose_paths_equal_the_fields_predict(small_model, fam
     x = rng.uniform(-7e-3, 4e-3, 40)
     zr = np.radians(rng.uniform(-5.0, 65.0, 40))
     u = s.domain.scale(x, zr)
-    pred = {f: s.fields[f].predict(u) for f in FIELDS}
-    grad = {f: s.fields[f].predict_gradient(u)[:, 0] for f in FIELDS}
     batch = s.field_values(x, zr)
     _, dvals = s._fields.fields(x, zr)  # the fields' d/dx_t (their values are field_values')
     dudx = s.domain.dudx
-    for i, f in enumerate(FIELDS):
-        tol = 1e-12 * max(1.0, float(np.max(np.abs(pred[f]))))
-        assert np.max(np.abs(batch[f] - pred[f])) < tol, f
-        assert np.max(np.abs(dvals[:, i] / dudx - grad[f])) < 1e-12 * max(1.0, float(np.max(np.abs(grad[f])))), f
-    # And the loads built on them: F_y = exp(log_f) (d / d_ref)^n, F_x = ratio F_y, M_z = arm F_y.
-    y = pred["y_max"] - rng.uniform(1e-5, 2e-4, len(x))
-    fy = np.exp(pred["log_f"]) * ((pred["y_max"] - y) / D_REF) ** pred["n"]
+    pred = {nm: {f: s.fields[nm][f].predict(u) for f in FIELDS} for nm in REGIONS}
+    for r, nm in enumerate(REGIONS):
+        for i, f in enumerate(FIELDS):
+            grad = s.fields[nm][f].predict_gradient(u)[:, 0]
+            tol = 1e-12 * max(1.0, float(np.max(np.abs(pred[nm][f]))))
+            assert np.max(np.abs(batch[nm][f] - pred[nm][f])) < tol, (nm, f)
+            assert np.max(np.abs(dvals[:, r, i] / dudx - grad)) < 1e-12 * max(1.0, float(np.max(np.abs(grad)))), f
+    # And the loads built on them: per condyle F_y = exp(log_f) (d / d_ref)^n (0 out of contact),
+    # F_x = ratio F_y, M_z = arm F_y; the joint's the sums. Ten poses between the condyles' onsets
+    # (one condyle in contact), the rest with both.
+    y = _onset(s, x, zr) - rng.uniform(1e-5, 4e-4, len(x))
+    y[:10] = 0.5 * (_onset(s, x, zr) + _onset(s, x, zr, np.min))[:10]
+    law = {nm: np.where(p["y_max"] > y, np.exp(p["log_f"]) * (np.maximum(p["y_max"] - y, 0) / D_REF) ** p["n"], 0.0)
+           for nm, p in pred.items()}
+    # (the onsets differ by less than a micrometre on this symmetric implant: "out of contact" is < 1 mN)
+    assert np.all(np.min([law[nm][:10] for nm in REGIONS], axis=0) < 1e-3) and np.all(law["medial"][10:] > 0)
+    fy = sum(law.values())
     b = s.evaluate(x, y, zr)
     one = np.array([plane_answer(s, a, c, e) for a, c, e in zip(x, y, zr, strict=True)])
-    for got in (b.fy, one[:, 1]):  # exp and log in another order: round-off of ~1e-12 relative
-        assert np.allclose(got, fy, rtol=1e-10, atol=0)
-    assert np.allclose(one[:, 0], pred["ratio"] * fy, rtol=1e-10) and np.allclose(b.mz, pred["arm"] * fy, rtol=1e-10)
+    # exp and log in another order: round-off of ~1e-12 relative; at the onset (d ~ 1e-17 m, the
+    # fields' round-off) a force of 1e-24 N or none
+    for got in (b.fy, one[:, 1]):
+        assert np.allclose(got, fy, rtol=1e-10, atol=1e-9)
+    for nm in REGIONS:
+        assert np.allclose(b.regions[nm][:, 1], law[nm], rtol=1e-10, atol=1e-9)
+    fx = sum(pred[nm]["ratio"] * law[nm] for nm in REGIONS)
+    mz = sum(pred[nm]["arm"] * law[nm] for nm in REGIONS)
+    assert np.allclose(one[:, 0], fx, rtol=1e-10, atol=1e-12) and np.allclose(b.mz, mz, rtol=1e-10, atol=1e-14)
 
 
 @pytest.mark.parametrize("family", ["kriging", "polyfourier"])
@@ -246,14 +271,16 @@ def test_loaded_model_equals_a_fresh_fit_of_its_samples(small_model, family):
     cfg, out, _ = small_model
     s = load_surrogate(out, family)
     smp = np.load(out / "samples.npz", allow_pickle=False)
-    u0 = s.domain.scale(smp["field.x"], smp["field.z_r"])
-    values = {f: smp[f"field.{f}"] for f in FIELDS}
-    fresh = fit_fields(u0, values, cfg)[family]
     p = np.random.default_rng(8).uniform(-1.0, 1.0, (25, 2))
-    for f in FIELDS:
-        assert np.max(np.abs(s.fields[f].predict(p) - fresh[f].predict(p))) <= 1e-12 * np.max(np.abs(values[f])), f
-        if family == "kriging":  # nugget 1e-10: Kriging reproduces its training values
-            assert np.max(np.abs(s.fields[f].predict(u0) - values[f])) < 1e-7 * np.ptp(values[f]), f
+    for nm in REGIONS:
+        u0 = s.domain.scale(smp[f"{nm}.field.x"], smp[f"{nm}.field.z_r"])
+        values = {f: smp[f"{nm}.field.{f}"] for f in FIELDS}
+        fresh = fit_fields(u0, values, cfg)[family]
+        for f in FIELDS:
+            got = s.fields[nm][f]
+            assert np.max(np.abs(got.predict(p) - fresh[f].predict(p))) <= 1e-12 * np.max(np.abs(values[f])), f
+            if family == "kriging":  # nugget 1e-10: Kriging reproduces its training values
+                assert np.max(np.abs(got.predict(u0) - values[f])) < 1e-7 * np.ptp(values[f]), f
 
 
 def _concentrated_objective(x: np.ndarray, y: np.ndarray, log_theta: np.ndarray, nugget: float, deg: int) -> float:
@@ -305,7 +332,7 @@ def test_tampered_array_is_refused(small_model, tmp_path):
     _, out, _ = small_model
     m = _copy(out, tmp_path)
     arrays = dict(np.load(m / "kriging.npz"))
-    arrays["y_max.beta"] = arrays["y_max.beta"] * 1.01
+    arrays["medial.y_max.beta"] = arrays["medial.y_max.beta"] * 1.01
     np.savez(m / "kriging.npz", **arrays)
     with pytest.raises(SurrogateError, match="SHA-256"):
         load_surrogate(m, "kriging")
@@ -347,7 +374,7 @@ def test_pickle_inside_npz_is_refused_even_with_a_matching_hash(small_model, tmp
 
 @pytest.mark.parametrize("edit,match,reseal", [
     (lambda d: d.update(version=99), "format version 99", False),
-    (lambda d: d.update(version=1), "format version 1, this knee_contact reads version 2: rebuild it with "
+    (lambda d: d.update(version=1), "format version 1, this knee_contact reads versions 2, 3: rebuild it with "
                                     "build-surrogate", False),
     (lambda d: d.update(format="other"), "is not a knee_contact.surrogate file", False),
     (lambda d: d.pop("domain"), "does not match its content hash", False),
@@ -355,7 +382,8 @@ def test_pickle_inside_npz_is_refused_even_with_a_matching_hash(small_model, tmp
     # With the content hash re-recorded (a careful attacker), the layout checks still hold.
     (lambda d: d.pop("domain"), "lacks 'domain'", True),
     (lambda d: d["domain"].update(x=[0.01, -0.01]), "malformed", True),
-    (lambda d: d["domain"].update(fy_max=-1.0), "malformed", True),
+    (lambda d: d["domain"].update(fy_max={"medial": -1.0, "lateral": 3010.0}), "malformed", True),
+    (lambda d: d["domain"].update(fy_max=3010.0), "malformed", True),
 ])
 def test_bad_metadata_is_refused(small_model, tmp_path, edit, match, reseal):
     _, out, _ = small_model
@@ -436,7 +464,7 @@ def test_wrong_shape_with_a_matching_hash_is_refused(small_model, tmp_path):
     _, out, _ = small_model
     m = _copy(out, tmp_path)
     arrays = dict(np.load(m / "kriging.npz"))
-    arrays["n.gamma"] = arrays["n.gamma"][:-1]
+    arrays["lateral.n.gamma"] = arrays["lateral.n.gamma"][:-1]
     np.savez(m / "kriging.npz", **arrays)
     _rehash(m, "kriging")
     with pytest.raises(SurrogateError, match="shape"):
@@ -466,7 +494,7 @@ def test_cli_build_and_surrogate_loads(cli, tmp_path):
     r = cli("build-surrogate", "--config", str(cfg), "--out", str(tmp_path / "m"), "--json")
     assert r.code == 0, r.err
     rep = r.json()
-    assert rep["static_analyses"] == 160 and "kriging" in rep["holdout"] and rep["wall_s"] > 0
+    assert rep["static_analyses"] == 320 and "kriging" in rep["holdout"] and rep["wall_s"] > 0
     m = str(tmp_path / "m")
     r = cli("loads", "--backend", "kriging", "--model", m, "--config", str(cfg), "--x-mm", "0", "--y-mm", "19.9",
             "--flexion-deg", "30", "--json")
@@ -486,16 +514,20 @@ def test_cli_build_and_surrogate_loads(cli, tmp_path):
         built = json.loads((tmp_path / "m" / "model.json").read_text())["binding"]["hash"]
         assert built[:12] in r.err
     assert "geometry differs (first at geometry.implant.distal_radius_mm)" in r.err
-    # 19 mm below the onset the Hertzian form answers tens of MN: a number, but not in domain.
-    y_deep = d["fields"]["y_max"] - 0.019
+    # 19 mm below the onset the Hertzian form answers tens of MN: a number, but not in domain. (The
+    # regions in the YAML file are in its sorted order, lateral first.)
+    assert set(d["regions"]) == set(REGIONS) and d["fy"] == pytest.approx(sum(
+        d["regions"][nm]["fy"] for nm in REGIONS), rel=1e-12)
+    y_deep = min(d["regions"][nm]["fields"]["y_max"] for nm in REGIONS) - 0.019
     r = cli("loads", "--backend", "kriging", "--model", m, "--config", str(cfg), "--x-mm", "0",
             "--y-mm", str(y_deep * 1e3), "--flexion-deg", "30", "--json")
     assert r.code == 0, r.err
     deep = r.json()
-    assert deep["fy"] > 1e6 and deep["in_domain"] is False and deep["fy"] > deep["domain"]["fy_limit"]
+    assert deep["fy"] > 1e6 and deep["in_domain"] is False
+    assert deep["regions"]["medial"]["fy"] > deep["domain"]["fy_limit"]["medial"]
     r = cli("loads", "--backend", "kriging", "--model", m, "--config", str(cfg), "--x-mm", "0",
             "--y-mm", str(y_deep * 1e3), "--flexion-deg", "30")
-    assert r.code == 0 and "OUTSIDE the sampled domain: F_y is above the sampled load range" in r.out
+    assert r.code == 0 and "OUTSIDE the sampled domain: lateral F_y is above its sampled load range" in r.out, r.out
     # Outside contact.pose_limits: refused for a surrogate as for the EF.
     r = cli("loads", "--backend", "polyfourier", "--model", m, "--config", str(cfg), "--x-mm", "0",
             "--y-mm", "120", "--flexion-deg", "30")
@@ -528,7 +560,7 @@ def test_service_refuses_a_mismatched_model_and_flags_extrapolation(small_model)
     assert svc.ok, svc.error
     s = load_surrogate(out, "kriging", cfg)
     x, zr = np.array([0.0, 0.0, 0.0]), np.radians([30.0, 30.0, 70.0])
-    ymax = s.field_values(x, zr)["y_max"]
+    ymax = _onset(s, x, zr)
     y = ymax - np.array([1e-4, 0.019, 1e-4])  # in domain; 19 mm deep; flexion above the box
     batch = svc.compute_loads(x, y, zr)
     assert batch.success and batch.in_domain.tolist() == [True, False, False]
@@ -550,13 +582,14 @@ def test_dynamics_reports_the_fraction_out_of_the_load_range(small_model, tmp_pa
     normal = simulate(backend, run_gait(cfg), cfg.dynamics)
     assert normal.info["in_domain"] is True and normal.info["in_domain_fraction"] == 1.0
     assert normal.info["model_binding"] == cfg.model_hash()
-    # A stance peak of 4 kN: the pose stays in the box, the force leaves the sampled range.
+    # A stance peak of 7.6 kN: the pose stays in the box, a condyle's force leaves its sampled range.
     g = tmp_path / "heavy.csv"
     g.write_text("percent,flexion_deg,axial_n,ap_n\n" + "".join(
-        f"{p},{20 + 10 * math.sin(p / 100 * 2 * math.pi):.6f},{800 + 3200 * math.sin(p / 100 * math.pi) ** 2:.6f},0\n"
+        f"{p},{20 + 10 * math.sin(p / 100 * 2 * math.pi):.6f},{800 + 6800 * math.sin(p / 100 * math.pi) ** 2:.6f},0\n"
         for p in range(0, 101, 5)))
     heavy = simulate(backend, load_gait(g, 1.0), cfg.dynamics)
-    over = heavy.fy > 1.1 * 3010.0
+    ans = backend.wrenches(heavy.pose())  # each condyle's share along the run
+    over = np.any([ans.regions[nm][:, 1] > 1.1 * 3010.0 for nm in REGIONS], axis=0)
     assert 0 < over.mean() < 1
     assert heavy.info["in_domain"] is False
     assert heavy.info["in_domain_fraction"] == pytest.approx(1.0 - over.mean())
@@ -582,20 +615,76 @@ def test_doe_on_a_user_implant_no_one_tuned_to(tmp_path):
             "surrogate": {**SMALL["surrogate"], "holdout_poses": 0}}
     cfg = load_config(overrides=over)
     rep = build_surrogate(cfg, tmp_path / "m", progress=False)
-    assert rep["failed_fits"] == [] and rep["static_analyses"] == 160
+    assert rep["failed_fits"] == [] and rep["static_analyses"] == 320
     # The ellipse's posterior contact reaches the regions' posterior edge (x = -26 mm) at x_t near
     # -5 mm: those points' cut analyses are not fitted, and a point left with too few is dropped.
     edge = rep["edge_contact"]
-    assert edge["dropped_points"] > 0 and rep["fitted_points"] == 40 - edge["dropped_points"]
+    assert edge["dropped_points"] > 0 and rep["fitted_points"] == 80 - edge["dropped_points"]
     assert all(p["x_t"] < -4e-3 for p in edge["where"])
     s = np.load(tmp_path / "m" / "samples.npz", allow_pickle=False)
-    assert np.ptp(s["field.y_max"]) > 5e-3  # the premise: onset far from constant over flexion
-    assert s["fy"] == pytest.approx(s["load"], rel=1e-6)
     model = ef_model_from_config(cfg)
+    for nm in REGIONS:
+        assert np.ptp(s[f"{nm}.field.y_max"]) > 5e-3  # the premise: onset far from constant over flexion
+        # Each analysis carries its load; where the faceted femur's force jumps (it does by 0.4 % at
+        # one light-load pose of this coarse STL), the load lies within the jump at the y found.
+        for i in np.flatnonzero(np.abs(s[f"{nm}.fy"] / s[f"{nm}.load"] - 1.0) > 1e-6):
+            q = (float(s[f"{nm}.x"][i]), float(s[f"{nm}.y"][i]), 0.0, float(s[f"{nm}.z_r"][i]), 0.0, 0.0)
+            lo, hi = (model.wrench((q[0], q[1] + dy, *q[2:])).regions[nm].force[1] for dy in (1e-9, -1e-9))
+            assert lo < s[f"{nm}.load"][i] < hi, (nm, i, lo, hi)
     for x, zr in s["design"]:
-        ys = s["y"][(s["x"] == x) & (s["z_r"] == zr)]
+        ys = s["medial.y"][(s["medial.x"] == x) & (s["medial.z_r"] == zr)]
         assert np.all(np.diff(ys) < 0)  # deeper for every heavier load
         yc, _ = contact_onset(model, float(x), float(zr))
         assert model.loads(float(x), yc, float(zr)).fy == 0.0
-        assert 0.0 < model.loads(float(x), yc - 1e-6, float(zr)).fy < s["load"][0]
+        assert 0.0 < model.loads(float(x), yc - 1e-6, float(zr)).fy < s["medial.load"][0]
         assert ys[0] < yc
+
+
+def test_condyles_that_engage_at_different_heights_each_keep_their_own_law():
+    """Two condyles whose onsets are 70 um apart (as on the real pairs of docs/design.md,
+    section 5): the joint's F_y(y) is a sum of two power laws, which one Hertz law does not fit,
+    while each condyle's analyses give back its own (k, n, y_max). The surrogate built of the
+    condyles' fields answers their sum, each condyle's share, and inverts the sum (static_y)
+    on either side of the second onset."""
+    from knee_contact.config import KrigingConfig
+    from knee_contact.surrogate import Kriging, SurrogateContact
+    from knee_contact.surrogate.model import Domain
+
+    laws = {"medial": (5.0e10, 1.9, 0.0200), "lateral": (4.0e10, 1.7, 0.01993)}  # k, n, y_max (m)
+    loads = np.array([10.0, 510.0, 1010.0, 1510.0, 2010.0, 2510.0, 3010.0])
+
+    def fy(nm, y):
+        k, n, ym = laws[nm]
+        return np.where(y < ym, k * np.maximum(ym - y, 0.0) ** n, 0.0)
+
+    # The joint's equilibria at these loads, and a Hertz law fitted to them.
+    from scipy.optimize import brentq
+    yj = np.array([brentq(lambda y, f=f: fy("medial", y) + fy("lateral", y) - f, 0.0195, 0.0200) for f in loads])
+    joint = fit_hertz(yj, loads)
+    assert not joint.ok or joint.rel_rms_residual > 0.01, joint
+    for k, n, ym in laws.values():  # each condyle alone: its own law, to the fit's tolerance
+        yc = ym - (loads / k) ** (1.0 / n)
+        f = fit_hertz(yc, loads)
+        assert f.ok and f.n == pytest.approx(n, rel=1e-6) and f.y_max == pytest.approx(ym, abs=1e-9)
+    # Constant fields over the pose (quadratic trend reproduces them exactly), per condyle.
+    u = _lhs(20)
+    opts = KrigingConfig(trend_degree=2, starts=1)
+    fields = {}
+    for nm, (k, n, ym) in laws.items():
+        vals = {"log_f": math.log(k) + n * math.log(D_REF), "n": n, "y_max": ym, "ratio": 0.01, "arm": 0.002}
+        fields[nm] = {f: Kriging(opts).fit_fixed(u, np.full(len(u), v) + 1e-12 * u[:, 0], np.array([1.0, 1.0]))
+                      for f, v in vals.items()}
+    sur = SurrogateContact("kriging", Domain(x=(-6e-3, 3e-3), z_r=(0.0, 1.0), fy_max=dict.fromkeys(laws, 3010.0)),
+                           fields)
+    y = np.array([0.01996, 0.01990, 0.01985])  # medial alone; both; both, deeper
+    b = sur.evaluate(np.full(3, -1e-3), y, np.full(3, 0.5))
+    for nm in laws:
+        assert np.allclose(b.regions[nm][:, 1], fy(nm, y), rtol=1e-8), nm
+        assert np.allclose(b.regions[nm][:, 0], 0.01 * fy(nm, y), rtol=1e-8)
+    assert b.regions["lateral"][0, 1] == 0.0 and np.allclose(b.fy, fy("medial", y) + fy("lateral", y), rtol=1e-8)
+    for load in (100.0, 2500.0):  # below and above the lateral onset's load
+        q = (-1e-3, 0.0, 0.0, 0.5, 0.0, 0.0)
+        ys = sur.static_y(q, load)
+        assert float(sur.evaluate(np.array([q[0]]), np.array([ys]), np.array([q[3]])).fy[0]) == pytest.approx(
+            load, rel=1e-12)
+        assert float(fy("medial", ys) + fy("lateral", ys)) == pytest.approx(load, rel=1e-7)  # the fields' round-off

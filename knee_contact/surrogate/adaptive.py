@@ -1,8 +1,8 @@
 """Adaptive design of experiments (``surrogate.design: adaptive``, ``surrogate6.design: adaptive``).
 
 One loop for either DOF. The design is split into groups, each with its own design and fit:
-the planar design has one (the whole joint, over (x_t, z_r)); the six-DOF design one per
-condyle (over the condyle's inputs, adduction 0 in its designs). Each group starts from the same
+the planar design has one (over (x_t, z_r), every condyle analysed at each point); the six-DOF
+design one per condyle (over the condyle's inputs, adduction 0 in its designs). Each group starts from the same
 Latin hypercube of ``initial_points``; then batches of ``batch_points`` are added where the
 Kriging predictive variance (of log_f), weighted by the leave-one-out F_y error spread over the
 neighbourhood, is largest. A group stops when its hold-out F_y error meets
@@ -47,10 +47,10 @@ import numpy as np
 from scipy import linalg
 
 from ..config import Config
-from .design import design, point_tasks, region_centres, region_tasks
+from .design import by_region, design, planar_poses, region_centres, region_tasks
 from .engine import Engine, Result, Task
 from .fields import Kriging, SurrogateError, kriging_variance, monomials, single_threaded_blas
-from .fit import HoldoutData, edge_limits, field_values, fit_condyle, fit_kriging, make_domain, point_fits, rel_rms
+from .fit import HoldoutData, fit_condyle, fit_planar, rel_rms
 from .model import D_REF, SurrogateContact
 from .six import Condyle, condyle_inputs, condyle_stack
 
@@ -109,61 +109,64 @@ def _loo_weight(model, r: np.ndarray, uc: np.ndarray) -> np.ndarray:
 
 
 class JointSpace:
-    """The planar adaptive design (section ``surrogate``): one group, the whole joint over
-    (x_t, z_r), its five fields fitted by maximum likelihood at every batch."""
+    """The planar adaptive design (section ``surrogate``): one group, one design over (x_t, z_r)
+    that every condyle is analysed at (alone, as in the Latin hypercube), each condyle's five
+    fields fitted by maximum likelihood at every batch; a batch goes where the worst condyle's
+    weighted variance is largest."""
 
     dof = 3
     groups = ("joint",)
     refit_growth: float | None = None  # every fit maximises the likelihood
-    criterion = "Kriging predictive variance x smoothed leave-one-out F_y error"
+    criterion = "Kriging predictive variance x smoothed leave-one-out F_y error, the larger of the condyles'"
 
     def __init__(self, cfg: Config, holdout_tasks: list[Task]):
         self.cfg, self.settings = cfg, cfg.surrogate.adaptive
         self.section, self.seed = "surrogate", cfg.surrogate.seed
         self.loads = tuple(self.settings.loads_n or cfg.surrogate.loads_n)
+        self.regions = list(cfg.contact.regions)
+        self.analyses_per_point = len(self.loads) * len(self.regions)
         self.in_flight = self.settings.in_flight
         self.holdout_tasks = holdout_tasks
 
     def tasks(self, group: str, pts: np.ndarray) -> list[Task]:
-        return point_tasks(pts, self.loads)
+        return region_tasks(planar_poses(pts), self.regions, self.loads)
 
     def holdout(self, res: list[Result]) -> HoldoutData:
         return HoldoutData.from_results(self.holdout_tasks, res, self.cfg.contact.edge_share)
 
     def fit(self, group: str, pts: np.ndarray, results: list[Result], holdout: HoldoutData,
             theta: np.ndarray | None = None) -> GroupFit:
-        """The Kriging fields of these points and their hold-out F_y rel RMS (``theta`` unused:
-        every fit maximises the likelihood)."""
-        cfg = self.cfg
-        pf = point_fits(pts, results, cfg.contact.edge_share)
-        fits = pf.fits
-        if len(fits) <= 15:
-            raise SurrogateError(f"adaptive design: only {len(fits)} of {len(pts)} points gave a Hertz fit")
-        domain = make_domain(cfg, float(np.array(pf.rows)[:, 5].max()))
-        u = domain.scale(np.array([p[1] for p in fits]), np.array([p[2] for p in fits]))
-        krig = fit_kriging(u, field_values(fits), cfg)
-        b = SurrogateContact("kriging", domain, krig).evaluate(holdout.x, holdout.y, holdout.z_r)
-        return GroupFit(rel_rms(b.fy, holdout.fy), krig["log_f"].theta,
-                        {"kriging": krig, "fits": fits, "edge": edge_limits(domain, pf)})
+        """The condyles' Kriging fields of these points and the joint's hold-out F_y rel RMS
+        (``theta`` unused: every fit maximises the likelihood)."""
+        try:
+            pl = fit_planar(self.cfg, pts, by_region(self.tasks(group, pts), results, self.regions), ("kriging",),
+                            min_points=16)
+        except SurrogateError as e:
+            raise SurrogateError(f"adaptive design: {e}") from None
+        b = SurrogateContact("kriging", pl.domain, pl.fams["kriging"]).evaluate(holdout.x, holdout.y, holdout.z_r)
+        return GroupFit(rel_rms(b.fy, holdout.fy), pl.fams["kriging"][self.regions[0]]["log_f"].theta, pl)
 
     def choose(self, group: str, gf: GroupFit, sites: np.ndarray, cand: np.ndarray, count: int) -> np.ndarray:
         """``count`` candidates of largest predictive variance (at ``sites``: every point of the
-        design, in flight too) weighted by the leave-one-out error (:func:`_loo_weight`), chosen
-        one at a time: each is a site before the next is picked. None whose nearest design point
-        was dropped for edge contact."""
-        krig = gf.fit["kriging"]
+        design, in flight too) weighted by the leave-one-out error (:func:`_loo_weight`), the
+        larger of the condyles', chosen one at a time: each is a site before the next is picked.
+        None whose nearest design point was dropped for edge contact for some condyle."""
+        pl = gf.fit
+        krig = pl.fams["kriging"]
         if gf.loo is None:
             with single_threaded_blas():
-                gf.loo = _joint_loo_fy_error(krig, gf.fit["fits"])
-        model = krig["log_f"]
-        dom = make_domain(self.cfg, 1.0)
-        uc = dom.scale(cand[:, 0], cand[:, 1])
-        us = dom.scale(sites[:, 0], sites[:, 1])
-        weight = _loo_weight(model, gf.loo, uc)
-        taken = gf.fit["edge"].dropped_near(uc)
+                gf.loo = [_joint_loo_fy_error(krig[nm], pl.points[nm].fits) for nm in self.regions]
+        uc = pl.domain.scale(cand[:, 0], cand[:, 1])
+        us = pl.domain.scale(sites[:, 0], sites[:, 1])
+        models = [krig[nm]["log_f"] for nm in self.regions]
+        weights = [_loo_weight(m, r, uc) for m, r in zip(models, gf.loo, strict=True)]
+        taken = np.zeros(len(uc), bool)
+        for nm in self.regions:
+            taken |= pl.domain.edge[nm].dropped_near(uc)
         out = []
         for _ in range(count):
-            var = kriging_variance(us, uc, model.theta, model.exps, model.options.nugget) * weight
+            var = np.max([kriging_variance(us, uc, m.theta, m.exps, m.options.nugget) * w
+                          for m, w in zip(models, weights, strict=True)], axis=0)
             var[taken] = -1.0
             k = int(np.argmax(var))
             taken[k] = True
@@ -174,7 +177,7 @@ class JointSpace:
     def lhs_points(self, sizes: list[int]) -> list[int]:
         """Points per group of the plain Latin hypercubes :func:`compare_lhs` fits: one per size
         of the learning curve (analyses), of more than 15 points (what a fit needs)."""
-        return [n // len(self.loads) for n in sizes if n // len(self.loads) > 15]
+        return [n // self.analyses_per_point for n in sizes if n // self.analyses_per_point > 15]
 
     def summary(self, run: dict[str, Any]) -> dict[str, Any]:
         return {"stopped_by": run["stopped"]["joint"], "batches": run["batches"]["joint"],
@@ -277,6 +280,7 @@ class CondyleSpace:
         self.cfg, self.settings = cfg, cfg.surrogate6.adaptive
         self.section, self.seed = "surrogate6", cfg.surrogate6.seed
         self.loads = tuple(self.settings.loads_n)
+        self.analyses_per_point = len(self.loads)  # per group: one condyle
         self.refit_growth: float | None = self.settings.refit_growth
         self.centres = region_centres(cfg)
         self.groups = tuple(self.centres)
@@ -334,7 +338,7 @@ def run_adaptive(space: JointSpace | CondyleSpace, engine: Engine, *, log: Calla
     """The adaptive design of ``space`` (:func:`adaptive_space`), its hold-out computed alongside."""
     cfg, a = space.cfg, space.settings
     groups, loads = list(space.groups), space.loads
-    per = len(loads)
+    per = space.analyses_per_point
     cand = design(cfg, a.candidates, space.seed, dof=space.dof, kind="halton")
     q0 = design(cfg, a.initial_points, space.seed, dof=space.dof)
     if a.initial_points * per * len(groups) > a.max_analyses:
@@ -428,7 +432,7 @@ def compare_lhs(space: JointSpace | CondyleSpace, engine: Engine, sizes: list[in
     """Hold-out F_y error (the worse group's) of plain Latin hypercubes of the adaptive
     curve's sizes (``sizes``, analyses; which of them: the space's ``lhs_points``), and the
     analyses they computed."""
-    cfg, groups, per = space.cfg, list(space.groups), len(space.loads)
+    cfg, groups, per = space.cfg, list(space.groups), space.analyses_per_point
     holdout = space.holdout(hres)
     designs = {p: design(cfg, p, space.seed, dof=space.dof) for p in space.lhs_points(sizes)}
     tasks = [t for q in designs.values() for g in groups for t in space.tasks(g, q)]

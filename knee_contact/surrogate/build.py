@@ -6,15 +6,15 @@ evaluators (model.py, six.py) and the files (model.py writes, files.py loads). T
 them for a planar or a six-DOF model (:func:`build_surrogate`, ``dof``).
 
 1. Design of experiments: a seeded Latin hypercube (scipy.stats.qmc) over the design box
-   (planar: (x_t, z_r); six-DOF: the pose box, one task per pose and condyle). Or an adaptive
+   (planar: (x_t, z_r); six-DOF: the pose box), one task per point and condyle (analysed alone). Or an adaptive
    design (``design: adaptive``, surrogate/adaptive.py): a small hypercube, then batches where
    the Kriging predictive variance is largest.
 2. Computational experiments: static EF analyses at each design point for every
    applied load, as Dask tasks (surrogate/engine.py), journalled in the model directory.
-3. Fits: per point, (y_max, k, n) by nonlinear least squares and ratio (and arm) as
+3. Fits: per condyle and point, (y_max, k, n) by nonlinear least squares and ratio (and arm) as
    means of quotients, over its loads without edge contact (a patch cut by a region's
-   boundary); then each field over the pose (planar: by Kriging and by poly-Fourier; six-DOF:
-   per condyle over its inputs, by Kriging). Where the design saw edge contact is kept
+   boundary); then each condyle's fields over its inputs (planar: (x_t, z_r), by Kriging and by
+   poly-Fourier; six-DOF: the condyle's five, by Kriging). Where the design saw edge contact is kept
    (:class:`~knee_contact.surrogate.model.EdgeLimits`): an answer beyond it is out of the domain.
 
 A hold-out set of random poses (random load, y_t from the EF static analysis) then
@@ -23,7 +23,6 @@ compares EF and each family at the same poses.
 
 from __future__ import annotations
 
-import dataclasses
 import platform
 import time
 from collections.abc import Callable
@@ -35,22 +34,18 @@ import numpy as np
 from ..config import MODEL_SECTIONS, Config
 from ..fsutil import ensure_writable_dir
 from .adaptive import AdaptiveRun, adaptive_space, compare_lhs, run_adaptive, write_learning_curve
-from .design import design, design_section, holdout_design, point_tasks, region_tasks
+from .design import by_region, design, design_section, holdout_design, planar_poses, region_tasks
 from .engine import Engine, Journal, Result, Task, progress_bar
 from .fields import SurrogateError, single_threaded_blas
 from .fit import (
-    edge_limits,
     edge_summary,
-    field_values,
     fit_condyles,
-    fit_fields,
+    fit_planar,
     holdout_errors,
-    make_domain,
-    point_fits,
     polyfourier_form,
     surrogate_from_fits,
 )
-from .model import FAMILIES, FIELDS, SurrogateContact, read_metadata, save_model
+from .model import FAMILIES, FIELDS, VERSION, SurrogateContact, read_metadata, save_model
 from .six import BOX_NAMES, CONDYLE_FIELDS, CONDYLE_INPUTS
 
 
@@ -97,8 +92,8 @@ def build_surrogate(cfg: Config, out: Path, *, dof: int = 3, rebuild: bool = Fal
             log(f"resuming: {len(journal.records)} analyses recorded in {journal.path}")
         if s.design == "lhs":
             pts, loads = design(cfg, dof=dof), tuple(s.loads_n)
-            tasks = point_tasks(pts, loads) if dof == 3 else region_tasks(pts, regions, loads)
-            split = f" x {len(regions)} condyles" if dof == 6 else ""
+            tasks = region_tasks(planar_poses(pts) if dof == 3 else pts, regions, loads)
+            split = f" x {len(regions)} condyles"
             log(f"design: {len(pts)} points{split} x {len(loads)} loads = {len(tasks) * len(loads)} static analyses "
                 f"on {engine.workers} {'processes' if not engine.in_process else 'process (in this one)'}")
             with progress_bar(len(tasks), "static analyses", progress) as bar:
@@ -124,7 +119,8 @@ def build_surrogate(cfg: Config, out: Path, *, dof: int = 3, rebuild: bool = Fal
     resumed = sum(len(t.loads) for t, r in zip(tasks, results, strict=True) if r.resumed)
     if dof == 3:
         pts = ad.designs["joint"] if ad is not None else pts
-        own, meta, fams, samples = _planar_model(cfg, pts, results, computed + resumed, htasks, hres, extra, log)
+        own, meta, fams, samples = _planar_model(cfg, pts, by_region(tasks, results, regions), computed + resumed,
+                                                 htasks, hres, extra, log)
     else:
         if ad is None:
             fits, fit_s = _condyle_fits(cfg, pts, tasks, results)
@@ -151,22 +147,25 @@ def build_surrogate(cfg: Config, out: Path, *, dof: int = 3, rebuild: bool = Fal
     return {**report, "reused": False, "model_dir": str(out)}
 
 
-def _planar_model(cfg: Config, pts: np.ndarray, results: list[Result], analyses: int, htasks: list[Task],
-                  hres: list[Result], extra: dict[str, Any], log: Callable[[str], None]):
-    """The planar model of the design points ``pts`` and their results: the report's own
-    entries (``extra``'s learning curve completed), model.json's own entries, the families'
-    fields and the sample arrays."""
-    fams, domain, values, pf, samples, t_fit = _fit_all(cfg, pts, results)
-    fits, failed = pf.fits, pf.failed
-    # Leave-one-out errors of every field, per family.
+def _planar_model(cfg: Config, pts: np.ndarray, results: dict[str, list[Result]], analyses: int,
+                  htasks: list[Task], hres: list[Result], extra: dict[str, Any], log: Callable[[str], None]):
+    """The planar model of the design points ``pts`` and their results per region: the report's
+    own entries (``extra``'s learning curve completed), model.json's own entries, the families'
+    fields (family -> "region.field" -> model) and the sample arrays."""
+    pl = fit_planar(cfg, pts, results)
+    fams, domain = pl.fams, pl.domain
+    regions = list(pl.points)
+    # Leave-one-out errors of every field, per family and region.
     loo: dict[str, dict[str, Any]] = {fam: {} for fam in FAMILIES}
     for fam in FAMILIES:
-        for name in FIELDS:
-            with single_threaded_blas():  # thousands of small solves: threads only contend
-                r = fams[fam][name].leave_one_out()
-            spread = float(np.std(values[name])) or 1.0
-            loo[fam][name] = {"rms": float(np.sqrt(np.nanmean(r**2))), "max": float(np.nanmax(np.abs(r))),
-                              "rms_over_std": float(np.sqrt(np.nanmean(r**2)) / spread)}
+        for nm in regions:
+            for name in FIELDS:
+                with single_threaded_blas():  # thousands of small solves: threads only contend
+                    r = fams[fam][nm][name].leave_one_out()
+                spread = float(np.std(pl.values[nm][name])) or 1.0
+                loo[fam][f"{nm}.{name}"] = {"rms": float(np.sqrt(np.nanmean(r**2))),
+                                            "max": float(np.nanmax(np.abs(r))),
+                                            "rms_over_std": float(np.sqrt(np.nanmean(r**2)) / spread)}
     surrogates = {fam: SurrogateContact(fam, domain, fams[fam]) for fam in FAMILIES}
     holdout = holdout_errors(htasks, hres, surrogates, cfg.contact.edge_share) if htasks else {}
     if "adaptive" in extra:
@@ -174,51 +173,71 @@ def _planar_model(cfg: Config, pts: np.ndarray, results: list[Result], analyses:
     curve = extra.get("learning_curve")
     if curve is not None and holdout and curve[-1][0] != analyses:
         curve.append([analyses, holdout["kriging"]["fy_rel_rms"]])  # with the batch still in flight
-    residuals = np.array([p[3].rel_rms_residual for p in fits])
-    fy_s = samples[:, 5]
-    edge = edge_summary(pf.edge, len(samples), cfg.contact.edge_share, cfg.contact.edge_ring_cells,
-                        domain.edge.limited)
-    if pf.edge:
-        log(f"edge contact: {edge['analyses']} of {edge['of_analyses']} analyses at {edge['points']} design points "
-            f"(a patch cut by a region's boundary): not fitted, {edge['dropped_points']} points dropped")
+    per: dict[str, Any] = {}
+    samples: dict[str, np.ndarray] = {"design": np.asarray(pts)}
+    edge_all = []
+    n_rows = 0
+    for nm, pf in pl.points.items():
+        rows = np.array(pf.rows)
+        n_rows += len(rows)
+        residuals = np.array([p[3].rel_rms_residual for p in pf.fits])
+        vals = pl.values[nm]
+        per[nm] = {"fitted_points": len(pf.fits), "failed_fits": pf.failed,
+                   "hertz_fit": {"rel_rms_residual_median": float(np.median(residuals)),
+                                 "rel_rms_residual_max": float(residuals.max()),
+                                 "onset_at_lightest_load": int(sum(p[3].onset_at_lightest_load for p in pf.fits)),
+                                 "n_range": [float(vals["n"].min()), float(vals["n"].max())],
+                                 "fy_range": [float(rows[:, 5].min()), float(rows[:, 5].max())]},
+                   "edge_contact": {"points": len(pf.edge), "analyses": sum(len(e["loads_n"]) for e in pf.edge),
+                                    "dropped_points": sum(e["dropped"] for e in pf.edge),
+                                    "limited_sites": domain.edge[nm].limited if domain.edge else 0},
+                   "fy_max": domain.fy_max[nm]}
+        edge_all += [{**e, "region": nm} for e in pf.edge]
+        for k, col in (("x", 0), ("z_r", 1), ("load", 2), ("y", 3), ("fx", 4), ("fy", 5), ("mz", 6),
+                       ("evaluations", 7), ("edge_share", 8)):
+            samples[f"{nm}.{k}"] = rows[:, col]
+        samples.update({f"{nm}.field.{k}": v for k, v in vals.items()})
+        samples[f"{nm}.field.x"] = np.array([p[1] for p in pf.fits])
+        samples[f"{nm}.field.z_r"] = np.array([p[2] for p in pf.fits])
+        if domain.edge and domain.edge[nm].limited:
+            samples.update(domain.edge[nm].to_arrays(f"{nm}.edge."))
+    limited = sum(e.limited for e in (domain.edge or {}).values())
+    edge = edge_summary(edge_all, n_rows, cfg.contact.edge_share, cfg.contact.edge_ring_cells, limited)
+    if edge_all:
+        log(f"edge contact: {edge['analyses']} of {edge['of_analyses']} analyses at {edge['points']} condyle design "
+            f"points (a patch cut by a region's boundary): not fitted, {edge['dropped_points']} points dropped")
+    failed = [{**f, "region": nm} for nm, pf in pl.points.items() for f in pf.failed]
     report = {
-        "fitted_points": len(fits),
+        "regions": per,
+        "fitted_points": sum(len(pf.fits) for pf in pl.points.values()),
         "failed_fits": failed,
         "edge_contact": edge,
-        "ef_evaluations": int(samples[:, 7].sum()),
-        "fit_wall_s": t_fit,
-        "hertz_fit": {"rel_rms_residual_median": float(np.median(residuals)),
-                      "rel_rms_residual_max": float(residuals.max()),
-                      "onset_at_lightest_load": int(sum(p[3].onset_at_lightest_load for p in fits)),
-                      "n_range": [float(values["n"].min()), float(values["n"].max())],
-                      "fy_range": [float(fy_s.min()), float(fy_s.max())]},
+        "ef_evaluations": int(sum(np.array(pf.rows)[:, 7].sum() for pf in pl.points.values())),
+        "fit_wall_s": pl.fit_s,
         "loo": loo,
-        "polyfourier_forms": {name: polyfourier_form(fams["polyfourier"][name], domain) for name in FIELDS},
+        "polyfourier_forms": {f"{nm}.{name}": polyfourier_form(fams["polyfourier"][nm][name], domain)
+                              for nm in regions for name in FIELDS},
         "holdout": holdout,
         "domain": {"x": list(domain.x), "z_r": list(domain.z_r), "fy_max": domain.fy_max,
-                   "fy_limit": domain.fy_limit},
+                   "fy_limit": {nm: domain.fy_limit(nm) for nm in regions}},
     }
     meta = {
         "domain": {"x": list(domain.x), "z_r": list(domain.z_r), "fy_max": domain.fy_max},
         "edge_contact": {k: v for k, v in edge.items() if k != "where"},
+        "regions": regions,  # the configuration's order (model.json's keys are sorted)
         "fields": list(FIELDS),
-        "kriging_theta": {n: fams["kriging"][n].theta.tolist() for n in FIELDS},
+        "kriging_theta": {f"{nm}.{n}": fams["kriging"][nm][n].theta.tolist() for nm in regions for n in FIELDS},
         "versions": _versions(),
     }
-    px = np.array([p[1] for p in fits])
-    pz = np.array([p[2] for p in fits])
-    sample_arrays = {"x": samples[:, 0], "z_r": samples[:, 1], "load": samples[:, 2], "y": samples[:, 3],
-                     "fx": samples[:, 4], "fy": samples[:, 5], "mz": samples[:, 6],
-                     "evaluations": samples[:, 7], "edge_share": samples[:, 8], "design": np.asarray(pts),
-                     **{f"field.{k}": v for k, v in values.items()}, "field.x": px, "field.z_r": pz,
-                     **(domain.edge.to_arrays("edge.") if domain.edge.limited else {})}
-    return report, meta, fams, sample_arrays
+    flat = {fam: {f"{nm}.{name}": m for nm, fields in fams[fam].items() for name, m in fields.items()}
+            for fam in FAMILIES}
+    return report, meta, flat, samples
 
 
 def _condyle_fits(cfg: Config, q: np.ndarray, tasks: list[Task], results: list[Result]) -> tuple[dict[str, Any], float]:
     """Per condyle, the fields of a Latin hypercube's results
     (:func:`~knee_contact.surrogate.fit.fit_condyles`), and the time they took (s)."""
-    per = {nm: [r for t, r in zip(tasks, results, strict=True) if t.region == nm] for nm in cfg.contact.regions}
+    per = by_region(tasks, results, list(cfg.contact.regions))
     t1 = time.perf_counter()
     fits = fit_condyles(cfg, q, per)
     return fits, time.perf_counter() - t1
@@ -289,31 +308,16 @@ def reuse_or_rebuild(out: Path, binding: dict[str, Any], validation: dict[str, A
             log(f"{e}: rebuilding")
             meta = {}
         completed_hash = meta.get("binding", {}).get("hash")
+        if meta and meta.get("dof") != 6 and meta.get("version", VERSION) < 3:
+            log(f"{out} holds one Hertz law for the whole joint (format version {meta.get('version')}): "
+                "rebuilding it per condyle")
+            meta = {}
         if not rebuild and completed_hash == binding["hash"] and meta.get("validation") == validation:
             return {**meta.get("report", {}), "reused": True, "model_dir": str(out)}, completed_hash
         if meta and not rebuild:
             log(f"config changed since {out} was built: rebuilding")
     ensure_writable_dir(out, "the model")
     return None, completed_hash
-
-
-def _fit_all(cfg: Config, pts: np.ndarray, results: list[Result]):
-    pf = point_fits(pts, results, cfg.contact.edge_share)
-    fits, failed = pf.fits, pf.failed
-    samples = np.array(pf.rows)
-    n_ok = len(fits)
-    if n_ok < 30:
-        dropped = sum(e["dropped"] for e in pf.edge)
-        raise SurrogateError(f"only {n_ok} of {len(pts)} design points gave a Hertz fit"
-                             f"{f' ({dropped} dropped for edge contact)' if dropped else ''}; first failure: "
-                             f"{failed[0]['reason'] if failed else '?'}")
-    domain = make_domain(cfg, float(samples[:, 5].max()))
-    domain = dataclasses.replace(domain, edge=edge_limits(domain, pf))
-    values = field_values(fits)
-    u = domain.scale(np.array([p[1] for p in fits]), np.array([p[2] for p in fits]))
-    t1 = time.perf_counter()
-    fams = fit_fields(u, values, cfg)
-    return fams, domain, values, pf, samples, time.perf_counter() - t1
 
 
 def validate_holdout(cfg: Config, surrogates: dict[str, SurrogateContact], workers: int = 1,

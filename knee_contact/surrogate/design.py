@@ -2,10 +2,11 @@
 
 One design box per DOF: the planar one over (x_t, z_r) (section ``surrogate``), the six-DOF one
 over the pose box (x_t, z_t, flexion, adduction, rotation) (section ``surrogate6``), one task
-per pose and condyle. Both are filled the same way: a seeded Latin hypercube, or a scrambled
-Halton sequence for the adaptive design's candidates (scipy.stats.qmc). The hold-out sets are
-random poses with a random load. The adaptive design (surrogate/adaptive.py) starts from these
-and adds batches.
+per pose and condyle in both (the condyle analysed alone). Both are filled the same way: a
+seeded Latin hypercube, or a scrambled Halton sequence for the adaptive design's candidates
+(scipy.stats.qmc). The hold-out sets are random poses with a random load (planar: the joint,
+both condyles together; six-DOF: per condyle). The adaptive design (surrogate/adaptive.py)
+starts from these and adds batches.
 """
 
 from __future__ import annotations
@@ -62,13 +63,21 @@ def design(cfg: Config, points: int | None = None, seed: int | None = None, *, d
     return q
 
 
-def point_tasks(pts: np.ndarray, loads: tuple[float, ...]) -> list[Task]:
-    """One task per planar design point: the static analyses at all its loads."""
-    return [Task(float(x), float(z), tuple(float(v) for v in loads)) for x, z in pts]
+def planar_poses(pts: np.ndarray) -> np.ndarray:
+    """Planar design points (m, 2) (x_t (m), z_r (rad)) as poses (m, 6) in the plane."""
+    q = np.zeros((len(pts), 6))
+    q[:, 0], q[:, 3] = np.asarray(pts)[:, 0], np.asarray(pts)[:, 1]
+    return q
+
+
+def by_region(tasks: list[Task], results: list, regions: list[str]) -> dict[str, list]:
+    """Results of region tasks split per region (each in the tasks' order)."""
+    return {nm: [r for t, r in zip(tasks, results, strict=True) if t.region == nm] for nm in regions}
 
 
 def region_tasks(q: np.ndarray, regions: list[str], loads: tuple[float, ...]) -> list[Task]:
-    """One task per six-DOF pose and region (condyle): its analyses at all the loads."""
+    """One task per pose and region (condyle): its analyses at all the loads, the region alone
+    (the planar design's poses are in the plane, :func:`planar_poses`)."""
     return [Task(float(p[0]), float(p[3]), loads, float(p[2]), float(p[4]), float(p[5]), nm)
             for p in q for nm in regions]
 

@@ -2,10 +2,10 @@
 built on them (:func:`planar_kernel`, :func:`condyle_kernel`) and the planar poly-Fourier model
 (:func:`polyfourier_kernel`), each the one code path of one pose and of a batch.
 
-Every Kriging surrogate evaluates its fields here, one pose or many: the planar model's five
+Every Kriging surrogate evaluates its fields here, one pose or many: each planar condyle's five
 fields over (x_t, flexion) and each six-DOF condyle's eight over its inputs. A *block* is a
-set of fields that share their design sites and length scales (the planar model's
-``shared_length_scales`` group; one condyle); a stack holds blocks with one trend (the same
+set of fields that share their design sites and length scales (a planar condyle's
+``shared_length_scales`` group; one six-DOF condyle); a stack holds blocks with one trend (the same
 monomials), each evaluated at its own input s_b (dim,) in physical units, scaled as the
 block's fit was: ``u = (s - centre) / half``. With
 ``r_j = exp(-sum_d theta_d (u_d - U_jd)^2)`` over the block's sites U (m, dim):
@@ -190,23 +190,38 @@ def condyle_kernel(q, zc, centre, inv, sites, nsites, theta, wsite, wtrend, exps
 
 @njit(cache=True, nogil=True)
 def planar_kernel(x, y, zr, centre, inv, sites, nsites, theta, wsite, wtrend, exps, deg, axes, block, col, d_ref,
-                   s, val, grad, out):  # pragma: no cover - compiled; tested through SurrogateContact
+                   s, val, grad, reg, out):  # pragma: no cover - compiled; tested through SurrogateContact
     """The planar Kriging surrogate at poses (x_t, y_t, z_r) (n,): fields at s = (x_t, z_r) of
-    every block, then out (n, 7) = (F_x, F_y, M_z, dF_x/dx, dF_x/dy, dF_y/dx, dF_y/dy), the fields
-    log_f, n, y_max, ratio, arm taken from (block[f], col[f]). One pose or a batch, the same
-    operations per pose."""
+    every block, then per region r the Hertz law reg (n, R, 7) = (F_x, F_y, M_z, dF_x/dx,
+    dF_x/dy, dF_y/dx, dF_y/dy) of its fields log_f, n, y_max, ratio, arm, taken from
+    (block[r, f], col[r, f]) (R, 5), and their sum out (n, 7), from zero one region after the
+    other. One pose or a batch, the same operations per pose."""
     n = x.shape[0]
     nb = s.shape[1]
+    nr = block.shape[0]
     for i in range(n):
         for b in range(nb):
             s[i, b, 0] = x[i]
             s[i, b, 1] = zr[i]
     _kriging_kernel(s, centre, inv, sites, nsites, theta, wsite, wtrend, exps, deg, axes, True, val, grad)
     for i in range(n):
-        hertz_plane(val[i, block[0], col[0]], val[i, block[1], col[1]], val[i, block[2], col[2]],
-                    val[i, block[3], col[3]], val[i, block[4], col[4]], grad[i, block[0], col[0], 0],
-                    grad[i, block[1], col[1], 0], grad[i, block[2], col[2], 0], grad[i, block[3], col[3], 0],
-                    y[i], d_ref, out[i])
+        for r in range(nr):
+            bl, co = block[r], col[r]
+            hertz_plane(val[i, bl[0], co[0]], val[i, bl[1], co[1]], val[i, bl[2], co[2]],
+                        val[i, bl[3], co[3]], val[i, bl[4], co[4]], grad[i, bl[0], co[0], 0],
+                        grad[i, bl[1], co[1], 0], grad[i, bl[2], co[2], 0], grad[i, bl[3], co[3], 0],
+                        y[i], d_ref, reg[i, r])
+        _sum_regions(reg[i], out[i])
+
+
+@njit(cache=True, nogil=True)
+def _sum_regions(reg, out):  # pragma: no cover - compiled
+    """out (7,) = the sum of reg (R, 7) from zero, one region after the other."""
+    for c in range(out.shape[0]):
+        t = 0.0
+        for r in range(reg.shape[0]):
+            t = t + reg[r, c]
+        out[c] = t
 
 
 @njit(cache=True, nogil=True)
@@ -233,17 +248,20 @@ def hertz_plane(logf, nn, ymax, ratio, arm, dlogf, dn, dymax, dratio, y, d_ref, 
 
 @njit(cache=True, nogil=True)
 def polyfourier_kernel(x, y, zr, centre, inv, tab, exps, deg, blend, blended, harm, omega, d_ref, want_loads,
-                       val, grad, out):  # pragma: no cover - compiled; tested through SurrogateContact
+                       val, grad, reg, out):  # pragma: no cover - compiled; tested through SurrogateContact
     """The planar poly-Fourier surrogate at poses (x_t, y_t, z_r) (n,): fields val (n, f) and their
-    d/dx_t grad (n, f) at u = (s - centre) * inv, and with ``want_loads`` out (n, 7) as
-    :func:`hertz_plane`. Per field, over one monomial set (exps (p, 2), deg): ``A + w B`` from tab
-    (p, 4 f) = [A, dA/du, B, dB/du] (std-scaled, the mean on A's constant), a blended field's
-    step w = (1 + tanh((v - c u - s_0) / delta)) / 2 with blend (f, 3) = (c, s_0, delta), and a
-    global field's harmonics harm (H, 8, f) (std-scaled) at frequencies h omega (f, 2)."""
+    d/dx_t grad (n, f) at u = (s - centre) * inv, and with ``want_loads`` per region r (fields
+    5 r .. 5 r + 4: log_f, n, y_max, ratio, arm) the Hertz law reg (n, R, 7) as :func:`hertz_plane`
+    and their sum out (n, 7), as :func:`planar_kernel`. Per field, over one monomial set (exps
+    (p, 2), deg): ``A + w B`` from tab (p, 4 f) = [A, dA/du, B, dB/du] (std-scaled, the mean on A's
+    constant), a blended field's step w = (1 + tanh((v - c u - s_0) / delta)) / 2 with blend (f, 3)
+    = (c, s_0, delta), and a global field's harmonics harm (H, 8, f) (std-scaled) at frequencies
+    h omega (f, 2)."""
     n = x.shape[0]
     nf = blend.shape[0]
     p = exps.shape[0]
     nh = harm.shape[0]
+    nr = reg.shape[1]
     pu = np.empty(deg + 1)
     pv = np.empty(deg + 1)
     t = np.empty(4 * nf)
@@ -282,8 +300,11 @@ def polyfourier_kernel(x, y, zr, centre, inv, tab, exps, deg, blend, blended, ha
             val[i, f] = a
             grad[i, f] = da * inv[0]
         if want_loads:
-            hertz_plane(val[i, 0], val[i, 1], val[i, 2], val[i, 3], val[i, 4], grad[i, 0], grad[i, 1], grad[i, 2],
-                        grad[i, 3], y[i], d_ref, out[i])
+            for r in range(nr):
+                o = 5 * r
+                hertz_plane(val[i, o], val[i, o + 1], val[i, o + 2], val[i, o + 3], val[i, o + 4], grad[i, o],
+                            grad[i, o + 1], grad[i, o + 2], grad[i, o + 3], y[i], d_ref, reg[i, r])
+            _sum_regions(reg[i], out[i])
 
 
 def _derivative_coefficients(beta: np.ndarray, exps: np.ndarray, axis: int) -> np.ndarray:

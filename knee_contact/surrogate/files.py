@@ -18,6 +18,8 @@ from .fields import Kriging, PolyFourier, SurrogateError
 from .model import (
     FAMILIES,
     FIELDS,
+    JOINT,
+    VERSION,
     Domain,
     SurrogateContact,
     checked_file,
@@ -79,36 +81,56 @@ def load_surrogate(model_dir: str | Path, family: str = "kriging",
                             pose_limits=cfg.contact.pose_limits.si() if cfg is not None else None)
 
 
+def _planar_regions(meta: dict) -> list[str]:
+    """The regions of a planar model, in its order: model.json's ``regions``, or one region for
+    the whole joint (``joint``) in a model of format version 2."""
+    return [str(r) for r in meta["regions"]] if meta.get("version", VERSION) >= 3 else [JOINT]
+
+
 def _planar(model_dir: Path, meta: dict, arrays: dict[str, np.ndarray],
-            family: str) -> tuple[Domain, dict[str, Kriging | PolyFourier]]:
-    """The planar model's domain and the family's fields."""
+            family: str) -> tuple[Domain, dict[str, dict[str, Kriging | PolyFourier]]]:
+    """The planar model's domain and, per region, the family's fields (a version-2 model: one
+    region, ``joint``, with its arrays unprefixed)."""
     dom = meta["domain"]
+    regions = _planar_regions(meta)
+    joint = meta.get("version", VERSION) < 3
+    prefix = {nm: "" if joint else f"{nm}." for nm in regions}
+    fy_max = {JOINT: float(dom["fy_max"])} if joint else {nm: float(dom["fy_max"][nm]) for nm in regions}
+    edge = None
+    if "edge_contact" in meta:
+        edge = {nm: read_edge_limits(model_dir, meta, 2, f"{prefix[nm]}edge.") for nm in regions}
     domain = Domain(x=tuple(map(float, dom["x"])), z_r=tuple(map(float, dom["z_r"])),  # type: ignore[arg-type]
-                    fy_max=float(dom["fy_max"]), edge=read_edge_limits(model_dir, meta, 2))
+                    fy_max=fy_max, edge=edge)
     if not (domain.x[0] < domain.x[1] and domain.z_r[0] < domain.z_r[1]):
         raise ValueError("empty domain")
-    if not (math.isfinite(domain.fy_max) and domain.fy_max > 0):
-        raise ValueError(f"domain fy_max {domain.fy_max!r}: expected a finite force > 0 N")
+    for nm, v in fy_max.items():
+        if not (math.isfinite(v) and v > 0):
+            raise ValueError(f"domain fy_max of region '{nm}' {v!r}: expected a finite force > 0 N")
     sur = meta["config"]["surrogate"]
-    fields: dict[str, Kriging | PolyFourier] = {}
-    for name in FIELDS:
-        if family == "kriging":
-            k = sur["kriging"]
-            opts = KrigingConfig(trend_degree=int(k["trend_degree"]), theta0=float(k["theta0"]),
-                                 theta_bounds=tuple(k["theta_bounds"]), nugget=float(k["nugget"]),
-                                 starts=int(k["starts"]),
-                                 shared_length_scales=tuple(tuple(g) for g in k["shared_length_scales"]))
-            arrays[f"{name}.exps"] = arrays[f"{name}.exps"].astype(np.int64)
-            fields[name] = Kriging.from_arrays(arrays, f"{name}.", opts)
-        else:
-            p = sur["polyfourier"]
-            opts2 = PolyFourierConfig(poly_degree=int(p["poly_degree"]), harmonics=int(p["harmonics"]),
-                                      period=float(p["period"]), ridge=float(p["ridge"]),
-                                      fit_frequency=bool(p["fit_frequency"]),
-                                      # absent in models built before the blended form
-                                      transition=str(p.get("transition", "none")),  # type: ignore[arg-type]
-                                      piece_degree=int(p.get("piece_degree", 5)))
-            fields[name] = PolyFourier.from_arrays(arrays, f"{name}.", opts2)
+    if family == "kriging":
+        k = sur["kriging"]
+        kopts = KrigingConfig(trend_degree=int(k["trend_degree"]), theta0=float(k["theta0"]),
+                              theta_bounds=tuple(k["theta_bounds"]), nugget=float(k["nugget"]),
+                              starts=int(k["starts"]),
+                              shared_length_scales=tuple(tuple(g) for g in k["shared_length_scales"]))
+    else:
+        p = sur["polyfourier"]
+        popts = PolyFourierConfig(poly_degree=int(p["poly_degree"]), harmonics=int(p["harmonics"]),
+                                  period=float(p["period"]), ridge=float(p["ridge"]),
+                                  fit_frequency=bool(p["fit_frequency"]),
+                                  # absent in models built before the blended form
+                                  transition=str(p.get("transition", "none")),  # type: ignore[arg-type]
+                                  piece_degree=int(p.get("piece_degree", 5)))
+    fields: dict[str, dict[str, Kriging | PolyFourier]] = {}
+    for nm in regions:
+        fields[nm] = {}
+        for name in FIELDS:
+            pre = f"{prefix[nm]}{name}."
+            if family == "kriging":
+                arrays[pre + "exps"] = arrays[pre + "exps"].astype(np.int64)
+                fields[nm][name] = Kriging.from_arrays(arrays, pre, kopts)
+            else:
+                fields[nm][name] = PolyFourier.from_arrays(arrays, pre, popts)
     return domain, fields
 
 

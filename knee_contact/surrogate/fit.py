@@ -1,14 +1,16 @@
 """Fits: per design point the Hertz law, then each field over the pose.
 
-Planar: per point (y_max, k, n) by nonlinear least squares and ratio (and arm) as means of
-quotients over its loads without edge contact; then each field over (x_t, z_r) by Kriging and
-poly-Fourier. Six DOF: the same per condyle, along the condyle's approach, its fields over the
-condyle's inputs by Kriging. The hold-out errors compare a fitted surrogate with the EF.
+Planar: per condyle and point (y_max, k, n) by nonlinear least squares and ratio (and arm) as
+means of quotients over its loads without edge contact; then each field over (x_t, z_r) by
+Kriging and poly-Fourier. Six DOF: the same per condyle, along the condyle's approach, its
+fields over the condyle's inputs by Kriging. The hold-out errors compare a fitted surrogate with the EF.
 """
 
 from __future__ import annotations
 
+import dataclasses
 import math
+import time
 from dataclasses import dataclass
 from typing import Any
 
@@ -23,10 +25,63 @@ from .model import D_REF, FAMILIES, FIELDS, MIN_FIT_LOADS, Domain, EdgeLimits, c
 from .six import CONDYLE_FIELDS, CONDYLE_INPUTS, Condyle, PoseBoxDomain, Surrogate6, condyle_inputs
 
 
-def make_domain(cfg: Config, fy_max: float) -> Domain:
+def make_domain(cfg: Config, fy_max: dict[str, float]) -> Domain:
+    """The planar design box of ``cfg`` with each region's heaviest F_y (N)."""
     s = cfg.surrogate
     return Domain(x=(s.x_range_mm[0] * 1e-3, s.x_range_mm[1] * 1e-3),
                   z_r=(math.radians(s.flexion_range_deg[0]), math.radians(s.flexion_range_deg[1])), fy_max=fy_max)
+
+
+def planar_rows(res: Result) -> Result:
+    """A region task's result (rows: load, y, fx, fy, fz, mx, my, mz, evaluations, edge share)
+    in the planar rows' columns (load, y, fx, fy, mz, evaluations, edge share)."""
+    return dataclasses.replace(res, rows=[(r[0], r[1], r[2], r[3], r[7], r[8], r[9]) for r in res.rows])
+
+
+@dataclass
+class PlanarFits:
+    """The planar model's fits of one design: per region its :class:`PointFits` (``points``),
+    field values and scaled sites ``u`` (m, 2) of its fitted points; the domain; the families'
+    fields (family -> region -> field -> model); the fits' wall time (s)."""
+
+    points: dict[str, PointFits]
+    values: dict[str, dict[str, np.ndarray]]
+    u: dict[str, np.ndarray]
+    domain: Domain
+    fams: dict[str, dict[str, dict[str, Any]]]
+    fit_s: float
+
+
+def fit_planar(cfg: Config, pts: np.ndarray, results: dict[str, list[Result]], families: tuple[str, ...] = FAMILIES,
+               min_points: int = 30) -> PlanarFits:
+    """Per region (condyle) of ``cfg``, the Hertz law of each design point of ``pts`` (m, 2) from
+    that region's results (region tasks, in the points' order), then its fields over (x_t, z_r)
+    by each of ``families``. A region with at most ``min_points`` fitted points is refused."""
+    pfs, values, us = {}, {}, {}
+    for nm, res in results.items():
+        pf = point_fits(pts, [planar_rows(r) for r in res], cfg.contact.edge_share)
+        if len(pf.fits) < min_points:
+            dropped = sum(e["dropped"] for e in pf.edge)
+            raise SurrogateError(f"condyle '{nm}': only {len(pf.fits)} of {len(pts)} design points gave a Hertz fit"
+                                 f"{f' ({dropped} dropped for edge contact)' if dropped else ''}; first failure: "
+                                 f"{pf.failed[0]['reason'] if pf.failed else '?'}")
+        pfs[nm] = pf
+    domain = make_domain(cfg, {nm: float(np.array(pf.rows)[:, 5].max()) for nm, pf in pfs.items()})
+    domain = dataclasses.replace(domain, edge={nm: edge_limits(domain, pf) for nm, pf in pfs.items()})
+    t1 = time.perf_counter()
+    fams: dict[str, dict[str, dict[str, Any]]] = {f: {} for f in families}
+    for nm, pf in pfs.items():
+        values[nm] = field_values(pf.fits)
+        us[nm] = domain.scale(np.array([p[1] for p in pf.fits]), np.array([p[2] for p in pf.fits]))
+        if families == FAMILIES:
+            per = fit_fields(us[nm], values[nm], cfg)
+        elif families == ("kriging",):
+            per = {"kriging": fit_kriging(us[nm], values[nm], cfg)}
+        else:
+            raise SurrogateError(f"planar families {families}: expected {FAMILIES} or ('kriging',)")
+        for f in families:
+            fams[f][nm] = per[f]
+    return PlanarFits(pfs, values, us, domain, fams, time.perf_counter() - t1)
 
 
 @dataclass

@@ -1,18 +1,24 @@
 """The surrogate contact backend and its model files.
 
-Fields over the pose (x_t, z_r), each fitted by one family (Kriging or poly-Fourier):
+Per contact region (condyle) r, fields over the pose (x_t, z_r), each fitted by one family
+(Kriging or poly-Fourier) from static EF analyses of that region alone:
 
 ==========  ==========================================  ===================
 field       meaning                                     transform fitted
 ==========  ==========================================  ===================
-``log_f``   F_y at the reference penetration d_ref      log(k d_ref^n) (see below)
+``log_f``   F_y,r at the reference penetration d_ref    log(k d_ref^n) (see below)
 ``n``       exponent n                                  n
 ``y_max``   contact onset y_max (m)                     y_max
 ``ratio``   F_x / F_y (eq. [2])                         ratio
 ``arm``     M_z / F_y (m): moment arm about the origin  arm
 ==========  ==========================================  ===================
 
-``arm`` goes beyond the paper (which has no M_z), in the same spirit as ``ratio``.
+``arm`` goes beyond the paper (which has no M_z), in the same spirit as ``ratio``. Why per
+condyle: on a real implant the two condyles engage at different heights, and the joint's F_y(y)
+is then a sum of two power laws with different onsets, which one Hertz law per design point
+cannot fit; each condyle's can (docs/design.md, section 5). The planar model is the six-DOF
+one's restriction to the plane: there a condyle's inputs are (x_t, flexion) and its approach is
+y_t (:mod:`~knee_contact.surrogate.six`).
 
 Why ``log_f`` rather than log k: across design points the fitted k and n are strongly
 correlated (a slightly larger n with a smaller k describes the same seven points), so
@@ -20,12 +26,12 @@ fitting log k and n as independent fields adds their scatter. ``log_f = log k + 
 with d_ref = 100 um (mid-range penetration) is the force the point fit pins down best, and
 k = exp(log_f) / d_ref^n is recovered exactly: the Hertzian form is unchanged.
 
-Loads at poses (x, y, z_r), vectorised: ``F_y = k d^n`` with ``d = y_max - y`` (0 when
-d <= 0), ``F_x = ratio F_y``, ``M_z = arm F_y``, with the analytic partial derivatives
-with respect to x_t and y_t, and a flag per pose, ``in_domain``: (x_t, z_r) inside the
-sampled box, F_y within the sampled load range (plus LOAD_MARGIN), and F_y at most what the
-nearest design point carried without edge contact (:class:`EdgeLimits`); elsewhere the
-answer is an extrapolation.
+Loads at poses (x, y, z_r), vectorised: per region ``F_y = k d^n`` with ``d = y_max - y`` (0
+when d <= 0), ``F_x = ratio F_y``, ``M_z = arm F_y``, with the analytic partial derivatives
+with respect to x_t and y_t, summed over the regions; and a flag per pose, ``in_domain``:
+(x_t, z_r) inside the sampled box, each region's F_y within its sampled load range (plus
+LOAD_MARGIN) and at most what its nearest design point carried without edge contact
+(:class:`EdgeLimits`); elsewhere the answer is an extrapolation.
 
 Model directory: ``model.json`` (metadata: format, version, the binding to the configuration
 it was built for, domain, fit diagnostics, library versions, SHA-256 of each array file, and
@@ -40,6 +46,7 @@ from __future__ import annotations
 import hashlib
 import json
 import math
+from collections.abc import Callable
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -48,13 +55,16 @@ import numpy as np
 
 from ..config import MODEL_SECTIONS
 from ..ef import ContactLoads
+from ..errors import ContactError
 from ..pose import PLANAR_INDEX, PLANAR_NAMES, check_pose, planar, refuse_off_plane
-from ..wrench import Wrench, WrenchBatch, plane_wrench
+from ..wrench import RegionWrench, Wrench, WrenchBatch, plane_wrench
 from .evaluate import KrigingStack, planar_kernel, polyfourier_kernel
 from .fields import Kriging, PolyFourier, SurrogateError, monomial_exponents
 
 FORMAT = "knee_contact.surrogate"
-VERSION = 2  # 2: binding to the determining configuration, content hash, sampled load range
+VERSION = 3  # 3: a planar model per region; 2: binding, content hash, sampled load range
+READABLE = (2, 3)  # a version-2 planar model is read as one region for the whole joint, "joint"
+JOINT = "joint"
 FIELDS = ("log_f", "n", "y_max", "ratio", "arm")
 D_REF = 1e-4  # m, reference penetration of the log_f field
 FAMILIES = ("kriging", "polyfourier")
@@ -163,32 +173,47 @@ def clean_rows(rows: np.ndarray, edge_share: float, fy_col: int) -> tuple[np.nda
 
 @dataclass(frozen=True)
 class Domain:
-    """Sampled domain of the design: the box x_t (m) x z_r (rad), the largest F_y (N)
-    of its static analyses (``fy_max``; 0 < F_y <= fy_max was sampled), and where its design
-    saw edge contact (``edge``; None for a model built before that was recorded)."""
+    """Sampled domain of the design: the box x_t (m) x z_r (rad); per contact region (condyle),
+    in the model's order, the largest F_y (N) its static analyses carried (``fy_max``; 0 < F_y <=
+    fy_max was sampled) and where its design saw edge contact (``edge``; None for a model built
+    before that was recorded). A model of one Hertz law for the whole joint (format version 2)
+    has one region, ``joint``."""
 
     x: tuple[float, float]
     z_r: tuple[float, float]
-    fy_max: float = math.inf
-    edge: EdgeLimits | None = field(default=None, compare=False)
+    fy_max: dict[str, float]
+    edge: dict[str, EdgeLimits] | None = field(default=None, compare=False)
 
     @property
-    def fy_limit(self) -> float:
-        """The largest F_y (N) an answer may have to be in the domain: fy_max plus LOAD_MARGIN."""
-        return (1.0 + LOAD_MARGIN) * self.fy_max
+    def regions(self) -> tuple[str, ...]:
+        return tuple(self.fy_max)
+
+    def fy_limit(self, region: str) -> float:
+        """The largest F_y (N) of ``region`` an answer may have to be in the domain: its fy_max
+        plus LOAD_MARGIN."""
+        return (1.0 + LOAD_MARGIN) * self.fy_max[region]
 
     def in_domain(self, x: np.ndarray, zr: np.ndarray, fy: np.ndarray) -> np.ndarray:
-        """Inside the design box, within the sampled load range (with its margin), and not
-        beyond the design's edge-contact limits (:meth:`edge_exceeded`)."""
-        return self.contains(x, zr) & (np.asarray(fy) <= self.fy_limit) & ~self.edge_exceeded(x, zr, fy)
+        """(n,) bool at x_t, z_r (n,) with each region's F_y in fy (n, R): inside the design box,
+        every region within its sampled load range (with its margin), and none beyond its
+        design's edge-contact limits (:meth:`edge_exceeded`)."""
+        fy = np.atleast_2d(np.asarray(fy, float))
+        inside = self.contains(x, zr) & ~np.any(self.edge_exceeded(x, zr, fy), axis=1)
+        for r, nm in enumerate(self.regions):
+            inside &= fy[:, r] <= self.fy_limit(nm)
+        return inside
 
     def edge_exceeded(self, x: np.ndarray, zr: np.ndarray, fy: np.ndarray) -> np.ndarray:
-        """(n,) bool: F_y above what the design point nearest to (x_t, z_r) carried without edge
-        contact (:class:`EdgeLimits`); all False without an edge record."""
-        fy = np.atleast_1d(np.asarray(fy, float))
+        """(n, R) bool: region r's F_y (fy (n, R)) above what its design point nearest to (x_t,
+        z_r) carried without edge contact (:class:`EdgeLimits`); all False without an edge record."""
+        fy = np.atleast_2d(np.asarray(fy, float))
+        out = np.zeros(fy.shape, bool)
         if self.edge is None:
-            return np.zeros(fy.shape, bool)
-        return self.edge.exceeded(self.scale(np.atleast_1d(x), np.atleast_1d(zr)), fy)
+            return out
+        u = self.scale(np.atleast_1d(x), np.atleast_1d(zr))
+        for r, nm in enumerate(self.regions):
+            out[:, r] = self.edge[nm].exceeded(u, fy[:, r])
+        return out
 
     def scale(self, x: np.ndarray, zr: np.ndarray) -> np.ndarray:
         """Inputs mapped to [-1, 1]^2, shape (n, 2)."""
@@ -206,9 +231,13 @@ class Domain:
                 & (zr >= self.z_r[0] - eps) & (zr <= self.z_r[1] + eps))
 
 
+LOADS = ("fx", "fy", "mz", "dfx_dx", "dfx_dy", "dfy_dx", "dfy_dy")
+
+
 @dataclass(frozen=True)
 class BatchLoads:
-    """Loads at n poses, arrays (n,) in N, N*m and N/m; ``in_domain`` bool (n,)."""
+    """Loads at n poses, arrays (n,) in N, N*m and N/m (the sums over the regions); ``in_domain``
+    bool (n,); ``regions``: per region its own (n, 7) in :data:`LOADS` order."""
 
     fx: np.ndarray
     fy: np.ndarray
@@ -218,58 +247,64 @@ class BatchLoads:
     dfy_dx: np.ndarray
     dfy_dy: np.ndarray
     in_domain: np.ndarray
+    regions: dict[str, np.ndarray] = field(default_factory=dict)
 
 
 class _PlanarKriging:
     """The planar model's Kriging fields and loads by the one evaluator
     (:class:`~knee_contact.surrogate.evaluate.KrigingStack`; a block per group of fields fitted
-    with shared length scales, its inputs (x_t, z_r) scaled as the fit's [-1, 1]^2): fields with
-    d/dx_t, and the loads of one pose or a batch, by the same compiled kernel (the same bits)."""
+    at the same sites with shared length scales, its inputs (x_t, z_r) scaled as the fit's
+    [-1, 1]^2): per region its fields with d/dx_t, and the loads of one pose or a batch, by the
+    same compiled kernel (the same bits)."""
 
-    def __init__(self, models: list[Kriging], domain: Domain):
+    def __init__(self, models: list[list[Kriging]], domain: Domain):
+        flat = [m for region in models for m in region]
         groups: list[list[int]] = []
-        for f, k in enumerate(models):
+        for f, k in enumerate(flat):
             for g in groups:
-                if np.array_equal(models[g[0]].theta, k.theta) and np.array_equal(models[g[0]].x, k.x):
+                if np.array_equal(flat[g[0]].theta, k.theta) and np.array_equal(flat[g[0]].x, k.x):
                     g.append(f)
                     break
             else:
                 groups.append([f])
         centre = (0.5 * (domain.x[0] + domain.x[1]), 0.5 * (domain.z_r[0] + domain.z_r[1]))
         half = (0.5 * (domain.x[1] - domain.x[0]), 0.5 * (domain.z_r[1] - domain.z_r[0]))
-        self.stack = KrigingStack([[models[f] for f in g] for g in groups], np.array(centre), np.array(half), (0,))
-        self.block = np.array([next(b for b, g in enumerate(groups) if f in g) for f in range(len(models))])
-        self.col = np.array([groups[self.block[f]].index(f) for f in range(len(models))])
+        self.stack = KrigingStack([[flat[f] for f in g] for g in groups], np.array(centre), np.array(half), (0,))
+        nr, nfd = len(models), len(models[0])
+        block = np.array([next(b for b, g in enumerate(groups) if f in g) for f in range(len(flat))])
+        col = np.array([groups[block[f]].index(f) for f in range(len(flat))])
+        self.block, self.col = block.reshape(nr, nfd), col.reshape(nr, nfd)
         nb, nf = self.stack.blocks, self.stack.nfields
         self._s, self._val, self._grad = np.empty((1, nb, 2)), np.empty((1, nb, nf)), np.empty((1, nb, nf, 1))
-        self._out = np.empty((1, 7))
+        self.reg, self._out = np.empty((1, nr, 7)), np.empty((1, 7))
         # Compile (or load from numba's cache) the kernels now, not in the first cycle's timing.
         self.one(centre[0], 0.0, centre[1])
         self.fields(np.array([centre[0]]), np.array([centre[1]]))
 
     def fields(self, x: np.ndarray, zr: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        """Fields (n, f) and d/dx_t (n, f) at x_t (n,) m, z_r (n,) rad."""
+        """Fields (n, R, f) and d/dx_t (n, R, f) at x_t (n,) m, z_r (n,) rad."""
         s = np.repeat(np.stack([x, zr], axis=-1)[:, None, :], self.stack.blocks, axis=1)
         val, grad = self.stack(s)
         return val[:, self.block, self.col], grad[:, self.block, self.col, 0]
 
-    def loads(self, x: np.ndarray, y: np.ndarray, zr: np.ndarray) -> np.ndarray:
-        """(F_x, F_y, M_z, dF_x/dx, dF_x/dy, dF_y/dx, dF_y/dy) (n, 7) at poses (n,) each."""
+    def loads(self, x: np.ndarray, y: np.ndarray, zr: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """Per region (n, R, 7) and summed (n, 7): (F_x, F_y, M_z, dF_x/dx, dF_x/dy, dF_y/dx,
+        dF_y/dy) at poses (n,) each."""
         n, st = len(x), self.stack
-        out = np.empty((n, 7))
+        reg, out = np.empty((n, self.block.shape[0], 7)), np.empty((n, 7))
         planar_kernel(np.ascontiguousarray(x, dtype=float), np.ascontiguousarray(y, dtype=float),
                       np.ascontiguousarray(zr, dtype=float), *st.arrays(), self.block, self.col, D_REF,
                       np.empty((n, st.blocks, 2)), np.empty((n, st.blocks, st.nfields)),
-                      np.empty((n, st.blocks, st.nfields, 1)), out)
-        return out
+                      np.empty((n, st.blocks, st.nfields, 1)), reg, out)
+        return reg, out
 
     def one(self, x: float, y: float, zr: float) -> tuple[float, ...]:
-        """:meth:`loads` at one pose (the dynamics' hot path): the same kernel, the same bits."""
+        """:meth:`loads`' sum at one pose (the dynamics' hot path): the same kernel, the same bits.
+        The regions' loads stay in :attr:`reg` (1, R, 7) until the next call."""
         st = self.stack
-        out = self._out
         planar_kernel(np.array((x,)), np.array((y,)), np.array((zr,)), *st.arrays(), self.block, self.col, D_REF,
-                      self._s, self._val, self._grad, out)
-        return tuple(out[0].tolist())
+                      self._s, self._val, self._grad, self.reg, self._out)
+        return tuple(self._out[0].tolist())
 
 
 def _du_coefficients(beta: np.ndarray, exps: np.ndarray) -> np.ndarray:
@@ -296,7 +331,9 @@ class _PlanarPolyFourier:
     ``(1 - w) P_1 + w P_2`` rearranged.
     """
 
-    def __init__(self, models: list[PolyFourier], domain: Domain):
+    def __init__(self, per_region: list[list[PolyFourier]], domain: Domain):
+        models = [m for region in per_region for m in region]  # region after region, FIELDS order
+        self.nregions = len(per_region)
         p0 = models[0]
         nf = len(models)
         harmonics = p0.options.harmonics
@@ -336,120 +373,172 @@ class _PlanarPolyFourier:
         self.exps = np.ascontiguousarray(e, dtype=np.int64)
         self.centre = np.array([0.5 * (domain.x[0] + domain.x[1]), 0.5 * (domain.z_r[0] + domain.z_r[1])])
         self.inv = 1.0 / np.array([0.5 * (domain.x[1] - domain.x[0]), 0.5 * (domain.z_r[1] - domain.z_r[0])])
-        self._val, self._grad, self._out = np.empty((1, nf)), np.empty((1, nf)), np.empty((1, 7))
+        self._val, self._grad = np.empty((1, nf)), np.empty((1, nf))
+        self.reg, self._out = np.empty((1, self.nregions, 7)), np.empty((1, 7))
         self.one(float(self.centre[0]), 0.0, float(self.centre[1]))  # compile or load the kernel now
 
     def _run(self, x: np.ndarray, y: np.ndarray, zr: np.ndarray, loads: bool, val: np.ndarray, grad: np.ndarray,
-             out: np.ndarray) -> None:
+             reg: np.ndarray, out: np.ndarray) -> None:
         polyfourier_kernel(x, y, zr, self.centre, self.inv, self.tab, self.exps, self.deg, self.blend,
-                           self.blended, self.harm, self.omega, D_REF, loads, val, grad, out)
+                           self.blended, self.harm, self.omega, D_REF, loads, val, grad, reg, out)
 
     def fields(self, x: np.ndarray, zr: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        """Fields (n, f) and d/dx_t (n, f) at x_t (n,) m, z_r (n,) rad."""
+        """Fields (n, R, f) and d/dx_t (n, R, f) at x_t (n,) m, z_r (n,) rad."""
         x = np.ascontiguousarray(x, dtype=float)
         n, nf = len(x), len(self.mean)
         val, grad = np.empty((n, nf)), np.empty((n, nf))
-        self._run(x, x, np.ascontiguousarray(zr, dtype=float), False, val, grad, np.empty((1, 7)))
-        return val, grad
+        self._run(x, x, np.ascontiguousarray(zr, dtype=float), False, val, grad, np.empty((1, self.nregions, 7)),
+                  np.empty((1, 7)))
+        return val.reshape(n, self.nregions, -1), grad.reshape(n, self.nregions, -1)
 
-    def loads(self, x: np.ndarray, y: np.ndarray, zr: np.ndarray) -> np.ndarray:
-        """(F_x, F_y, M_z, dF_x/dx, dF_x/dy, dF_y/dx, dF_y/dy) (n, 7) at poses (n,) each."""
+    def loads(self, x: np.ndarray, y: np.ndarray, zr: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """Per region (n, R, 7) and summed (n, 7): (F_x, F_y, M_z, dF_x/dx, dF_x/dy, dF_y/dx,
+        dF_y/dy) at poses (n,) each."""
         n, nf = len(x), len(self.mean)
-        out = np.empty((n, 7))
+        reg, out = np.empty((n, self.nregions, 7)), np.empty((n, 7))
         self._run(np.ascontiguousarray(x, dtype=float), np.ascontiguousarray(y, dtype=float),
-                  np.ascontiguousarray(zr, dtype=float), True, np.empty((n, nf)), np.empty((n, nf)), out)
-        return out
+                  np.ascontiguousarray(zr, dtype=float), True, np.empty((n, nf)), np.empty((n, nf)), reg, out)
+        return reg, out
 
     def one(self, x: float, y: float, zr: float) -> tuple[float, ...]:
-        """:meth:`loads` at one pose (the dynamics' hot path): the same kernel, the same bits."""
-        self._run(np.array((x,)), np.array((y,)), np.array((zr,)), True, self._val, self._grad, self._out)
+        """:meth:`loads`' sum at one pose (the dynamics' hot path): the same kernel, the same bits.
+        The regions' loads stay in :attr:`reg` (1, R, 7) until the next call."""
+        self._run(np.array((x,)), np.array((y,)), np.array((zr,)), True, self._val, self._grad, self.reg, self._out)
         return tuple(self._out[0].tolist())
 
 
-class SurrogateContact:
-    """Hertzian-form contact loads from fitted fields (one family)."""
+def solve_static_y(load: float, onset: float, fy: Callable[[float], tuple[float, float]], where: str) -> float:
+    """y_t (m) at which a surrogate carries ``load`` (N): Newton on log F_y(y_t) = log load from
+    just below ``onset`` (m, the first contact), ``fy(y)`` giving (F_y, dF_y/dy_t). log F_y of a
+    Hertz law is concave in the penetration, so the steps approach the root from one side; a sum
+    of laws with other onsets is too, away from the onsets, where a step that finds no force
+    backs off by 1 um."""
+    if not (math.isfinite(load) and load > 0):
+        raise ContactError(f"applied load {load!r} N: expected a finite load > 0 N")
+    y = onset - 1e-6
+    for _ in range(200):
+        f, dfdy = fy(y)
+        if f <= 0.0 or dfdy >= 0.0:
+            y -= 1e-6
+            continue
+        step = (math.log(f) - math.log(load)) * f / dfdy
+        y -= step
+        if abs(step) < 1e-13:
+            return y
+    raise ContactError(f"no y_t carries {load:g} N at pose {where} with the surrogate")
 
-    def __init__(self, family: str, domain: Domain, fields: dict[str, Kriging | PolyFourier],
+
+class SurrogateContact:
+    """Hertzian-form contact loads from fitted fields (one family): per contact region
+    (condyle) its own law over (x_t, z_r), F_y,r = k_r (y_max,r - y_t)^n_r, F_x,r = ratio_r F_y,r
+    and M_z,r = arm_r F_y,r; the joint's loads are their sum. A model of format version 2 has
+    one law for the whole joint: one region, ``joint``.
+
+    ``fields``: per region (the model's order), per name of :data:`FIELDS`, its fitted model.
+    """
+
+    def __init__(self, family: str, domain: Domain, fields: dict[str, dict[str, Kriging | PolyFourier]],
                  model_hash: str = "", content_hash: str = "", binding_hash: str = "",
                  pose_limits: tuple | None = None):
         if family not in FAMILIES:
             raise SurrogateError(f"surrogate family '{family}': expected one of {', '.join(FAMILIES)}")
+        if tuple(fields) != domain.regions:
+            raise SurrogateError(f"surrogate regions {list(fields)} do not match its domain's {list(domain.regions)}")
         self.family = family
         self.domain = domain
         self.fields = fields
+        self.regions = domain.regions
         self.model_hash = model_hash  # SHA-256 of this family's array file
         self.content_hash = content_hash  # of model.json, which holds every file's SHA-256
         self.binding_hash = binding_hash  # Config.model_hash of the configuration it was built for
         self.pose_limits = pose_limits  # contact.pose_limits.si() (six coordinates) of the configuration in use
-        models = [fields[f] for f in FIELDS]
+        models = [[fields[r][f] for f in FIELDS] for r in self.regions]
         self._fields = (_PlanarKriging(models, domain) if family == "kriging"  # type: ignore[arg-type]
                         else _PlanarPolyFourier(models, domain))  # type: ignore[arg-type]
         self._last_x = self._last_y = self._last_z = math.nan
         self._last: tuple[float, ...] = ()
+        self._last_reg = np.empty((len(self.regions), 7))
 
-    def field_values(self, x: np.ndarray, zr: np.ndarray) -> dict[str, np.ndarray]:
-        """The fields at (x_t, z_r), with k (not log k) added."""
+    def field_values(self, x: np.ndarray, zr: np.ndarray) -> dict[str, dict[str, np.ndarray]]:
+        """Per region, its fields at (x_t, z_r) (n,), with k (not log k) added."""
         vals, _ = self._fields.fields(np.atleast_1d(np.asarray(x, float)), np.atleast_1d(np.asarray(zr, float)))
-        out = {f: vals[:, i] for i, f in enumerate(FIELDS)}
-        with np.errstate(over="ignore"):  # far outside the domain the extrapolation may overflow
-            out["k"] = np.exp(out["log_f"] - out["n"] * math.log(D_REF))
+        out: dict[str, dict[str, np.ndarray]] = {}
+        for r, nm in enumerate(self.regions):
+            f = {name: vals[:, r, i] for i, name in enumerate(FIELDS)}
+            with np.errstate(over="ignore"):  # far outside the domain the extrapolation may overflow
+                f["k"] = np.exp(f["log_f"] - f["n"] * math.log(D_REF))
+            out[nm] = f
         return out
 
     def evaluate(self, x: np.ndarray, y: np.ndarray, zr: np.ndarray) -> BatchLoads:
-        """Loads at poses x_t (n,) m, y_t (n,) m, z_r (n,) rad."""
+        """Loads at poses x_t (n,) m, y_t (n,) m, z_r (n,) rad: the regions' sums, and each region's."""
         x = np.atleast_1d(np.asarray(x, float))
         y = np.atleast_1d(np.asarray(y, float))
         zr = np.atleast_1d(np.asarray(zr, float))
         if not (x.shape == y.shape == zr.shape and x.ndim == 1):
             raise SurrogateError(f"poses need equal 1-D arrays, got shapes {x.shape}, {y.shape}, {zr.shape}")
-        fx, fy, mz, dfx_dx, dfx_dy, dfy_dx, dfy_dy = self._fields.loads(x, y, zr).T
+        reg, out = self._fields.loads(x, y, zr)
+        fx, fy, mz, dfx_dx, dfx_dy, dfy_dx, dfy_dy = out.T
         return BatchLoads(fx=fx, fy=fy, mz=mz, dfx_dx=dfx_dx, dfx_dy=dfx_dy, dfy_dx=dfy_dx, dfy_dy=dfy_dy,
-                          in_domain=self.domain.in_domain(x, zr, fy))
+                          in_domain=self.domain.in_domain(x, zr, reg[:, :, 1]),
+                          regions={nm: reg[:, r] for r, nm in enumerate(self.regions)})
 
     def wrench(self, q: tuple[float, ...], jacobian: bool = False, detail: bool = True) -> Wrench:
         """The answer at a planar pose q (six coordinates, z_t = adduction = rotation = 0; another
-        is refused in one line): total [F_x, F_y, NaN, NaN, NaN, M_z] -- one Hertz law for the
-        joint knows no F_z, M_x, M_y -- and, with ``jacobian``, the 6 x 6 Jacobian whose plane
-        block (F_x, F_y by x_t, y_t) alone is known (NaN elsewhere); with ``detail`` in_domain.
-        The dynamics' hot path: :meth:`evaluate`'s formulas in scalar arithmetic. The last
-        evaluation is kept (with its Jacobian, which comes with it): the integrator's Jacobian at
-        the pose of its last right-hand side costs no second one."""
+        is refused in one line): total [F_x, F_y, NaN, NaN, NaN, M_z] -- planar laws know no F_z,
+        M_x, M_y -- and, with ``jacobian``, the 6 x 6 Jacobian whose plane block (F_x, F_y by x_t,
+        y_t) alone is known (NaN elsewhere); with ``detail`` each region's share (the same
+        components known) with its edge contact, and in_domain. The dynamics' hot path: the
+        compiled kernel at one pose (:meth:`evaluate`'s, the same bits). The last evaluation is
+        kept (with its Jacobian, which comes with it): the integrator's Jacobian at the pose of its
+        last right-hand side costs no second one."""
         x, y, z, zr, a, r = q
         if not (z == 0.0 and a == 0.0 and r == 0.0):
             refuse_off_plane(self.family, q)
         if x == self._last_x and y == self._last_y and zr == self._last_z:
             c = self._last
         else:
-            c = self._last = self._force(x, y, zr)
+            c = self._last = self._fields.one(x, y, zr)
+            self._last_reg[:] = self._fields.reg[0]
             self._last_x, self._last_y, self._last_z = x, y, zr
         if not detail:
             return plane_wrench(*c, jacobian=jacobian)
-        inside = self.domain.in_domain(np.array([x]), np.array([zr]), np.array([c[1]]))
-        return plane_wrench(*c, jacobian=jacobian, in_domain=bool(inside[0]))
+        fy = self._last_reg[None, :, 1]
+        edge = self.domain.edge_exceeded(np.array([x]), np.array([zr]), fy)[0]
+        inside = bool(self.domain.in_domain(np.array([x]), np.array([zr]), fy)[0])
+        w = plane_wrench(*c, jacobian=jacobian, in_domain=inside)
+        w.regions = {nm: _plane_region(self._last_reg[k], bool(edge[k])) for k, nm in enumerate(self.regions)}
+        return w
 
     def wrenches(self, q: np.ndarray) -> WrenchBatch:
-        """Answers at planar poses q (n, 6) (an off-plane one is refused in one line): totals
-        [F_x, F_y, NaN, NaN, NaN, M_z] by :meth:`evaluate`, in_domain, and edge contact for the
-        joint ((n,) bool; None for a model built before edge contact was recorded)."""
+        """Answers at planar poses q (n, 6) (an off-plane one is refused in one line): totals and
+        per-region wrenches [F_x, F_y, NaN, NaN, NaN, M_z] by :meth:`evaluate`, in_domain, and edge
+        contact per region ((n,) bool each; None for a model built before edge contact was recorded)."""
         q = np.atleast_2d(np.asarray(q, float))
         off = np.flatnonzero(np.any(q[:, [2, 4, 5]] != 0.0, axis=1))
         if off.size:
             refuse_off_plane(self.family, q[off[0]])
         x, y, zr = q[:, 0], q[:, 1], q[:, 3]
         b = self.evaluate(x, y, zr)
-        total = np.full((len(q), 6), math.nan)
-        total[:, 0], total[:, 1], total[:, 5] = b.fx, b.fy, b.mz
-        edge = self.domain.edge_exceeded(x, zr, b.fy) if self.domain.edge is not None else None
-        return WrenchBatch(total, {}, self.domain.in_domain(x, zr, b.fy), edge)
+        total = _plane_totals(np.stack([b.fx, b.fy, b.mz], axis=1))
+        regions = {nm: _plane_totals(v[:, :3]) for nm, v in b.regions.items()}
+        edge = None
+        if self.domain.edge is not None:
+            cut = self.domain.edge_exceeded(x, zr, np.stack([v[:, 1] for v in b.regions.values()], axis=1))
+            edge = {nm: cut[:, k] for k, nm in enumerate(self.regions)}
+        return WrenchBatch(total, regions, b.in_domain, edge)
 
     def static_y(self, q: tuple[float, ...], load: float) -> float:
-        """y_t (m) carrying ``load`` (N) at q's x_t and flexion: the inverse of F_y = k (y_max - y)^n."""
-        f = self.field_values(np.array([q[0]]), np.array([q[3]]))
-        return float(f["y_max"][0] - (load / f["k"][0]) ** (1.0 / f["n"][0]))
+        """y_t (m) at which the regions together carry ``load`` (N) at q's x_t and flexion
+        (:func:`solve_static_y`, from the first region's onset)."""
+        x, zr = float(q[0]), float(q[3])
+        onset = max(float(f["y_max"][0]) for f in self.field_values(np.array([x]), np.array([zr])).values())
 
-    def _force(self, x: float, y: float, zr: float) -> tuple[float, float, float, float, float, float, float]:
-        """(F_x, F_y, M_z, dF_x/dx, dF_x/dy, dF_y/dx, dF_y/dy) at one pose, in scalar arithmetic."""
-        return self._fields.one(x, y, zr)
+        def fy(y: float) -> tuple[float, float]:
+            c = self._fields.one(x, y, zr)
+            return c[1], c[6]
+
+        return solve_static_y(load, onset, fy, f"x_t = {x:g} m, z_r = {zr:g} rad")
 
     def check_pose(self, x: float, y: float, zr: float) -> None:
         """Refuse NaN, infinite and (given the configuration's limits) out-of-limit planar poses."""
@@ -464,6 +553,21 @@ class SurrogateContact:
         nan = math.nan
         return ContactLoads(fx=float(b.fx[0]), fy=float(b.fy[0]), mz=float(b.mz[0]), contact_area=nan,
                             peak_pressure=nan, max_penetration=nan, elements_in_contact=0, **jac)
+
+
+def _plane_totals(fxyz: np.ndarray) -> np.ndarray:
+    """(n, 6) wrenches [F_x, F_y, NaN, NaN, NaN, M_z] of (F_x, F_y, M_z) (n, 3)."""
+    out = np.full((len(fxyz), 6), math.nan)
+    out[:, 0], out[:, 1], out[:, 5] = fxyz[:, 0], fxyz[:, 1], fxyz[:, 2]
+    return out
+
+
+def _plane_region(c: np.ndarray, edge: bool) -> RegionWrench:
+    """One region's planar share (its loads c (7,)): F_x, F_y and M_z known, the rest NaN; no
+    pressure field (centre of pressure, area, peak NaN)."""
+    nan = math.nan
+    return RegionWrench(np.array((c[0], c[1], nan)), np.array((nan, nan, c[2])), np.full(3, nan), nan, nan,
+                        None, nan, edge)
 
 
 # ----------------------------------------------------------------------------- files
@@ -511,9 +615,9 @@ def read_metadata(model_dir: Path) -> dict[str, Any]:
         raise SurrogateError(f"{path} is not valid JSON: {e}") from None
     if not isinstance(meta, dict) or meta.get("format") != FORMAT:
         raise SurrogateError(f"{path} is not a {FORMAT} file")
-    if meta.get("version") != VERSION:
+    if meta.get("version") not in READABLE:
         raise SurrogateError(f"{path} has format version {meta.get('version')!r}, this knee_contact reads "
-                             f"version {VERSION}: rebuild it with build-surrogate")
+                             f"versions {', '.join(map(str, READABLE))}: rebuild it with build-surrogate")
     if meta.get("content_hash") != content_hash(meta):
         raise SurrogateError(f"{path} does not match its content hash (edited or corrupted): rebuild it "
                              f"with build-surrogate")

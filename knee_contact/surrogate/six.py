@@ -33,10 +33,11 @@ field       meaning                                          transform fitted
 The wrench is the sum over the condyles, with its analytic 6 x 6 Jacobian: the fields'
 gradients (Kriging) through ds_c/dq and the approach's dC_y/dq.
 
-Why not the planar surrogate restricted: the planar family is kept as it is (its fields
-are over (x_t, flexion) of the whole joint, and its models, hashes and figures stay valid);
-the six-DOF family is per condyle, with its own design section (``surrogate6``) and model
-files, and the two share the fitting code (:class:`~knee_contact.surrogate.fields.Kriging`), the
+The planar surrogate is this one's restriction to the plane (z_t = adduction = rotation = 0):
+there a condyle's inputs reduce to (C_x, flexion) = (x_t, flexion) and its approach to y_t, and
+its fields ratio_x and arm_z are the planar ratio and arm. It is fitted per condyle in the same
+way, over those two inputs, with its own design section (``surrogate``) and both families; the
+two share the fitting code (:class:`~knee_contact.surrogate.fields.Kriging`), the
 one evaluator of its fields (:class:`~knee_contact.surrogate.evaluate.KrigingStack`, a block per
 condyle), the Hertz fit, the engine and the model-file format.
 """
@@ -49,7 +50,6 @@ from typing import NamedTuple
 
 import numpy as np
 
-from ..errors import ContactError
 from ..pose import POSE6, check_pose
 from ..wrench import RegionWrench, Wrench, WrenchBatch
 from .evaluate import KrigingStack, condyle_kernel
@@ -58,6 +58,7 @@ from .model import (
     D_REF,
     LOAD_MARGIN,
     EdgeLimits,
+    solve_static_y,
 )
 
 CONDYLE_FIELDS = ("log_f", "n", "y_max", "ratio_x", "ratio_z", "arm_x", "arm_y", "arm_z")
@@ -257,30 +258,19 @@ class Surrogate6:
         return self._regions(q)
 
     def static_y(self, q: tuple[float, ...], load: float) -> float:
-        """y_t (m) at which the condyles together carry ``load`` (N) at the rest of pose q.
-
-        Newton on log F_y(y_t) = log load from just below the first contact: log F_y is
-        concave in the penetration, so the steps approach the root from one side.
-        """
-        if not (math.isfinite(load) and load > 0):
-            raise ContactError(f"applied load {load!r} N: expected a finite load > 0 N")
+        """y_t (m) at which the condyles together carry ``load`` (N) at the rest of pose q
+        (:func:`~knee_contact.surrogate.model.solve_static_y`, from the first condyle's onset)."""
         qa = np.array(q, float)[None, :]
         val = self._kernel(qa, False).val
         onset = max(float(val[0, k, 2]) + zc * math.sin(q[4]) for k, zc in enumerate(self._zc_list))
         qq = list(q)
-        y = onset - 1e-6
-        for _ in range(200):
+
+        def fy(y: float) -> tuple[float, float]:
             qq[1] = y
             a = self.wrench(tuple(qq), jacobian=True, detail=False)
-            w, j = a.total, a.jacobian
-            if w[1] <= 0.0 or j[1, 1] >= 0.0:
-                y -= 1e-6
-                continue
-            step = (math.log(w[1]) - math.log(load)) * w[1] / j[1, 1]
-            y -= step
-            if abs(step) < 1e-13:
-                return y
-        raise ContactError(f"no y_t carries {load:g} N at pose {tuple(q)} with the six-DOF surrogate")
+            return float(a.total[1]), float(a.jacobian[1, 1])
+
+        return solve_static_y(load, onset, fy, str(tuple(q)))
 
     def _regions(self, q: tuple[float, ...], jacobian: bool = True) -> tuple[np.ndarray, np.ndarray | None]:
         """Per-region wrenches (c, 6) and Jacobians (c, 6, 6) (None unless ``jacobian``) at one
