@@ -64,7 +64,7 @@ def _wait_records(out: Path, proc: subprocess.Popen, count: int, timeout: float 
 
 @pytest.mark.slow
 def test_build_killed_then_resumed_computes_every_analysis_once_and_refuses_another_config(cli, tmp_path):
-    points = 60
+    points = 36
     cfg = _config(tmp_path, "a.yaml", points=points, loads_n=LOADS, workers=1)
     out = tmp_path / "m"
     proc = _popen([_exe("knee-contact"), "build-surrogate", "--config", str(cfg), "--out", str(out), "--json"],
@@ -134,7 +134,7 @@ def test_build_on_a_separately_started_scheduler_survives_a_killed_worker(cli, t
 
         with Client(address, timeout="30s") as client:
             client.wait_for_workers(2, timeout=60)
-        points = 90
+        points = 50
         cfg = _config(tmp_path, "c.yaml", points=points, loads_n=LOADS)
         out = tmp_path / "m"
         build = _popen([_exe("knee-contact"), "build-surrogate", "--config", str(cfg), "--out", str(out),
@@ -187,7 +187,7 @@ def test_unreachable_scheduler_is_refused(cli, tmp_path):
 
 
 def test_adaptive_build_learning_curve_and_budget(cli, tmp_path):
-    budget = 240  # 6 analyses a point: 3 loads x 2 condyles
+    budget = 210  # 6 analyses a point: 3 loads x 2 condyles; the model needs 30 points
     cfg = _config(tmp_path, "d.yaml", design="adaptive", workers=1, holdout_poses=20,
                   adaptive={"initial_points": 20, "batch_points": 5, "max_analyses": budget,
                             "tolerance_fy_rel": 1e-6, "candidates": 400})

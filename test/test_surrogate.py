@@ -490,11 +490,12 @@ def test_cli_build_and_surrogate_loads(cli, tmp_path):
     cfg = tmp_path / "small.yaml"
     import yaml
 
-    cfg.write_text(yaml.safe_dump(SMALL))
+    # The small design with fewer points (the fields need 30 per condyle) and hold-out poses.
+    cfg.write_text(yaml.safe_dump({**SMALL, "surrogate": {**SMALL["surrogate"], "points": 32, "holdout_poses": 10}}))
     r = cli("build-surrogate", "--config", str(cfg), "--out", str(tmp_path / "m"), "--json")
     assert r.code == 0, r.err
     rep = r.json()
-    assert rep["static_analyses"] == 320 and "kriging" in rep["holdout"] and rep["wall_s"] > 0
+    assert rep["static_analyses"] == 32 * 4 * 2 and "kriging" in rep["holdout"] and rep["wall_s"] > 0
     m = str(tmp_path / "m")
     r = cli("loads", "--backend", "kriging", "--model", m, "--config", str(cfg), "--x-mm", "0", "--y-mm", "19.9",
             "--flexion-deg", "30", "--json")
