@@ -179,9 +179,13 @@ def build_table(builds: Sequence[dict]) -> str:
     fams = ("kriging", "polyfourier")
     rows = [[f"`holdout.*.{k}`", *(runs(builds, f"holdout.{f}.{k}", ".3g", 100, " %") for f in fams), bar]
             for k, bar in (("fy_rel_rms", "<= 2 %"), ("fx_rel_rms", "<= 10 %"))]
-    rows.append(["LOO RMS of y_max", *(runs(builds, f"loo.{f}.y_max.rms", ".2g", 1e6, " um") for f in fams), ""])
-    rows.append(["LOO RMS of log_f, n", *(f"{runs(builds, f'loo.{f}.log_f.rms', '.2g')}, "
-                                          f"{runs(builds, f'loo.{f}.n.rms', '.2g')}" for f in fams), ""])
+    # Per condyle (a model of one law for the joint: its one region, "joint").
+    for nm in (get(builds[0], "loo.kriging") or {}) if builds else ():
+        rows.append([f"LOO RMS of y_max, {nm}", *(runs(builds, f"loo.{f}.{nm}.y_max.rms", ".2g", 1e6, " um")
+                                                  for f in fams), ""])
+        logf_n = [f"{runs(builds, f'loo.{f}.{nm}.log_f.rms', '.2g')}, {runs(builds, f'loo.{f}.{nm}.n.rms', '.2g')}"
+                  for f in fams]
+        rows.append([f"LOO RMS of log_f, n, {nm}", *logf_n, ""])
     rows.append(["build (DOE + analyses + fits), `wall_s`", runs(builds, "wall_s", ".2g", suffix=" s"), "",
                  "<= 60 s"])
     return table(["figure", "Kriging", "poly-Fourier", "bar"], rows)

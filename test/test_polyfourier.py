@@ -134,10 +134,10 @@ def test_multi_radius_j_curve_gets_blended_fields_at_its_transition(tmp_path):
     rep = build_surrogate(cfg, tmp_path / "m", progress=False)
     forms = rep["polyfourier_forms"]
     for nm in ("medial", "lateral"):
-        assert forms[f"{nm}.y_max"]["form"] == "blended"
-        assert forms[f"{nm}.y_max"]["loo_rms"]["blended"] < 0.3 * forms[f"{nm}.y_max"]["loo_rms"]["global"]
+        assert forms[nm]["y_max"]["form"] == "blended"
+        assert forms[nm]["y_max"]["loo_rms"]["blended"] < 0.3 * forms[nm]["y_max"]["loo_rms"]["global"]
     r_gap = cfg.geometry.implant.insert_sagittal_radius_mm - imp["posterior_radius_mm"]
-    blended = [f["transition"] for f in forms.values() if f["form"] == "blended"]
+    blended = [f["transition"] for per in forms.values() for f in per.values() if f["form"] == "blended"]
     for tr in blended:
         expect = imp["transition_flexion_deg"] + math.degrees(math.asin(tr["at_x_mm"] / r_gap))
         assert tr["flexion_deg"] == pytest.approx(expect, abs=1.5)

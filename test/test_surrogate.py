@@ -157,7 +157,7 @@ def test_build_reports_analyses_fits_and_holdout(small_model):
     for fam in ("kriging", "polyfourier"):
         h = rep["holdout"][fam]
         assert 0 <= h["fy_rel_rms"] < 1 and 0 <= h["fx_rel_rms"]
-        assert set(rep["loo"][fam]) == {f"{nm}.{f}" for nm in REGIONS for f in FIELDS}
+        assert set(rep["loo"][fam]) == set(REGIONS) and all(set(rep["loo"][fam][nm]) == set(FIELDS) for nm in REGIONS)
     samples = np.load(out / "samples.npz", allow_pickle=False)
     for nm in REGIONS:  # each condyle carried every load on its own
         assert samples[f"{nm}.fy"] == pytest.approx(samples[f"{nm}.load"], rel=1e-6)

@@ -156,14 +156,14 @@ def _planar_model(cfg: Config, pts: np.ndarray, results: dict[str, list[Result]]
     fams, domain = pl.fams, pl.domain
     regions = list(pl.points)
     # Leave-one-out errors of every field, per family and region.
-    loo: dict[str, dict[str, Any]] = {fam: {} for fam in FAMILIES}
+    loo: dict[str, dict[str, Any]] = {fam: {nm: {} for nm in regions} for fam in FAMILIES}
     for fam in FAMILIES:
         for nm in regions:
             for name in FIELDS:
                 with single_threaded_blas():  # thousands of small solves: threads only contend
                     r = fams[fam][nm][name].leave_one_out()
                 spread = float(np.std(pl.values[nm][name])) or 1.0
-                loo[fam][f"{nm}.{name}"] = {"rms": float(np.sqrt(np.nanmean(r**2))),
+                loo[fam][nm][name] = {"rms": float(np.sqrt(np.nanmean(r**2))),
                                             "max": float(np.nanmax(np.abs(r))),
                                             "rms_over_std": float(np.sqrt(np.nanmean(r**2)) / spread)}
     surrogates = {fam: SurrogateContact(fam, domain, fams[fam]) for fam in FAMILIES}
@@ -215,8 +215,8 @@ def _planar_model(cfg: Config, pts: np.ndarray, results: dict[str, list[Result]]
         "ef_evaluations": int(sum(np.array(pf.rows)[:, 7].sum() for pf in pl.points.values())),
         "fit_wall_s": pl.fit_s,
         "loo": loo,
-        "polyfourier_forms": {f"{nm}.{name}": polyfourier_form(fams["polyfourier"][nm][name], domain)
-                              for nm in regions for name in FIELDS},
+        "polyfourier_forms": {nm: {name: polyfourier_form(fams["polyfourier"][nm][name], domain) for name in FIELDS}
+                              for nm in regions},
         "holdout": holdout,
         "domain": {"x": list(domain.x), "z_r": list(domain.z_r), "fy_max": domain.fy_max,
                    "fy_limit": {nm: domain.fy_limit(nm) for nm in regions}},
@@ -226,7 +226,7 @@ def _planar_model(cfg: Config, pts: np.ndarray, results: dict[str, list[Result]]
         "edge_contact": {k: v for k, v in edge.items() if k != "where"},
         "regions": regions,  # the configuration's order (model.json's keys are sorted)
         "fields": list(FIELDS),
-        "kriging_theta": {f"{nm}.{n}": fams["kriging"][nm][n].theta.tolist() for nm in regions for n in FIELDS},
+        "kriging_theta": {nm: {n: fams["kriging"][nm][n].theta.tolist() for n in FIELDS} for nm in regions},
         "versions": _versions(),
     }
     flat = {fam: {f"{nm}.{name}": m for nm, fields in fams[fam].items() for name, m in fields.items()}
