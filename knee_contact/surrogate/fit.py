@@ -56,7 +56,7 @@ def fit_planar(cfg: Config, pts: np.ndarray, results: dict[str, list[Result]], f
                min_points: int = 30) -> PlanarFits:
     """Per region (condyle) of ``cfg``, the Hertz law of each design point of ``pts`` (m, 2) from
     that region's results (region tasks, in the points' order), then its fields over (x_t, z_r)
-    by each of ``families``. A region with at most ``min_points`` fitted points is refused."""
+    by each of ``families``. A region with fewer than ``min_points`` fitted points is refused."""
     pfs, values, us = {}, {}, {}
     for nm, res in results.items():
         pf = point_fits(pts, [planar_rows(r) for r in res], cfg.contact.edge_share)
