@@ -103,12 +103,13 @@ def test_a_planar_model_with_several_length_scale_groups():
     opts = KrigingConfig(trend_degree=2, starts=1)
     fields = dict(zip(("log_f", "n"), Kriging.fit_shared(x, [targets["log_f"], targets["n"]], opts), strict=True))
     fields.update({f: Kriging(opts).fit(x, targets[f]) for f in ("y_max", "ratio", "arm")})
-    # Two condyles: the second's log_f, n (one block with the first's), and its own y_max.
+    # Two condyles sharing the first's models but for their own y_max: shared sites and length
+    # scales put the same fields of both condyles in one block.
     second = {**fields, "y_max": Kriging(opts).fit(x, targets["y_max"] - 5e-5 * x[:, 0])}
     per = {"medial": fields, "lateral": second}
     sur = SurrogateContact("kriging", Domain(x=(-6e-3, 3e-3), z_r=(-0.03, 1.08), fy_max=dict.fromkeys(per, 3010.0)),
                            {nm: {f: m[f] for f in FIELDS} for nm, m in per.items()})
-    assert sur._fields.stack.blocks == 5  # (log_f, n) of both, then one block each
+    assert sur._fields.stack.blocks == 5  # (log_f, n) of both; ratio of both; arm of both; each y_max
     rng = np.random.default_rng(12)
     xt, zr = rng.uniform(-6e-3, 3e-3, 30), rng.uniform(-0.03, 1.08, 30)
     got = sur.field_values(xt, zr)
