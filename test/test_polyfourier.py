@@ -167,9 +167,8 @@ def test_single_radius_j_curve_keeps_its_accuracy(single_radius):
 
 @pytest.mark.slow
 @pytest.mark.xfail(strict=True, reason="per condyle, every field of this implant takes the blended form (leave-one-out "
-                   "about half the global form's) and the hold-out F_y is 1.11 % against the global form's 0.75 %: the "
-                   "choice by leave-one-out does not see the pieces' freedom where the patch is cut at the regions' "
-                   "edge (docs/design.md, section 5)")
+                   "about half the global form's) and the hold-out F_y is 1.11 % against the global form's 0.75 %; why "
+                   "the choice by leave-one-out and the hold-out disagree was not isolated (docs/design.md, section 5)")
 def test_single_radius_j_curve_blends_only_where_it_pays(single_radius):
     """The model as built is as accurate as the global form alone."""
     auto, glob = single_radius
