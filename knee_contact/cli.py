@@ -410,7 +410,7 @@ def _surrogate_loads(args: argparse.Namespace, x: float, y: float, zr: float) ->
               for nm, f in sur.field_values(np.array([x]), np.array([zr])).items()}
     keys = ("fx", "fy", "mz", "dfx_dx", "dfx_dy", "dfy_dx", "dfy_dy")
     fy_r = np.array([[b.regions[nm][0, 1] for nm in sur.regions]])
-    edge = None if sur.domain.edge is None else sur.domain.edge_exceeded(np.array([x]), np.array([zr]), fy_r)[0]
+    edge = None if sur.domain.edge is None else b.edge[0]
     regions = {nm: {**{k: float(b.regions[nm][0, i]) for i, k in enumerate(keys)},
                     "edge_contact": None if edge is None else bool(edge[r]), "fields": fields[nm]}
                for r, nm in enumerate(sur.regions)}

@@ -193,12 +193,14 @@ class Domain:
         plus LOAD_MARGIN."""
         return (1.0 + LOAD_MARGIN) * self.fy_max[region]
 
-    def in_domain(self, x: np.ndarray, zr: np.ndarray, fy: np.ndarray) -> np.ndarray:
+    def in_domain(self, x: np.ndarray, zr: np.ndarray, fy: np.ndarray, cut: np.ndarray | None = None) -> np.ndarray:
         """(n,) bool at x_t, z_r (n,) with each region's F_y in fy (n, R): inside the design box,
         every region within its sampled load range (with its margin), and none beyond its
-        design's edge-contact limits (:meth:`edge_exceeded`)."""
+        design's edge-contact limits (``cut`` (n, R) if the caller has them, else
+        :meth:`edge_exceeded`)."""
         fy = np.atleast_2d(np.asarray(fy, float))
-        inside = self.contains(x, zr) & ~np.any(self.edge_exceeded(x, zr, fy), axis=1)
+        cut = self.edge_exceeded(x, zr, fy) if cut is None else cut
+        inside = self.contains(x, zr) & ~np.any(cut, axis=1)
         for r, nm in enumerate(self.regions):
             inside &= fy[:, r] <= self.fy_limit(nm)
         return inside
@@ -237,7 +239,8 @@ LOADS = ("fx", "fy", "mz", "dfx_dx", "dfx_dy", "dfy_dx", "dfy_dy")
 @dataclass(frozen=True)
 class BatchLoads:
     """Loads at n poses, arrays (n,) in N, N*m and N/m (the sums over the regions); ``in_domain``
-    bool (n,); ``regions``: per region its own (n, 7) in :data:`LOADS` order."""
+    bool (n,); ``regions``: per region its own (n, 7) in :data:`LOADS` order; ``edge`` (n, R)
+    bool: each region beyond its design's edge-contact limits (all False without a record)."""
 
     fx: np.ndarray
     fy: np.ndarray
@@ -248,6 +251,7 @@ class BatchLoads:
     dfy_dy: np.ndarray
     in_domain: np.ndarray
     regions: dict[str, np.ndarray] = field(default_factory=dict)
+    edge: np.ndarray | None = None
 
 
 class _PlanarKriging:
@@ -479,9 +483,10 @@ class SurrogateContact:
             raise SurrogateError(f"poses need equal 1-D arrays, got shapes {x.shape}, {y.shape}, {zr.shape}")
         reg, out = self._fields.loads(x, y, zr)
         fx, fy, mz, dfx_dx, dfx_dy, dfy_dx, dfy_dy = out.T
+        cut = self.domain.edge_exceeded(x, zr, reg[:, :, 1])
         return BatchLoads(fx=fx, fy=fy, mz=mz, dfx_dx=dfx_dx, dfx_dy=dfx_dy, dfy_dx=dfy_dx, dfy_dy=dfy_dy,
-                          in_domain=self.domain.in_domain(x, zr, reg[:, :, 1]),
-                          regions={nm: reg[:, r] for r, nm in enumerate(self.regions)})
+                          in_domain=self.domain.in_domain(x, zr, reg[:, :, 1], cut),
+                          regions={nm: reg[:, r] for r, nm in enumerate(self.regions)}, edge=cut)
 
     def wrench(self, q: tuple[float, ...], jacobian: bool = False, detail: bool = True) -> Wrench:
         """The answer at a planar pose q (six coordinates, z_t = adduction = rotation = 0; another
@@ -504,8 +509,10 @@ class SurrogateContact:
         if not detail:
             return plane_wrench(*c, jacobian=jacobian)
         fy = self._last_reg[None, :, 1]
-        edge = self.domain.edge_exceeded(np.array([x]), np.array([zr]), fy)[0]
-        inside = bool(self.domain.in_domain(np.array([x]), np.array([zr]), fy)[0])
+        xa, za = np.array([x]), np.array([zr])
+        cut = self.domain.edge_exceeded(xa, za, fy)
+        inside = bool(self.domain.in_domain(xa, za, fy, cut)[0])
+        edge = cut[0]
         w = plane_wrench(*c, jacobian=jacobian, in_domain=inside)
         w.regions = {nm: _plane_region(self._last_reg[k], bool(edge[k])) for k, nm in enumerate(self.regions)}
         return w
@@ -524,8 +531,7 @@ class SurrogateContact:
         regions = {nm: _plane_totals(v[:, :3]) for nm, v in b.regions.items()}
         edge = None
         if self.domain.edge is not None:
-            cut = self.domain.edge_exceeded(x, zr, np.stack([v[:, 1] for v in b.regions.values()], axis=1))
-            edge = {nm: cut[:, k] for k, nm in enumerate(self.regions)}
+            edge = {nm: b.edge[:, k] for k, nm in enumerate(self.regions)}
         return WrenchBatch(total, regions, b.in_domain, edge)
 
     def static_y(self, q: tuple[float, ...], load: float) -> float:
