@@ -175,17 +175,10 @@ def condyle_kernel(q, zc, centre, inv, sites, nsites, theta, wsite, wtrend, exps
                     for a in range(5):
                         t += grad[i, k, f, a] * ds[a, j]
                     jac[i, k, c, j] = g[c] * dfq[j] + fy * t
-        for c in range(6):
-            t = 0.0
-            for k in range(nc):
-                t = t + w[i, k, c]
-            total[i, c] = t
-            if want_jac:
-                for j in range(6):
-                    t = 0.0
-                    for k in range(nc):
-                        t = t + jac[i, k, c, j]
-                    total_jac[i, c, j] = t
+        _sum_regions(w[i], total[i])
+        if want_jac:
+            for c in range(6):
+                _sum_regions(jac[i, :, c, :], total_jac[i, c])
 
 
 @njit(cache=True, nogil=True)
