@@ -81,19 +81,13 @@ def load_surrogate(model_dir: str | Path, family: str = "kriging",
                             pose_limits=cfg.contact.pose_limits.si() if cfg is not None else None)
 
 
-def _planar_regions(meta: dict) -> list[str]:
-    """The regions of a planar model, in its order: model.json's ``regions``, or one region for
-    the whole joint (``joint``) in a model of format version 2."""
-    return [str(r) for r in meta["regions"]] if meta.get("version", VERSION) >= 3 else [JOINT]
-
-
 def _planar(model_dir: Path, meta: dict, arrays: dict[str, np.ndarray],
             family: str) -> tuple[Domain, dict[str, dict[str, Kriging | PolyFourier]]]:
     """The planar model's domain and, per region, the family's fields (a version-2 model: one
     region, ``joint``, with its arrays unprefixed)."""
     dom = meta["domain"]
-    regions = _planar_regions(meta)
-    joint = meta.get("version", VERSION) < 3
+    joint = meta.get("version", VERSION) < 3  # version 2: one law for the whole joint
+    regions = [JOINT] if joint else [str(r) for r in meta["regions"]]
     prefix = {nm: "" if joint else f"{nm}." for nm in regions}
     fy_max = {JOINT: float(dom["fy_max"])} if joint else {nm: float(dom["fy_max"][nm]) for nm in regions}
     edge = None
