@@ -99,7 +99,7 @@ class EFBackend:
 
 class SurrogateBackend:
     """A fitted surrogate as a backend: planar (:class:`~knee_contact.surrogate.SurrogateContact`,
-    ``dof`` 3: one Hertz law for the joint, no regions; F_z, M_x, M_y NaN) or six-DOF
+    ``dof`` 3: a Hertz law per condyle in the plane; F_z, M_x, M_y NaN) or six-DOF
     (:class:`~knee_contact.surrogate.six.Surrogate6`, per condyle); each answers the protocol's
     ``wrench``, ``wrenches`` and ``static_y`` itself. With ``pose_limits`` (contact.pose_limits.si())
     a pose outside them is refused, as the EF model refuses it."""

@@ -124,8 +124,8 @@ class WrenchBatch:
     """Answers at n poses (a backend's ``wrenches``, a surrogate's ``evaluate``): ``total`` (n, 6),
     ``regions`` {name: (n, 6)}, ``in_domain`` (n,) bool, ``edge`` {name: (n,) bool} (the region's
     patch cut by its boundary, or for a surrogate its load above what its design carried without
-    edge contact near there; None when not known; a planar surrogate's is one (n,) array for the
-    joint), and where asked for ``jacobian`` (n, 6, 6) and ``region_jacobians`` {name: (n, 6, 6)}."""
+    edge contact near there; None when not known), and where asked for ``jacobian`` (n, 6, 6) and
+    ``region_jacobians`` {name: (n, 6, 6)}."""
 
     total: np.ndarray
     regions: dict[str, np.ndarray]
