@@ -23,7 +23,8 @@ Why compiled: the dynamics evaluate one pose per right-hand side, and with numpy
 and a batch is the same kernel over its points, so a batch equals its poses one by one to the
 bit. ``exp`` arguments are clamped at -60 (a weight of ~1e-26 of a far site's coefficient:
 negligible, and it keeps the exponent of 2^k in range), and the exponentials are computed by a
-vectorised series (:func:`_exp_clamped`).
+vectorised series (:func:`_exp_clamped`). Every pass runs over contiguous rows: the sites per
+input, the weights per column, so that each field is two vectorised sums (:func:`_dot`).
 """
 
 from __future__ import annotations
@@ -60,7 +61,13 @@ _ROUND = 6755399441055744.0  # 1.5 * 2^52: adding it rounds to an integer held i
 _E = tuple(1.0 / math.factorial(i) for i in range(14))
 
 
-@njit(cache=True, nogil=True)
+# The site passes may contract a * b + c into one fused multiply-add (the one rounding is no worse),
+# but never reassociate: the exponential's rounding to an integer (x / ln 2 + 1.5 2^52 - 1.5 2^52)
+# needs its additions in the written order.
+_CONTRACT = {"contract"}
+
+
+@njit(cache=True, nogil=True, fastmath=_CONTRACT)
 def _exp_clamped(r, m, t):  # pragma: no cover - compiled; via _kriging_kernel
     """r[:m] = exp(max(r[:m], -60)) in place (r[:m] <= 0); t (>= m,) scratch."""
     e3, e4, e5, e6, e7 = _E[3], _E[4], _E[5], _E[6], _E[7]
@@ -80,103 +87,79 @@ def _exp_clamped(r, m, t):  # pragma: no cover - compiled; via _kriging_kernel
         r[j] *= t[j]
 
 
-@njit(cache=True, nogil=True)
-def _site_sums(r, m, w, ncol, acc4, acc):  # pragma: no cover - compiled; via _kriging_kernel
-    """acc[:ncol] = sum_j r[j] w[j, :ncol] over the first m sites, in four interleaved partial sums
-    (sites j = 4i + q in sum q, then (s0 + s1) + (s2 + s3), then the last m % 4 sites in order):
-    one running sum per column waits on its own last addition at every site, four do not. The
-    same order for any ncol, so a field's value is the same with or without its gradient."""
-    for q in range(4):
-        for c in range(ncol):
-            acc4[q, c] = 0.0
-    m4 = m - m % 4
-    for j in range(0, m4, 4):
-        r0, r1, r2, r3 = r[j], r[j + 1], r[j + 2], r[j + 3]
-        for c in range(ncol):
-            acc4[0, c] += r0 * w[j, c]
-            acc4[1, c] += r1 * w[j + 1, c]
-            acc4[2, c] += r2 * w[j + 2, c]
-            acc4[3, c] += r3 * w[j + 3, c]
-    for c in range(ncol):
-        acc[c] = (acc4[0, c] + acc4[1, c]) + (acc4[2, c] + acc4[3, c])
-    for j in range(m4, m):
-        rj = r[j]
-        for c in range(ncol):
-            acc[c] += rj * w[j, c]
+@njit(cache=True, nogil=True, fastmath=_CONTRACT)
+def _correlations(u, sites, theta, m, r, t):  # pragma: no cover - compiled; via _kriging_kernel
+    """r[:m] = exp(-sum_d theta_d (u_d - sites[d, j])^2) for one block's sites (dim, M): one pass
+    per input over contiguous rows, then the exponentials, each a loop the compiler vectorises."""
+    for j in range(m):
+        r[j] = 0.0
+    for d in range(u.shape[0]):
+        ud, th = u[d], theta[d]
+        for j in range(m):
+            dx = ud - sites[d, j]
+            r[j] -= th * dx * dx
+    _exp_clamped(r, m, t)
+
+
+# A sum may be reassociated: LLVM then vectorises it (a vector of partial sums, combined at the end).
+# The order is fixed by the compiled loop, so one pose and a batch, and a field with or without its
+# gradient, still sum alike to the bit; it may differ between CPUs of other vector widths.
+@njit(cache=True, nogil=True, fastmath={"contract", "reassoc"})
+def _dot(x, w, m):  # pragma: no cover - compiled; via _kriging_kernel
+    """sum_j x[j] w[j] over j < m."""
+    t = 0.0
+    for j in range(m):
+        t += x[j] * w[j]
+    return t
 
 
 @njit(cache=True, nogil=True)
-def _kriging_kernel(s, centre, inv, sites, nsites, theta, wsite, wtrend, wsite0, wtrend0, exps, deg, axes,
+def _kriging_kernel(s, centre, inv, sites, nsites, theta, wsite, wtrend, parent, var, axes,
                     want_grad, val, grad):  # pragma: no cover - compiled; tested through KrigingStack
     """Fields val (n, B, F) and, when ``want_grad``, d/ds grad (n, B, F, A) at inputs s (n, B, dim).
 
     Per block b: centre, inv = 1 / half (B, dim); sites (B, dim, M) (the first nsites[b] used);
-    theta (B, dim); wsite (B, M, (1 + A) F): per site [gamma, gamma U_a for a in axes], and
-    wtrend (B, P, (1 + A) F): per monomial [beta, d/ds_a coefficients], all scaled by std (the
-    trend's derivatives by std / half_a, the mean on the constant monomial); wsite0 (B, M, F) and
-    wtrend0 (B, P, F) their first F columns, contiguous, for the values alone (no gradient: a
-    sixth of the memory on a condyle); exps (P, dim) of the monomials, deg their highest degree;
-    axes (A,) the derivative inputs. The products run over contiguous rows (the fields and
-    derivatives of one site at a time), which the compiler vectorises; a point's sums are in one
-    fixed order (per column, over the sites, then the monomials), with or without the gradient.
+    theta (B, dim); wsite (B, (1 + A) F, M): per column its weight on each site, [gamma, gamma
+    U_a for a in axes], and wtrend (B, (1 + A) F, P) on each monomial, [beta, d/ds_a
+    coefficients], all scaled by std (the trend's derivatives by std / half_a, the mean on the
+    constant monomial); monomial k is monomial parent[k] times u[var[k]] (monomial 0 is 1); axes
+    (A,) the derivative inputs. Each column is two sums over contiguous rows (the monomials and
+    the sites, :func:`_dot`); a field's value is the same sums with or without the gradient.
     """
     n, nb, dim = s.shape
-    p = exps.shape[0]
+    p = parent.shape[0]
     nf = val.shape[2]
     na = axes.shape[0]
-    cols = nf * (1 + na)
     u = np.empty(dim)
-    pw = np.empty((dim, deg + 1))
     r = np.empty(sites.shape[2])
     ebits = np.empty(sites.shape[2])
     mono = np.empty(p)
-    acc = np.empty((1 + na) * nf)
-    acc4 = np.empty((4, (1 + na) * nf))
-    tacc = np.empty((1 + na) * nf)
+    sv = np.empty(nf)  # the fields' site sums
     for i in range(n):
         for b in range(nb):
             for d in range(dim):
-                ud = (s[i, b, d] - centre[b, d]) * inv[b, d]
-                u[d] = ud
-                pw[d, 0] = 1.0
-                for e in range(1, deg + 1):
-                    pw[d, e] = pw[d, e - 1] * ud
+                u[d] = (s[i, b, d] - centre[b, d]) * inv[b, d]
             m = nsites[b]
-            # Site by site in passes over contiguous arrays (sites (B, dim, M)), which the compiler
-            # vectorises: the exponents, then the exponentials, then the products.
-            for j in range(m):
-                r[j] = 0.0
-            for d in range(dim):
-                ud, th = u[d], theta[b, d]
-                for j in range(m):
-                    dx = ud - sites[b, d, j]
-                    r[j] -= th * dx * dx
-            _exp_clamped(r, m, ebits)
-            for k in range(p):
-                t = 1.0
-                for d in range(dim):
-                    t *= pw[d, exps[k, d]]
-                mono[k] = t
-            ws, wt, ncol = (wsite[b], wtrend[b], cols) if want_grad else (wsite0[b], wtrend0[b], nf)
-            _site_sums(r, m, ws, ncol, acc4, acc)
-            tacc[:] = 0.0
-            for k in range(p):
-                t = mono[k]
-                for c in range(ncol):
-                    tacc[c] += t * wt[k, c]
+            _correlations(u, sites[b], theta[b], m, r, ebits)
+            mono[0] = 1.0
+            for k in range(1, p):
+                mono[k] = mono[parent[k]] * u[var[k]]
+            ws, wt = wsite[b], wtrend[b]
             for f in range(nf):
-                val[i, b, f] = tacc[f] + acc[f]
+                sv[f] = _dot(r, ws[f], m)
+                val[i, b, f] = _dot(mono, wt[f], p) + sv[f]
             if want_grad:
                 for a in range(na):
                     ax = axes[a]
                     c2 = 2.0 * theta[b, ax] * inv[b, ax]
                     ua = u[ax]
                     for f in range(nf):
-                        grad[i, b, f, a] = tacc[(1 + a) * nf + f] + c2 * (acc[(1 + a) * nf + f] - ua * acc[f])
+                        c = (1 + a) * nf + f
+                        grad[i, b, f, a] = _dot(mono, wt[c], p) + c2 * (_dot(r, ws[c], m) - ua * sv[f])
 
 
 @njit(cache=True, nogil=True)
-def condyle_kernel(q, zc, centre, inv, sites, nsites, theta, wsite, wtrend, wsite0, wtrend0, exps, deg, axes, d_ref,
+def condyle_kernel(q, zc, centre, inv, sites, nsites, theta, wsite, wtrend, parent, var, axes, d_ref,
                    want_jac, s, cy, val, grad, w, jac, total, total_jac):  # pragma: no cover - compiled; via Surrogate6
     """The six-DOF surrogate at poses q (n, 6): every condyle's inputs s (n, c, 5) and approach
     cy (n, c), its fields val (n, c, 8) (and, with ``want_jac``, grad (n, c, 8, 5)), its wrench
@@ -192,7 +175,7 @@ def condyle_kernel(q, zc, centre, inv, sites, nsites, theta, wsite, wtrend, wsit
     for i in range(n):
         ca, sa, cr, sr = _condyle_inputs(q, i, zc, s, cy)
         gi = grad[i:i + 1] if want_jac else grad
-        _kriging_kernel(s[i:i + 1], centre, inv, sites, nsites, theta, wsite, wtrend, wsite0, wtrend0, exps, deg, axes,
+        _kriging_kernel(s[i:i + 1], centre, inv, sites, nsites, theta, wsite, wtrend, parent, var, axes,
                         want_jac, val[i:i + 1], gi)
         _condyle_wrenches(i, zc, ca, sa, cr, sr, cy, val, grad, d_ref, want_jac, w, jac, total, total_jac, ds, dfs,
                           dfq, g)
@@ -200,7 +183,7 @@ def condyle_kernel(q, zc, centre, inv, sites, nsites, theta, wsite, wtrend, wsit
 
 @njit(cache=True, nogil=True)
 def rhs6_kriging(t, st, period, knots, coef, kx, cx, last, mode, par, box, q1, a, gen, jg, zc, centre, inv, sites,
-                 nsites, theta, wsite, wtrend, wsite0, wtrend0, exps, deg, axes, d_ref, s, cy, val, grad, w, jac, total,
+                 nsites, theta, wsite, wtrend, parent, var, axes, d_ref, s, cy, val, grad, w, jac, total,
                  total_jac, want_jac, out, out_jac):  # pragma: no cover - compiled; via GaitSimulation
     """The six-DOF force-controlled cycle's right-hand side on a Kriging surrogate, in one call:
     the pose and applied wrench (:func:`~knee_contact.rhs6.pose_and_load`), the wrench
@@ -211,7 +194,7 @@ def rhs6_kriging(t, st, period, knots, coef, kx, cx, last, mode, par, box, q1, a
     pose_and_load(t, st, period, knots, coef, kx, cx, last, mode, par, q, a)
     if not inside(q, box):
         return 1
-    condyle_kernel(q1, zc, centre, inv, sites, nsites, theta, wsite, wtrend, wsite0, wtrend0, exps, deg, axes, d_ref,
+    condyle_kernel(q1, zc, centre, inv, sites, nsites, theta, wsite, wtrend, parent, var, axes, d_ref,
                    want_jac, s, cy, val, grad, w, jac, total, total_jac)
     return _state_rates(st, q, total[0], total_jac[0], a, par, gen, jg, want_jac, out, out_jac)
 
@@ -232,7 +215,7 @@ def rhs6_polyfourier(t, st, period, knots, coef, kx, cx, last, mode, par, box, q
 
 @njit(cache=True, nogil=True)
 def rhs2_kriging(t, st, period, knots, coef, last, par, box, x1, y1, z1, centre, inv, sites, nsites, theta, wsite,
-                 wtrend, wsite0, wtrend0, exps, deg, axes, block, col, d_ref, s, val, grad, reg, out7, want_jac,
+                 wtrend, parent, var, axes, block, col, d_ref, s, val, grad, reg, out7, want_jac,
                  out, out_jac):  # pragma: no cover - compiled; via GaitSimulation
     """The planar cycle's right-hand side on a planar Kriging surrogate, in one call: the gait's
     inputs, the loads (:func:`planar_kernel`) and the rates into out (4,), or with ``want_jac`` the
@@ -242,7 +225,7 @@ def rhs2_kriging(t, st, period, knots, coef, last, par, box, x1, y1, z1, centre,
     x1[0], y1[0], z1[0] = st[0], st[1], zr
     if not (box[0, 0] <= st[0] <= box[0, 1] and box[1, 0] <= st[1] <= box[1, 1] and box[2, 0] <= zr <= box[2, 1]):
         return 1
-    planar_kernel(x1, y1, z1, centre, inv, sites, nsites, theta, wsite, wtrend, wsite0, wtrend0, exps, deg, axes, block,
+    planar_kernel(x1, y1, z1, centre, inv, sites, nsites, theta, wsite, wtrend, parent, var, axes, block,
                   col, d_ref, s, val, grad, reg, out7)
     return _plane_state(st, out7[0], fap, fay, par, want_jac, out, out_jac)
 
@@ -458,7 +441,7 @@ def _polyfourier_point(s, centre, inv, tabv, tabg, parent, var, blend, blended, 
 
 
 @njit(cache=True, nogil=True)
-def planar_kernel(x, y, zr, centre, inv, sites, nsites, theta, wsite, wtrend, wsite0, wtrend0, exps, deg, axes, block,
+def planar_kernel(x, y, zr, centre, inv, sites, nsites, theta, wsite, wtrend, parent, var, axes, block,
                   col, d_ref, s, val, grad, reg, out):  # pragma: no cover - compiled; tested through SurrogateContact
     """The planar Kriging surrogate at poses (x_t, y_t, z_r) (n,): fields at s = (x_t, z_r) of
     every block, then per region r the Hertz law reg (n, R, 7) = (F_x, F_y, M_z, dF_x/dx,
@@ -472,7 +455,7 @@ def planar_kernel(x, y, zr, centre, inv, sites, nsites, theta, wsite, wtrend, ws
         for b in range(nb):
             s[i, b, 0] = x[i]
             s[i, b, 1] = zr[i]
-    _kriging_kernel(s, centre, inv, sites, nsites, theta, wsite, wtrend, wsite0, wtrend0, exps, deg, axes, True, val,
+    _kriging_kernel(s, centre, inv, sites, nsites, theta, wsite, wtrend, parent, var, axes, True, val,
                     grad)
     for i in range(n):
         for r in range(nr):
@@ -599,6 +582,25 @@ def _derivative_coefficients(beta: np.ndarray, exps: np.ndarray, axis: int) -> n
     return out
 
 
+def _parents(exps: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Each monomial of a graded set exps (P, dim) as an earlier one times one input: parent, var
+    (P,) with monomial k = monomial parent[k] times u[var[k]] (one product each; monomial 0 is 1)."""
+    index = {tuple(int(v) for v in row): k for k, row in enumerate(exps)}
+    p = len(exps)
+    parent, var = np.zeros(p, dtype=np.int64), np.zeros(p, dtype=np.int64)
+    if p == 0 or any(exps[0]):
+        raise SurrogateError("monomials must start with the constant one")
+    for k, row in enumerate(exps[1:], start=1):
+        a = int(np.flatnonzero(row)[0])
+        up = [int(v) for v in row]
+        up[a] -= 1
+        src = index.get(tuple(up))
+        if src is None or src >= k:
+            raise SurrogateError(f"monomial {row.tolist()}: its parent {up} must come before it (a graded set)")
+        parent[k], var[k] = src, a
+    return parent, var
+
+
 class KrigingStack:
     """Blocks of Kriging fields evaluated together (see the module's docstring).
 
@@ -621,14 +623,14 @@ class KrigingStack:
         if self.axes.size and (self.axes.min() < 0 or self.axes.max() >= dim):
             raise SurrogateError(f"derivative inputs {list(axes)}: expected indices in [0, {dim})")
         self.exps = np.ascontiguousarray(k0.exps, dtype=np.int64)
-        self.deg = int(self.exps.sum(axis=1).max()) if len(self.exps) else 0
+        self.parent, self.var = _parents(self.exps)
         nb, mmax, nf = len(blocks), max(len(b[0].x) for b in blocks), max(len(b) for b in blocks)
         p, na = len(self.exps), len(self.axes)
         self.nsites = np.array([len(b[0].x) for b in blocks], dtype=np.int64)
-        self.sites = np.zeros((nb, mmax, dim))
+        self.sites = np.zeros((nb, dim, mmax))  # the kernel's layouts: a row per input, per column
         self.theta = np.zeros((nb, dim))
-        self.wsite = np.zeros((nb, mmax, (1 + na) * nf))
-        self.wtrend = np.zeros((nb, p, (1 + na) * nf))
+        self.wsite = np.zeros((nb, (1 + na) * nf, mmax))
+        self.wtrend = np.zeros((nb, (1 + na) * nf, p))
         const = [tuple(e) for e in self.exps.tolist()].index((0,) * dim)
         for b, models in enumerate(blocks):
             first = models[0]
@@ -639,29 +641,27 @@ class KrigingStack:
                 if not np.array_equal(k.exps, self.exps):
                     raise SurrogateError("the kriging fields of one stack must have the same trend")
             m, f = len(first.x), len(models)
-            self.sites[b, :m] = first.x
+            self.sites[b, :, :m] = first.x.T
             self.theta[b] = first.theta
             std = np.array([k.std for k in models])
             beta = np.stack([k.beta for k in models], axis=1) * std  # (p, f)
             gamma = np.stack([k.gamma for k in models], axis=1) * std  # (m, f)
-            self.wsite[b, :m, :f] = gamma
+            self.wsite[b, :f, :m] = gamma.T
             for a, ax in enumerate(self.axes):
                 cols = slice((1 + a) * nf, (1 + a) * nf + f)
-                self.wsite[b, :m, cols] = gamma * first.x[:, ax:ax + 1]
+                self.wsite[b, cols, :m] = (gamma * first.x[:, ax:ax + 1]).T
                 dcoef = _derivative_coefficients(beta, self.exps, int(ax))
-                self.wtrend[b, :, cols] = dcoef / self.half[b, ax]
+                self.wtrend[b, cols] = dcoef.T / self.half[b, ax]
             beta[const] += np.array([k.mean for k in models])
-            self.wtrend[b, :, :f] = beta
+            self.wtrend[b, :f] = beta.T
         self.inv = 1.0 / self.half
         self.nfields = nf
-        self._sites_t = np.ascontiguousarray(self.sites.transpose(0, 2, 1))  # (B, dim, M): the kernel's layout
-        self._args = (self.centre, self.inv, self._sites_t, self.nsites, self.theta, self.wsite, self.wtrend,
-                      np.ascontiguousarray(self.wsite[:, :, :nf]), np.ascontiguousarray(self.wtrend[:, :, :nf]),
-                      self.exps, self.deg, self.axes)  # wsite0, wtrend0: the values' own columns
+        self._args = (self.centre, self.inv, self.sites, self.nsites, self.theta, self.wsite, self.wtrend,
+                      self.parent, self.var, self.axes)
 
     def arrays(self) -> tuple:
         """The kernel's arguments after the inputs: centre, inv, sites, nsites, theta, wsite,
-        wtrend, wsite0, wtrend0, exps, deg, axes (for the compiled loads built on the fields)."""
+        wtrend, parent, var, axes (for the compiled loads built on the fields)."""
         return self._args
 
     @property
@@ -754,13 +754,7 @@ class PolyFourierStack:
                 self.tabg[c, :, 2 * d * nf:(2 * d + 1) * nf] = _derivative_coefficients(a_s, e, d)
                 self.tabg[c, :, (2 * d + 1) * nf:(2 * d + 2) * nf] = _derivative_coefficients(b_s, e, d)
         self.exps = np.ascontiguousarray(e, dtype=np.int64)
-        # Each monomial as an earlier one times one input (a graded set has its parents before it).
-        self.parent, self.var = np.zeros(p, dtype=np.int64), np.zeros(p, dtype=np.int64)
-        for k, row in enumerate(e[1:], start=1):
-            a = int(np.flatnonzero(row)[0])
-            up = [int(v) for v in row]
-            up[a] -= 1
-            self.parent[k], self.var[k] = index[tuple(up)], a
+        self.parent, self.var = _parents(e)
         self.centre = np.ascontiguousarray(np.asarray(centre, float).reshape(nc, dim))
         self.inv = 1.0 / np.ascontiguousarray(np.asarray(half, float).reshape(nc, dim))
         self.nfields = nf
