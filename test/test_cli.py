@@ -115,7 +115,7 @@ def test_demo_report_names_what_was_run(tmp_path):
     assert "Default implant" not in report_markdown(res, load_config())
     text = report_markdown(res, load_config())
     assert "built-in parametric implant and the built-in ISO 14243-1-like gait (default configuration)" in text
-    row = next(line for line in text.splitlines() if line.startswith("| kriging"))
+    row = next(line for line in text.splitlines() if line.startswith("| Kriging"))
     assert "reference" not in row and "EF was not run" in text and "comparison.png" not in text
     (tmp_path / "g.csv").write_text("percent,flexion_deg,axial_n,ap_n\n0,10,800,0\n50,20,900,0\n75,5,300,0\n"
                                     "90,8,400,0\n")
@@ -148,8 +148,8 @@ def test_demo_report_tables_the_six_dof_surrogates_against_the_ef(tmp_path):
            "surrogates": {"kriging": sur}, "model6_dir": str(tmp_path / "model6")}
     res = {"runs": {}, "modes": ["model"], "comparison": {}, "six_dof": six}
     text = report_markdown(res, load_config())
-    row = next(line for line in text.splitlines() if line.startswith("| kriging"))
+    row = next(line for line in text.splitlines() if line.startswith("| Kriging"))
     cells = [c.strip() for c in row.strip("|").split("|")]
-    assert cells == ["kriging", "2.00", "0.300", "4.00", "0.0020", "0.0100", "1.50 / 1.25", "0.040 / 0.008 / 0.020",
-                     "medial 1.44, lateral 1.30", "0.050", "200x", "1.10x", "35.6 (+0.30 %)"]
+    assert cells == ["Kriging", "2.00", "0.300", "4.00", "0.0020", "0.0100", "1.50 / 1.25", "0.040 / 0.008 / 0.020",
+                     "medial 1.44, lateral 1.30", "0.05", "200x", "1.10x", "35.6 (+0.30 %)"]
     assert "model6" in text and "![six DOF](six_dof.png)" in text

@@ -28,6 +28,7 @@ from ..bag import REGION_PREFIX, TOPIC_APPLIED, TOPIC_CONTACT, TOPIC_JOINTS, TOP
 from ..config import Config
 from ..errors import KneeContactError
 from ..fsutil import ensure_writable_dir
+from ..tables import demo_modes_table, demo_six_sur_table, demo_six_table, demo_table
 from ..wear import analyse_run, run_wear, summary
 
 BACKENDS = ("ef", "kriging", "polyfourier")
@@ -428,7 +429,6 @@ def _setup_line(cfg: Config) -> str:
 
 
 def report_markdown(res: dict[str, Any], cfg: Config) -> str:
-    cmp_runs = {Path(r["bag"]).name: r for r in res.get("comparison", {}).get("runs", [])}
     runs = res["runs"]
     modes = list(res.get("modes") or MODES)
     lines = ["# knee_contact: EF versus surrogates over ROS 2", "",
@@ -438,43 +438,9 @@ def report_markdown(res: dict[str, Any], cfg: Config) -> str:
                            "in its own process)",
                   "service": "`service` (every force evaluation was one ComputeLoads request)"}[m] for m in modes)
              + f". The bags were written by recorder_node; the accuracy is that of the `{modes[0]}` runs.", "",
-             "| backend | RMS x_t (um) | RMS y_t (um) | RMS F_x (N) | RMS F_y (N) | max F_y (N) |",
-             "|---|---|---|---|---|---|"]
-    for b in runs:
-        c = cmp_runs.get(b)
-        if c:
-            rms, mx = c["rms"], c["max"]
-            acc = (f"{rms['x_t'] * 1e6:.2f} | {rms['y_t'] * 1e6:.3f} | {rms['fx']:.3f} | {rms['fy']:.3f} | "
-                   f"{mx['fy']:.2f}")
-        elif b == "ef":
-            acc = "reference | reference | reference | reference | reference"
-        else:  # without an EF run there is nothing to measure a surrogate against
-            acc = "- | - | - | - | -"
-        lines.append(f"| {b} | {acc} |")
-
-    def cell(wall: float | None, cpu: float | None) -> str:
-        return "-" if wall is None or cpu is None else f"{wall:.3f} / {cpu:.3f}"
-
-    lines += ["", "Integration of one cycle, wall / CPU (s), and the EF/backend wall ratio in each setting:", "",
-              "| backend | in process | " + " | ".join(f"ROS, `{m}` mode" for m in modes) + " |",
-              "|---|---|" + "---|" * len(modes)]
-    walls: dict[str, dict[str, float]] = {}
-    for b, r in runs.items():
-        v = r["modes"][modes[0]]["vs_in_process"]
-        walls[b] = {"in process": v["in_process_wall_s"]}
-        row = [cell(v["in_process_wall_s"], v["in_process_cpu_s"])]
-        for m in modes:
-            run = r["modes"][m]
-            walls[b][m] = run["integration_wall_s"]
-            calls = f" ({run['service_calls']} calls)" if run.get("service_calls") else ""
-            row.append(cell(run["integration_wall_s"], run["cpu_s"]) + calls)
-        lines.append(f"| {b} | " + " | ".join(row) + " |")
-    if "ef" in walls:
-        for b in runs:
-            if b != "ef":
-                ratios = [f"{walls['ef'][k] / walls[b][k]:.0f}x" if walls[b][k] else "-"
-                          for k in ("in process", *modes)]
-                lines.append(f"| EF / {b} | " + " | ".join(ratios) + " |")
+             demo_table(res), "",
+             "Integration of one cycle, wall / CPU (s), and the EF/backend wall ratio in each setting:", "",
+             demo_modes_table(res)]
     lines += ["", "Messages (published = recorded, checked for every run):", ""]
     for b, r in runs.items():
         for m, run in r["modes"].items():
@@ -487,45 +453,22 @@ def report_markdown(res: dict[str, Any], cfg: Config) -> str:
         lines += ["", "EF was not run (--backends), so the surrogates' errors are not measured."]
     six = res.get("six_dof")
     if six:
-        v, r = six["vs_in_process"], six["ranges"]
-        deg = 180 / 3.141592653589793
+        v = six["vs_in_process"]
         lines += ["", "## Six DOF: the knee-simulator cycle with the EF", "",
                   f"Flexion prescribed; axial force (its line {cfg.dynamics.axial_offset_medial_fraction:g} x the "
                   "insert's width medial), AP force and IE torque applied; x_t, y_t, z_t, adduction and rotation "
                   f"free, with the AP ({cfg.dynamics.ap_stiffness_n_per_mm:g} N/mm) and IE "
                   f"({cfg.dynamics.ie_stiffness_nm_per_deg:g} N m/deg) restraints. Over ROS in `model` mode:", "",
-                  f"- medial share of the axial contact load over stance: {six['medial_share_stance'] * 100:.1f} %",
-                  f"- ranges: z_t {r['z_t'][0] * 1e3:.2f}..{r['z_t'][1] * 1e3:.2f} mm, adduction "
-                  f"{r['adduction'][0] * deg:.2f}..{r['adduction'][1] * deg:.2f} deg, rotation "
-                  f"{r['rotation'][0] * deg:.2f}..{r['rotation'][1] * deg:.2f} deg",
-                  f"- integration wall / CPU: {six['integration_wall_s']:.3f} / {six['cpu_s']:.3f} s over ROS, "
-                  f"{v['in_process_wall_s']:.3f} / {v['in_process_cpu_s']:.3f} s in process",
+                  demo_six_table(res), "",
                   f"- ROS vs in process: RMS x_t {v['rms']['x_t'] * 1e6:.4f} um, z_t {v['rms']['z_t'] * 1e6:.4f} um, "
                   f"rotation {v['rms']['rotation']:.3g} rad, medial F_y {v['rms']['medial_fy']:.3g} N",
                   f"- messages (published = recorded): {six['recorded']}"]
-        sur = six.get("surrogates") or {}
-        if sur:
-            ef_cpu = v["in_process_cpu_s"]
+        if six.get("surrogates"):
             lines += ["", "The six-DOF surrogates (per condyle, both families; their model in "
                       f"`{six.get('model6_dir')}`) drove the same cycle over ROS in `model` mode. Against the EF "
                       "run (RMS over the cycle), their cost, and the wear of their poses under the EF's pressure:", "",
-                      "| backend | x_t (um) | y_t (um) | z_t (um) | adduction (deg) | rotation (deg) "
-                      "| medial / lateral F_y (N) | moments x / y / z (N m) | hold-out F_y (%) | CPU in process (s) "
-                      "| EF / backend CPU | ROS / in-process wall | wear (mm³/Mc) |",
-                      "|---|---|---|---|---|---|---|---|---|---|---|---|---|"]
-            for b, sr in sur.items():
-                r, own = sr["vs_ef"]["rms"], sr["vs_in_process"]
-                hold = ", ".join(f"{nm} {x * 100:.2f}" for nm, x in sr["holdout_fy_rel_rms"].items()) or "-"
-                ratio = ef_cpu / own["in_process_cpu_s"] if own["in_process_cpu_s"] else float("nan")
-                wall = (sr["integration_wall_s"] / own["in_process_wall_s"]
-                        if own["in_process_wall_s"] and sr.get("integration_wall_s") else float("nan"))
-                lines.append(
-                    f"| {b} | {r['x_t'] * 1e6:.2f} | {r['y_t'] * 1e6:.3f} | {r['z_t'] * 1e6:.2f} | "
-                    f"{r['adduction'] * deg:.4f} | {r['rotation'] * deg:.4f} | {r['medial_fy']:.2f} / "
-                    f"{r['lateral_fy']:.2f} | {r['mx']:.3f} / {r['my']:.3f} / {r['mz']:.3f} | {hold} | "
-                    f"{own['in_process_cpu_s']:.3f} | {ratio:.0f}x | {wall:.2f}x | "
-                    f"{sr['wear_volume_mm3_per_mc']:.3g} ({sr['wear_volume_rel_diff'] * 100:+.2f} %) |")
-            lines += ["", "One cycle's CPU on a shared machine varies by tens of per cent from run to run; "
+                      demo_six_sur_table(res),
+                      "", "One cycle's CPU on a shared machine varies by tens of per cent from run to run; "
                       "bench/simulate.py measures the speed-ups as medians of interleaved runs."]
         lines += ["", "![six DOF](six_dof.png)"]
         w = six.get("wear")
