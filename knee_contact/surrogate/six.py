@@ -56,12 +56,12 @@ import numpy as np
 from ..pose import POSE6, check_pose
 from ..wrench import RegionWrench, Wrench, WrenchBatch
 from .evaluate import (
+    RHS6_KRIGING,
+    RHS6_POLYFOURIER,
     KrigingStack,
     PolyFourierStack,
     condyle_kernel,
     condyle_polyfourier_kernel,
-    rhs6_kriging,
-    rhs6_polyfourier,
 )
 from .fields import Kriging, PolyFourier, SurrogateError
 from .model import (
@@ -280,13 +280,14 @@ class Surrogate6:
         return Wrench(out.total[0].copy(), tjac, regions, inside)
 
     def compiled_rhs(self) -> tuple:
-        """(function, its arguments after the dynamics' own) of the six-DOF cycle's right-hand side
+        """(entry, its arguments after the dynamics' own) of the six-DOF cycle's right-hand side
         fused with this surrogate's kernel (:func:`~knee_contact.surrogate.evaluate.rhs6_kriging`,
-        ``rhs6_polyfourier``), with work arrays of its own; the wrench it computes is
-        :meth:`wrench`'s, to the bit. GaitSimulation compiles it (or loads it from numba's cache)
-        when it takes it, before a cycle's timing."""
-        fn = rhs6_polyfourier if self.family == "polyfourier" else rhs6_kriging
-        return fn, (*self._head, *self._buffers(1, True))
+        ``rhs6_polyfourier``, their arguments packed: :class:`~knee_contact.rhs6.PackedRhs`), with
+        work arrays of its own; the wrench it computes is :meth:`wrench`'s, to the bit.
+        GaitSimulation compiles it (or loads it from numba's cache) when it takes it, before a
+        cycle's timing."""
+        entry = RHS6_POLYFOURIER if self.family == "polyfourier" else RHS6_KRIGING
+        return entry, (*self._head, *self._buffers(1, True))
 
     def wrench_regions(self, q: tuple[float, ...]) -> tuple[np.ndarray, np.ndarray]:
         """Per-region wrenches (c, 6) and Jacobians (c, 6, 6) at one pose, in :attr:`names`'
