@@ -25,7 +25,8 @@ volume of the surrogate's 3D cycle over the EF cycle's, minus 1 (EF pressure at 
 Six-DOF surrogates (``--model6 DIR`` reuses a model of ``build-surrogate --dof 6``; else one is
 built), both families, ``kriging6_*`` and ``polyfourier6_*``: ``<family>6_speedup`` (median EF
 3D-cycle CPU over the family's median 3D-cycle CPU, runs interleaved), ``<family>6_wrench6_us``
-(one evaluation with its Jacobian; ``_no_jacobian_us`` without, as the right-hand side asks),
+(one evaluation with its Jacobian, the calling thread's CPU; ``_no_jacobian_us`` without, as the
+right-hand side asks),
 ``<family>6_rms`` / ``<family>6_max`` against the EF cycle (the compare keys) and
 ``<family>6_wear_volume_rel_diff``. ``--only-six-dof-surrogate`` runs
 just that part; ``--no-six-dof-surrogate`` leaves it out.
@@ -151,16 +152,18 @@ def six_dof_surrogate(cfg, gait, n: int, model6: Path | None, tmp: Path) -> dict
         sur, ts = surs[fam], last[fam]
         q = (-1e-3, float(ts.y[500]), float(ts.z_t[500]), float(ts.z_r[500]), float(ts.adduction[500]),
              float(ts.rotation[500]))
+        # The calling thread's CPU (thread_time): the process's would count BLAS worker threads that
+        # still spin after the wear sums above (1.5-2x the call's cost here), not the wrench's.
         blocks, bare = [], []
         for _ in range(9):
-            c0 = time.process_time()
+            c0 = time.thread_time()
             for _ in range(500):
                 sur.wrench(q, jacobian=True, detail=False)
-            blocks.append((time.process_time() - c0) / 500)
-            c0 = time.process_time()
+            blocks.append((time.thread_time() - c0) / 500)
+            c0 = time.thread_time()
             for _ in range(500):
                 sur.wrench(q, jacobian=False, detail=False)
-            bare.append((time.process_time() - c0) / 500)
+            bare.append((time.thread_time() - c0) / 500)
         cmp = compare_records(te, ts)
         hold = rep["holdout"].get(fam, rep["holdout"] if fam == "kriging" else {})
         k = f"{fam}6"
