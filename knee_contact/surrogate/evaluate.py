@@ -417,8 +417,8 @@ def condyle_polyfourier_kernel(q, zc, centre, inv, tabv, tabg, parent, var, blen
                                d_ref, want_jac, s, cy, val, grad, w, jac, total, total_jac
                                ):  # pragma: no cover - compiled; via Surrogate6
     """The six-DOF poly-Fourier surrogate at poses q (n, 6), as :func:`condyle_kernel` with the
-    fields of :func:`_polyfourier_point` per condyle c: centre, inv (C, 5), tabv (C, P, 2 F),
-    tabg (C, P, 10 F), blend (C, F, 3), blended (C, F), harm (C, H, 8, F), omega (C, F, 2); the
+    fields of :func:`_polyfourier_point` per condyle c: centre, inv (C, 5), tabv (C, 2 F, P),
+    tabg (C, 10 F, P), blend (C, F, 3), blended (C, F), harm (C, H, 8, F), omega (C, F, 2); the
     monomials by parent and var (P,)."""
     n = q.shape[0]
     dim = s.shape[2]
@@ -428,8 +428,8 @@ def condyle_polyfourier_kernel(q, zc, centre, inv, tabv, tabg, parent, var, blen
     g = np.empty(6)
     u = np.empty(dim)
     mono = np.empty(parent.shape[0])
-    t = np.empty(tabv.shape[2])
-    tg = np.empty(tabg.shape[2])
+    t = np.empty(tabv.shape[1])
+    tg = np.empty(tabg.shape[1])
     for i in range(n):
         ca, sa, cr, sr = _condyle_inputs(q, i, zc, s, cy)
         for k in range(zc.shape[0]):
@@ -445,8 +445,9 @@ def _polyfourier_point(s, centre, inv, tabv, tabg, parent, var, blend, blended, 
                        mono, t, tg, val, grad):  # pragma: no cover - compiled; via condyle_polyfourier_kernel
     """Poly-Fourier fields val (F,) and, with ``want_grad``, d/ds grad (F, dim) at one input s
     (dim,), u = (s - centre) * inv. Each field on one graded monomial set as ``A + w B`` from
-    tabv (P, 2 F) = [A, B] and tabg (P, 2 F dim) = [dA/du_a, dB/du_a for a] (std-scaled, the mean
-    on A's constant), with a blended field's step w = (1 + tanh((u_iv - c u_iu - s_0) / delta)) / 2
+    tabv (2 F, P) = [A, B] and tabg (2 F dim, P) = [dA/du_a, dB/du_a for a] (std-scaled, the mean
+    on A's constant; a row per column, each column a vectorised sum over the monomials),
+    with a blended field's step w = (1 + tanh((u_iv - c u_iu - s_0) / delta)) / 2
     (blend (F, 3) = (c, s_0, delta)) and a global field's harmonics in u_iu, u_iv (harm (H, 8, F),
     std-scaled, at frequencies h omega (F, 2)). Monomial k is monomial parent[k] times
     u[var[k]] (one product each; monomial 0 is 1). u, mono, t, tg: work arrays."""
@@ -454,21 +455,15 @@ def _polyfourier_point(s, centre, inv, tabv, tabg, parent, var, blend, blended, 
     nf = val.shape[0]
     for d in range(dim):
         u[d] = (s[d] - centre[d]) * inv[d]
-    nv = tabv.shape[1]
-    ng = tabg.shape[1] if want_grad else 0
-    for c in range(nv):
-        t[c] = 0.0
-    for c in range(ng):
-        tg[c] = 0.0
+    p = parent.shape[0]
     mono[0] = 1.0
-    for k in range(1, parent.shape[0]):
+    for k in range(1, p):
         mono[k] = mono[parent[k]] * u[var[k]]
-    for k in range(parent.shape[0]):
-        m = mono[k]
-        for c in range(nv):
-            t[c] += m * tabv[k, c]
-        for c in range(ng):
-            tg[c] += m * tabg[k, c]
+    for c in range(tabv.shape[0]):
+        t[c] = _dot(mono, tabv[c], p)
+    if want_grad:
+        for c in range(tabg.shape[0]):
+            tg[c] = _dot(mono, tabg[c], p)
     uu, vv = u[iu], u[iv]
     nh = harm.shape[0]
     for f in range(nf):
@@ -790,8 +785,8 @@ class PolyFourierStack:
         e = monomial_exponents(self.deg, dim)
         index = {tuple(int(v) for v in row): k for k, row in enumerate(e)}
         nc, nf, p, nh = len(condyles), len(condyles[0]), len(e), opts.harmonics
-        self.tabv = np.zeros((nc, p, 2 * nf))
-        self.tabg = np.zeros((nc, p, 2 * nf * dim))
+        tabv = np.zeros((nc, p, 2 * nf))
+        tabg = np.zeros((nc, p, 2 * nf * dim))
         self.blend = np.tile([0.0, 0.0, 1.0], (nc, nf, 1))
         self.blended = np.zeros((nc, nf), dtype=np.bool_)
         self.harm = np.zeros((nc, nh, 8, nf))
@@ -815,11 +810,14 @@ class PolyFourierStack:
                 self.omega[c, f] = m.omega
             std = np.array([m.std for m in models])
             a_s, b_s = a_coef * std, b_coef * std
-            self.tabv[c] = np.concatenate([a_s, b_s], axis=1)
-            self.tabv[c, const, :nf] += np.array([m.mean for m in models])
+            tabv[c] = np.concatenate([a_s, b_s], axis=1)
+            tabv[c, const, :nf] += np.array([m.mean for m in models])
             for d in range(dim):
-                self.tabg[c, :, 2 * d * nf:(2 * d + 1) * nf] = _derivative_coefficients(a_s, e, d)
-                self.tabg[c, :, (2 * d + 1) * nf:(2 * d + 2) * nf] = _derivative_coefficients(b_s, e, d)
+                tabg[c, :, 2 * d * nf:(2 * d + 1) * nf] = _derivative_coefficients(a_s, e, d)
+                tabg[c, :, (2 * d + 1) * nf:(2 * d + 2) * nf] = _derivative_coefficients(b_s, e, d)
+        # The kernel's layout: a row per column (value or derivative), contiguous over the monomials.
+        self.tabv = np.ascontiguousarray(tabv.transpose(0, 2, 1))
+        self.tabg = np.ascontiguousarray(tabg.transpose(0, 2, 1))
         self.exps = np.ascontiguousarray(e, dtype=np.int64)
         self.parent, self.var = _parents(e)
         self.centre = np.ascontiguousarray(np.asarray(centre, float).reshape(nc, dim))
