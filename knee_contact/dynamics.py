@@ -41,7 +41,7 @@ from .rhs6 import (
     LOAD_LINE,
     SIX_COMPONENTS,
     TILTED,
-    PackedRhs,
+    PackedEntry,
     generalized5,
     generalized5_jac,
     pack,
@@ -290,7 +290,7 @@ class GaitSimulation:
         generalized5(f6, z6, f6, 0.0, 0.0, 0.0, 0.0)
         generalized5_jac(f6, z6, np.zeros((6, 6)), f6, 0.0, 0.0, 0.0, 0.0, np.empty(5), np.empty((5, 6)))
 
-    def _take_compiled(self, entry: PackedRhs, args: tuple, n: int) -> None:
+    def _take_compiled(self, entry: PackedEntry, args: tuple, n: int) -> None:
         """Use the compiled right-hand side ``entry`` with ``args`` (n states), packed once here
         (:func:`~knee_contact.rhs6.pack`), compiling it (or loading it from numba's cache) now with
         one call of each kind: not in a cycle's timing, and only where a cycle runs (a build or a

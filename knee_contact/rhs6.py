@@ -38,21 +38,22 @@ LOAD_LINE, TILTED, SIX_COMPONENTS = 0, 1, 2
 # into one float64 and one int64 array (plain copies; the work arrays are views into the pack),
 # and the compiled entry takes each back as a view: no copy, the same operations on the same
 # values. Header of ip: ip[0] the item count, then per item k at 1 + 6 k its offset (into fp for a
-# float kind, into ip for an int kind) and up to four dimensions.
+# float kind, into ip for an int kind), up to four dimensions and its kind's index in KINDS.
 KINDS = ("f", "i", "f1", "f2", "f3", "f4", "i1", "i2")
 
 
-class PackedRhs(NamedTuple):
-    """A compiled right-hand side taking its arguments packed: ``fn(t, st, fp, ip, want_jac, out,
-    out_jac)``, and the kinds of the arguments it unpacks in order (:data:`KINDS`: a float or int
-    scalar, or a float64 or int64 array of 1-4 dimensions)."""
+class PackedEntry(NamedTuple):
+    """A compiled entry taking its arguments packed (a right-hand side: ``fn(t, st, fp, ip,
+    want_jac, out, out_jac)``; one pose of a surrogate: ``fn(x, y, z, flexion, adduction,
+    rotation, fp, ip, want_jac)``), and the kinds of the arguments it unpacks, in order
+    (:data:`KINDS`: a float or int scalar, or a float64 or int64 array of 1-4 dimensions)."""
 
     fn: Callable
     kinds: tuple[str, ...]
 
 
 def pack(args: Sequence, kinds: Sequence[str]) -> tuple[np.ndarray, np.ndarray]:
-    """(fp, ip): ``args`` packed as :class:`PackedRhs` entries unpack them; each argument checked
+    """(fp, ip): ``args`` packed as :class:`PackedEntry` entries unpack them; each argument checked
     against its kind (a bool array is packed as int64)."""
     if len(args) != len(kinds):
         raise ValueError(f"{len(args)} arguments for {len(kinds)} kinds")
@@ -79,8 +80,20 @@ def pack(args: Sequence, kinds: Sequence[str]) -> tuple[np.ndarray, np.ndarray]:
             iparts.append(flat.astype(np.int64))
             ni += flat.size
         head[2 + 6 * k:2 + 6 * k + nd] = arr.shape
+        head[6 + 6 * k] = KINDS.index(kind)
     fp = np.concatenate(fparts) if fparts else np.zeros(0)
     return fp, np.concatenate([head, *iparts])
+
+
+def unpacked(fp: np.ndarray, ip: np.ndarray, k: int) -> np.ndarray:
+    """Argument k of a pack as a numpy view into it (a scalar as a 0-d view): where Python reads
+    what a compiled entry wrote into its work arrays."""
+    h = 1 + 6 * int(k)
+    kind = KINDS[int(ip[h + 5])]
+    nd = 0 if len(kind) == 1 else int(kind[1])
+    shape = tuple(int(v) for v in ip[h + 1:h + 1 + nd])
+    o, n = int(ip[h]), int(np.prod(shape, dtype=np.int64))
+    return (fp if kind[0] == "f" else ip)[o:o + n].reshape(shape)
 
 
 @njit(cache=True, nogil=True)
@@ -99,6 +112,8 @@ def pf1(fp, ip, k):  # pragma: no cover - compiled
     return fp[ip[h]:ip[h] + ip[h + 1]]
 
 
+# The views of more than one dimension by reshape, which keeps them C-contiguous (numba types an
+# as_strided view as of any layout, and the kernels' loops then no longer vectorise).
 @njit(cache=True, nogil=True)
 def pf2(fp, ip, k):  # pragma: no cover - compiled
     h = 1 + 6 * k
