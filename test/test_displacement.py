@@ -33,7 +33,7 @@ def rel_rms(a: np.ndarray, ref: np.ndarray) -> float:
 
 def periodic(sim: GaitSimulation, first) -> object:
     """The cycle of ``sim`` started from the end state of ``first`` (a cycle of the same gait):
-    the second cycle, which ends where it starts to ~1e-9 m (a cycle from rest does not: its
+    the second cycle, which ends where it starts to 1e-9-1e-8 m (a cycle from rest does not: its
     start transient and the blend that closes its export were 1.1 % of the AP load, measured)."""
     rates = {"x_t": first.vx, "y_t": first.vy, "z_t": first.extra_rates[:, 0],
              "adduction": first.extra_rates[:, 1], "rotation": first.extra_rates[:, 2]}
@@ -76,8 +76,11 @@ def check_round_trip(force, disp, dyn, tol: float) -> dict[str, float]:
         for k, c in enumerate("xyz"):
             got[f"{name}_f{c}"] = rel_rms(disp.regions[name][:, k], w[:, k])
     assert max(got.values()) <= tol, got
-    # The prescribed coordinates are the force run's motion (to the blend of its 1e-9 m closing jump).
-    assert np.max(np.abs(disp.x - force.x)) < 1e-8 and np.max(np.abs(disp.rotation - force.rotation)) < 1e-7
+    # The prescribed coordinates are the force run's motion, to the blend that closes its period:
+    # never further from it than its closing jump (~1e-9 to 1e-8 m, 1e-8 rad; and rounding).
+    for key in ("x", "rotation"):
+        jump = abs(getattr(force, key)[-1] - getattr(force, key)[0])
+        assert np.max(np.abs(getattr(disp, key) - getattr(force, key))) <= jump + 1e-12, key
     return got
 
 
