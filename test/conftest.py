@@ -8,11 +8,21 @@ import subprocess
 import sys
 from pathlib import Path
 
-import numpy as np
-import pytest
+# BLAS on one thread, here and in every process a test starts (CLI runs, nodes, Dask workers
+# inherit the environment): the suite runs one test process per core and more, and OpenBLAS's
+# threads only contend there (four Kriging tests: 28.6 s with two threads, 4.8 s with one, on an
+# idle 2-core machine). Set before numpy is imported; threadpoolctl too, should it already be.
+for _var in ("OPENBLAS_NUM_THREADS", "OMP_NUM_THREADS", "MKL_NUM_THREADS"):
+    os.environ[_var] = "1"
 
-from knee_contact.config import load_config
-from knee_contact.ef import EFModel, ef_model_from_config
+import numpy as np  # noqa: E402
+import pytest  # noqa: E402
+from threadpoolctl import threadpool_limits  # noqa: E402
+
+_ONE_BLAS_THREAD = threadpool_limits(limits=1, user_api="blas")
+
+from knee_contact.config import load_config  # noqa: E402
+from knee_contact.ef import EFModel, ef_model_from_config  # noqa: E402
 
 BIN = Path(sys.executable).parent
 # A coarse grid and a small design for the figure and scene tests: the same code paths at a
@@ -106,14 +116,20 @@ def ef_backend(default_model):
 
 
 @pytest.fixture(scope="session")
-def cycle6(ef_backend, default_config):
-    """The default force-controlled cycle in six DOF with the EF, from static equilibrium (~5 s)."""
+def cycle6(ef_backend, default_config, tmp_path_factory):
+    """The default force-controlled cycle in six DOF with the EF, from static equilibrium (~10 s):
+    run once for all test processes (built_once) and read back as it was pickled (the same bits)."""
+    import pickle
 
     from knee_contact.backends import insert_width, run_gait
     from knee_contact.dynamics import GaitSimulation
 
-    cfg = default_config.with_dof(6)
-    return GaitSimulation(ef_backend, run_gait(cfg), cfg.dynamics, insert_width(cfg)).run()
+    def build(d: Path) -> None:
+        cfg = default_config.with_dof(6)
+        tr = GaitSimulation(ef_backend, run_gait(cfg), cfg.dynamics, insert_width(cfg)).run()
+        (d / "cycle6.pickle").write_bytes(pickle.dumps(tr))
+
+    return pickle.loads((built_once(tmp_path_factory, "cycle6", build) / "cycle6.pickle").read_bytes())
 
 
 class CliResult:
@@ -185,6 +201,42 @@ def ros(env):
     rclpy.try_shutdown()
 
 
+@pytest.fixture(scope="session")
+def small_scene_model(tmp_path_factory):
+    """(YAML file of SMALL_SCENE, the planar surrogate model directory built for it, in process):
+    the model of test_scene.py's and test_contact_maps.py's runs, built once for all test
+    processes (built_once; the build command and the Dask engine have their own tests)."""
+    import yaml
+
+    from knee_contact.surrogate.build import build_surrogate
+
+    def build(d: Path) -> None:
+        (d / "small.yaml").write_text(yaml.safe_dump(SMALL_SCENE))
+        build_surrogate(load_config(d / "small.yaml"), d / "model", progress=False, in_process=True)
+
+    d = built_once(tmp_path_factory, "small-scene", build)
+    return d / "small.yaml", d / "model"
+
+
+@pytest.fixture(scope="session")
+def surrogate_small_model(tmp_path_factory):
+    """(config, model directory, build report) of test_surrogate.py's SMALL planar surrogate,
+    built in process once for all test processes (built_once): test_surrogate.py's model, and the
+    model directory test_fuzz.py damages (on copies)."""
+    import pickle
+
+    from test_surrogate import SMALL
+
+    from knee_contact.surrogate.build import build_surrogate
+
+    def build(d: Path) -> None:
+        rep = build_surrogate(load_config(overrides=SMALL), d / "model", progress=False, in_process=True)
+        (d / "report.pickle").write_bytes(pickle.dumps(rep))
+
+    d = built_once(tmp_path_factory, "surrogate-small", build)
+    return load_config(overrides=SMALL), d / "model", pickle.loads((d / "report.pickle").read_bytes())
+
+
 # ------------------------------------------------------------------ a small six-DOF surrogate
 # 40 design points and a quadratic trend: poor accuracy, built in seconds; for tests that
 # compare one model's answers through two paths (ROS and in process, bundle and directory).
@@ -193,19 +245,47 @@ SURROGATE6_SMALL = {"surrogate6": {"design": "lhs", "points": 60, "kriging": {"t
                     "surrogate": {"workers": 1}, "dynamics": {"cycle_s": 0.5}}
 
 
+def built_once(tmp_path_factory, name: str, build) -> Path:
+    """A directory that ``build(directory)`` fills once for the whole session, whichever test
+    process asks first: with pytest-xdist each worker has its own session fixtures, so a
+    session fixture alone builds a model once per worker. The first worker to take the lock
+    (a file under the workers' common base directory, held with flock) builds; the others wait
+    and take its directory. A build that failed part-way (no ``.done``) is removed and made again
+    by the next asker. For readers only: a test that changes what is in it works on a copy."""
+    import fcntl
+    import shutil
+
+    root = tmp_path_factory.getbasetemp()
+    if os.environ.get("PYTEST_XDIST_WORKER"):  # popen-gwN/: the session's directory is its parent
+        root = root.parent
+    d = root / f"built-once-{name}"
+    with open(root / f"built-once-{name}.lock", "a") as lock:
+        fcntl.flock(lock, fcntl.LOCK_EX)
+        try:
+            if not (d / ".done").is_file():
+                shutil.rmtree(d, ignore_errors=True)
+                d.mkdir()
+                build(d)
+                (d / ".done").write_text("")
+        finally:
+            fcntl.flock(lock, fcntl.LOCK_UN)
+    return d
+
+
 @pytest.fixture(scope="session")
 def surrogate6_model(tmp_path_factory):
     """(config, its YAML file, model directory) of a small six-DOF Kriging surrogate; the
-    file's dynamics run a half-second cycle."""
+    file's dynamics run a half-second cycle. Built once for all test processes (built_once)."""
     import yaml
 
     from knee_contact.surrogate.build import build_surrogate
 
-    d = tmp_path_factory.mktemp("surrogate6")
-    (d / "s6.yaml").write_text(yaml.safe_dump(SURROGATE6_SMALL))
-    cfg = load_config(d / "s6.yaml")
-    build_surrogate(cfg, d / "model", dof=6, progress=False, in_process=True)
-    return cfg, d / "s6.yaml", d / "model"
+    def build(d: Path) -> None:
+        (d / "s6.yaml").write_text(yaml.safe_dump(SURROGATE6_SMALL))
+        build_surrogate(load_config(d / "s6.yaml"), d / "model", dof=6, progress=False, in_process=True)
+
+    d = built_once(tmp_path_factory, "surrogate6", build)
+    return load_config(d / "s6.yaml"), d / "s6.yaml", d / "model"
 
 
 def surrogate6_poses(sur, n: int, seed: int, loads=(200.0, 2500.0)):

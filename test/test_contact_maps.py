@@ -18,20 +18,20 @@ from knee_contact.contact_maps import region_maps
 from knee_contact.dynamics import simulate
 from knee_contact.ef import ef_model_from_config
 from knee_contact.pose import planar
-from knee_contact.surrogate.build import build_surrogate
 
 SMALL = SMALL_SCENE
 
 
 @pytest.fixture(scope="module")
-def runs(tmp_path_factory):
-    """EF and Kriging gait runs of the small configuration, as bags, and their comparison."""
+def runs(tmp_path_factory, small_scene_model):
+    """EF and Kriging gait runs of the small configuration, as bags, and their comparison (the
+    model: conftest's small_scene_model, of the same configuration)."""
     d = tmp_path_factory.mktemp("maps")
     cfg = load_config(overrides=SMALL)
-    build_surrogate(cfg, d / "model", progress=False)
+    model = small_scene_model[1]
     bags = {}
     for b in ("ef", "kriging"):
-        traj = simulate(make_backend(cfg, b, d / "model" if b != "ef" else None), run_gait(cfg), cfg.dynamics)
+        traj = simulate(make_backend(cfg, b, model if b != "ef" else None), run_gait(cfg), cfg.dynamics)
         bags[b] = d / b
         write_trajectory(bags[b], traj, {**traj.info, "config": cfg.to_dict()})
     res = compare(bags["ef"], [bags["kriging"]], d / "cmp")

@@ -25,7 +25,6 @@ from knee_contact.gait import load_gait
 from knee_contact.geometry import load_mesh
 from knee_contact.service import LoadService
 from knee_contact.surrogate import load_surrogate
-from knee_contact.surrogate.build import build_surrogate
 from knee_contact.surrogate.model import content_hash
 
 FUZZ = settings(derandomize=True, deadline=None, max_examples=120,
@@ -133,13 +132,9 @@ def test_fuzzed_stl_files(tmp_path_factory, kind, cut, seed):
 
 # --------------------------------------------------------------------------- model directories
 @pytest.fixture(scope="module")
-def model_dir(tmp_path_factory):
-    from test_surrogate import SMALL
-
-    cfg = load_config(overrides={**SMALL, "surrogate": {**SMALL["surrogate"], "holdout_poses": 0}})
-    out = tmp_path_factory.mktemp("model")
-    build_surrogate(cfg, out, progress=False)
-    return out
+def model_dir(surrogate_small_model):
+    """test_surrogate.py's SMALL model (conftest: built once for the session); copied before any change."""
+    return surrogate_small_model[1]
 
 
 class _Evil:

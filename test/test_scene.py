@@ -33,17 +33,14 @@ def _cli(*args: str) -> None:
 
 
 @pytest.fixture(scope="module")
-def bags(tmp_path_factory):
+def bags(tmp_path_factory, small_scene_model):
     """EF and Kriging runs of the small configuration by the installed CLI, and its STL export (the
-    model built in process: the build command has its own tests)."""
-    from knee_contact.surrogate.build import build_surrogate
-
+    model built in process, conftest's small_scene_model: the build command has its own tests)."""
     d = tmp_path_factory.mktemp("scene")
     cfg = d / "small.yaml"
     cfg.write_text(yaml.safe_dump(SMALL))
-    build_surrogate(load_config(cfg), d / "model", progress=False, in_process=True)
     _cli("simulate", "--backend", "ef", "--config", str(cfg), "--out", str(d / "ef"))
-    _cli("simulate", "--backend", "kriging", "--model", str(d / "model"), "--config", str(cfg), "--out",
+    _cli("simulate", "--backend", "kriging", "--model", str(small_scene_model[1]), "--config", str(cfg), "--out",
          str(d / "kriging"))
     _cli("export-geometry", "--config", str(cfg), "--out", str(d / "stl"))
     return d, load_config(cfg)

@@ -158,11 +158,9 @@ def test_field_gradients_match_finite_differences(model):
 
 # ----------------------------------------------------------------------- build + backend
 @pytest.fixture(scope="module")
-def small_model(tmp_path_factory):
-    cfg = load_config(overrides=SMALL)
-    out = tmp_path_factory.mktemp("model")
-    rep = build_surrogate(cfg, out, progress=False, in_process=True)  # the Dask engine: test_dask_engine.py
-    return cfg, out, rep
+def small_model(surrogate_small_model):
+    """SMALL built in process (the Dask engine: test_dask_engine.py), once for the session (conftest)."""
+    return surrogate_small_model
 
 
 def test_build_reports_analyses_fits_and_holdout(small_model):
