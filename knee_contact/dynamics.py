@@ -37,16 +37,7 @@ from .config import DynamicsConfig
 from .errors import KneeContactError
 from .gait import Gait
 from .pose import joint_axes
-from .rhs6 import (
-    LOAD_LINE,
-    SIX_COMPONENTS,
-    TILTED,
-    PackedEntry,
-    generalized5,
-    generalized5_jac,
-    pack,
-    state_jacobian,
-)
+from .rhs6 import LOAD_LINE, SIX_COMPONENTS, TILTED, generalized5, generalized5_jac, state_jacobian
 
 
 class DynamicsError(KneeContactError):
@@ -280,24 +271,21 @@ class GaitSimulation:
         g = self.gait
         mode = SIX_COMPONENTS if self._applied_wrench is not None else TILTED if self._tilt is not None else LOAD_LINE
         extra = self._extra
-        entry, kernel_args = compiled()
+        fn, kernel_args = compiled()
         args = (float(g.period), np.array(self._sampler.knots), np.array(self._sampler.coef),
                 np.array(extra.knots), np.array(extra.coef), np.zeros(2, dtype=np.int64), mode, self._par,
                 self.backend.box, np.zeros((1, 6)), np.zeros(6), np.zeros(5), np.zeros((5, 6)), *kernel_args)
-        self._take_compiled(entry, args, 10)
+        self._take_compiled(fn, args, 10)
         # and the Python path's generalized forces, which the equilibrium at t = 0 takes, loaded now too
         z6, f6 = np.zeros(6), (0.0,) * 6
         generalized5(f6, z6, f6, 0.0, 0.0, 0.0, 0.0)
         generalized5_jac(f6, z6, np.zeros((6, 6)), f6, 0.0, 0.0, 0.0, 0.0, np.empty(5), np.empty((5, 6)))
 
-    def _take_compiled(self, entry: PackedEntry, args: tuple, n: int) -> None:
-        """Use the compiled right-hand side ``entry`` with ``args`` (n states), packed once here
-        (:func:`~knee_contact.rhs6.pack`), compiling it (or loading it from numba's cache) now with
-        one call of each kind: not in a cycle's timing, and only where a cycle runs (a build or a
-        service that loads a model compiles none)."""
-        fn = entry.fn
-        self._compiled = (fn, pack(args, entry.kinds), np.zeros(n), np.zeros((n, n)))
-        args = self._compiled[1]
+    def _take_compiled(self, fn: Callable, args: tuple, n: int) -> None:
+        """Use the compiled right-hand side ``fn`` with ``args`` (n states), compiling it (or loading
+        it from numba's cache) now with one call of each kind: not in a cycle's timing, and only
+        where a cycle runs (a build or a service that loads a model compiles none)."""
+        self._compiled = (fn, args, np.zeros(n), np.zeros((n, n)))
         for want_jac in (False, True):
             fn(0.0, np.zeros(n), *args, want_jac, *self._compiled[2:])
         _blas_controller()
@@ -308,12 +296,12 @@ class GaitSimulation:
     def _compile_rhs_plane(self, compiled: Callable[[], tuple]) -> None:
         """:meth:`_compile_rhs` for the planar cycle on a planar compiled surrogate: the same
         operations as :meth:`_rhs_plane` and :meth:`_jac_plane`, so the same bits."""
-        entry, kernel_args = compiled()
+        fn, kernel_args = compiled()
         par = np.array([self.k_ap, self.x0, self.m, self._cx, self._cy])
         args = (float(self.gait.period), np.array(self._sampler.knots), np.array(self._sampler.coef),
                 np.zeros(1, dtype=np.int64), par, self.backend.box, np.zeros(1), np.zeros(1), np.zeros(1),
                 *kernel_args)
-        self._take_compiled(entry, args, 4)
+        self._take_compiled(fn, args, 4)
 
     def _rhs_compiled(self, t: float, s) -> np.ndarray:
         self.t_last = t

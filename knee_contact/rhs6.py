@@ -20,129 +20,12 @@ tilt (cos, sin), then the five masses and the five dampings.
 from __future__ import annotations
 
 import math
-from collections.abc import Callable, Sequence
-from typing import NamedTuple
 
-import numpy as np
 from numba import njit
 
 # Applied-load modes: the load line (AP force, axial force, IE torque), the same with the axial
 # line tilted in the frontal plane, or six given components.
 LOAD_LINE, TILTED, SIX_COMPONENTS = 0, 1, 2
-
-
-# -- argument packs
-# numba unboxes every array argument of a call from Python (~60 ns each here: a compiled function
-# of 40 array arguments costs 2.4 us a call, of 3 arguments 0.3 us), and a right-hand side takes
-# ~35 of them, once per integrator call. Its arguments are therefore packed once per simulation
-# into one float64 and one int64 array (plain copies; the work arrays are views into the pack),
-# and the compiled entry takes each back as a view: no copy, the same operations on the same
-# values. Header of ip: ip[0] the item count, then per item k at 1 + 6 k its offset (into fp for a
-# float kind, into ip for an int kind), up to four dimensions and its kind's index in KINDS.
-KINDS = ("f", "i", "f1", "f2", "f3", "f4", "i1", "i2")
-
-
-class PackedEntry(NamedTuple):
-    """A compiled entry taking its arguments packed (a right-hand side: ``fn(t, st, fp, ip,
-    want_jac, out, out_jac)``; one pose of a surrogate: ``fn(x, y, z, flexion, adduction,
-    rotation, fp, ip, want_jac)``), and the kinds of the arguments it unpacks, in order
-    (:data:`KINDS`: a float or int scalar, or a float64 or int64 array of 1-4 dimensions)."""
-
-    fn: Callable
-    kinds: tuple[str, ...]
-
-
-def pack(args: Sequence, kinds: Sequence[str]) -> tuple[np.ndarray, np.ndarray]:
-    """(fp, ip): ``args`` packed as :class:`PackedEntry` entries unpack them; each argument checked
-    against its kind (a bool array is packed as int64)."""
-    if len(args) != len(kinds):
-        raise ValueError(f"{len(args)} arguments for {len(kinds)} kinds")
-    head = np.zeros(1 + 6 * len(args), dtype=np.int64)
-    head[0] = len(args)
-    fparts: list[np.ndarray] = []
-    iparts: list[np.ndarray] = []
-    nf, ni = 0, len(head)
-    for k, (a, kind) in enumerate(zip(args, kinds, strict=True)):
-        if kind not in KINDS:
-            raise ValueError(f"argument {k}: kind {kind!r}, expected one of {KINDS}")
-        arr = np.asarray(a)
-        nd = 0 if len(kind) == 1 else int(kind[1])
-        ok = arr.dtype.kind == "f" if kind[0] == "f" else arr.dtype.kind in "iub"
-        if arr.ndim != nd or not ok:
-            raise ValueError(f"argument {k}: {arr.dtype} array of {arr.ndim} dimensions, expected kind {kind!r}")
-        flat = arr.reshape(-1)
-        if kind[0] == "f":
-            head[1 + 6 * k] = nf
-            fparts.append(flat.astype(np.float64))
-            nf += flat.size
-        else:
-            head[1 + 6 * k] = ni
-            iparts.append(flat.astype(np.int64))
-            ni += flat.size
-        head[2 + 6 * k:2 + 6 * k + nd] = arr.shape
-        head[6 + 6 * k] = KINDS.index(kind)
-    fp = np.concatenate(fparts) if fparts else np.zeros(0)
-    return fp, np.concatenate([head, *iparts])
-
-
-def unpacked(fp: np.ndarray, ip: np.ndarray, k: int) -> np.ndarray:
-    """Argument k of a pack as a numpy view into it (a scalar as a 0-d view): where Python reads
-    what a compiled entry wrote into its work arrays."""
-    h = 1 + 6 * int(k)
-    kind = KINDS[int(ip[h + 5])]
-    nd = 0 if len(kind) == 1 else int(kind[1])
-    shape = tuple(int(v) for v in ip[h + 1:h + 1 + nd])
-    o, n = int(ip[h]), int(np.prod(shape, dtype=np.int64))
-    return (fp if kind[0] == "f" else ip)[o:o + n].reshape(shape)
-
-
-@njit(cache=True, nogil=True)
-def pf(fp, ip, k):  # pragma: no cover - compiled
-    return fp[ip[1 + 6 * k]]
-
-
-@njit(cache=True, nogil=True)
-def pi(fp, ip, k):  # pragma: no cover - compiled
-    return ip[ip[1 + 6 * k]]
-
-
-@njit(cache=True, nogil=True)
-def pf1(fp, ip, k):  # pragma: no cover - compiled
-    h = 1 + 6 * k
-    return fp[ip[h]:ip[h] + ip[h + 1]]
-
-
-# The views of more than one dimension by reshape, which keeps them C-contiguous (numba types an
-# as_strided view as of any layout, and the kernels' loops then no longer vectorise).
-@njit(cache=True, nogil=True)
-def pf2(fp, ip, k):  # pragma: no cover - compiled
-    h = 1 + 6 * k
-    return fp[ip[h]:ip[h] + ip[h + 1] * ip[h + 2]].reshape((ip[h + 1], ip[h + 2]))
-
-
-@njit(cache=True, nogil=True)
-def pf3(fp, ip, k):  # pragma: no cover - compiled
-    h = 1 + 6 * k
-    return fp[ip[h]:ip[h] + ip[h + 1] * ip[h + 2] * ip[h + 3]].reshape((ip[h + 1], ip[h + 2], ip[h + 3]))
-
-
-@njit(cache=True, nogil=True)
-def pf4(fp, ip, k):  # pragma: no cover - compiled
-    h = 1 + 6 * k
-    n = ip[h + 1] * ip[h + 2] * ip[h + 3] * ip[h + 4]
-    return fp[ip[h]:ip[h] + n].reshape((ip[h + 1], ip[h + 2], ip[h + 3], ip[h + 4]))
-
-
-@njit(cache=True, nogil=True)
-def pi1(fp, ip, k):  # pragma: no cover - compiled
-    h = 1 + 6 * k
-    return ip[ip[h]:ip[h] + ip[h + 1]]
-
-
-@njit(cache=True, nogil=True)
-def pi2(fp, ip, k):  # pragma: no cover - compiled
-    h = 1 + 6 * k
-    return ip[ip[h]:ip[h] + ip[h + 1] * ip[h + 2]].reshape((ip[h + 1], ip[h + 2]))
 
 
 @njit(cache=True, nogil=True)

@@ -325,36 +325,6 @@ def test_the_compiled_right_hand_side_is_the_python_one_to_the_bit(surrogate6_mo
             assert np.array_equal(getattr(compiled, key), getattr(ref, key)), key
 
 
-def test_packed_arguments_come_back_as_views_of_their_values_and_a_wrong_kind_is_refused():
-    """knee_contact/rhs6.py's argument packs: every kind round-trips (values, shapes, dtypes; a
-    bool array as int64), in compiled code and in Python's views; a write into an unpacked work
-    array lands in the pack; an argument of the wrong kind is refused with its position and what
-    was expected."""
-    from knee_contact.rhs6 import pack, pf, pf1, pf2, pf3, pf4, pi, pi1, pi2, unpacked
-
-    rng = np.random.default_rng(11)
-    args = (0.25, rng.normal(size=3), rng.normal(size=(2, 3)), rng.normal(size=(2, 1, 4)),
-            rng.normal(size=(1, 2, 3, 2)), 7, np.arange(4), np.array([[True, False, True]]), np.zeros((0, 3)))
-    kinds = ("f", "f1", "f2", "f3", "f4", "i", "i1", "i2", "f2")
-    fp, ip = pack(args, kinds)
-    got = (pf(fp, ip, 0), pf1(fp, ip, 1), pf2(fp, ip, 2), pf3(fp, ip, 3), pf4(fp, ip, 4), pi(fp, ip, 5),
-           pi1(fp, ip, 6), pi2(fp, ip, 7), pf2(fp, ip, 8))
-    for a, g in zip(args, got, strict=True):
-        assert np.array_equal(np.asarray(g), np.asarray(a).astype(np.asarray(g).dtype))
-        assert np.shape(g) == np.shape(a)
-    assert got[7].dtype == np.int64 and got[1].dtype == np.float64
-    for k, a in enumerate(args):  # Python's views of the same pack
-        assert np.array_equal(unpacked(fp, ip, k), got[k]) and unpacked(fp, ip, k).shape == np.shape(a)
-    got[3][1, 0, 2] = 9.5  # a work array written by the compiled code is the pack's memory
-    assert pf3(fp, ip, 3)[1, 0, 2] == 9.5 and unpacked(fp, ip, 3)[1, 0, 2] == 9.5
-    with pytest.raises(ValueError, match="argument 2: float64 array of 3 dimensions, expected kind 'f2'"):
-        pack((1.0, np.zeros(2), np.zeros((1, 1, 1))), ("f", "f1", "f2"))
-    with pytest.raises(ValueError, match="argument 0: float64 array of 1 dimensions, expected kind 'i1'"):
-        pack((np.zeros(2),), ("i1",))
-    with pytest.raises(ValueError, match="2 arguments for 1 kinds"):
-        pack((1.0, 2.0), ("f",))
-
-
 def test_a_backend_without_a_compiled_kernel_keeps_the_python_right_hand_side(ef_backend, default_config):
     dyn = dataclasses.replace(default_config.dynamics, dof=6)
     assert GaitSimulation(ef_backend, default_gait(dyn.cycle_s), dyn, 0.08).rhs.__name__ == "rhs"

@@ -36,18 +36,9 @@ import numpy as np
 from numba import njit
 
 from ..rhs6 import (
-    PackedEntry,
     generalized5,
     generalized5_jac,
     inside,
-    pf,
-    pf1,
-    pf2,
-    pf3,
-    pf4,
-    pi,
-    pi1,
-    pi2,
     plane_inputs,
     plane_jacobian,
     plane_rates,
@@ -251,91 +242,6 @@ def rhs2_polyfourier(t, st, period, knots, coef, last, par, box, x1, y1, z1, cen
     polyfourier_kernel(x1, y1, z1, centre, inv, tab, exps, deg, blend, blended, harm, omega, d_ref, True, val, grad,
                        reg, out7)
     return _plane_state(st, out7[0], fap, fay, par, want_jac, out, out_jac)
-
-
-# The right-hand sides with their arguments packed (knee_contact/rhs6.py, "argument packs"): one
-# view per argument, in the order and of the kinds below, then the function above.
-_GAIT6 = ("f", "f1", "f3", "f1", "f3", "i1", "i", "f1", "f2", "f2", "f1", "f1", "f2")
-_GAIT2 = ("f", "f1", "f3", "i1", "f1", "f2", "f1", "f1", "f1")
-_KRIGING = ("f2", "f2", "f3", "i1", "f2", "f3", "f3", "i1", "i1", "i1")  # KrigingStack.arrays()
-_BUFFERS6 = ("f3", "f2", "f3", "f4", "f3", "f4", "f2", "f3")  # Surrogate6._buffers
-
-
-@njit(cache=True, nogil=True)
-def _rhs6_kriging_packed(t, st, fp, ip, want_jac, out, out_jac):  # pragma: no cover - compiled
-    return rhs6_kriging(t, st, pf(fp, ip, 0), pf1(fp, ip, 1), pf3(fp, ip, 2), pf1(fp, ip, 3), pf3(fp, ip, 4),
-                        pi1(fp, ip, 5), pi(fp, ip, 6), pf1(fp, ip, 7), pf2(fp, ip, 8), pf2(fp, ip, 9), pf1(fp, ip, 10),
-                        pf1(fp, ip, 11), pf2(fp, ip, 12), pf1(fp, ip, 13), pf2(fp, ip, 14), pf2(fp, ip, 15),
-                        pf3(fp, ip, 16), pi1(fp, ip, 17), pf2(fp, ip, 18), pf3(fp, ip, 19), pf3(fp, ip, 20),
-                        pi1(fp, ip, 21), pi1(fp, ip, 22), pi1(fp, ip, 23), pf(fp, ip, 24), pf3(fp, ip, 25),
-                        pf2(fp, ip, 26), pf3(fp, ip, 27), pf4(fp, ip, 28), pf3(fp, ip, 29), pf4(fp, ip, 30),
-                        pf2(fp, ip, 31), pf3(fp, ip, 32), want_jac, out, out_jac)
-
-
-@njit(cache=True, nogil=True)
-def _rhs6_polyfourier_packed(t, st, fp, ip, want_jac, out, out_jac):  # pragma: no cover - compiled
-    return rhs6_polyfourier(t, st, pf(fp, ip, 0), pf1(fp, ip, 1), pf3(fp, ip, 2), pf1(fp, ip, 3), pf3(fp, ip, 4),
-                            pi1(fp, ip, 5), pi(fp, ip, 6), pf1(fp, ip, 7), pf2(fp, ip, 8), pf2(fp, ip, 9),
-                            pf1(fp, ip, 10), pf1(fp, ip, 11), pf2(fp, ip, 12), pf1(fp, ip, 13), pf2(fp, ip, 14),
-                            pf2(fp, ip, 15), pf3(fp, ip, 16), pf3(fp, ip, 17), pi1(fp, ip, 18), pi1(fp, ip, 19),
-                            pf3(fp, ip, 20), pi2(fp, ip, 21), pf4(fp, ip, 22), pf3(fp, ip, 23), pi(fp, ip, 24),
-                            pi(fp, ip, 25), pf(fp, ip, 26), pf3(fp, ip, 27), pf2(fp, ip, 28), pf3(fp, ip, 29),
-                            pf4(fp, ip, 30), pf3(fp, ip, 31), pf4(fp, ip, 32), pf2(fp, ip, 33), pf3(fp, ip, 34),
-                            want_jac, out, out_jac)
-
-
-@njit(cache=True, nogil=True)
-def _rhs2_kriging_packed(t, st, fp, ip, want_jac, out, out_jac):  # pragma: no cover - compiled
-    return rhs2_kriging(t, st, pf(fp, ip, 0), pf1(fp, ip, 1), pf3(fp, ip, 2), pi1(fp, ip, 3), pf1(fp, ip, 4),
-                        pf2(fp, ip, 5), pf1(fp, ip, 6), pf1(fp, ip, 7), pf1(fp, ip, 8), pf2(fp, ip, 9), pf2(fp, ip, 10),
-                        pf3(fp, ip, 11), pi1(fp, ip, 12), pf2(fp, ip, 13), pf3(fp, ip, 14), pf3(fp, ip, 15),
-                        pi1(fp, ip, 16), pi1(fp, ip, 17), pi1(fp, ip, 18), pi2(fp, ip, 19), pi2(fp, ip, 20),
-                        pf(fp, ip, 21), pf3(fp, ip, 22), pf3(fp, ip, 23), pf4(fp, ip, 24), pf3(fp, ip, 25),
-                        pf2(fp, ip, 26), want_jac, out, out_jac)
-
-
-@njit(cache=True, nogil=True)
-def _rhs2_polyfourier_packed(t, st, fp, ip, want_jac, out, out_jac):  # pragma: no cover - compiled
-    return rhs2_polyfourier(t, st, pf(fp, ip, 0), pf1(fp, ip, 1), pf3(fp, ip, 2), pi1(fp, ip, 3), pf1(fp, ip, 4),
-                            pf2(fp, ip, 5), pf1(fp, ip, 6), pf1(fp, ip, 7), pf1(fp, ip, 8), pf1(fp, ip, 9),
-                            pf1(fp, ip, 10), pf2(fp, ip, 11), pi2(fp, ip, 12), pi(fp, ip, 13), pf2(fp, ip, 14),
-                            pi1(fp, ip, 15), pf3(fp, ip, 16), pf2(fp, ip, 17), pf(fp, ip, 18), pf2(fp, ip, 19),
-                            pf2(fp, ip, 20), pf3(fp, ip, 21), pf2(fp, ip, 22), want_jac, out, out_jac)
-
-
-@njit(cache=True, nogil=True)
-def _condyle_kriging_point(x, y, z, fl, ad, ro, fp, ip, want_jac):  # pragma: no cover - compiled; via Surrogate6
-    """One pose's :func:`condyle_kernel` on a pack of (q (1, 6), z_c, the stack's arrays, d_ref,
-    the work arrays): the pose as six floats, written into q."""
-    q = pf2(fp, ip, 0)
-    q[0, 0], q[0, 1], q[0, 2], q[0, 3], q[0, 4], q[0, 5] = x, y, z, fl, ad, ro
-    condyle_kernel(q, pf1(fp, ip, 1), pf2(fp, ip, 2), pf2(fp, ip, 3), pf3(fp, ip, 4), pi1(fp, ip, 5), pf2(fp, ip, 6),
-                   pf3(fp, ip, 7), pf3(fp, ip, 8), pi1(fp, ip, 9), pi1(fp, ip, 10), pi1(fp, ip, 11), pf(fp, ip, 12),
-                   want_jac, pf3(fp, ip, 13), pf2(fp, ip, 14), pf3(fp, ip, 15), pf4(fp, ip, 16), pf3(fp, ip, 17),
-                   pf4(fp, ip, 18), pf2(fp, ip, 19), pf3(fp, ip, 20))
-
-
-@njit(cache=True, nogil=True)
-def _condyle_polyfourier_point(x, y, z, fl, ad, ro, fp, ip, want_jac):  # pragma: no cover - compiled; via Surrogate6
-    """:func:`_condyle_kriging_point` for :func:`condyle_polyfourier_kernel`."""
-    q = pf2(fp, ip, 0)
-    q[0, 0], q[0, 1], q[0, 2], q[0, 3], q[0, 4], q[0, 5] = x, y, z, fl, ad, ro
-    condyle_polyfourier_kernel(q, pf1(fp, ip, 1), pf2(fp, ip, 2), pf2(fp, ip, 3), pf3(fp, ip, 4), pf3(fp, ip, 5),
-                               pi1(fp, ip, 6), pi1(fp, ip, 7), pf3(fp, ip, 8), pi2(fp, ip, 9), pf4(fp, ip, 10),
-                               pf3(fp, ip, 11), pi(fp, ip, 12), pi(fp, ip, 13), pf(fp, ip, 14), want_jac,
-                               pf3(fp, ip, 15), pf2(fp, ip, 16), pf3(fp, ip, 17), pf4(fp, ip, 18), pf3(fp, ip, 19),
-                               pf4(fp, ip, 20), pf2(fp, ip, 21), pf3(fp, ip, 22))
-
-
-_POLYFOURIER6 = ("f2", "f2", "f3", "f3", "i1", "i1", "f3", "i2", "f4", "f3", "i", "i")  # PolyFourierStack.arrays()
-# One pose of the six-DOF surrogate (Surrogate6.wrench): q, z_c, the stack's arrays, d_ref, the work arrays.
-CONDYLE_KRIGING_POINT = PackedEntry(_condyle_kriging_point, ("f2", "f1", *_KRIGING, "f", *_BUFFERS6))
-CONDYLE_POLYFOURIER_POINT = PackedEntry(_condyle_polyfourier_point, ("f2", "f1", *_POLYFOURIER6, "f", *_BUFFERS6))
-RHS6_KRIGING = PackedEntry(_rhs6_kriging_packed, (*_GAIT6, "f1", *_KRIGING, "f", *_BUFFERS6))
-RHS6_POLYFOURIER = PackedEntry(_rhs6_polyfourier_packed, (*_GAIT6, "f1", *_POLYFOURIER6, "f", *_BUFFERS6))
-RHS2_KRIGING = PackedEntry(_rhs2_kriging_packed, (*_GAIT2, *_KRIGING, "i2", "i2", "f", "f3", "f3", "f4", "f3", "f2"))
-RHS2_POLYFOURIER = PackedEntry(_rhs2_polyfourier_packed, (
-    *_GAIT2, "f1", "f1", "f2", "i2", "i", "f2", "i1", "f3", "f2", "f", "f2", "f2", "f3", "f2"))
 
 
 @njit(cache=True, nogil=True)

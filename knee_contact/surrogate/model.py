@@ -58,7 +58,7 @@ from ..ef import ContactLoads
 from ..errors import ContactError
 from ..pose import PLANAR_INDEX, PLANAR_NAMES, check_pose, planar, refuse_off_plane
 from ..wrench import RegionWrench, Wrench, WrenchBatch, plane_wrench
-from .evaluate import RHS2_KRIGING, RHS2_POLYFOURIER, KrigingStack, planar_kernel, polyfourier_kernel
+from .evaluate import KrigingStack, planar_kernel, polyfourier_kernel, rhs2_kriging, rhs2_polyfourier
 from .fields import Kriging, PolyFourier, SurrogateError, monomial_exponents
 
 FORMAT = "knee_contact.surrogate"
@@ -303,10 +303,10 @@ class _PlanarKriging:
         return reg, out
 
     def compiled_rhs(self) -> tuple:
-        """(entry, the kernel's arguments and work arrays) of the planar cycle's compiled right-hand
-        side (:func:`~knee_contact.surrogate.evaluate.rhs2_kriging`, its arguments packed)."""
+        """(function, the kernel's arguments and work arrays) of the planar cycle's compiled
+        right-hand side (:func:`~knee_contact.surrogate.evaluate.rhs2_kriging`)."""
         st, nr = self.stack, self.block.shape[0]
-        return RHS2_KRIGING, (*st.arrays(), self.block, self.col, D_REF, np.empty((1, st.blocks, 2)),
+        return rhs2_kriging, (*st.arrays(), self.block, self.col, D_REF, np.empty((1, st.blocks, 2)),
                               np.empty((1, st.blocks, st.nfields)), np.empty((1, st.blocks, st.nfields, 1)),
                               np.empty((1, nr, 7)), np.empty((1, 7)))
 
@@ -390,10 +390,10 @@ class _PlanarPolyFourier:
         self.one(float(self.centre[0]), 0.0, float(self.centre[1]))  # compile or load the kernel now
 
     def compiled_rhs(self) -> tuple:
-        """(entry, the kernel's arguments and work arrays) of the planar cycle's compiled right-hand
-        side (:func:`~knee_contact.surrogate.evaluate.rhs2_polyfourier`, its arguments packed)."""
+        """(function, the kernel's arguments and work arrays) of the planar cycle's compiled
+        right-hand side (:func:`~knee_contact.surrogate.evaluate.rhs2_polyfourier`)."""
         nf = len(self.mean)
-        return RHS2_POLYFOURIER, (self.centre, self.inv, self.tab, self.exps, self.deg, self.blend, self.blended,
+        return rhs2_polyfourier, (self.centre, self.inv, self.tab, self.exps, self.deg, self.blend, self.blended,
                                   self.harm, self.omega, D_REF, np.empty((1, nf)), np.empty((1, nf)),
                                   np.empty((1, self.nregions, 7)), np.empty((1, 7)))
 

@@ -54,17 +54,14 @@ from typing import NamedTuple
 import numpy as np
 
 from ..pose import POSE6, check_pose
-from ..rhs6 import pack, unpacked
 from ..wrench import RegionWrench, Wrench, WrenchBatch
 from .evaluate import (
-    CONDYLE_KRIGING_POINT,
-    CONDYLE_POLYFOURIER_POINT,
-    RHS6_KRIGING,
-    RHS6_POLYFOURIER,
     KrigingStack,
     PolyFourierStack,
     condyle_kernel,
     condyle_polyfourier_kernel,
+    rhs6_kriging,
+    rhs6_polyfourier,
 )
 from .fields import Kriging, PolyFourier, SurrogateError
 from .model import (
@@ -194,16 +191,6 @@ class Surrogate6:
         self._q1 = np.zeros((1, 6))  # one pose, for the hot path
         self._head = (self._zc, *self.stack.arrays(), D_REF)  # the kernel's arguments after the poses
         self._kernel(np.zeros((1, 6)), True)  # compile (or load from numba's cache) the kernel now
-        # One pose (the hot path of wrench): the same kernel on its arguments packed once (rhs6.pack),
-        # with or without the Jacobian's work arrays; the total and its Jacobian read from the pack.
-        point = CONDYLE_POLYFOURIER_POINT if self.family == "polyfourier" else CONDYLE_KRIGING_POINT
-        self._point = point.fn
-        self._packed = {}
-        for flag in (False, True):
-            fp, ip = pack((self._q1, *self._head, *self._buffers(1, flag)), point.kinds)
-            n = len(point.kinds)
-            self._packed[flag] = (fp, ip, unpacked(fp, ip, n - 2)[0], unpacked(fp, ip, n - 1)[0])
-            self._point(0.0, 0.0, 0.0, 0.0, 0.0, 0.0, fp, ip, flag)  # compiled or loaded now too
 
     def _buffers(self, n: int, jacobian: bool) -> tuple[np.ndarray, ...]:
         """The kernel's arrays for n poses: s, cy, val, grad, w, jac, total, total_jac."""
@@ -270,11 +257,11 @@ class Surrogate6:
         with ``jacobian``; no pressure field: centres of pressure, areas, peaks NaN), its edge
         contact (above its design's edge limits) and in_domain: :meth:`evaluate`'s kernel at one
         pose (the same bits), without its batch bookkeeping (the dynamics' hot path)."""
-        if not detail:  # the hot path: the same kernel on one pose's packed arrays
-            fp, ip, total, tjac = self._packed[jacobian]
-            x, y, z, fl, ad, ro = q
-            self._point(float(x), float(y), float(z), float(fl), float(ad), float(ro), fp, ip, jacobian)
-            return Wrench(total.copy(), tjac.copy() if jacobian else None)
+        if not detail:  # the dynamics' hot path: the same kernel on one pose's kept arrays
+            buf = self._one[jacobian]
+            self._q1[0] = q
+            self._compiled(self._q1, *self._head, jacobian, *buf)
+            return Wrench(buf[6][0].copy(), buf[7][0].copy() if jacobian else None)
         qa = np.array((q,), dtype=float)
         out = self._kernel(qa, jacobian)
         tjac = out.total_jac[0].copy() if out.total_jac is not None else None
@@ -293,14 +280,13 @@ class Surrogate6:
         return Wrench(out.total[0].copy(), tjac, regions, inside)
 
     def compiled_rhs(self) -> tuple:
-        """(entry, its arguments after the dynamics' own) of the six-DOF cycle's right-hand side
+        """(function, its arguments after the dynamics' own) of the six-DOF cycle's right-hand side
         fused with this surrogate's kernel (:func:`~knee_contact.surrogate.evaluate.rhs6_kriging`,
-        ``rhs6_polyfourier``, their arguments packed: :class:`~knee_contact.rhs6.PackedEntry`), with
-        work arrays of its own; the wrench it computes is :meth:`wrench`'s, to the bit.
-        GaitSimulation compiles it (or loads it from numba's cache) when it takes it, before a
-        cycle's timing."""
-        entry = RHS6_POLYFOURIER if self.family == "polyfourier" else RHS6_KRIGING
-        return entry, (*self._head, *self._buffers(1, True))
+        ``rhs6_polyfourier``), with work arrays of its own; the wrench it computes is
+        :meth:`wrench`'s, to the bit. GaitSimulation compiles it (or loads it from numba's cache)
+        when it takes it, before a cycle's timing."""
+        fn = rhs6_polyfourier if self.family == "polyfourier" else rhs6_kriging
+        return fn, (*self._head, *self._buffers(1, True))
 
     def wrench_regions(self, q: tuple[float, ...]) -> tuple[np.ndarray, np.ndarray]:
         """Per-region wrenches (c, 6) and Jacobians (c, 6, 6) at one pose, in :attr:`names`'
