@@ -153,7 +153,6 @@ def six_dof_model_mode(env: dict[str, str], tmp: Path, model6: Path, repeat: int
     """The six-DOF surrogates (both families of ``model6``) in the 3D cycle: dynamics_node in model
     mode against the same cycle in this process, runs alternating; medians of the integration's
     wall and CPU (the node's own figures), and the ratio over ROS / in process."""
-
     from knee_contact.backends import insert_width
 
     cfg = load_config()

@@ -95,7 +95,6 @@ def six_dof(cfg, gait, n: int, ef_cpu_s: float) -> dict:
     ``ef6_cpu_ratio`` = median ef6_cpu_s / median planar ef_cpu_s; the medial share is of the
     axial contact load over stance (first 60 % of the cycle).
     """
-
     from knee_contact.backends import insert_width
     from knee_contact.compare import medial_share
 
@@ -125,7 +124,6 @@ def six_dof_surrogate(cfg, gait, n: int, model6: Path | None, tmp: Path) -> dict
     against the same cycle on the EF, side by side: the median CPU of each (every ``ef6`` run
     followed by three runs of each family, interleaved), the speed-up, the per-evaluation cost of
     ``wrench`` (median of timed blocks), the compare keys and the wear from each run's poses."""
-
     from knee_contact.backends import insert_width
     from knee_contact.compare import compare_records
 

@@ -12,7 +12,6 @@ import numpy as np
 import pytest
 import trimesh
 import yaml
-from conftest import SMALL_SCENE
 from mcap.reader import make_reader
 from mcap_ros2.decoder import DecoderFactory
 
@@ -24,7 +23,6 @@ from knee_contact.pose import planar
 from knee_contact.scene import FRAME_FEMUR, NS_FEMUR, NS_INSERT, NS_PRESSURE, TOPIC_MARKERS, TOPIC_TF, PressurePatch
 
 EXE = str(Path(sys.executable).parent / "knee-contact")
-SMALL = SMALL_SCENE
 
 
 def _cli(*args: str) -> None:
@@ -37,11 +35,9 @@ def bags(tmp_path_factory, small_scene_model):
     """EF and Kriging runs of the small configuration by the installed CLI, and its STL export (the
     model built in process, conftest's small_scene_model: the build command has its own tests)."""
     d = tmp_path_factory.mktemp("scene")
-    cfg = d / "small.yaml"
-    cfg.write_text(yaml.safe_dump(SMALL))
+    cfg, model = small_scene_model  # conftest's SMALL_SCENE as a YAML file, and its model
     _cli("simulate", "--backend", "ef", "--config", str(cfg), "--out", str(d / "ef"))
-    _cli("simulate", "--backend", "kriging", "--model", str(small_scene_model[1]), "--config", str(cfg), "--out",
-         str(d / "kriging"))
+    _cli("simulate", "--backend", "kriging", "--model", str(model), "--config", str(cfg), "--out", str(d / "kriging"))
     _cli("export-geometry", "--config", str(cfg), "--out", str(d / "stl"))
     return d, load_config(cfg)
 
