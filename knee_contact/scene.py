@@ -114,8 +114,10 @@ def marker(t: float, frame: str, ns: str, points: np.ndarray, rgba: tuple[float,
     """A TRIANGLE_LIST marker (points (3k, 3) m; optional per-point colours (3k, 4))."""
     ty = typestore().types
     P, C = ty["geometry_msgs/msg/Point"], ty["std_msgs/msg/ColorRGBA"]
-    pts = [P(x=a, y=b, z=c) for a, b, c in np.asarray(points, float).tolist()]
-    cols = [] if colors is None else [C(r=r, g=g, b=b, a=a) for r, g, b, a in np.asarray(colors, float).tolist()]
+    # map over the columns: a mesh is ~10^5 points, one message object each (half the time of a
+    # comprehension with keywords; the fields are x, y, z and r, g, b, a in that order)
+    pts = list(map(P, *np.asarray(points, float).reshape(-1, 3).T.tolist()))
+    cols = [] if colors is None else list(map(C, *np.asarray(colors, float).reshape(-1, 4).T.tolist()))
     return ty["visualization_msgs/msg/Marker"](
         header=_header(t, frame), ns=ns, id=0, type=TRIANGLE_LIST, action=action,
         pose=ty["geometry_msgs/msg/Pose"](position=P(x=0.0, y=0.0, z=0.0),
