@@ -65,9 +65,10 @@ def fit_planar(cfg: Config, pts: np.ndarray, results: dict[str, list[Result]], f
         pf = point_fits(pts, [planar_rows(r) for r in res], cfg.contact.edge_share)
         if len(pf.fits) < min_points:
             dropped = sum(e["dropped"] for e in pf.edge)
-            raise SurrogateError(f"condyle '{nm}': only {len(pf.fits)} of {len(pts)} design points gave a Hertz fit"
-                                 f"{f' ({dropped} dropped for edge contact)' if dropped else ''}; first failure: "
-                                 f"{pf.failed[0]['reason'] if pf.failed else '?'}")
+            raise SurrogateError(f"condyle '{nm}': {len(pf.fits)} of {len(pts)} design points gave a Hertz fit"
+                                 f"{f' ({dropped} dropped for edge contact)' if dropped else ''}, fewer than the "
+                                 f"{min_points} its fields need"
+                                 f"{'; first failure: ' + pf.failed[0]['reason'] if pf.failed else ''}")
         pfs[nm] = pf
     domain = make_domain(cfg, {nm: float(np.array(pf.rows)[:, 5].max()) for nm, pf in pfs.items()})
     domain = dataclasses.replace(domain, edge={nm: edge_limits(domain, pf) for nm, pf in pfs.items()})
@@ -309,10 +310,10 @@ def fit_condyle(cfg: Config, nm: str, q: np.ndarray, results: list[Result],
     terms = len(monomial_exponents(opts.trend_degree, len(CONDYLE_INPUTS)))
     if len(s) <= terms:
         dropped = sum(e["dropped"] for e in edge["points"])
-        raise SurrogateError(f"condyle '{nm}': only {len(s)} of {len(q)} design points gave a Hertz fit"
+        raise SurrogateError(f"condyle '{nm}': {len(s)} of {len(q)} design points gave a Hertz fit"
                              f"{f' ({dropped} dropped for edge contact)' if dropped else ''}, "
-                             f"the Kriging trend needs more than {terms}; first failure: "
-                             f"{failed[0]['reason'] if failed else '?'}")
+                             f"the Kriging trend needs more than {terms}"
+                             f"{'; first failure: ' + failed[0]['reason'] if failed else ''}")
     centre, half = _input_box(cfg, zc)
     limits = (EdgeLimits((np.array(edge["sites"]) - centre) / half, np.array(edge["fy_clean"]))
               if edge["points"] else EdgeLimits.none(len(CONDYLE_INPUTS)))
