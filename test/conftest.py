@@ -132,6 +132,23 @@ def cycle6(ef_backend, default_config, tmp_path_factory):
     return pickle.loads((built_once(tmp_path_factory, "cycle6", build) / "cycle6.pickle").read_bytes())
 
 
+@pytest.fixture(scope="session")
+def default_ef_runs(tmp_path_factory):
+    """The installed CLI's default EF runs, once for all test processes (built_once), in their
+    directory: ``ef`` (``simulate --backend ef``: the planar cycle with its 3D scene) and ``ef6``
+    (``simulate --backend ef --dof 6 --no-scene --json --wear``, its stdout in ``ef6.json``).
+    For readers only: each is the run of the command as a user types it, read by several tests."""
+    exe = str(BIN / "knee-contact")
+
+    def build(d: Path) -> None:
+        subprocess.run([exe, "simulate", "--backend", "ef", "--out", str(d / "ef")], check=True, capture_output=True)
+        r = subprocess.run([exe, "simulate", "--backend", "ef", "--dof", "6", "--out", str(d / "ef6"), "--no-scene",
+                            "--json", "--wear"], check=True, capture_output=True, text=True)
+        (d / "ef6.json").write_text(r.stdout)
+
+    return built_once(tmp_path_factory, "default-ef-runs", build)
+
+
 class CliResult:
     def __init__(self, proc: subprocess.CompletedProcess[str]):
         self.code = proc.returncode

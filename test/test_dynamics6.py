@@ -220,15 +220,15 @@ def test_cli_refuses_bad_six_dof_poses(cli, args, match):
 
 
 @pytest.mark.slow
-def test_cli_simulate_six_dof_writes_a_six_joint_bag(cli, tmp_path, cycle6, default_model, default_config):
+def test_cli_simulate_six_dof_writes_a_six_joint_bag(cli, tmp_path, cycle6, default_model, default_config,
+                                                    default_ef_runs):
     from knee_contact.wear import run_wear
 
-    r = cli("simulate", "--backend", "ef", "--dof", "6", "--out", str(tmp_path / "run6"), "--no-scene", "--json",
-            "--wear", timeout=300)
-    assert r.code == 0, r.err
-    d = r.json()
+    # conftest's run of `simulate --backend ef --dof 6 --no-scene --json --wear` (exit 0, or the fixture fails)
+    d = json.loads((default_ef_runs / "ef6.json").read_text())
     assert d["dof"] == 6 and d["messages"]["/knee/contact_wrench/medial"] == d["samples"]
-    rec = read_run(tmp_path / "run6")
+    run6 = default_ef_runs / "ef6"
+    rec = read_run(run6)
     assert rec.dof == 6
     # The installed CLI and this process integrate the same equations: the same trajectory.
     assert np.max(np.abs(rec.z_t - cycle6.z_t)) < 1e-9 and np.max(np.abs(rec.rotation - cycle6.rotation)) < 1e-9
@@ -239,7 +239,7 @@ def test_cli_simulate_six_dof_writes_a_six_joint_bag(cli, tmp_path, cycle6, defa
     assert rec.wear["volume_mm3_per_mc"] == pytest.approx(expected.volume * 1e15, rel=1e-9)
     assert rec.wear["regions"]["medial"]["volume_mm3_per_mc"] == pytest.approx(
         expected.region_volume("medial") * 1e15, rel=1e-9)
-    c = cli("compare", str(tmp_path / "run6"), str(tmp_path / "run6"), "--out", str(tmp_path / "cmp"), "--json")
+    c = cli("compare", str(run6), str(run6), "--out", str(tmp_path / "cmp"), "--json")
     assert c.code == 0, c.err
     run = c.json()["runs"][0]
     assert set(run["rms"]) >= {"x_t", "y_t", "z_t", "adduction", "rotation", "medial_fy", "lateral_fy",

@@ -55,11 +55,11 @@ def _external_loads(osim, xml: Path):
 
 
 @pytest.fixture(scope="module")
-def exported(tmp_path_factory):
-    """An EF gait run and its OpenSim export, by the installed CLI (module-scoped: run once)."""
+def exported(tmp_path_factory, default_ef_runs):
+    """The default EF gait run (conftest's, by the installed CLI) and its OpenSim export (module-scoped: once)."""
     d = tmp_path_factory.mktemp("osim")
+    (d / "ef").symlink_to(default_ef_runs / "ef", target_is_directory=True)
     exe = str(Path(sys.executable).parent / "knee-contact")
-    subprocess.run([exe, "simulate", "--backend", "ef", "--out", str(d / "ef")], check=True, capture_output=True)
     r = subprocess.run([exe, "export-sto", str(d / "ef"), "--out", str(d / "osim"), "--json"], check=True,
                        capture_output=True, text=True)
     return d, r
@@ -197,16 +197,15 @@ def test_export_refuses_to_overwrite_and_bad_body(cli, exported):
     assert r.code == 2 and "nobag" in r.err
 
 
-def test_six_dof_run_exports_six_coordinates_and_the_full_wrench(tmp_path):
-    """A six-DOF bag: the six coordinates (degrees for the angles) and every wrench component,
-    read back by OpenSim's own table reader and its ExternalForce."""
+def test_six_dof_run_exports_six_coordinates_and_the_full_wrench(tmp_path, default_ef_runs):
+    """A six-DOF bag (conftest's default EF run by the installed CLI): the six coordinates (degrees
+    for the angles) and every wrench component, read back by OpenSim's own table reader and its
+    ExternalForce."""
     osim = _opensim()
     exe = str(Path(sys.executable).parent / "knee-contact")
-    subprocess.run([exe, "simulate", "--backend", "ef", "--dof", "6", "--no-scene", "--out", str(tmp_path / "ef6")],
-                   check=True, capture_output=True)
-    subprocess.run([exe, "export-sto", str(tmp_path / "ef6"), "--out", str(tmp_path / "osim")], check=True,
+    subprocess.run([exe, "export-sto", str(default_ef_runs / "ef6"), "--out", str(tmp_path / "osim")], check=True,
                    capture_output=True)
-    run = read_run(tmp_path / "ef6")
+    run = read_run(default_ef_runs / "ef6")
     coords = osim.TimeSeriesTable(str(tmp_path / "osim" / "coordinates.sto"))
     assert coords.getTableMetaDataAsString("inDegrees") == "yes"
     deg = np.array([math.degrees(v) for v in run.rotation])

@@ -20,7 +20,8 @@ SMALL = {
     "contact": {"regions": {
         "medial": {"x_mm": [-26.0, 26.0], "z_mm": [-34.0, -8.0], "cells": [40, 20]},
         "lateral": {"x_mm": [-26.0, 26.0], "z_mm": [8.0, 34.0], "cells": [40, 20]}}},
-    "surrogate": {"points": 30, "loads_n": [10.0, 1010.0, 2010.0, 3010.0], "holdout_poses": 10,
+    # a small design (the bars' own test; the builds' figures have theirs): the 30 points a fit needs, 3 loads
+    "surrogate": {"points": 30, "loads_n": [10.0, 1510.0, 3010.0], "holdout_poses": 4,
                   "workers": 1, "kriging": {"starts": 1}},
 }
 
@@ -49,11 +50,13 @@ def _run_on_tty(args: list[str], cwd: Path) -> tuple[int, str, str]:
 
 
 def test_simulate_ef_shows_a_bar_on_a_terminal_only(tmp_path):
-    # A coarser grid and no scene: the bar follows the cycle's simulated time, whatever the model costs.
+    # A coarser grid, a quarter-second cycle and no scene: the bar follows the cycle's simulated time,
+    # whatever the model and the cycle cost.
     cfg = tmp_path / "coarse.yaml"
     cfg.write_text(yaml.safe_dump({"contact": {"regions": {
         "medial": {"x_mm": [-26.0, 26.0], "z_mm": [-34.0, -8.0], "cells": [52, 26]},
-        "lateral": {"x_mm": [-26.0, 26.0], "z_mm": [8.0, 34.0], "cells": [52, 26]}}}}))
+        "lateral": {"x_mm": [-26.0, 26.0], "z_mm": [8.0, 34.0], "cells": [52, 26]}}},
+        "dynamics": {"cycle_s": 0.25}}))
     run = ["simulate", "--backend", "ef", "--config", str(cfg), "--no-scene"]
     code, out, tty = _run_on_tty([*run, "--out", str(tmp_path / "a")], tmp_path)
     assert code == 0, tty

@@ -142,11 +142,10 @@ def test_surrogate_bag_has_meshes_and_tf_but_no_pressure(bags):
 
 
 @pytest.mark.slow
-def test_default_ef_bag_is_under_50_mb(tmp_path):
-    _cli("simulate", "--backend", "ef", "--out", str(tmp_path / "ef"))
-    size = sum(f.stat().st_size for f in (tmp_path / "ef").iterdir())
+def test_default_ef_bag_is_under_50_mb(default_ef_runs):
+    size = sum(f.stat().st_size for f in (default_ef_runs / "ef").iterdir())
     assert size <= 50e6, f"{size / 1e6:.1f} MB"
-    counts = read_run(tmp_path / "ef").counts
+    counts = read_run(default_ef_runs / "ef").counts
     assert counts[TOPIC_TF] == 1001 and counts[TOPIC_MARKERS] == 52
 
 
