@@ -16,15 +16,17 @@ from __future__ import annotations
 
 import math
 from pathlib import Path
-from typing import Protocol
+from typing import TYPE_CHECKING, Protocol
 
 import numpy as np
 
 from .config import Config
 from .errors import ContactError, KneeContactError
-from .gait import Gait, default_displacement_gait, default_gait, load_gait
 from .pose import check_pose
 from .wrench import RegionWrench, Wrench, WrenchBatch
+
+if TYPE_CHECKING:
+    from .gait import Gait
 
 # How a backend knows edge contact (the run info's edge_contact_basis).
 EDGE_BASIS_EF = "ef: a region's boundary ring carries more than contact.edge_share of its force at the output pose"
@@ -245,6 +247,10 @@ def run_gait(cfg: Config, gait_file: str | Path | None = None, loads_file: str |
     prescribed AP translation and IE rotation, and the built-in cycle is the ISO 14243-3-like one.
     A gait file given here pairs with ``loads_file`` only, not with the configuration's loads file.
     """
+    # here, not at the top: the gait's splines (scipy.interpolate, ~0.3 s) are for runs, not for a
+    # contact node or a service that loads a backend
+    from .gait import default_displacement_gait, default_gait, load_gait
+
     d = cfg.dynamics
     if gait_file is None and loads_file is not None:
         raise KneeContactError(f"gait loads file '{loads_file}' needs a gait file beside it (--gait FILE)")

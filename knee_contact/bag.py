@@ -50,10 +50,10 @@ import numpy as np
 from rosbags.rosbag2 import Reader, StoragePlugin, Writer
 from rosbags.typesys import Stores, get_typestore
 
-from .dynamics import Trajectory, applied_about_origin
 from .errors import KneeContactError
 from .fsutil import json_default
 from .pose import POSE6, joint_axes
+from .trajectory import Trajectory, applied_about_origin
 
 JOINTS = ("x_t", "y_t", "z_r")
 FRAME = "tibia"
@@ -184,7 +184,7 @@ def make_messages(s: Sample) -> dict[str, Any]:
 
 
 def pose_rates(traj: Trajectory) -> np.ndarray:
-    """(n, 6) rates of :meth:`~knee_contact.dynamics.Trajectory.pose`'s coordinates; zero off
+    """(n, 6) rates of :meth:`~knee_contact.trajectory.Trajectory.pose`'s coordinates; zero off
     the plane in planar runs."""
     zero = np.zeros_like(traj.x)
     v = np.stack([traj.vx, traj.vy, zero, traj.vz, zero, zero], axis=1)
@@ -326,7 +326,7 @@ class RunBagWriter:
 
 def write_trajectory(path: str | Path, traj: Trajectory, info: dict[str, Any],
                      extra: list[tuple[str, str, int, Any]] | None = None) -> dict[str, int]:
-    """Write a :class:`~knee_contact.dynamics.Trajectory` and its run info; message counts.
+    """Write a :class:`~knee_contact.trajectory.Trajectory` and its run info; message counts.
 
     ``extra``: more messages, (topic, msgtype, t_ns, typestore message) in time order (the
     3D scene of :mod:`knee_contact.scene`), interleaved with the samples by time.

@@ -20,7 +20,7 @@ import numpy as np
 from .bag import BagError, read_run
 from .config import Config
 from .contact_maps import contact_figures
-from .dynamics import Trajectory
+from .trajectory import Trajectory
 
 # The compared series by DOF; six-DOF runs add the off-plane coordinates (m, rad), the condyles'
 # axial forces (N) and the moments (N*m).

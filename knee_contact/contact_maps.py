@@ -27,9 +27,9 @@ from typing import Any
 import numpy as np
 
 from .config import Config, load_config
-from .dynamics import Trajectory
 from .ef import EFModel
 from .errors import ContactError
+from .trajectory import Trajectory
 
 PHASES = (0.0, 15.0, 30.0, 50.0, 65.0)  # % of the cycle, beside the peak-load instant
 MPA = 1e-6

@@ -25,7 +25,6 @@ from __future__ import annotations
 import math
 import time
 from collections.abc import Callable
-from dataclasses import dataclass, field
 from typing import Any
 
 import numpy as np
@@ -38,6 +37,7 @@ from .errors import KneeContactError
 from .gait import Gait
 from .pose import joint_axes
 from .rhs6 import LOAD_LINE, SIX_COMPONENTS, TILTED, generalized5, generalized5_jac, state_jacobian
+from .trajectory import Trajectory, applied_about_origin
 
 
 class DynamicsError(KneeContactError):
@@ -60,48 +60,6 @@ def edge_info(flags: dict[str, np.ndarray] | np.ndarray | None, basis: str) -> d
     return {"edge_contact": bool(np.any(any_)), "edge_contact_fraction": float(np.mean(any_)) if any_.size else 0.0,
             "edge_contact_regions": {nm: float(np.mean(f)) for nm, f in per.items()},
             "edge_contact_basis": basis}
-
-
-@dataclass
-class Trajectory:
-    """A simulated cycle on the output grid; arrays (n,) in SI units."""
-
-    t: np.ndarray
-    x: np.ndarray
-    y: np.ndarray
-    z_r: np.ndarray
-    vx: np.ndarray
-    vy: np.ndarray
-    vz: np.ndarray
-    fx: np.ndarray
-    fy: np.ndarray
-    mz: np.ndarray
-    applied_fx: np.ndarray
-    applied_fy: np.ndarray
-    info: dict[str, Any] = field(default_factory=dict)
-    # Six-DOF runs (dof 6) also carry these, (n,) each, SI units; None in planar runs.
-    z_t: np.ndarray | None = None
-    adduction: np.ndarray | None = None
-    rotation: np.ndarray | None = None
-    fz: np.ndarray | None = None
-    mx: np.ndarray | None = None
-    my: np.ndarray | None = None
-    applied_ie: np.ndarray | None = None
-    regions: dict[str, np.ndarray] | None = None  # region -> (n, 6) wrench [F; M about the femoral origin]
-    # (n, 6) the applied load on the femur [F; M about the femoral origin], insert frame (six-DOF runs)
-    applied: np.ndarray | None = None
-    extra_rates: np.ndarray | None = None  # (n, 3) rates of z_t, adduction, rotation
-
-    @property
-    def dof(self) -> int:
-        return 3 if self.z_t is None else 6
-
-    def pose(self) -> np.ndarray:
-        """(n, 6) poses (x_t, y_t, z_t, flexion, adduction, rotation); zeros off the plane in planar runs."""
-        zero = np.zeros_like(self.x)
-        return np.stack([self.x, self.y, zero if self.z_t is None else self.z_t, self.z_r,
-                         zero if self.adduction is None else self.adduction,
-                         zero if self.rotation is None else self.rotation], axis=1)
 
 
 # The coordinates the cycle may free (flexion is always prescribed): all of them in six DOF, x_t
@@ -685,22 +643,6 @@ def _blas_controller() -> Any:
 
         _BLAS.append(ThreadpoolController())
     return _BLAS[0]
-
-
-def applied_about_origin(wrench: np.ndarray, z_t: np.ndarray | float) -> np.ndarray:
-    """An applied wrench [F; M] (..., 6), its moment M about the flexion axis's point in the
-    sagittal midplane (x_t, y_t, 0), as the same wrench with its moment about the femoral
-    origin (x_t, y_t, z_t): M + (0, 0, -z_t) x F = M + (z_t F_y, -z_t F_x, 0).
-
-    A knee simulator's loads act on lines fixed in the tibia medio-laterally (ISO 14243-1: the
-    axial force 0.07 w medial of the insert's centre, the AP force in its midplane) while they
-    follow the femur's flexion axis in AP and height, so about that point they are constant in
-    the pose, and a given load (``gait.applied_wrench``) equals the load-line cycle's exactly."""
-    w = np.array(wrench, float)
-    z = np.asarray(z_t, float)
-    w[..., 3] = w[..., 3] + z * w[..., 1]
-    w[..., 4] = w[..., 4] - z * w[..., 0]
-    return w
 
 
 _FREE_ROW = {"x_t": 0, "y_t": 1, "z_t": 2, "adduction": 3, "rotation": 4}

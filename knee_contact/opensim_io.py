@@ -39,8 +39,8 @@ from xml.sax.saxutils import escape
 import numpy as np
 
 from .bag import PLANAR_COORDS, pose_rates, read_run
-from .dynamics import Trajectory
 from .errors import KneeContactError
+from .trajectory import Trajectory
 
 COORDINATES = "coordinates.sto"
 LOADS = "contact_loads.mot"

@@ -39,9 +39,9 @@ import numpy as np
 
 from .bag import FRAME, typestore
 from .config import Config
-from .dynamics import Trajectory
 from .errors import ConfigError
 from .pose import quaternion
+from .trajectory import Trajectory
 
 TOPIC_TF = "/tf"
 TOPIC_MARKERS = "/knee/markers"

@@ -41,11 +41,11 @@ import numpy as np
 
 from .bag import pose_rates
 from .config import Config, WearConfig
-from .dynamics import Trajectory
 from .ef import EFModel, ef_model_from_config, write_wear_state
 from .errors import KneeContactError
 from .fsutil import ensure_writable_dir
 from .pose import joint_axes
+from .trajectory import Trajectory
 
 K_SI = 1e-9  # a wear factor in mm^3/(N m), in m^3/(N m)
 MC = 1e6  # cycles in a million

@@ -144,8 +144,8 @@ class RecorderNode(Node):
 
         from ..config import load_config
         from ..contact_maps import config_of_run
-        from ..dynamics import Trajectory
         from ..scene import scene_messages
+        from ..trajectory import Trajectory
 
         topics = tuple(t for t in SCENE_TOPICS if not self.writer.counts.get(t))
         if not topics:
