@@ -1,8 +1,9 @@
 """Six DOF over ROS: ComputeWrench, and six-DOF runs of dynamics_node recorded by recorder_node.
 
 Real nodes in real processes over DDS, as in test_ros.py (whose processes these tests
-share; the domain and the env/ros fixtures are conftest.py's), on a coarse EF grid (40 x 40
-cells per region).
+share; the domain and the env/ros fixtures are conftest.py's), on a coarse EF grid (50 x 50
+cells per region: its six-DOF half cycle takes 2.9 s CPU, where 40 x 40 cells, rougher, took the
+integrator 3541 evaluations and 6.8 s).
 """
 
 from __future__ import annotations
@@ -24,8 +25,8 @@ from knee_contact.scene import TOPIC_TF
 
 # A half-second cycle (501 samples) keeps the two runs lean; the motion stays quasi-static.
 SMALL6 = {"contact": {"regions": {
-    "medial": {"x_mm": [-26.0, 26.0], "z_mm": [-34.0, -8.0], "cells": [40, 40]},
-    "lateral": {"x_mm": [-26.0, 26.0], "z_mm": [8.0, 34.0], "cells": [40, 40]}}},
+    "medial": {"x_mm": [-26.0, 26.0], "z_mm": [-34.0, -8.0], "cells": [50, 50]},
+    "lateral": {"x_mm": [-26.0, 26.0], "z_mm": [8.0, 34.0], "cells": [50, 50]}}},
     "dynamics": {"cycle_s": 0.5}}
 SAMPLES = 501
 REGIONS = ("medial", "lateral")
