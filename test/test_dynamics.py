@@ -555,7 +555,7 @@ def test_unwritable_output_is_refused_before_the_run(cli, tmp_path):
 
 @pytest.fixture
 def full_disk(tmp_path):
-    """A 120 kB file system: a one-second run's bag (about 450 kB) does not fit."""
+    """A 120 kB file system: a run's bag with its 3D scene (the meshes alone are MBs) does not fit."""
     import subprocess
 
     mnt = tmp_path / "small"
@@ -572,7 +572,9 @@ def test_disk_full_stops_the_run_with_a_clear_error(cli, tmp_path, full_disk):
     (full_disk / "earlier.txt").write_text("an earlier result")
     gait = tmp_path / "g.csv"
     gait.write_text("percent,flexion_deg,axial_n,ap_n\n0,10,800,0\n25,30,1500,-50\n50,20,1000,40\n75,40,300,0\n")
-    r = cli("simulate", "--backend", "ef", "--gait", str(gait), "--out", str(full_disk / "bag"))
+    cfg = tmp_path / "c.yaml"  # a 0.2 s cycle: its bag with the 3D scene's meshes (MBs) still does not fit
+    cfg.write_text("dynamics:\n  cycle_s: 0.2\n")
+    r = cli("simulate", "--backend", "ef", "--gait", str(gait), "--config", str(cfg), "--out", str(full_disk / "bag"))
     assert r.code == 2, r.err
     lines = r.err.strip().splitlines()
     assert len(lines) == 1 and "No space left on device" in lines[0] and "Traceback" not in r.err
