@@ -62,7 +62,7 @@ surrogate:
   x_range_mm: [-6.0, 3.0]
   flexion_range_deg: [-2.0, 62.0]
   loads_n: [10.0, 510.0, 1010.0, 1510.0, 2010.0, 2510.0, 3010.0]
-  points: 150
+  points: 150               # design lhs: at least 30 (each condyle's fields are fitted on that many)
   seed: 2005
   workers: 0                # Dask worker processes of a local cluster; 0 = all cores; 1 = in this process
   scheduler: null           # tcp://HOST:PORT of a running Dask scheduler instead of a local cluster

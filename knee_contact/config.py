@@ -31,6 +31,9 @@ import yaml
 from .errors import ConfigError, GeometryError, ModelMismatchError
 
 PACKAGE = "knee_contact"
+# The fewest fitted design points a planar condyle's fields are made from (a plain Latin hypercube;
+# an adaptive design's first fit takes its initial points, at least 16).
+PLANAR_MIN_POINTS = 30
 
 
 # ----------------------------------------------------------------------------- classes
@@ -395,6 +398,8 @@ class SurrogateConfig:
                  and list(self.loads_n) == sorted(set(self.loads_n)),
                  f"{path}.loads_n", list(self.loads_n), "at least 3 increasing loads > 0 N")
         _require(10 <= self.points <= 5000, f"{path}.points", self.points, "an integer in 10..5000")
+        _require(self.design != "lhs" or self.points >= PLANAR_MIN_POINTS, f"{path}.points", self.points,
+                 f"at least {PLANAR_MIN_POINTS} with design lhs (each condyle's fields are fitted on that many points)")
         _require(0 <= self.workers <= 256, f"{path}.workers", self.workers, "0 (all cores) or a count")
         _require(0 <= self.holdout_poses <= 100000, f"{path}.holdout_poses", self.holdout_poses,
                  "an integer in 0..100000")

@@ -96,6 +96,16 @@ def test_model_hash_follows_the_mesh_files_bytes_not_their_paths(tmp_path):
         cfg("b").model_hash()
 
 
+def test_a_planar_hypercube_too_small_for_the_fields_is_refused():
+    """A planar Latin hypercube of fewer points than a condyle's fields are fitted on is refused
+    before any analysis (it used to run them all, then stop at the fit), naming the key; an
+    adaptive design takes its own initial points."""
+    with pytest.raises(ConfigError, match=r"surrogate\.points.*29.*at least 30 with design lhs"):
+        load_config(overrides={"surrogate": {"points": 29}})
+    assert load_config(overrides={"surrogate": {"points": 30}}).surrogate.points == 30
+    assert load_config(overrides={"surrogate": {"points": 20, "design": "adaptive"}}).surrogate.points == 20
+
+
 def test_a_six_dof_design_too_small_for_the_poly_fourier_global_form_is_refused():
     """The six-DOF model fits both families: a design with no more points than the poly-Fourier
     global form's terms (a quadratic in five inputs, 21, and one harmonic pair, 8) is refused

@@ -19,7 +19,7 @@ from typing import Any
 
 import numpy as np
 
-from ..config import Config
+from ..config import PLANAR_MIN_POINTS, Config
 from .design import design_box, region_centres
 from .engine import Result, Task
 from .fields import Kriging, PolyFourier, SurrogateError, monomial_exponents, single_threaded_blas
@@ -56,7 +56,7 @@ class PlanarFits:
 
 
 def fit_planar(cfg: Config, pts: np.ndarray, results: dict[str, list[Result]], families: tuple[str, ...] = FAMILIES,
-               min_points: int = 30) -> PlanarFits:
+               min_points: int = PLANAR_MIN_POINTS) -> PlanarFits:
     """Per region (condyle) of ``cfg``, the Hertz law of each design point of ``pts`` (m, 2) from
     that region's results (region tasks, in the points' order), then its fields over (x_t, z_r)
     by each of ``families``. A region with fewer than ``min_points`` fitted points is refused."""
