@@ -31,11 +31,12 @@ def test_dynamics_survives_a_contact_node_restart_with_the_same_trajectory(env, 
     svc, topic = f"/test_restart_{mode}/compute_loads", f"/test_restart_{mode}/model"
     import yaml
 
-    # Half a gait cycle: the restart falls inside the run all the same. In model mode the lean EF
-    # run's coarse grid too. Over the service the default grid: with the lean grid's requests (five
+    # Part of a gait cycle: the restart falls inside the run all the same. In model mode the lean EF
+    # run (half a cycle, coarse grid). Over the service a quarter cycle on the default grid (its ~700
+    # requests take several seconds; the kill comes 1 s in): with the lean grid's requests (five
     # times faster) the restarted node once left every resent request unanswered for 60 s on the
     # loaded CI machine (it had logged "serving"; not reproduced alone, not understood).
-    lean = SMALL_EF if mode == "model" else {"dynamics": SMALL_EF["dynamics"]}
+    lean = SMALL_EF if mode == "model" else {"dynamics": {"cycle_s": 0.25}}
     (tmp_path / "half.yaml").write_text(yaml.safe_dump(lean))
     cfg_file = f"config_file:={tmp_path / 'half.yaml'}"
     runs = {}
