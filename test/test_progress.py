@@ -20,7 +20,8 @@ SMALL = {
     "contact": {"regions": {
         "medial": {"x_mm": [-26.0, 26.0], "z_mm": [-34.0, -8.0], "cells": [40, 20]},
         "lateral": {"x_mm": [-26.0, 26.0], "z_mm": [8.0, 34.0], "cells": [40, 20]}}},
-    # a small design (the bars' own test; the builds' figures have theirs): the 30 points a fit needs, 3 loads
+    # a small design (this file tests the bars; the builds' results have their own tests): the 30 points a fit
+    # needs, 3 loads
     "surrogate": {"points": 30, "loads_n": [10.0, 1510.0, 3010.0], "holdout_poses": 4,
                   "workers": 1, "kriging": {"starts": 1}},
 }
