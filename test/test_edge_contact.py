@@ -235,6 +235,20 @@ def test_edge_limits_are_the_nearest_sites_against_brute_force():
     # An adaptive design adds no point whose nearest site was dropped.
     assert np.array_equal(lim.dropped_near(u), fy[nearest] == -math.inf) and lim.dropped_near(u).any()
     assert not EdgeLimits.none(2).exceeded(u, f).any()
+    # In five inputs, on a path (answers in time order, as a cycle's: most of them settled by a
+    # neighbour's nearest site) and at random: the same as the nearest site by brute force.
+    sites = rng.uniform(-1, 1, (400, 5))
+    fy = np.where(rng.uniform(size=400) < 0.9, math.inf, rng.uniform(0, 3000, 400))
+    fy[:20] = -math.inf
+    lim = EdgeLimits(sites, fy)
+    tt = np.linspace(0, 2 * math.pi, 1001)[:, None]
+    path = 0.9 * np.sin(tt * np.array([1.0, 2.0, 3.0, 1.0, 2.0]) + np.arange(5))
+    for u in (path, rng.uniform(-1.1, 1.1, (700, 5))):
+        f = rng.uniform(0, 3500, len(u))
+        nearest = np.argmin(((u[:, None, :] - sites[None, :, :]) ** 2).sum(axis=2), axis=1)
+        expect = f > fy[nearest]
+        assert 0 < expect.sum() < len(u)
+        assert np.array_equal(lim.exceeded(u, f), expect)
 
 
 def test_surrogate_answers_near_edge_contact_are_out_of_domain(cli, cut_model):

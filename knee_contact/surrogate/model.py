@@ -115,15 +115,37 @@ class EdgeLimits:
         return int(np.sum(self.fy_clean < math.inf))
 
     def exceeded(self, u: np.ndarray, fy: np.ndarray) -> np.ndarray:
-        """(n,) bool: F_y (n,) at scaled inputs u (n, d) above the nearest site's fy_clean."""
+        """(n,) bool: F_y (n,) at scaled inputs u (n, d) above the nearest site's fy_clean.
+
+        Exact, and cheaper than a nearest-site query per answer: only an answer whose F_y is above
+        some limited site's fy_clean (a *relevant* site) can exceed, and only if no site is nearer
+        than its nearest relevant one. Any site's distance bounds the nearest site's from above;
+        the sites nearest to every eighth answer are found first, and an answer whose nearest
+        relevant site is farther than the one of its neighbour in the batch (a cycle's poses come
+        in time order) is not beyond the limits. The rest get the full query."""
         fy = np.asarray(fy, float)
         out = np.zeros(fy.shape, bool)
         if self._tree is None:
             return out
         cand = np.flatnonzero(fy > np.min(self.fy_clean))  # only these can exceed any site's limit
-        if cand.size:
-            _, j = self._tree.query(np.atleast_2d(u)[cand])
-            out[cand] = fy[cand] > self.fy_clean[j]
+        if not cand.size:
+            return out
+        uc, fc = np.atleast_2d(u)[cand], fy[cand]
+        lim = np.flatnonzero(self.fy_clean < math.inf)
+        s_lim, f_lim = self.sites[lim], self.fy_clean[lim]
+        # Squared distances to the nearest relevant site, as |u|^2 + |s|^2 - 2 u.s (one product; its
+        # rounding, ~1e-15 for inputs of order 1, is far inside the margin the pruning below leaves).
+        d2 = (np.sum(uc**2, axis=1)[:, None] + np.sum(s_lim**2, axis=1)[None, :]) - 2.0 * (uc @ s_lim.T)
+        d2_rel = np.min(np.where(fc[:, None] > f_lim[None, :], d2, math.inf), axis=1)
+        step = 8
+        anchor = np.arange(0, len(cand), step)
+        _, ja = self._tree.query(uc[anchor])
+        near = self.sites[ja[np.minimum((np.arange(len(cand)) + step // 2) // step, len(anchor) - 1)]]
+        bound = ((uc - near) ** 2).sum(axis=1)  # a site this near exists: the nearest is no farther
+        left = np.flatnonzero(d2_rel <= bound + 1e-9)
+        if left.size:
+            _, j = self._tree.query(uc[left])
+            out[cand[left]] = fc[left] > self.fy_clean[j]
         return out
 
     def dropped_near(self, u: np.ndarray) -> np.ndarray:
