@@ -134,7 +134,7 @@ class EdgeLimits:
         lim = np.flatnonzero(self.fy_clean < math.inf)
         s_lim, f_lim = self.sites[lim], self.fy_clean[lim]
         # Squared distances to the nearest relevant site, as |u|^2 + |s|^2 - 2 u.s (one product; its
-        # rounding, ~1e-15 for inputs of order 1, is far inside the margin the pruning below leaves).
+        # rounding, ~1e-15 of |u|^2 + |s|^2, is far inside the margins the pruning below leaves).
         d2 = (np.sum(uc**2, axis=1)[:, None] + np.sum(s_lim**2, axis=1)[None, :]) - 2.0 * (uc @ s_lim.T)
         d2_rel = np.min(np.where(fc[:, None] > f_lim[None, :], d2, math.inf), axis=1)
         step = 8
@@ -142,7 +142,7 @@ class EdgeLimits:
         _, ja = self._tree.query(uc[anchor])
         near = self.sites[ja[np.minimum((np.arange(len(cand)) + step // 2) // step, len(anchor) - 1)]]
         bound = ((uc - near) ** 2).sum(axis=1)  # a site this near exists: the nearest is no farther
-        left = np.flatnonzero(d2_rel <= bound + 1e-9)
+        left = np.flatnonzero(d2_rel <= bound * (1.0 + 1e-9) + 1e-9)  # margins: relative for answers far away
         if left.size:
             _, j = self._tree.query(uc[left])
             out[cand[left]] = fc[left] > self.fy_clean[j]
