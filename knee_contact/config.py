@@ -31,9 +31,10 @@ import yaml
 from .errors import ConfigError, GeometryError, ModelMismatchError
 
 PACKAGE = "knee_contact"
-# The fewest fitted design points a planar condyle's fields are made from (a plain Latin hypercube;
-# an adaptive design's first fit takes its initial points, at least 16).
+# The fewest fitted design points a planar condyle's fields are made from: a plain Latin
+# hypercube's, and an adaptive design's at each of its fits.
 PLANAR_MIN_POINTS = 30
+PLANAR_MIN_POINTS_ADAPTIVE = 16
 
 
 # ----------------------------------------------------------------------------- classes

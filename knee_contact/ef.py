@@ -1119,7 +1119,8 @@ class _EndBands:
                 continue
             b = self.of[nb[sel]]
             sel, b = sel[b >= 0], b[b >= 0]
-            sel, b = sel[self.empty[b] == own[sel]], b[self.empty[b] == own[sel]]
+            ends_here = self.empty[b] == own[sel]
+            sel, b = sel[ends_here], b[ends_here]
             if sel.size:
                 v[sel] = self.rho[b, -1] + self.hi[b, -1] * (z[sel] - self.z_e[b])
                 dv[sel] = self.hi[b, -1]

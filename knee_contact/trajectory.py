@@ -2,7 +2,7 @@
 about the femoral origin: the run's data, apart from the simulator that makes it
 (:mod:`knee_contact.dynamics`), so that reading, writing and plotting runs (bags, replay,
 compare, the recorder node) need none of the integrator's imports (scipy.integrate,
-scipy.optimize, numba: ~0.8 s of a process's start)."""
+scipy.optimize, numba: ~1 s of a process's start)."""
 
 from __future__ import annotations
 

@@ -46,7 +46,7 @@ from typing import Any
 import numpy as np
 from scipy import linalg
 
-from ..config import Config
+from ..config import PLANAR_MIN_POINTS_ADAPTIVE, Config
 from .design import by_region, design, planar_poses, region_centres, region_tasks
 from .engine import Engine, Result, Task
 from .fields import Kriging, SurrogateError, kriging_variance, monomials, single_threaded_blas
@@ -140,7 +140,7 @@ class JointSpace:
         (``theta`` unused: every fit maximises the likelihood)."""
         try:
             pl = fit_planar(self.cfg, pts, by_region(self.tasks(group, pts), results, self.regions), ("kriging",),
-                            min_points=16)
+                            min_points=PLANAR_MIN_POINTS_ADAPTIVE)
         except SurrogateError as e:
             raise SurrogateError(f"adaptive design: {e}") from None
         b = SurrogateContact("kriging", pl.domain, pl.fams["kriging"]).evaluate(holdout.x, holdout.y, holdout.z_r)
