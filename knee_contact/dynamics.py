@@ -35,6 +35,7 @@ from .backends import EDGE_BASIS_NONE, ContactBackend
 from .config import DynamicsConfig
 from .errors import KneeContactError
 from .gait import Gait
+from .packed import Pack
 from .pose import joint_axes
 from .rhs6 import LOAD_LINE, SIX_COMPONENTS, TILTED, generalized5, generalized5_jac, state_jacobian
 from .trajectory import Trajectory, applied_about_origin
@@ -229,23 +230,28 @@ class GaitSimulation:
         g = self.gait
         mode = SIX_COMPONENTS if self._applied_wrench is not None else TILTED if self._tilt is not None else LOAD_LINE
         extra = self._extra
-        fn, kernel_args = compiled()
-        args = (float(g.period), np.array(self._sampler.knots), np.array(self._sampler.coef),
-                np.array(extra.knots), np.array(extra.coef), np.zeros(2, dtype=np.int64), mode, self._par,
-                self.backend.box, np.zeros((1, 6)), np.zeros(6), np.zeros(5), np.zeros((5, 6)), *kernel_args)
-        self._take_compiled(fn, args, 10)
+        fn, model, work = compiled()
+        entries = [float(g.period), np.array(self._sampler.knots), np.array(self._sampler.coef),
+                   np.array(extra.knots), np.array(extra.coef), np.zeros(2, dtype=np.int64), mode, self._par,
+                   self.backend.box, np.zeros(6), np.zeros(5), np.zeros((5, 6))]
+        self._take_compiled(fn, model, entries, work, 10)
         # and the Python path's generalized forces, which the equilibrium at t = 0 takes, loaded now too
         z6, f6 = np.zeros(6), (0.0,) * 6
         generalized5(f6, z6, f6, 0.0, 0.0, 0.0, 0.0)
         generalized5_jac(f6, z6, np.zeros((6, 6)), f6, 0.0, 0.0, 0.0, 0.0, np.empty(5), np.empty((5, 6)))
 
-    def _take_compiled(self, fn: Callable, args: tuple, n: int) -> None:
-        """Use the compiled right-hand side ``fn`` with ``args`` (n states), compiling it (or loading
-        it from numba's cache) now with one call of each kind: not in a cycle's timing, and only
-        where a cycle runs (a build or a service that loads a model compiles none)."""
-        self._compiled = (fn, args, np.zeros(n), np.zeros((n, n)))
+    def _take_compiled(self, fn: Callable, model: tuple, entries: list, work: list, n: int) -> None:
+        """Use the compiled right-hand side ``fn(t, state, want_jac, *model, *work, *run)`` (n
+        states), compiling it (or loading it from numba's cache) now with one call of each kind:
+        not in a cycle's timing, and only where a cycle runs (a build or a service that loads a
+        model compiles none). ``model``: the backend's model pack (its arguments); ``work``: the
+        kernel's work entries; the run pack (knee_contact/packed.py) is ``entries``, then the rates
+        out (n,) and their Jacobian out_jac (n, n) (the orders of surrogate/evaluate.py's packs)."""
+        wk = Pack(work)
+        run = Pack([*entries, np.zeros(n), np.zeros((n, n))])
+        self._compiled = (fn, *model, *wk.args, *run.args, run.views[-2], run.views[-1])
         for want_jac in (False, True):
-            fn(0.0, np.zeros(n), *args, want_jac, *self._compiled[2:])
+            fn(0.0, np.zeros(n), want_jac, *model, *wk.args, *run.args)
         _blas_controller()
         self._rhs_python, self._jac_python = self.rhs, self.jac
         self.rhs = self._rhs_compiled  # type: ignore[method-assign]
@@ -254,24 +260,23 @@ class GaitSimulation:
     def _compile_rhs_plane(self, compiled: Callable[[], tuple]) -> None:
         """:meth:`_compile_rhs` for the planar cycle on a planar compiled surrogate: the same
         operations as :meth:`_rhs_plane` and :meth:`_jac_plane`, so the same bits."""
-        fn, kernel_args = compiled()
+        fn, model, work = compiled()
         par = np.array([self.k_ap, self.x0, self.m, self._cx, self._cy])
-        args = (float(self.gait.period), np.array(self._sampler.knots), np.array(self._sampler.coef),
-                np.zeros(1, dtype=np.int64), par, self.backend.box, np.zeros(1), np.zeros(1), np.zeros(1),
-                *kernel_args)
-        self._take_compiled(fn, args, 4)
+        entries = [float(self.gait.period), np.array(self._sampler.knots), np.array(self._sampler.coef),
+                   np.zeros(1, dtype=np.int64), par, self.backend.box]
+        self._take_compiled(fn, model, entries, work, 4)
 
     def _rhs_compiled(self, t: float, s) -> np.ndarray:
         self.t_last = t
-        fn, args, out, out_jac = self._compiled
-        if fn(t, s, *args, False, out, out_jac):  # a pose outside the limits or a non-finite wrench: the
-            return self._rhs_python(t, s)         # Python path says which
+        fn, mf, mi, mh, wf, wi, wh, rf, ri, rh, out, _ = self._compiled
+        if fn(t, s, False, mf, mi, mh, wf, wi, wh, rf, ri, rh):  # a pose outside the limits or a non-finite
+            return self._rhs_python(t, s)                       # wrench: the Python path says which
         self.evaluations += 1
         return out.copy()
 
     def _jac_compiled(self, t: float, s) -> np.ndarray:
-        fn, args, out, out_jac = self._compiled
-        if fn(t, s, *args, True, out, out_jac):
+        fn, mf, mi, mh, wf, wi, wh, rf, ri, rh, _, out_jac = self._compiled
+        if fn(t, s, True, mf, mi, mh, wf, wi, wh, rf, ri, rh):
             return self._jac_python(t, s)
         self.evaluations += 1
         return out_jac.copy()

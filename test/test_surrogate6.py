@@ -21,7 +21,7 @@ from knee_contact.surrogate.design import region_centres
 from knee_contact.surrogate.engine import Task
 from knee_contact.surrogate.fields import Kriging, PolyFourier, SurrogateError
 from knee_contact.surrogate.model import content_hash
-from knee_contact.surrogate.six import CONDYLE_FIELDS, CONDYLE_STEP_AXES, D_REF, Condyle, Surrogate6, condyle_inputs
+from knee_contact.surrogate.six import CONDYLE_FIELDS, CONDYLE_STEP_AXES, Condyle, Surrogate6, condyle_inputs
 
 # A small design (quadratic trend, 60 poses, ~17 % hold-out error): cheap, and enough for the
 # properties below and a stable 3D cycle.
@@ -333,9 +333,8 @@ def test_polyfourier_kernel_equals_the_fields_own_evaluation(small6):
     for sur, form in ((blended, "blended"), (Surrogate6(blended.domain, glob), "global")):
         assert sur.family == "polyfourier"
         assert form in {m.form for cd in sur.condyles.values() for m in cd.models}
-        buf = sur._buffers(len(q), True)
-        sur._compiled(q, sur._zc, *sur.stack.arrays(), D_REF, True, *buf)
-        val, grad = buf[2], buf[3]
+        out = sur._kernel(q, True)
+        val, grad = out.val, out.grad
         for k, cd in enumerate(sur.condyles.values()):
             u = (condyle_inputs(q, cd.z_c)[0] - cd.centre) / cd.half
             for f, m in enumerate(cd.models):

@@ -35,6 +35,7 @@ from collections.abc import Sequence
 import numpy as np
 from numba import njit
 
+from ..packed import c_view, fscalar, fview1, fview2, fview3, fview4, iscalar, iview1, iview2
 from ..rhs6 import (
     generalized5,
     generalized5_jac,
@@ -87,17 +88,28 @@ def _exp_clamped(r, m, t):  # pragma: no cover - compiled; via _kriging_kernel
         r[j] *= t[j]
 
 
+# The inputs a correlation pass takes (a six-DOF condyle's five); a block of fewer has its sites'
+# and length scales' rows beyond its inputs zero (the planar blocks' two: three idle multiply-adds
+# per site, on tens of sites).
+SITE_ROWS = 5
+
+
 @njit(cache=True, nogil=True, fastmath=_CONTRACT)
-def _correlations(u, sites, theta, m, r, t):  # pragma: no cover - compiled; via _kriging_kernel
-    """r[:m] = exp(-sum_d theta_d (u_d - sites[d, j])^2) for one block's sites (dim, M): one pass
-    per input over contiguous rows, then the exponentials, each a loop the compiler vectorises."""
+def _correlations(u, sites, theta, ssq, m, r, t):  # pragma: no cover - compiled; via _kriging_kernel
+    """r[:m] = exp(-sum_d theta_d (u_d - sites[d, j])^2) for one block's sites (5, M), u (5,)
+    and theta (5,) (rows beyond the block's inputs zero). The exponent is expanded as
+    c + sum_d (2 theta_d u_d) U_dj - ssq_j, with c = -sum_d theta_d u_d^2 and ssq_j = sum_d
+    theta_d U_dj^2 (the fit's, :class:`KrigingStack`): one pass of five multiply-adds per site
+    (a pass per input and its differences took 1.6x as long), then the exponentials. The
+    expansion's rounding is that of terms up to ~sum theta (~40 here): ~1e-14 relative on r."""
+    c = 0.0
+    for d in range(SITE_ROWS):
+        c -= theta[d] * u[d] * u[d]
+    a0, a1, a2 = 2.0 * theta[0] * u[0], 2.0 * theta[1] * u[1], 2.0 * theta[2] * u[2]
+    a3, a4 = 2.0 * theta[3] * u[3], 2.0 * theta[4] * u[4]
+    s0, s1, s2, s3, s4 = sites[0], sites[1], sites[2], sites[3], sites[4]
     for j in range(m):
-        r[j] = 0.0
-    for d in range(u.shape[0]):
-        ud, th = u[d], theta[d]
-        for j in range(m):
-            dx = ud - sites[d, j]
-            r[j] -= th * dx * dx
+        r[j] = (c - ssq[j]) + a0 * s0[j] + a1 * s1[j] + a2 * s2[j] + a3 * s3[j] + a4 * s4[j]
     _exp_clamped(r, m, t)
 
 
@@ -114,33 +126,38 @@ def _dot(x, w, m):  # pragma: no cover - compiled; via _kriging_kernel
 
 
 @njit(cache=True, nogil=True)
-def _kriging_kernel(s, centre, inv, sites, nsites, theta, wsite, wtrend, parent, var, axes,
-                    want_grad, val, grad):  # pragma: no cover - compiled; tested through KrigingStack
+def _kriging_kernel(s, centre, inv, sites, nsites, theta, ssq, wsite, wtrend, parent, var, axes,
+                    want_grad, val, grad, work):  # pragma: no cover - compiled; tested through KrigingStack
     """Fields val (n, B, F) and, when ``want_grad``, d/ds grad (n, B, F, A) at inputs s (n, B, dim).
 
-    Per block b: centre, inv = 1 / half (B, dim); sites (B, dim, M) (the first nsites[b] used);
-    theta (B, dim); wsite (B, (1 + A) F, M): per column its weight on each site, [gamma, gamma
-    U_a for a in axes], and wtrend (B, (1 + A) F, P) on each monomial, [beta, d/ds_a
-    coefficients], all scaled by std (the trend's derivatives by std / half_a, the mean on the
-    constant monomial); monomial k is monomial parent[k] times u[var[k]] (monomial 0 is 1); axes
-    (A,) the derivative inputs. Each column is two sums over contiguous rows (the monomials and
-    the sites, :func:`_dot`); a field's value is the same sums with or without the gradient.
+    Per block b: centre, inv = 1 / half (B, dim); sites (B, 5, M) (the first nsites[b] used) and
+    theta (B, 5), their rows beyond dim zero; ssq (B, M) = sum_d theta_d sites_d^2; wsite
+    (B, (1 + A) F, M): per column its weight on each site, [gamma, gamma U_a for a in axes], and
+    wtrend (B, (1 + A) F, P) on each monomial, [beta, d/ds_a coefficients], all scaled by std
+    (the trend's derivatives by std / half_a, the mean on the constant monomial); monomial k is
+    monomial parent[k] times u[var[k]] (monomial 0 is 1); axes (A,) the derivative inputs. Each
+    column is two sums over contiguous rows (the monomials and the sites, :func:`_dot`); a
+    field's value is the same sums with or without the gradient. work: scratch of at least
+    :attr:`KrigingStack.work_size` (a call allocates nothing: ~60 ns an array in numba, against a
+    pose's few microseconds).
     """
     n, nb, dim = s.shape
     p = parent.shape[0]
     nf = val.shape[2]
     na = axes.shape[0]
-    u = np.empty(dim)
-    r = np.empty(sites.shape[2])
-    ebits = np.empty(sites.shape[2])
-    mono = np.empty(p)
-    sv = np.empty(nf)  # the fields' site sums
+    ms = sites.shape[2]
+    u = work[:SITE_ROWS]
+    u[:] = 0.0  # the inputs beyond dim stay zero
+    r = work[SITE_ROWS:SITE_ROWS + ms]
+    ebits = work[SITE_ROWS + ms:SITE_ROWS + 2 * ms]
+    mono = work[SITE_ROWS + 2 * ms:SITE_ROWS + 2 * ms + p]
+    sv = work[SITE_ROWS + 2 * ms + p:SITE_ROWS + 2 * ms + p + nf]  # the fields' site sums
     for i in range(n):
         for b in range(nb):
             for d in range(dim):
                 u[d] = (s[i, b, d] - centre[b, d]) * inv[b, d]
             m = nsites[b]
-            _correlations(u, sites[b], theta[b], m, r, ebits)
+            _correlations(u, sites[b], theta[b], ssq[b], m, r, ebits)
             mono[0] = 1.0
             for k in range(1, p):
                 mono[k] = mono[parent[k]] * u[var[k]]
@@ -158,90 +175,141 @@ def _kriging_kernel(s, centre, inv, sites, nsites, theta, wsite, wtrend, parent,
                         grad[i, b, f, a] = _dot(mono, wt[c], p) + c2 * (_dot(r, ws[c], m) - ua * sv[f])
 
 
+# -- Packs (knee_contact/packed.py). Every kernel called from Python takes the model's arrays as
+# one pack (mf, mi, mh) and the call's arrays as another (wf, wi, wh), and a cycle's right-hand
+# side the dynamics' arrays as a third (rf, ri, rh): numba unboxes each array argument of a call
+# from Python (~85 ns), and a six-DOF right-hand side had 41. Each kernel views its entries in
+# these orders (one view per line: a function returning a tuple of arrays compiles for seconds):
+# - six-DOF Kriging model: zc, centre, inv, sites, nsites, theta, ssq, wsite, wtrend, parent,
+#   var, axes, d_ref (the arrays of :class:`KrigingStack` after zc);
+# - six-DOF poly-Fourier model: zc, centre, inv, tabv, tabg, parent, var, blend, blended, harm,
+#   omega, iu, iv, d_ref (:class:`PolyFourierStack`);
+# - planar Kriging model: centre ... axes of a KrigingStack, block, col, d_ref;
+# - planar poly-Fourier model: centre, inv, tab, exps, deg, blend, blended, harm, omega, d_ref;
+# - six-DOF work: q, s, cy, val, grad, w, jac, total, total_jac, work; planar Kriging work: x,
+#   y, zr, s, val, grad, reg, out, work; planar poly-Fourier work: x, y, zr, val, grad, reg, out,
+#   work (work the kernel's scratch: :func:`condyle_work_size`, :attr:`KrigingStack.work_size`,
+#   :func:`planar_polyfourier_work_size`);
+# - six-DOF run: period, knots, coef, kx, cx, last, mode, par, box, a, gen, jg, out, out_jac;
+#   planar run: period, knots, coef, last, par, box, out, out_jac.
+
+
 @njit(cache=True, nogil=True)
-def condyle_kernel(q, zc, centre, inv, sites, nsites, theta, wsite, wtrend, parent, var, axes, d_ref,
-                   want_jac, s, cy, val, grad, w, jac, total, total_jac):  # pragma: no cover - compiled; via Surrogate6
-    """The six-DOF surrogate at poses q (n, 6): every condyle's inputs s (n, c, 5) and approach
-    cy (n, c), its fields val (n, c, 8) (and, with ``want_jac``, grad (n, c, 8, 5)), its wrench
-    w (n, c, 6) and Jacobian jac (n, c, 6, 6), for the condyles at z_c ``zc`` (c,), and their sums
-    total (n, 6) and total_jac (n, 6, 6), from zero one condyle after the other (the order of
-    :func:`~knee_contact.surrogate.six.sum_regions`); the rest as :func:`_kriging_kernel`. One
-    pose or a batch, the same operations per pose."""
+def condyle_kernel(want_jac, mf, mi, mh, wf, wi, wh):  # pragma: no cover - compiled; via Surrogate6
+    """The six-DOF Kriging surrogate at poses q (n, 6): every condyle's inputs s (n, c, 5) and
+    approach cy (n, c), its fields val (n, c, 8) (and, with ``want_jac``, grad (n, c, 8, 5)), its
+    wrench w (n, c, 6) and Jacobian jac (n, c, 6, 6), for the condyles at z_c ``zc`` (c,), and
+    their sums total (n, 6) and total_jac (n, 6, 6), from zero one condyle after the other (the
+    order of :func:`~knee_contact.surrogate.six.sum_regions`); the rest as :func:`_kriging_kernel`.
+    One pose or a batch, the same operations per pose. The model and work packs as above."""
+    zc, centre, inv = fview1(mf, mh, 0), fview2(mf, mh, 1), fview2(mf, mh, 2)
+    sites, nsites = fview3(mf, mh, 3), iview1(mi, mh, 4)
+    theta, ssq = fview2(mf, mh, 5), fview2(mf, mh, 6)
+    wsite, wtrend = fview3(mf, mh, 7), fview3(mf, mh, 8)
+    parent, var, axes = iview1(mi, mh, 9), iview1(mi, mh, 10), iview1(mi, mh, 11)
+    d_ref = fscalar(mf, mh, 12)
+    q, s, cy = fview2(wf, wh, 0), fview3(wf, wh, 1), fview2(wf, wh, 2)
+    val, grad, w, jac = fview3(wf, wh, 3), fview4(wf, wh, 4), fview3(wf, wh, 5), fview4(wf, wh, 6)
+    total, total_jac, work = fview2(wf, wh, 7), fview3(wf, wh, 8), fview1(wf, wh, 9)
     n = q.shape[0]
-    ds = np.zeros((5, 6))
-    dfs = np.empty(5)
-    dfq = np.empty(6)
-    g = np.empty(6)
+    ds, dfs, dfq, g, rest = _wrench_work(work)
     for i in range(n):
         ca, sa, cr, sr = _condyle_inputs(q, i, zc, s, cy)
         gi = grad[i:i + 1] if want_jac else grad
-        _kriging_kernel(s[i:i + 1], centre, inv, sites, nsites, theta, wsite, wtrend, parent, var, axes,
-                        want_jac, val[i:i + 1], gi)
+        _kriging_kernel(s[i:i + 1], centre, inv, sites, nsites, theta, ssq, wsite, wtrend, parent, var, axes,
+                        want_jac, val[i:i + 1], gi, rest)
         _condyle_wrenches(i, zc, ca, sa, cr, sr, cy, val, grad, d_ref, want_jac, w, jac, total, total_jac, ds, dfs,
                           dfq, g)
 
 
+# The scratch of the condyles' wrenches (_condyle_wrenches: ds (5, 6), dfs (5,), dfq (6,), g (6,))
+# at the head of a six-DOF kernel's work array.
+_WRENCH_WORK = 47
+
+
 @njit(cache=True, nogil=True)
-def rhs6_kriging(t, st, period, knots, coef, kx, cx, last, mode, par, box, q1, a, gen, jg, zc, centre, inv, sites,
-                 nsites, theta, wsite, wtrend, parent, var, axes, d_ref, s, cy, val, grad, w, jac, total,
-                 total_jac, want_jac, out, out_jac):  # pragma: no cover - compiled; via GaitSimulation
+def _wrench_work(work):  # pragma: no cover - compiled
+    """ds (5, 6) zeroed, dfs (5,), dfq (6,), g (6,) and the rest of a six-DOF kernel's work array."""
+    ds = c_view(work, 0, (5, 6))
+    ds[:, :] = 0.0
+    return ds, work[30:35], work[35:41], work[41:_WRENCH_WORK], work[_WRENCH_WORK:]
+
+
+@njit(cache=True, nogil=True)
+def _rhs6(t, st, wf, wh, rf, ri, rh):  # pragma: no cover - compiled
+    """The six-DOF right-hand side's first half: the pose into the work pack's q (1, 6) and the
+    applied wrench; False for a pose outside the box."""
+    q = fview2(wf, wh, 0)[0]
+    pose_and_load(t, st, fscalar(rf, rh, 0), fview1(rf, rh, 1), fview3(rf, rh, 2), fview1(rf, rh, 3),
+                  fview3(rf, rh, 4), iview1(ri, rh, 5), iscalar(ri, rh, 6), fview1(rf, rh, 7), q, fview1(rf, rh, 9))
+    return inside(q, fview2(rf, rh, 8))
+
+
+@njit(cache=True, nogil=True)
+def _rates6(st, want_jac, wf, wh, rf, rh):  # pragma: no cover - compiled
+    """The six-DOF right-hand side's second half, on the wrench in the work pack."""
+    return _state_rates(st, fview2(wf, wh, 0)[0], fview2(wf, wh, 7)[0], fview3(wf, wh, 8)[0], fview1(rf, rh, 9),
+                        fview1(rf, rh, 7), fview1(rf, rh, 10), fview2(rf, rh, 11), want_jac, fview1(rf, rh, 12),
+                        fview2(rf, rh, 13))
+
+
+@njit(cache=True, nogil=True)
+def rhs6_kriging(t, st, want_jac, mf, mi, mh, wf, wi, wh, rf, ri, rh):  # pragma: no cover - compiled
     """The six-DOF force-controlled cycle's right-hand side on a Kriging surrogate, in one call:
     the pose and applied wrench (:func:`~knee_contact.rhs6.pose_and_load`), the wrench
-    (:func:`condyle_kernel`), the generalized forces and the state's rates into out (10,), or with
-    ``want_jac`` the state's Jacobian into out_jac (10, 10). Returns 0, or 1 for a pose outside
-    ``box`` (6, 2) and 2 for a non-finite wrench (the caller's Python path then says which)."""
-    q = q1[0]
-    pose_and_load(t, st, period, knots, coef, kx, cx, last, mode, par, q, a)
-    if not inside(q, box):
+    (:func:`condyle_kernel`), the generalized forces and the state's rates into the run pack's
+    out (10,), or with ``want_jac`` the state's Jacobian into out_jac (10, 10). Returns 0, or 1
+    for a pose outside the box (6, 2) and 2 for a non-finite wrench (the caller's Python path
+    then says which)."""
+    if not _rhs6(t, st, wf, wh, rf, ri, rh):
         return 1
-    condyle_kernel(q1, zc, centre, inv, sites, nsites, theta, wsite, wtrend, parent, var, axes, d_ref,
-                   want_jac, s, cy, val, grad, w, jac, total, total_jac)
-    return _state_rates(st, q, total[0], total_jac[0], a, par, gen, jg, want_jac, out, out_jac)
+    condyle_kernel(want_jac, mf, mi, mh, wf, wi, wh)
+    return _rates6(st, want_jac, wf, wh, rf, rh)
 
 
 @njit(cache=True, nogil=True)
-def rhs6_polyfourier(t, st, period, knots, coef, kx, cx, last, mode, par, box, q1, a, gen, jg, zc, centre, inv, tabv,
-                     tabg, parent, var, blend, blended, harm, omega, iu, iv, d_ref, s, cy, val, grad, w, jac, total,
-                     total_jac, want_jac, out, out_jac):  # pragma: no cover - compiled; via GaitSimulation
+def rhs6_polyfourier(t, st, want_jac, mf, mi, mh, wf, wi, wh, rf, ri, rh):  # pragma: no cover - compiled
     """:func:`rhs6_kriging` on a poly-Fourier surrogate (:func:`condyle_polyfourier_kernel`)."""
-    q = q1[0]
-    pose_and_load(t, st, period, knots, coef, kx, cx, last, mode, par, q, a)
-    if not inside(q, box):
+    if not _rhs6(t, st, wf, wh, rf, ri, rh):
         return 1
-    condyle_polyfourier_kernel(q1, zc, centre, inv, tabv, tabg, parent, var, blend, blended, harm, omega, iu, iv,
-                               d_ref, want_jac, s, cy, val, grad, w, jac, total, total_jac)
-    return _state_rates(st, q, total[0], total_jac[0], a, par, gen, jg, want_jac, out, out_jac)
+    condyle_polyfourier_kernel(want_jac, mf, mi, mh, wf, wi, wh)
+    return _rates6(st, want_jac, wf, wh, rf, rh)
 
 
 @njit(cache=True, nogil=True)
-def rhs2_kriging(t, st, period, knots, coef, last, par, box, x1, y1, z1, centre, inv, sites, nsites, theta, wsite,
-                 wtrend, parent, var, axes, block, col, d_ref, s, val, grad, reg, out7, want_jac,
-                 out, out_jac):  # pragma: no cover - compiled; via GaitSimulation
+def _rhs2(t, st, wf, wh, rf, ri, rh):  # pragma: no cover - compiled
+    """The planar right-hand side's first half: the pose into the work pack's x, y, zr (1,) each;
+    (inside the box, the gait's AP and axial forces)."""
+    zr, fap, fay = plane_inputs(t, fscalar(rf, rh, 0), fview1(rf, rh, 1), fview3(rf, rh, 2), iview1(ri, rh, 3))
+    fview1(wf, wh, 0)[0], fview1(wf, wh, 1)[0], fview1(wf, wh, 2)[0] = st[0], st[1], zr
+    box = fview2(rf, rh, 5)
+    return (box[0, 0] <= st[0] <= box[0, 1] and box[1, 0] <= st[1] <= box[1, 1] and box[2, 0] <= zr <= box[2, 1],
+            fap, fay)
+
+
+@njit(cache=True, nogil=True)
+def rhs2_kriging(t, st, want_jac, mf, mi, mh, wf, wi, wh, rf, ri, rh):  # pragma: no cover - compiled
     """The planar cycle's right-hand side on a planar Kriging surrogate, in one call: the gait's
-    inputs, the loads (:func:`planar_kernel`) and the rates into out (4,), or with ``want_jac`` the
-    Jacobian into out_jac (4, 4); box (3, 2) bounds x_t, y_t and flexion. Returns as
-    :func:`rhs6_kriging`."""
-    zr, fap, fay = plane_inputs(t, period, knots, coef, last)
-    x1[0], y1[0], z1[0] = st[0], st[1], zr
-    if not (box[0, 0] <= st[0] <= box[0, 1] and box[1, 0] <= st[1] <= box[1, 1] and box[2, 0] <= zr <= box[2, 1]):
+    inputs, the loads (:func:`planar_kernel`) and the rates into the run pack's out (4,), or with
+    ``want_jac`` the Jacobian into out_jac (4, 4); the box (3, 2) bounds x_t, y_t and flexion.
+    Returns as :func:`rhs6_kriging`."""
+    ok, fap, fay = _rhs2(t, st, wf, wh, rf, ri, rh)
+    if not ok:
         return 1
-    planar_kernel(x1, y1, z1, centre, inv, sites, nsites, theta, wsite, wtrend, parent, var, axes, block,
-                  col, d_ref, s, val, grad, reg, out7)
-    return _plane_state(st, out7[0], fap, fay, par, want_jac, out, out_jac)
+    planar_kernel(mf, mi, mh, wf, wi, wh)
+    return _plane_state(st, fview2(wf, wh, 7)[0], fap, fay, fview1(rf, rh, 4), want_jac, fview1(rf, rh, 6),
+                        fview2(rf, rh, 7))
 
 
 @njit(cache=True, nogil=True)
-def rhs2_polyfourier(t, st, period, knots, coef, last, par, box, x1, y1, z1, centre, inv, tab, exps, deg, blend,
-                     blended, harm, omega, d_ref, val, grad, reg, out7, want_jac, out,
-                     out_jac):  # pragma: no cover - compiled; via GaitSimulation
+def rhs2_polyfourier(t, st, want_jac, mf, mi, mh, wf, wi, wh, rf, ri, rh):  # pragma: no cover - compiled
     """:func:`rhs2_kriging` on a planar poly-Fourier surrogate (:func:`polyfourier_kernel`)."""
-    zr, fap, fay = plane_inputs(t, period, knots, coef, last)
-    x1[0], y1[0], z1[0] = st[0], st[1], zr
-    if not (box[0, 0] <= st[0] <= box[0, 1] and box[1, 0] <= st[1] <= box[1, 1] and box[2, 0] <= zr <= box[2, 1]):
+    ok, fap, fay = _rhs2(t, st, wf, wh, rf, ri, rh)
+    if not ok:
         return 1
-    polyfourier_kernel(x1, y1, z1, centre, inv, tab, exps, deg, blend, blended, harm, omega, d_ref, True, val, grad,
-                       reg, out7)
-    return _plane_state(st, out7[0], fap, fay, par, want_jac, out, out_jac)
+    polyfourier_kernel(True, mf, mi, mh, wf, wi, wh)
+    return _plane_state(st, fview2(wf, wh, 6)[0], fap, fay, fview1(rf, rh, 4), want_jac, fview1(rf, rh, 6),
+                        fview2(rf, rh, 7))
 
 
 @njit(cache=True, nogil=True)
@@ -346,23 +414,25 @@ def _condyle_inputs(q, i, zc, s, cy):  # pragma: no cover - compiled; via the co
 
 
 @njit(cache=True, nogil=True)
-def condyle_polyfourier_kernel(q, zc, centre, inv, tabv, tabg, parent, var, blend, blended, harm, omega, iu, iv,
-                               d_ref, want_jac, s, cy, val, grad, w, jac, total, total_jac
-                               ):  # pragma: no cover - compiled; via Surrogate6
+def condyle_polyfourier_kernel(want_jac, mf, mi, mh, wf, wi, wh):  # pragma: no cover - compiled; via Surrogate6
     """The six-DOF poly-Fourier surrogate at poses q (n, 6), as :func:`condyle_kernel` with the
     fields of :func:`_polyfourier_point` per condyle c: centre, inv (C, 5), tabv (C, 2 F, P),
     tabg (C, 10 F, P), blend (C, F, 3), blended (C, F), harm (C, H, 8, F), omega (C, F, 2); the
-    monomials by parent and var (P,)."""
+    monomials by parent and var (P,). The model and work packs as above."""
+    zc, centre, inv = fview1(mf, mh, 0), fview2(mf, mh, 1), fview2(mf, mh, 2)
+    tabv, tabg = fview3(mf, mh, 3), fview3(mf, mh, 4)
+    parent, var = iview1(mi, mh, 5), iview1(mi, mh, 6)
+    blend, blended, harm, omega = fview3(mf, mh, 7), iview2(mi, mh, 8), fview4(mf, mh, 9), fview3(mf, mh, 10)
+    iu, iv, d_ref = iscalar(mi, mh, 11), iscalar(mi, mh, 12), fscalar(mf, mh, 13)
+    q, s, cy = fview2(wf, wh, 0), fview3(wf, wh, 1), fview2(wf, wh, 2)
+    val, grad, w, jac = fview3(wf, wh, 3), fview4(wf, wh, 4), fview3(wf, wh, 5), fview4(wf, wh, 6)
+    total, total_jac, work = fview2(wf, wh, 7), fview3(wf, wh, 8), fview1(wf, wh, 9)
     n = q.shape[0]
     dim = s.shape[2]
-    ds = np.zeros((5, 6))
-    dfs = np.empty(5)
-    dfq = np.empty(6)
-    g = np.empty(6)
-    u = np.empty(dim)
-    mono = np.empty(parent.shape[0])
-    t = np.empty(tabv.shape[1])
-    tg = np.empty(tabg.shape[1])
+    ds, dfs, dfq, g, rest = _wrench_work(work)
+    p, nt, ng = parent.shape[0], tabv.shape[1], tabg.shape[1]
+    u, mono = rest[:dim], rest[dim:dim + p]
+    t, tg = rest[dim + p:dim + p + nt], rest[dim + p + nt:dim + p + nt + ng]
     for i in range(n):
         ca, sa, cr, sr = _condyle_inputs(q, i, zc, s, cy)
         for k in range(zc.shape[0]):
@@ -436,13 +506,20 @@ def _polyfourier_point(s, centre, inv, tabv, tabg, parent, var, blend, blended, 
 
 
 @njit(cache=True, nogil=True)
-def planar_kernel(x, y, zr, centre, inv, sites, nsites, theta, wsite, wtrend, parent, var, axes, block,
-                  col, d_ref, s, val, grad, reg, out):  # pragma: no cover - compiled; tested through SurrogateContact
+def planar_kernel(mf, mi, mh, wf, wi, wh):  # pragma: no cover - compiled; via SurrogateContact
     """The planar Kriging surrogate at poses (x_t, y_t, z_r) (n,): fields at s = (x_t, z_r) of
     every block, then per region r the Hertz law reg (n, R, 7) = (F_x, F_y, M_z, dF_x/dx,
     dF_x/dy, dF_y/dx, dF_y/dy) of its fields log_f, n, y_max, ratio, arm, taken from
     (block[r, f], col[r, f]) (R, 5), and their sum out (n, 7), from zero one region after the
-    other. One pose or a batch, the same operations per pose."""
+    other. One pose or a batch, the same operations per pose. The model and work packs as above."""
+    centre, inv, sites, nsites = fview2(mf, mh, 0), fview2(mf, mh, 1), fview3(mf, mh, 2), iview1(mi, mh, 3)
+    theta, ssq = fview2(mf, mh, 4), fview2(mf, mh, 5)
+    wsite, wtrend = fview3(mf, mh, 6), fview3(mf, mh, 7)
+    parent, var, axes = iview1(mi, mh, 8), iview1(mi, mh, 9), iview1(mi, mh, 10)
+    block, col, d_ref = iview2(mi, mh, 11), iview2(mi, mh, 12), fscalar(mf, mh, 13)
+    x, y, zr = fview1(wf, wh, 0), fview1(wf, wh, 1), fview1(wf, wh, 2)
+    s, val, grad = fview3(wf, wh, 3), fview3(wf, wh, 4), fview4(wf, wh, 5)
+    reg, out, work = fview3(wf, wh, 6), fview2(wf, wh, 7), fview1(wf, wh, 8)
     n = x.shape[0]
     nb = s.shape[1]
     nr = block.shape[0]
@@ -450,8 +527,8 @@ def planar_kernel(x, y, zr, centre, inv, sites, nsites, theta, wsite, wtrend, pa
         for b in range(nb):
             s[i, b, 0] = x[i]
             s[i, b, 1] = zr[i]
-    _kriging_kernel(s, centre, inv, sites, nsites, theta, wsite, wtrend, parent, var, axes, True, val,
-                    grad)
+    _kriging_kernel(s, centre, inv, sites, nsites, theta, ssq, wsite, wtrend, parent, var, axes, True, val,
+                    grad, work)
     for i in range(n):
         for r in range(nr):
             bl, co = block[r], col[r]
@@ -507,8 +584,7 @@ def _harmonic(k8, wu, wv, u, v):  # pragma: no cover - compiled; via the poly-Fo
 
 
 @njit(cache=True, nogil=True)
-def polyfourier_kernel(x, y, zr, centre, inv, tab, exps, deg, blend, blended, harm, omega, d_ref, want_loads,
-                       val, grad, reg, out):  # pragma: no cover - compiled; tested through SurrogateContact
+def polyfourier_kernel(want_loads, mf, mi, mh, wf, wi, wh):  # pragma: no cover - compiled; via SurrogateContact
     """The planar poly-Fourier surrogate at poses (x_t, y_t, z_r) (n,): fields val (n, f) and their
     d/dx_t grad (n, f) at u = (s - centre) * inv, and with ``want_loads`` per region r (fields
     5 r .. 5 r + 4: log_f, n, y_max, ratio, arm) the Hertz law reg (n, R, 7) as :func:`hertz_plane`
@@ -516,15 +592,19 @@ def polyfourier_kernel(x, y, zr, centre, inv, tab, exps, deg, blend, blended, ha
     (p, 2), deg): ``A + w B`` from tab (p, 4 f) = [A, dA/du, B, dB/du] (std-scaled, the mean on A's
     constant), a blended field's step w = (1 + tanh((v - c u - s_0) / delta)) / 2 with blend (f, 3)
     = (c, s_0, delta), and a global field's harmonics harm (H, 8, f) (std-scaled) at frequencies
-    h omega (f, 2)."""
+    h omega (f, 2). The model and work packs as above."""
+    centre, inv, tab, exps = fview1(mf, mh, 0), fview1(mf, mh, 1), fview2(mf, mh, 2), iview2(mi, mh, 3)
+    deg, blend, blended = iscalar(mi, mh, 4), fview2(mf, mh, 5), iview1(mi, mh, 6)
+    harm, omega, d_ref = fview3(mf, mh, 7), fview2(mf, mh, 8), fscalar(mf, mh, 9)
+    x, y, zr = fview1(wf, wh, 0), fview1(wf, wh, 1), fview1(wf, wh, 2)
+    val, grad, reg, out, work = fview2(wf, wh, 3), fview2(wf, wh, 4), fview3(wf, wh, 5), fview2(wf, wh, 6), \
+        fview1(wf, wh, 7)
     n = x.shape[0]
     nf = blend.shape[0]
     p = exps.shape[0]
     nh = harm.shape[0]
     nr = reg.shape[1]
-    pu = np.empty(deg + 1)
-    pv = np.empty(deg + 1)
-    t = np.empty(4 * nf)
+    pu, pv, t = work[:deg + 1], work[deg + 1:2 * deg + 2], work[2 * deg + 2:2 * deg + 2 + 4 * nf]
     for i in range(n):
         u = (x[i] - centre[0]) * inv[0]
         v = (zr[i] - centre[1]) * inv[1]
@@ -561,6 +641,17 @@ def polyfourier_kernel(x, y, zr, centre, inv, tab, exps, deg, blend, blended, ha
                 hertz_plane(val[i, o], val[i, o + 1], val[i, o + 2], val[i, o + 3], val[i, o + 4], grad[i, o],
                             grad[i, o + 1], grad[i, o + 2], grad[i, o + 3], y[i], d_ref, reg[i, r])
             _sum_regions(reg[i], out[i])
+
+
+def condyle_work_size(stack: KrigingStack | PolyFourierStack) -> int:
+    """The scratch (floats) of a six-DOF kernel (:func:`condyle_kernel`,
+    :func:`condyle_polyfourier_kernel`) on ``stack``: the wrenches' and the fields'."""
+    return _WRENCH_WORK + stack.work_size
+
+
+def planar_polyfourier_work_size(deg: int, nfields: int) -> int:
+    """The scratch (floats) of :func:`polyfourier_kernel` of degree ``deg`` over ``nfields`` fields."""
+    return 2 * (deg + 1) + 4 * nfields
 
 
 def _derivative_coefficients(beta: np.ndarray, exps: np.ndarray, axis: int) -> np.ndarray:
@@ -622,8 +713,10 @@ class KrigingStack:
         nb, mmax, nf = len(blocks), max(len(b[0].x) for b in blocks), max(len(b) for b in blocks)
         p, na = len(self.exps), len(self.axes)
         self.nsites = np.array([len(b[0].x) for b in blocks], dtype=np.int64)
-        self.sites = np.zeros((nb, dim, mmax))  # the kernel's layouts: a row per input, per column
-        self.theta = np.zeros((nb, dim))
+        if dim > SITE_ROWS:
+            raise SurrogateError(f"a kriging stack of {dim} inputs: at most {SITE_ROWS} expected")
+        self.sites = np.zeros((nb, SITE_ROWS, mmax))  # the kernel's layouts: a row per input, per column
+        self.theta = np.zeros((nb, SITE_ROWS))
         self.wsite = np.zeros((nb, (1 + na) * nf, mmax))
         self.wtrend = np.zeros((nb, (1 + na) * nf, p))
         const = [tuple(e) for e in self.exps.tolist()].index((0,) * dim)
@@ -636,8 +729,8 @@ class KrigingStack:
                 if not np.array_equal(k.exps, self.exps):
                     raise SurrogateError("the kriging fields of one stack must have the same trend")
             m, f = len(first.x), len(models)
-            self.sites[b, :, :m] = first.x.T
-            self.theta[b] = first.theta
+            self.sites[b, :dim, :m] = first.x.T
+            self.theta[b, :dim] = first.theta
             std = np.array([k.std for k in models])
             beta = np.stack([k.beta for k in models], axis=1) * std  # (p, f)
             gamma = np.stack([k.gamma for k in models], axis=1) * std  # (m, f)
@@ -649,13 +742,15 @@ class KrigingStack:
                 self.wtrend[b, cols] = dcoef.T / self.half[b, ax]
             beta[const] += np.array([k.mean for k in models])
             self.wtrend[b, :f] = beta.T
+        self.ssq = np.einsum("bd,bdm->bm", self.theta, self.sites ** 2)
         self.inv = 1.0 / self.half
         self.nfields = nf
-        self._args = (self.centre, self.inv, self.sites, self.nsites, self.theta, self.wsite, self.wtrend,
+        self.work_size = SITE_ROWS + 2 * mmax + p + nf  # the kernel's scratch: u, r, 2^k, monomials, site sums
+        self._args = (self.centre, self.inv, self.sites, self.nsites, self.theta, self.ssq, self.wsite, self.wtrend,
                       self.parent, self.var, self.axes)
 
     def arrays(self) -> tuple:
-        """The kernel's arguments after the inputs: centre, inv, sites, nsites, theta, wsite,
+        """The kernel's arguments after the inputs: centre, inv, sites, nsites, theta, ssq, wsite,
         wtrend, parent, var, axes (for the compiled loads built on the fields)."""
         return self._args
 
@@ -677,7 +772,7 @@ class KrigingStack:
         n = len(s)
         val = np.empty((n, self.blocks, self.nfields))
         grad = np.empty((n, self.blocks, self.nfields, len(self.axes)) if gradient else (1, 1, 1, 1))
-        _kriging_kernel(s, *self._args, gradient, val, grad)
+        _kriging_kernel(s, *self._args, gradient, val, grad, np.empty(self.work_size))
         return val, grad if gradient else None
 
     def point(self, s: np.ndarray, gradient: bool = True) -> tuple[np.ndarray, np.ndarray | None]:
@@ -686,7 +781,7 @@ class KrigingStack:
         nb, nf = self.blocks, self.nfields
         val = np.empty((1, nb, nf))
         grad = np.empty((1, nb, nf, len(self.axes)) if gradient else (1, 1, 1, 1))
-        _kriging_kernel(s[None], *self._args, gradient, val, grad)
+        _kriging_kernel(s[None], *self._args, gradient, val, grad, np.empty(self.work_size))
         return val[0], grad[0] if gradient else None
 
 
@@ -757,6 +852,7 @@ class PolyFourierStack:
         self.inv = 1.0 / np.ascontiguousarray(np.asarray(half, float).reshape(nc, dim))
         self.nfields = nf
         self.axes = np.arange(dim)
+        self.work_size = dim + p + self.tabv.shape[1] + self.tabg.shape[1]  # scratch: u, monomials, table sums
 
     def arrays(self) -> tuple:
         """The kernel's arguments after the poses and z_c, up to d_ref: centre, inv, tabv, tabg,
@@ -765,5 +861,5 @@ class PolyFourierStack:
                 self.omega, self.iu, self.iv)
 
 
-__all__ = ["KrigingStack", "PolyFourierStack", "condyle_kernel", "condyle_polyfourier_kernel", "hertz_plane",
-           "planar_kernel", "polyfourier_kernel"]
+__all__ = ["KrigingStack", "PolyFourierStack", "condyle_kernel", "condyle_polyfourier_kernel", "condyle_work_size",
+           "hertz_plane", "planar_kernel", "planar_polyfourier_work_size", "polyfourier_kernel"]

@@ -56,9 +56,17 @@ import numpy as np
 from ..config import MODEL_SECTIONS
 from ..ef import ContactLoads
 from ..errors import ContactError
+from ..packed import Pack
 from ..pose import PLANAR_INDEX, PLANAR_NAMES, check_pose, planar, refuse_off_plane
 from ..wrench import RegionWrench, Wrench, WrenchBatch, plane_wrench
-from .evaluate import KrigingStack, planar_kernel, polyfourier_kernel, rhs2_kriging, rhs2_polyfourier
+from .evaluate import (
+    KrigingStack,
+    planar_kernel,
+    planar_polyfourier_work_size,
+    polyfourier_kernel,
+    rhs2_kriging,
+    rhs2_polyfourier,
+)
 from .fields import Kriging, PolyFourier, SurrogateError, monomial_exponents
 
 FORMAT = "knee_contact.surrogate"
@@ -300,9 +308,13 @@ class _PlanarKriging:
         block = np.array([next(b for b, g in enumerate(groups) if f in g) for f in range(len(flat))])
         col = np.array([groups[block[f]].index(f) for f in range(len(flat))])
         self.block, self.col = block.reshape(nr, nfd), col.reshape(nr, nfd)
-        nb, nf = self.stack.blocks, self.stack.nfields
-        self._s, self._val, self._grad = np.empty((1, nb, 2)), np.empty((1, nb, nf)), np.empty((1, nb, nf, 1))
-        self.reg, self._out = np.empty((1, nr, 7)), np.empty((1, 7))
+        # The kernel's model arrays as one pack (knee_contact/packed.py, evaluate.py's order), and
+        # one pose's work pack with its whole call (the hot path).
+        self._model = Pack([*self.stack.arrays(), self.block, self.col, D_REF])
+        self._one = self._work(1)
+        self._xyz = self._one.views[:3]
+        self.reg, self._out = self._one.views[6], self._one.views[7]
+        self._call = (*self._model.args, *self._one.args)
         # Compile (or load from numba's cache) the kernels now, not in the first cycle's timing.
         self.one(centre[0], 0.0, centre[1])
         self.fields(np.array([centre[0]]), np.array([centre[1]]))
@@ -316,28 +328,33 @@ class _PlanarKriging:
     def loads(self, x: np.ndarray, y: np.ndarray, zr: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """Per region (n, R, 7) and summed (n, 7): (F_x, F_y, M_z, dF_x/dx, dF_x/dy, dF_y/dx,
         dF_y/dy) at poses (n,) each."""
-        n, st = len(x), self.stack
-        reg, out = np.empty((n, self.block.shape[0], 7)), np.empty((n, 7))
-        planar_kernel(np.ascontiguousarray(x, dtype=float), np.ascontiguousarray(y, dtype=float),
-                      np.ascontiguousarray(zr, dtype=float), *st.arrays(), self.block, self.col, D_REF,
-                      np.empty((n, st.blocks, 2)), np.empty((n, st.blocks, st.nfields)),
-                      np.empty((n, st.blocks, st.nfields, 1)), reg, out)
-        return reg, out
+        work = self._work(len(x), x, y, zr)
+        planar_kernel(*self._model.args, *work.args)
+        return work.views[6], work.views[7]
+
+    def _work(self, n: int, *xyz: np.ndarray) -> Pack:
+        """The kernel's work pack for n poses: x, y, zr (n,) (given, or zeros), s, val, grad, reg, out,
+        its scratch."""
+        xyz = xyz or (np.zeros(n),) * 3
+        return Pack([*(np.asarray(v, dtype=float) for v in xyz), *self._outputs(n)])
+
+    def _outputs(self, n: int) -> list[np.ndarray]:
+        st = self.stack
+        return [np.empty((n, st.blocks, 2)), np.empty((n, st.blocks, st.nfields)),
+                np.empty((n, st.blocks, st.nfields, 1)), np.empty((n, self.block.shape[0], 7)), np.empty((n, 7)),
+                np.empty(st.work_size)]
 
     def compiled_rhs(self) -> tuple:
-        """(function, the kernel's arguments and work arrays) of the planar cycle's compiled
+        """(function, model pack's arguments, work entries) of the planar cycle's compiled
         right-hand side (:func:`~knee_contact.surrogate.evaluate.rhs2_kriging`)."""
-        st, nr = self.stack, self.block.shape[0]
-        return rhs2_kriging, (*st.arrays(), self.block, self.col, D_REF, np.empty((1, st.blocks, 2)),
-                              np.empty((1, st.blocks, st.nfields)), np.empty((1, st.blocks, st.nfields, 1)),
-                              np.empty((1, nr, 7)), np.empty((1, 7)))
+        return rhs2_kriging, self._model.args, [np.zeros(1), np.zeros(1), np.zeros(1), *self._outputs(1)]
 
     def one(self, x: float, y: float, zr: float) -> tuple[float, ...]:
         """:meth:`loads`' sum at one pose (the dynamics' hot path): the same kernel, the same bits.
         The regions' loads stay in :attr:`reg` (1, R, 7) until the next call."""
-        st = self.stack
-        planar_kernel(np.array((x,)), np.array((y,)), np.array((zr,)), *st.arrays(), self.block, self.col, D_REF,
-                      self._s, self._val, self._grad, self.reg, self._out)
+        vx, vy, vz = self._xyz
+        vx[0], vy[0], vz[0] = x, y, zr
+        planar_kernel(*self._call)
         return tuple(self._out[0].tolist())
 
 
@@ -407,45 +424,57 @@ class _PlanarPolyFourier:
         self.exps = np.ascontiguousarray(e, dtype=np.int64)
         self.centre = np.array([0.5 * (domain.x[0] + domain.x[1]), 0.5 * (domain.z_r[0] + domain.z_r[1])])
         self.inv = 1.0 / np.array([0.5 * (domain.x[1] - domain.x[0]), 0.5 * (domain.z_r[1] - domain.z_r[0])])
-        self._val, self._grad = np.empty((1, nf)), np.empty((1, nf))
-        self.reg, self._out = np.empty((1, self.nregions, 7)), np.empty((1, 7))
+        # The kernel's model arrays as one pack (knee_contact/packed.py, evaluate.py's order), and
+        # one pose's work pack with its whole call (the hot path).
+        self._model = Pack([self.centre, self.inv, self.tab, self.exps, self.deg, self.blend, self.blended,
+                            self.harm, self.omega, D_REF])
+        self._one = self._work(np.zeros(1), np.zeros(1), np.zeros(1), True)
+        self._xyz = self._one.views[:3]
+        self.reg, self._out = self._one.views[5], self._one.views[6]
+        self._call = (True, *self._model.args, *self._one.args)
         self.one(float(self.centre[0]), 0.0, float(self.centre[1]))  # compile or load the kernel now
 
-    def compiled_rhs(self) -> tuple:
-        """(function, the kernel's arguments and work arrays) of the planar cycle's compiled
-        right-hand side (:func:`~knee_contact.surrogate.evaluate.rhs2_polyfourier`)."""
-        nf = len(self.mean)
-        return rhs2_polyfourier, (self.centre, self.inv, self.tab, self.exps, self.deg, self.blend, self.blended,
-                                  self.harm, self.omega, D_REF, np.empty((1, nf)), np.empty((1, nf)),
-                                  np.empty((1, self.nregions, 7)), np.empty((1, 7)))
+    def _outputs(self, n: int, loads: bool) -> list[np.ndarray]:
+        """The kernel's output arrays for n poses: val, grad (n, f), reg (n, R, 7), out (n, 7)
+        (one pose's unless ``loads``), and its scratch."""
+        nf, m = len(self.mean), n if loads else 1
+        return [np.empty((n, nf)), np.empty((n, nf)), np.empty((m, self.nregions, 7)), np.empty((m, 7)),
+                np.empty(planar_polyfourier_work_size(self.deg, nf))]
 
-    def _run(self, x: np.ndarray, y: np.ndarray, zr: np.ndarray, loads: bool, val: np.ndarray, grad: np.ndarray,
-             reg: np.ndarray, out: np.ndarray) -> None:
-        polyfourier_kernel(x, y, zr, self.centre, self.inv, self.tab, self.exps, self.deg, self.blend,
-                           self.blended, self.harm, self.omega, D_REF, loads, val, grad, reg, out)
+    def _work(self, x: np.ndarray, y: np.ndarray, zr: np.ndarray, loads: bool) -> Pack:
+        """The kernel's work pack at poses (n,) each: x, y, zr, then :meth:`_outputs`."""
+        return Pack([np.asarray(x, dtype=float), np.asarray(y, dtype=float), np.asarray(zr, dtype=float),
+                     *self._outputs(len(x), loads)])
+
+    def compiled_rhs(self) -> tuple:
+        """(function, model pack's arguments, work entries) of the planar cycle's compiled
+        right-hand side (:func:`~knee_contact.surrogate.evaluate.rhs2_polyfourier`)."""
+        return rhs2_polyfourier, self._model.args, [np.zeros(1), np.zeros(1), np.zeros(1),
+                                                           *self._outputs(1, True)]
+
+    def _run(self, x: np.ndarray, y: np.ndarray, zr: np.ndarray, loads: bool) -> tuple[np.ndarray, ...]:
+        work = self._work(x, y, zr, loads)
+        polyfourier_kernel(loads, *self._model.args, *work.args)
+        return work.views[3:7]
 
     def fields(self, x: np.ndarray, zr: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """Fields (n, R, f) and d/dx_t (n, R, f) at x_t (n,) m, z_r (n,) rad."""
-        x = np.ascontiguousarray(x, dtype=float)
-        n, nf = len(x), len(self.mean)
-        val, grad = np.empty((n, nf)), np.empty((n, nf))
-        self._run(x, x, np.ascontiguousarray(zr, dtype=float), False, val, grad, np.empty((1, self.nregions, 7)),
-                  np.empty((1, 7)))
+        n = len(x)
+        val, grad, _, _ = self._run(x, x, zr, False)
         return val.reshape(n, self.nregions, -1), grad.reshape(n, self.nregions, -1)
 
     def loads(self, x: np.ndarray, y: np.ndarray, zr: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """Per region (n, R, 7) and summed (n, 7): (F_x, F_y, M_z, dF_x/dx, dF_x/dy, dF_y/dx,
         dF_y/dy) at poses (n,) each."""
-        n, nf = len(x), len(self.mean)
-        reg, out = np.empty((n, self.nregions, 7)), np.empty((n, 7))
-        self._run(np.ascontiguousarray(x, dtype=float), np.ascontiguousarray(y, dtype=float),
-                  np.ascontiguousarray(zr, dtype=float), True, np.empty((n, nf)), np.empty((n, nf)), reg, out)
+        _, _, reg, out = self._run(x, y, zr, True)
         return reg, out
 
     def one(self, x: float, y: float, zr: float) -> tuple[float, ...]:
         """:meth:`loads`' sum at one pose (the dynamics' hot path): the same kernel, the same bits.
         The regions' loads stay in :attr:`reg` (1, R, 7) until the next call."""
-        self._run(np.array((x,)), np.array((y,)), np.array((zr,)), True, self._val, self._grad, self.reg, self._out)
+        vx, vy, vz = self._xyz
+        vx[0], vy[0], vz[0] = x, y, zr
+        polyfourier_kernel(*self._call)
         return tuple(self._out[0].tolist())
 
 
@@ -502,9 +531,10 @@ class SurrogateContact:
         self._last_reg = np.empty((len(self.regions), 7))
 
     def compiled_rhs(self) -> tuple:
-        """(function, its arguments after the dynamics' own) of the planar cycle's right-hand side
-        fused with this surrogate's kernel; the loads it computes are :meth:`wrench`'s, to the bit
-        (GaitSimulation compiles it when it takes it, before a cycle's timing)."""
+        """(function, model pack's arguments, work entries) of the planar cycle's right-hand side
+        fused with this surrogate's kernel (see GaitSimulation._take_compiled); the loads it
+        computes are :meth:`wrench`'s, to the bit (GaitSimulation compiles it when it takes it,
+        before a cycle's timing)."""
         return self._fields.compiled_rhs()
 
     def field_values(self, x: np.ndarray, zr: np.ndarray) -> dict[str, dict[str, np.ndarray]]:

@@ -53,6 +53,7 @@ from typing import NamedTuple
 
 import numpy as np
 
+from ..packed import Pack
 from ..pose import POSE6, check_pose
 from ..wrench import RegionWrench, Wrench, WrenchBatch
 from .evaluate import (
@@ -60,6 +61,7 @@ from .evaluate import (
     PolyFourierStack,
     condyle_kernel,
     condyle_polyfourier_kernel,
+    condyle_work_size,
     rhs6_kriging,
     rhs6_polyfourier,
 )
@@ -163,6 +165,7 @@ class _KernelOut(NamedTuple):
 
     s: np.ndarray  # (n, c, 5) the condyles' inputs
     val: np.ndarray  # (n, c, 8) their fields
+    grad: np.ndarray | None  # (n, c, 8, 5) d/ds, with the Jacobian
     w: np.ndarray  # (n, c, 6) their wrenches
     jac: np.ndarray | None  # (n, c, 6, 6), with the Jacobian
     total: np.ndarray  # (n, 6)
@@ -187,32 +190,44 @@ class Surrogate6:
         self._compiled = condyle_polyfourier_kernel if self.family == "polyfourier" else condyle_kernel
         self._zc = np.array([c.z_c for c in condyles.values()])
         self._zc_list = self._zc.tolist()
-        self._one = {flag: self._buffers(1, flag) for flag in (False, True)}
-        self._q1 = np.zeros((1, 6))  # one pose, for the hot path
-        self._head = (self._zc, *self.stack.arrays(), D_REF)  # the kernel's arguments after the poses
+        # The kernel's model arrays as one pack (knee_contact/packed.py, in the order of
+        # evaluate.py's model packs), and one pose's work pack per Jacobian flag with its whole call.
+        self._model = Pack([self._zc, *self.stack.arrays(), D_REF])
+        self._one = {flag: self._work(np.zeros((1, 6)), flag) for flag in (False, True)}
+        self._q1 = {flag: w.views[0] for flag, w in self._one.items()}
+        self._call = {flag: (flag, *self._model.args, *w.args) for flag, w in self._one.items()}
         self._kernel(np.zeros((1, 6)), True)  # compile (or load from numba's cache) the kernel now
 
-    def _buffers(self, n: int, jacobian: bool) -> tuple[np.ndarray, ...]:
-        """The kernel's arrays for n poses: s, cy, val, grad, w, jac, total, total_jac."""
+    def _buffers(self, n: int, jacobian: bool) -> list[np.ndarray]:
+        """The kernel's output arrays for n poses: s, cy, val, grad, w, jac, total, total_jac, and its
+        scratch."""
         st, nc = self.stack, len(self._zc)
         nf, na = st.nfields, len(st.axes)
-        return (np.empty((n, nc, na)), np.empty((n, nc)), np.empty((n, nc, nf)),
+        return [np.empty((n, nc, na)), np.empty((n, nc)), np.empty((n, nc, nf)),
                 np.empty((n, nc, nf, na) if jacobian else (1, 1, 1, 1)), np.empty((n, nc, 6)),
                 np.empty((n, nc, 6, 6) if jacobian else (1, 1, 6, 6)), np.empty((n, 6)),
-                np.empty((n, 6, 6) if jacobian else (1, 6, 6)))
+                np.empty((n, 6, 6) if jacobian else (1, 6, 6)), np.empty(condyle_work_size(st))]
+
+    def _work(self, q: np.ndarray, jacobian: bool) -> Pack:
+        """The kernel's work pack at poses q (n, 6): q, then :meth:`_buffers`."""
+        return Pack([q, *self._buffers(len(q), jacobian)])
 
     def _kernel(self, q: np.ndarray, jacobian: bool) -> _KernelOut:
         """The condyles' inputs, fields, wrenches and their total at poses q (n, 6), with the
         Jacobians if ``jacobian``: one compiled kernel, for one pose as for a batch. One pose's
         arrays are kept and reused (the hot path; the answers built on them copy what they keep),
         so an instance is not to be shared across threads."""
+        q = np.asarray(q, dtype=float)
         if len(q) == 1:
-            buf = self._one[jacobian]
+            work = self._one[jacobian]
+            work.views[0][...] = q
         else:
-            buf = self._buffers(len(q), jacobian)
-        self._compiled(np.ascontiguousarray(q, dtype=float), *self._head, jacobian, *buf)
-        s, _, val, _, w, jac, total, tjac = buf
-        return _KernelOut(s, val, w, jac if jacobian else None, total, tjac if jacobian else None)
+            work = self._work(q, jacobian)
+        self._compiled(jacobian, *self._model.args, *work.args)
+        _, s, _, val, grad, w, jac, total, tjac = work.views[:9]
+        if not jacobian:
+            return _KernelOut(s, val, None, w, None, total, None)
+        return _KernelOut(s, val, grad, w, jac, total, tjac)
 
     # -- batches
     def evaluate(self, q: np.ndarray, jacobian: bool = True) -> WrenchBatch:
@@ -258,10 +273,10 @@ class Surrogate6:
         contact (above its design's edge limits) and in_domain: :meth:`evaluate`'s kernel at one
         pose (the same bits), without its batch bookkeeping (the dynamics' hot path)."""
         if not detail:  # the dynamics' hot path: the same kernel on one pose's kept arrays
-            buf = self._one[jacobian]
-            self._q1[0] = q
-            self._compiled(self._q1, *self._head, jacobian, *buf)
-            return Wrench(buf[6][0].copy(), buf[7][0].copy() if jacobian else None)
+            self._q1[jacobian][0] = q
+            self._compiled(*self._call[jacobian])
+            v = self._one[jacobian].views
+            return Wrench(v[7][0].copy(), v[8][0].copy() if jacobian else None)
         qa = np.array((q,), dtype=float)
         out = self._kernel(qa, jacobian)
         tjac = out.total_jac[0].copy() if out.total_jac is not None else None
@@ -280,13 +295,14 @@ class Surrogate6:
         return Wrench(out.total[0].copy(), tjac, regions, inside)
 
     def compiled_rhs(self) -> tuple:
-        """(function, its arguments after the dynamics' own) of the six-DOF cycle's right-hand side
+        """(function, model pack's arguments, work entries) of the six-DOF cycle's right-hand side
         fused with this surrogate's kernel (:func:`~knee_contact.surrogate.evaluate.rhs6_kriging`,
-        ``rhs6_polyfourier``), with work arrays of its own; the wrench it computes is
-        :meth:`wrench`'s, to the bit. GaitSimulation compiles it (or loads it from numba's cache)
-        when it takes it, before a cycle's timing."""
+        ``rhs6_polyfourier``): the dynamics pack their own entries and these work arrays
+        into the run pack it takes; the wrench it computes is :meth:`wrench`'s, to the bit.
+        GaitSimulation compiles it (or loads it from numba's cache) when it takes it, before a
+        cycle's timing."""
         fn = rhs6_polyfourier if self.family == "polyfourier" else rhs6_kriging
-        return fn, (*self._head, *self._buffers(1, True))
+        return fn, self._model.args, [np.zeros((1, 6)), *self._buffers(1, True)]
 
     def wrench_regions(self, q: tuple[float, ...]) -> tuple[np.ndarray, np.ndarray]:
         """Per-region wrenches (c, 6) and Jacobians (c, 6, 6) at one pose, in :attr:`names`'
