@@ -21,8 +21,8 @@ from typing import TYPE_CHECKING, Protocol
 import numpy as np
 
 from .config import Config
-from .errors import ContactError, KneeContactError
-from .pose import check_pose
+from .errors import KneeContactError
+from .pose import refuse_pose
 from .wrench import RegionWrench, Wrench, WrenchBatch
 
 if TYPE_CHECKING:
@@ -57,12 +57,6 @@ class ContactBackend(Protocol):
     def static_y(self, q: tuple[float, ...], load: float) -> float:
         """The y_t (m) at which F_y equals ``load`` (N) at q's other coordinates."""
         ...
-
-
-def refuse_pose(q, limits) -> None:
-    """Raise ContactError for the first coordinate of pose q outside ``limits`` (pose_limits.si())."""
-    check_pose(q, limits)
-    raise ContactError(f"pose {tuple(q)} is outside contact.pose_limits")
 
 
 def _batch_of(answers: list[Wrench], names: tuple[str, ...]) -> WrenchBatch:
@@ -132,7 +126,9 @@ class SurrogateBackend:
             self.wrench = self._wrench_plane  # type: ignore[method-assign]
             self.box = np.array([[self._x0, self._x1], [self._y0, self._y1], [self._z0, self._z1]], float)
         else:
-            self.wrench = self._wrench_six  # type: ignore[method-assign]
+            # The six-DOF surrogate refuses out-of-limit poses itself (its kernel tests the box).
+            self.wrench = (surrogate.refusing(pose_limits) if pose_limits is not None  # type: ignore[method-assign]
+                           else surrogate.wrench)
             self.box = np.array(box, float)
 
     def _check(self, q) -> None:
@@ -143,16 +139,6 @@ class SurrogateBackend:
 
     def wrench(self, q: tuple[float, ...], jacobian: bool = False, detail: bool = True) -> Wrench:
         self._check(q)
-        return self._answer(q, jacobian, detail)
-
-    def _wrench_six(self, q: tuple[float, ...], jacobian: bool = False, detail: bool = True) -> Wrench:
-        # The six-DOF hot path: the box's twelve comparisons unrolled (a loop over zip costs ~2 us
-        # here); NaN fails them too, and the full check names the coordinate.
-        b = self._box
-        q0, q1, q2, q3, q4, q5 = q
-        if not (b[0][0] <= q0 <= b[0][1] and b[1][0] <= q1 <= b[1][1] and b[2][0] <= q2 <= b[2][1]
-                and b[3][0] <= q3 <= b[3][1] and b[4][0] <= q4 <= b[4][1] and b[5][0] <= q5 <= b[5][1]):
-            self._check(q)
         return self._answer(q, jacobian, detail)
 
     def _wrench_plane(self, q: tuple[float, ...], jacobian: bool = False, detail: bool = True) -> Wrench:

@@ -70,6 +70,15 @@ def check_pose(values, limits=None, names=None, only=None) -> None:
             raise ContactError(f"pose {name} {why}")
 
 
+def refuse_pose(q, limits) -> None:
+    """Raise ContactError for the first coordinate of pose q outside ``limits`` (pose_limits.si()),
+    where a faster test (a box in compiled code, unrolled comparisons) found one."""
+    from .errors import ContactError
+
+    check_pose(q, limits)
+    raise ContactError(f"pose {tuple(q)} is outside contact.pose_limits")
+
+
 def refuse_off_plane(name: str, q) -> None:
     """A planar model's one line for pose q off the plane (z_t, adduction or rotation not 0)."""
     from .errors import ContactError

@@ -249,6 +249,13 @@ def test_the_3d_cycle_runs_on_the_surrogate_and_its_planar_restriction(small6, f
     assert np.array_equal(w.regions["medial"].total + w.regions["lateral"].total, w.total)
     with pytest.raises(KneeContactError, match="rotation"):
         backend.wrench((0.0, 0.02, 0.0, 0.3, 0.0, math.radians(40)))
+    # the hot path: the compiled kernel tests the pose box, the message names the coordinate
+    for detail in (False, True):
+        with pytest.raises(KneeContactError, match="rotation"):
+            backend.wrench((0.0, 0.02, 0.0, 0.3, 0.0, math.radians(40)), jacobian=not detail, detail=detail)
+        with pytest.raises(KneeContactError, match="adduction"):
+            backend.wrench((0.0, 0.02, 0.0, 0.3, math.nan, 0.0), detail=detail)
+    assert np.array_equal(backend.wrench((1e-3, 0.0199, 0.0, 0.4, 0.0, 0.0), detail=False).total, w.total)
 
 
 def test_cli_builds_and_answers_in_six_dof(cli, small6, tmp_path):

@@ -186,7 +186,8 @@ def _kriging_kernel(s, centre, inv, sites, nsites, theta, ssq, wsite, wtrend, pa
 #   omega, iu, iv, d_ref (:class:`PolyFourierStack`);
 # - planar Kriging model: centre ... axes of a KrigingStack, block, col, d_ref;
 # - planar poly-Fourier model: centre, inv, tab, exps, deg, blend, blended, harm, omega, d_ref;
-# - six-DOF work: q, s, cy, val, grad, w, jac, total, total_jac, work; planar Kriging work: x,
+# - six-DOF work: q, s, cy, val, grad, w, jac, total, total_jac, work, box (6, 2) (a pose outside
+#   it is not evaluated: the kernel returns 1, else 0); planar Kriging work: x,
 #   y, zr, s, val, grad, reg, out, work; planar poly-Fourier work: x, y, zr, val, grad, reg, out,
 #   work (work the kernel's scratch: :func:`condyle_work_size`, :attr:`KrigingStack.work_size`,
 #   :func:`planar_polyfourier_work_size`);
@@ -212,6 +213,8 @@ def condyle_kernel(want_jac, mf, mi, mh, wf, wi, wh):  # pragma: no cover - comp
     val, grad, w, jac = fview3(wf, wh, 3), fview4(wf, wh, 4), fview3(wf, wh, 5), fview4(wf, wh, 6)
     total, total_jac, work = fview2(wf, wh, 7), fview3(wf, wh, 8), fview1(wf, wh, 9)
     n = q.shape[0]
+    if not _all_inside(q, fview2(wf, wh, 10)):
+        return 1
     ds, dfs, dfq, g, rest = _wrench_work(work)
     for i in range(n):
         ca, sa, cr, sr = _condyle_inputs(q, i, zc, s, cy)
@@ -220,6 +223,16 @@ def condyle_kernel(want_jac, mf, mi, mh, wf, wi, wh):  # pragma: no cover - comp
                         want_jac, val[i:i + 1], gi, rest)
         _condyle_wrenches(i, zc, ca, sa, cr, sr, cy, val, grad, d_ref, want_jac, w, jac, total, total_jac, ds, dfs,
                           dfq, g)
+    return 0
+
+
+@njit(cache=True, nogil=True)
+def _all_inside(q, box):  # pragma: no cover - compiled
+    """Whether every pose of q (n, 6) is within box (6, 2) (NaN is not)."""
+    for i in range(q.shape[0]):
+        if not inside(q[i], box):
+            return False
+    return True
 
 
 # The scratch of the condyles' wrenches (_condyle_wrenches: ds (5, 6), dfs (5,), dfq (6,), g (6,))
@@ -428,6 +441,8 @@ def condyle_polyfourier_kernel(want_jac, mf, mi, mh, wf, wi, wh):  # pragma: no 
     val, grad, w, jac = fview3(wf, wh, 3), fview4(wf, wh, 4), fview3(wf, wh, 5), fview4(wf, wh, 6)
     total, total_jac, work = fview2(wf, wh, 7), fview3(wf, wh, 8), fview1(wf, wh, 9)
     n = q.shape[0]
+    if not _all_inside(q, fview2(wf, wh, 10)):
+        return 1
     dim = s.shape[2]
     ds, dfs, dfq, g, rest = _wrench_work(work)
     p, nt, ng = parent.shape[0], tabv.shape[1], tabg.shape[1]
@@ -441,6 +456,7 @@ def condyle_polyfourier_kernel(want_jac, mf, mi, mh, wf, wi, wh):  # pragma: no 
                                harm[k], omega[k], iu, iv, want_jac, u, mono, t, tg, val[i, k], gk)
         _condyle_wrenches(i, zc, ca, sa, cr, sr, cy, val, grad, d_ref, want_jac, w, jac, total, total_jac, ds, dfs,
                           dfq, g)
+    return 0
 
 
 @njit(cache=True, nogil=True)

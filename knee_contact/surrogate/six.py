@@ -48,13 +48,14 @@ condyle), the Hertz fit, the engine and the model-file format.
 from __future__ import annotations
 
 import math
+from collections.abc import Callable
 from dataclasses import dataclass, field
 from typing import NamedTuple
 
 import numpy as np
 
 from ..packed import Pack
-from ..pose import POSE6, check_pose
+from ..pose import POSE6, check_pose, refuse_pose
 from ..wrench import RegionWrench, Wrench, WrenchBatch
 from .evaluate import (
     KrigingStack,
@@ -194,8 +195,7 @@ class Surrogate6:
         # evaluate.py's model packs), and one pose's work pack per Jacobian flag with its whole call.
         self._model = Pack([self._zc, *self.stack.arrays(), D_REF])
         self._one = {flag: self._work(np.zeros((1, 6)), flag) for flag in (False, True)}
-        self._q1 = {flag: w.views[0] for flag, w in self._one.items()}
-        self._call = {flag: (flag, *self._model.args, *w.args) for flag, w in self._one.items()}
+        self._hot = self._hot_path(None)
         self._kernel(np.zeros((1, 6)), True)  # compile (or load from numba's cache) the kernel now
 
     def _buffers(self, n: int, jacobian: bool) -> list[np.ndarray]:
@@ -208,9 +208,22 @@ class Surrogate6:
                 np.empty((n, nc, 6, 6) if jacobian else (1, 1, 6, 6)), np.empty((n, 6)),
                 np.empty((n, 6, 6) if jacobian else (1, 6, 6)), np.empty(condyle_work_size(st))]
 
-    def _work(self, q: np.ndarray, jacobian: bool) -> Pack:
-        """The kernel's work pack at poses q (n, 6): q, then :meth:`_buffers`."""
-        return Pack([q, *self._buffers(len(q), jacobian)])
+    def _work(self, q: np.ndarray, jacobian: bool, box: np.ndarray | None = None) -> Pack:
+        """The kernel's work pack at poses q (n, 6): q, then :meth:`_buffers`, then the pose box
+        (6, 2) the kernel refuses poses outside of (default: none refused)."""
+        if box is None:
+            box = np.array([[-math.inf, math.inf]] * 6)
+        return Pack([q, *self._buffers(len(q), jacobian), box])
+
+    def _hot_path(self, box: np.ndarray | None) -> dict:
+        """Per Jacobian flag, one pose's work pack (refusing poses outside ``box``) as the hot path
+        takes it: the pose row, the kernel's whole call and the answer's rows (one lookup)."""
+        out = {}
+        for flag in (False, True):
+            w = self._work(np.zeros((1, 6)), flag, box)
+            out[flag] = (w.views[0][0], (flag, *self._model.args, *w.args), w.views[7][0],
+                         w.views[8][0] if flag else None)
+        return out
 
     def _kernel(self, q: np.ndarray, jacobian: bool) -> _KernelOut:
         """The condyles' inputs, fields, wrenches and their total at poses q (n, 6), with the
@@ -273,10 +286,10 @@ class Surrogate6:
         contact (above its design's edge limits) and in_domain: :meth:`evaluate`'s kernel at one
         pose (the same bits), without its batch bookkeeping (the dynamics' hot path)."""
         if not detail:  # the dynamics' hot path: the same kernel on one pose's kept arrays
-            self._q1[jacobian][0] = q
-            self._compiled(*self._call[jacobian])
-            v = self._one[jacobian].views
-            return Wrench(v[7][0].copy(), v[8][0].copy() if jacobian else None)
+            row, call, total, total_jac = self._hot[jacobian]
+            row[:] = q
+            self._compiled(*call)
+            return Wrench(total.copy(), total_jac.copy() if jacobian else None)
         qa = np.array((q,), dtype=float)
         out = self._kernel(qa, jacobian)
         tjac = out.total_jac[0].copy() if out.total_jac is not None else None
@@ -294,6 +307,26 @@ class Surrogate6:
         inside = inside and not (edge is not None and any(bool(f[0]) for f in edge.values()))
         return Wrench(out.total[0].copy(), tjac, regions, inside)
 
+    def refusing(self, limits: tuple) -> Callable[..., Wrench]:
+        """:meth:`wrench`, refusing a pose outside ``limits`` (``contact.pose_limits.si()``) or not
+        finite with a :class:`~knee_contact.errors.ContactError` that names the coordinate. Without
+        ``detail`` the compiled kernel tests the pose box (twelve comparisons in Python cost ~0.3 us
+        against a poly-Fourier pose's ~2.5 us); the backends' answer on a six-DOF surrogate."""
+        hot = self._hot_path(np.array([lim[1] for lim in limits], dtype=float))
+        fn, answer = self._compiled, self.wrench
+
+        def wrench(q: tuple[float, ...], jacobian: bool = False, detail: bool = True) -> Wrench:
+            if not detail:
+                row, call, total, total_jac = hot[jacobian]
+                row[:] = q
+                if fn(*call):
+                    refuse_pose(q, limits)
+                return Wrench(total.copy(), total_jac.copy() if jacobian else None)
+            check_pose(q, limits, POSE6)
+            return answer(q, jacobian, detail)
+
+        return wrench
+
     def compiled_rhs(self) -> tuple:
         """(function, model pack's arguments, work entries) of the six-DOF cycle's right-hand side
         fused with this surrogate's kernel (:func:`~knee_contact.surrogate.evaluate.rhs6_kriging`,
@@ -302,7 +335,7 @@ class Surrogate6:
         GaitSimulation compiles it (or loads it from numba's cache) when it takes it, before a
         cycle's timing."""
         fn = rhs6_polyfourier if self.family == "polyfourier" else rhs6_kriging
-        return fn, self._model.args, [np.zeros((1, 6)), *self._buffers(1, True)]
+        return fn, self._model.args, self._work(np.zeros((1, 6)), True).views
 
     def wrench_regions(self, q: tuple[float, ...]) -> tuple[np.ndarray, np.ndarray]:
         """Per-region wrenches (c, 6) and Jacobians (c, 6, 6) at one pose, in :attr:`names`'
