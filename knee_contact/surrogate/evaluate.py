@@ -719,8 +719,10 @@ class KrigingStack:
         k0 = blocks[0][0]
         dim = k0.x.shape[1]
         self.dim = dim
-        self.centre = np.ascontiguousarray(np.broadcast_to(np.asarray(centre, float), (len(blocks), dim)))
-        self.half = np.ascontiguousarray(np.broadcast_to(np.asarray(half, float), (len(blocks), dim)))
+        # Writable copies (a broadcast view is read-only: numba would compile the kernel once more
+        # for the fields' own calls, ~2 s, than for the loads built on them).
+        self.centre = np.array(np.broadcast_to(np.asarray(centre, float), (len(blocks), dim)))
+        self.half = np.array(np.broadcast_to(np.asarray(half, float), (len(blocks), dim)))
         self.axes = np.array(axes, dtype=np.int64)
         if self.axes.size and (self.axes.min() < 0 or self.axes.max() >= dim):
             raise SurrogateError(f"derivative inputs {list(axes)}: expected indices in [0, {dim})")
