@@ -330,8 +330,9 @@ class Surrogate6:
     def compiled_rhs(self) -> tuple:
         """(function, model pack's arguments, work entries) of the six-DOF cycle's right-hand side
         fused with this surrogate's kernel (:func:`~knee_contact.surrogate.evaluate.rhs6_kriging`,
-        ``rhs6_polyfourier``): the dynamics pack their own entries and these work arrays
-        into the run pack it takes; the wrench it computes is :meth:`wrench`'s, to the bit.
+        ``rhs6_polyfourier``): the dynamics pack these work arrays (q, the outputs, the scratch
+        and a box that refuses nothing: the right-hand side tests the pose limits itself) and
+        their own run entries; the wrench it computes is :meth:`wrench`'s, to the bit.
         GaitSimulation compiles it (or loads it from numba's cache) when it takes it, before a
         cycle's timing."""
         fn = rhs6_polyfourier if self.family == "polyfourier" else rhs6_kriging
