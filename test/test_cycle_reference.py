@@ -10,11 +10,11 @@ The surrogate cycles miss that bar since the surrogates have one compiled evalua
 (knee_contact/surrogate/evaluate.py): its sums run in another order than the BLAS products and
 numpy expressions before it, and its Kriging correlations take their exponent expanded, so the
 loads differ in the last bits (1e-15 to 1e-14 relative), and the stiff integrator turns that into
-2.6e-8 m (planar Kriging), 2.6e-8 m (poly-Fourier) and 4.4e-7 rad (six-DOF rotation). That is the cycles' rounding floor, not a change of model: scaling the old
-evaluators' loads by (1 + 1e-15) moves the cycles by 1.2e-8 m, 2.3e-8 m and 4.3e-7 rad
-(docs/design.md, section 6). The 1e-9 bar is kept for them as a strict xfail, beside a bound
-(ROUNDING_TOL) far above that floor and far below any error of the model (its bars are 5 um and
-more).
+2.6e-8 m (planar Kriging), 2.6e-8 m (poly-Fourier) and 4.4e-7 rad (six-DOF rotation). That is
+the cycles' rounding floor, not a change of model: scaling the old evaluators' loads by
+(1 + 1e-15) moves the cycles by 1.2e-8 m, 2.3e-8 m and 4.3e-7 rad (docs/design.md, section 6).
+The 1e-9 bar is kept for them as a strict xfail, beside a bound (ROUNDING_TOL) far above that
+floor and far below any error of the model (its bars are 5 um and more).
 """
 
 from __future__ import annotations
