@@ -48,6 +48,7 @@ condyle), the Hertz fit, the engine and the model-file format.
 from __future__ import annotations
 
 import math
+import struct
 from collections.abc import Callable
 from dataclasses import dataclass, field
 from typing import NamedTuple
@@ -314,11 +315,15 @@ class Surrogate6:
         against a poly-Fourier pose's ~2.5 us); the backends' answer on a six-DOF surrogate."""
         hot = self._hot_path(np.array([lim[1] for lim in limits], dtype=float))
         fn, answer = self._compiled, self.wrench
+        # The pose's six doubles written by struct into the row's memory: ~0.2 us against numpy's
+        # ~0.45 us for a tuple (struct.error for a pose of another length).
+        put = struct.Struct("6d").pack_into
+        hot = {flag: (memoryview(row).cast("B"), *rest) for flag, (row, *rest) in hot.items()}
 
         def wrench(q: tuple[float, ...], jacobian: bool = False, detail: bool = True) -> Wrench:
             if not detail:
                 row, call, total, total_jac = hot[jacobian]
-                row[:] = q
+                put(row, 0, *q)
                 if fn(*call):
                     refuse_pose(q, limits)
                 return Wrench(total.copy(), total_jac.copy() if jacobian else None)
