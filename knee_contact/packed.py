@@ -68,7 +68,7 @@ class Pack:
         for k, (a, kind) in enumerate(zip(arrays, kinds, strict=True)):
             buf = self.i if kind else self.f
             o = int(self.head[k, _OFFSET])
-            v = buf[o:o + max(a.size, 1)]
+            v = buf[o:o + a.size]  # an empty entry keeps one element of room: its offset stays in the buffer
             v = v.reshape(a.shape) if a.ndim else v
             v[...] = a
             views.append(v)

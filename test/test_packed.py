@@ -45,6 +45,17 @@ def test_views_are_the_entries_and_writes_come_back():
     assert np.array_equal(e[3], _entries()[3])  # the entries were copied in, not aliased
 
 
+@njit(cache=False)
+def _rows(f, i, h):
+    return fview2(f, h, 1).shape[0], fview1(f, h, 2)[0]
+
+
+def test_an_empty_entry_is_viewed_as_empty():
+    p = Pack([np.ones(2), np.zeros((0, 2)), np.array([7.0])])
+    assert p.views[1].shape == (0, 2) and p.views[2].tolist() == [7.0]
+    assert _rows(*p.args) == (0, 7.0)
+
+
 def test_an_entry_of_another_rank_is_refused_in_the_compiled_code():
     with pytest.raises(ValueError, match="rank or kind"):
         _wrong(*Pack([np.zeros(4)]).args)

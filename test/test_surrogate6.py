@@ -256,6 +256,12 @@ def test_the_3d_cycle_runs_on_the_surrogate_and_its_planar_restriction(small6, f
         with pytest.raises(KneeContactError, match="adduction"):
             backend.wrench((0.0, 0.02, 0.0, 0.3, math.nan, 0.0), detail=detail)
     assert np.array_equal(backend.wrench((1e-3, 0.0199, 0.0, 0.4, 0.0, 0.0), detail=False).total, w.total)
+    # without limits (the surrogate's own answers and batches) a NaN pose is evaluated, to no contact,
+    # and the batch's other poses are its poses one by one
+    good, bad = (1e-3, 0.0199, 0.0, 0.4, 0.0, 0.0), (1e-3, 0.0199, 0.0, 0.4, math.nan, 0.0)
+    two = backend.s.evaluate(np.array([good, bad]), jacobian=False)
+    assert np.array_equal(two.total[0], w.total) and np.array_equal(two.total[1], np.zeros(6))
+    assert np.array_equal(backend.s.wrench(bad, detail=False).total, np.zeros(6))
 
 
 def test_cli_builds_and_answers_in_six_dof(cli, small6, tmp_path):

@@ -187,7 +187,7 @@ def _kriging_kernel(s, centre, inv, sites, nsites, theta, ssq, wsite, wtrend, pa
 # - planar Kriging model: centre ... axes of a KrigingStack, block, col, d_ref;
 # - planar poly-Fourier model: centre, inv, tab, exps, deg, blend, blended, harm, omega, d_ref;
 # - six-DOF work: q, s, cy, val, grad, w, jac, total, total_jac, work, box (6, 2) (a pose outside
-#   it is not evaluated: the kernel returns 1, else 0); planar Kriging work: x,
+#   it, or NaN, is not evaluated: the kernel returns 1, else 0; (0, 2): no box); planar Kriging work: x,
 #   y, zr, s, val, grad, reg, out, work; planar poly-Fourier work: x, y, zr, val, grad, reg, out,
 #   work (work the kernel's scratch: :func:`condyle_work_size`, :attr:`KrigingStack.work_size`,
 #   :func:`planar_polyfourier_work_size`);
@@ -228,7 +228,10 @@ def condyle_kernel(want_jac, mf, mi, mh, wf, wi, wh):  # pragma: no cover - comp
 
 @njit(cache=True, nogil=True)
 def _all_inside(q, box):  # pragma: no cover - compiled
-    """Whether every pose of q (n, 6) is within box (6, 2) (NaN is not)."""
+    """Whether every pose of q (n, 6) is within box (6, 2) (NaN is not); True for an empty box
+    (0, 2): no box, every pose evaluated (a NaN one to no contact, as the wrenches have it)."""
+    if box.shape[0] == 0:
+        return True
     for i in range(q.shape[0]):
         if not inside(q[i], box):
             return False

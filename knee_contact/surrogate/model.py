@@ -311,7 +311,7 @@ class _PlanarKriging:
         # The kernel's model arrays as one pack (knee_contact/packed.py, evaluate.py's order), and
         # one pose's work pack with its whole call (the hot path).
         self._model = Pack([*self.stack.arrays(), self.block, self.col, D_REF])
-        self._one = self._work(1)
+        self._one = self._work(np.zeros(1), np.zeros(1), np.zeros(1))
         self._xyz = self._one.views[:3]
         self.reg, self._out = self._one.views[6], self._one.views[7]
         self._call = (*self._model.args, *self._one.args)
@@ -328,17 +328,18 @@ class _PlanarKriging:
     def loads(self, x: np.ndarray, y: np.ndarray, zr: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """Per region (n, R, 7) and summed (n, 7): (F_x, F_y, M_z, dF_x/dx, dF_x/dy, dF_y/dx,
         dF_y/dy) at poses (n,) each."""
-        work = self._work(len(x), x, y, zr)
+        work = self._work(x, y, zr)
         planar_kernel(*self._model.args, *work.args)
         return work.views[6], work.views[7]
 
-    def _work(self, n: int, *xyz: np.ndarray) -> Pack:
-        """The kernel's work pack for n poses: x, y, zr (n,) (given, or zeros), s, val, grad, reg, out,
-        its scratch."""
-        xyz = xyz or (np.zeros(n),) * 3
-        return Pack([*(np.asarray(v, dtype=float) for v in xyz), *self._outputs(n)])
+    def _work(self, x: np.ndarray, y: np.ndarray, zr: np.ndarray) -> Pack:
+        """The kernel's work pack at poses (n,) each: x, y, zr, then :meth:`_outputs`."""
+        return Pack([np.asarray(x, dtype=float), np.asarray(y, dtype=float), np.asarray(zr, dtype=float),
+                     *self._outputs(len(x))])
 
     def _outputs(self, n: int) -> list[np.ndarray]:
+        """The kernel's output arrays for n poses: s, val, grad, reg (n, R, 7), out (n, 7), and its
+        scratch."""
         st = self.stack
         return [np.empty((n, st.blocks, 2)), np.empty((n, st.blocks, st.nfields)),
                 np.empty((n, st.blocks, st.nfields, 1)), np.empty((n, self.block.shape[0], 7)), np.empty((n, 7)),

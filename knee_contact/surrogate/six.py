@@ -75,6 +75,9 @@ from .model import (
     solve_static_y,
 )
 
+# Writes a pose's six doubles into a work pack's pose row (the hot path's).
+_PUT_POSE = struct.Struct("6d").pack_into
+
 CONDYLE_FIELDS = ("log_f", "n", "y_max", "ratio_x", "ratio_z", "arm_x", "arm_y", "arm_z")
 CONDYLE_INPUTS = ("c_x", "c_z_offset", "flexion", "adduction", "rotation")
 # The inputs a poly-Fourier field's step runs across: (C_x, flexion), as the planar (x_t, flexion).
@@ -196,7 +199,7 @@ class Surrogate6:
         # evaluate.py's model packs), and one pose's work pack per Jacobian flag with its whole call.
         self._model = Pack([self._zc, *self.stack.arrays(), D_REF])
         self._one = {flag: self._work(np.zeros((1, 6)), flag) for flag in (False, True)}
-        self._hot = self._hot_path(None)
+        self._answer = self._answering(self._one, None)  # wrench's, on one pose's kept arrays
         self._kernel(np.zeros((1, 6)), True)  # compile (or load from numba's cache) the kernel now
 
     def _buffers(self, n: int, jacobian: bool) -> list[np.ndarray]:
@@ -211,20 +214,32 @@ class Surrogate6:
 
     def _work(self, q: np.ndarray, jacobian: bool, box: np.ndarray | None = None) -> Pack:
         """The kernel's work pack at poses q (n, 6): q, then :meth:`_buffers`, then the pose box
-        (6, 2) the kernel refuses poses outside of (default: none refused)."""
-        if box is None:
-            box = np.array([[-math.inf, math.inf]] * 6)
-        return Pack([q, *self._buffers(len(q), jacobian), box])
+        (6, 2) the kernel refuses poses outside of, and NaN poses (default: no box, (0, 2))."""
+        return Pack([q, *self._buffers(len(q), jacobian), np.zeros((0, 2)) if box is None else box])
 
-    def _hot_path(self, box: np.ndarray | None) -> dict:
-        """Per Jacobian flag, one pose's work pack (refusing poses outside ``box``) as the hot path
-        takes it: the pose row, the kernel's whole call and the answer's rows (one lookup)."""
-        out = {}
-        for flag in (False, True):
-            w = self._work(np.zeros((1, 6)), flag, box)
-            out[flag] = (w.views[0][0], (flag, *self._model.args, *w.args), w.views[7][0],
-                         w.views[8][0] if flag else None)
-        return out
+    def _answering(self, packs: dict[bool, Pack], limits: tuple | None) -> Callable[..., Wrench]:
+        """:meth:`wrench` on one pose's work packs (per Jacobian flag), refusing a pose outside
+        ``limits`` (``contact.pose_limits.si()``, the packs' box) or not finite, if given, with a
+        :class:`~knee_contact.errors.ContactError` that names the coordinate. Without ``detail``
+        the compiled kernel tests the box (twelve comparisons in Python cost ~0.3 us against a
+        poly-Fourier pose's ~2.5 us), and struct writes the pose's six doubles into its row
+        (~0.2 us against numpy's ~0.45 us for a tuple; struct.error for a pose of another length)."""
+        hot = {flag: (memoryview(w.views[0][0]).cast("B"), (flag, *self._model.args, *w.args), w.views[7][0],
+                      w.views[8][0] if flag else None) for flag, w in packs.items()}
+        fn, detailed, put = self._compiled, self._detailed, _PUT_POSE
+
+        def wrench(q: tuple[float, ...], jacobian: bool = False, detail: bool = True) -> Wrench:
+            if not detail:
+                row, call, total, total_jac = hot[jacobian]
+                put(row, 0, *q)
+                if fn(*call):
+                    refuse_pose(q, limits)
+                return Wrench(total.copy(), total_jac.copy() if jacobian else None)
+            if limits is not None:
+                check_pose(q, limits, POSE6)
+            return detailed(q, jacobian)
+
+        return wrench
 
     def _kernel(self, q: np.ndarray, jacobian: bool) -> _KernelOut:
         """The condyles' inputs, fields, wrenches and their total at poses q (n, 6), with the
@@ -286,11 +301,10 @@ class Surrogate6:
         with ``jacobian``; no pressure field: centres of pressure, areas, peaks NaN), its edge
         contact (above its design's edge limits) and in_domain: :meth:`evaluate`'s kernel at one
         pose (the same bits), without its batch bookkeeping (the dynamics' hot path)."""
-        if not detail:  # the dynamics' hot path: the same kernel on one pose's kept arrays
-            row, call, total, total_jac = self._hot[jacobian]
-            row[:] = q
-            self._compiled(*call)
-            return Wrench(total.copy(), total_jac.copy() if jacobian else None)
+        return self._answer(q, jacobian, detail)
+
+    def _detailed(self, q: tuple[float, ...], jacobian: bool) -> Wrench:
+        """:meth:`wrench` with ``detail``."""
         qa = np.array((q,), dtype=float)
         out = self._kernel(qa, jacobian)
         tjac = out.total_jac[0].copy() if out.total_jac is not None else None
@@ -310,33 +324,16 @@ class Surrogate6:
 
     def refusing(self, limits: tuple) -> Callable[..., Wrench]:
         """:meth:`wrench`, refusing a pose outside ``limits`` (``contact.pose_limits.si()``) or not
-        finite with a :class:`~knee_contact.errors.ContactError` that names the coordinate. Without
-        ``detail`` the compiled kernel tests the pose box (twelve comparisons in Python cost ~0.3 us
-        against a poly-Fourier pose's ~2.5 us); the backends' answer on a six-DOF surrogate."""
-        hot = self._hot_path(np.array([lim[1] for lim in limits], dtype=float))
-        fn, answer = self._compiled, self.wrench
-        # The pose's six doubles written by struct into the row's memory: ~0.2 us against numpy's
-        # ~0.45 us for a tuple (struct.error for a pose of another length).
-        put = struct.Struct("6d").pack_into
-        hot = {flag: (memoryview(row).cast("B"), *rest) for flag, (row, *rest) in hot.items()}
-
-        def wrench(q: tuple[float, ...], jacobian: bool = False, detail: bool = True) -> Wrench:
-            if not detail:
-                row, call, total, total_jac = hot[jacobian]
-                put(row, 0, *q)
-                if fn(*call):
-                    refuse_pose(q, limits)
-                return Wrench(total.copy(), total_jac.copy() if jacobian else None)
-            check_pose(q, limits, POSE6)
-            return answer(q, jacobian, detail)
-
-        return wrench
+        finite (:meth:`_answering`, the kernel testing the box): the backends' answer on a
+        six-DOF surrogate."""
+        box = np.array([lim[1] for lim in limits], dtype=float)
+        return self._answering({flag: self._work(np.zeros((1, 6)), flag, box) for flag in (False, True)}, limits)
 
     def compiled_rhs(self) -> tuple:
         """(function, model pack's arguments, work entries) of the six-DOF cycle's right-hand side
         fused with this surrogate's kernel (:func:`~knee_contact.surrogate.evaluate.rhs6_kriging`,
         ``rhs6_polyfourier``): the dynamics pack these work arrays (q, the outputs, the scratch
-        and a box that refuses nothing: the right-hand side tests the pose limits itself) and
+        and no box: the right-hand side tests the pose limits itself) and
         their own run entries; the wrench it computes is :meth:`wrench`'s, to the bit.
         GaitSimulation compiles it (or loads it from numba's cache) when it takes it, before a
         cycle's timing."""
