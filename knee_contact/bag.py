@@ -93,6 +93,13 @@ def typestore():
     return _TYPESTORE
 
 
+def cdr_bytes(msg: Any, msgtype: str) -> bytes:
+    """The CDR bytes of a typestore message of type ``msgtype``; bytes are taken as they are."""
+    if isinstance(msg, bytes | bytearray | memoryview):
+        return bytes(msg)
+    return bytes(typestore().serialize_cdr(msg, msgtype))
+
+
 def reliable_qos():
     """Reliable, volatile, keep-last-1000 profile recorded as the topics' offered QoS."""
     from rosbags.rosbag2.metadata import Qos, QosDurability, QosHistory, QosLiveliness, QosReliability, QosTime
@@ -267,14 +274,13 @@ class RunBagWriter:
         self.counts[topic] += 1
 
     def write_message(self, topic: str, msgtype: str, t_ns: int, msg: Any) -> None:
-        """Serialise a typestore message on any topic (its connection added on first use)."""
-        ts = typestore()
+        """Write a typestore message, or its CDR bytes, on any topic (its connection added on first use)."""
         if topic not in self._conns:
             assert self._writer is not None
-            self._conns[topic] = self._writer.add_connection(topic, msgtype, typestore=ts,
+            self._conns[topic] = self._writer.add_connection(topic, msgtype, typestore=typestore(),
                                                              offered_qos_profiles=[reliable_qos()])
             self.counts.setdefault(topic, 0)
-        self.write_raw(topic, t_ns, bytes(ts.serialize_cdr(msg, msgtype)))
+        self.write_raw(topic, t_ns, cdr_bytes(msg, msgtype))
 
     def write_sample(self, s: Sample) -> None:
         ts = typestore()

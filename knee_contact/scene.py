@@ -31,13 +31,14 @@ in contact). The meshes are sent once, at t = 0, with an infinite lifetime.
 
 from __future__ import annotations
 
+import dataclasses
 import math
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 
-from .bag import FRAME, typestore
+from .bag import FRAME, cdr_bytes, typestore
 from .config import Config
 from .errors import ConfigError
 from .pose import quaternion
@@ -109,32 +110,74 @@ def transforms(x: float, y: float, zr: float, z: float = 0.0, adduction: float =
     return [(FRAME, FRAME_FEMUR, (x, y, z), quat), (FRAME_WORLD, FRAME, (0.0, 0.0, 0.0), (h, 0.0, 0.0, h))]
 
 
+# Sentinel elements of a marker's points and colours (see marker_array_cdr): finite values
+# whose bytes spell what they are, numbered per marker so that each occurs once.
+def _sentinels(i: int) -> tuple[bytes, bytes]:
+    return b"knee_contact_pts_%07d" % i, b"knee_rgba_%06d" % i
+
+
 def marker(t: float, frame: str, ns: str, points: np.ndarray, rgba: tuple[float, ...] = (1, 1, 1, 1),
-           colors: np.ndarray | None = None, action: int = ADD):
+           colors: np.ndarray | None = None, action: int = ADD) -> Marker:
     """A TRIANGLE_LIST marker (points (3k, 3) m; optional per-point colours (3k, 4))."""
-    ty = typestore().types
-    P, C = ty["geometry_msgs/msg/Point"], ty["std_msgs/msg/ColorRGBA"]
-    # map over the columns: a mesh is ~10^5 points, one message object each (half the time of a
-    # comprehension with keywords; the fields are x, y, z and r, g, b, a in that order)
-    pts = list(map(P, *np.asarray(points, float).reshape(-1, 3).T.tolist()))
-    cols = [] if colors is None else list(map(C, *np.asarray(colors, float).reshape(-1, 4).T.tolist()))
-    return ty["visualization_msgs/msg/Marker"](
-        header=_header(t, frame), ns=ns, id=0, type=TRIANGLE_LIST, action=action,
-        pose=ty["geometry_msgs/msg/Pose"](position=P(x=0.0, y=0.0, z=0.0),
-                                          orientation=ty["geometry_msgs/msg/Quaternion"](x=0.0, y=0.0, z=0.0, w=1.0)),
-        scale=ty["geometry_msgs/msg/Vector3"](x=1.0, y=1.0, z=1.0),
-        color=C(**dict(zip("rgba", map(float, rgba), strict=True))),
-        lifetime=ty["builtin_interfaces/msg/Duration"](sec=0, nanosec=0), frame_locked=frame != FRAME,
-        points=pts, colors=cols, texture_resource="",
-        texture=ty["sensor_msgs/msg/CompressedImage"](header=_header(0.0, ""), format="",
-                                                       data=np.zeros(0, np.uint8)),
-        uv_coordinates=[], text="", mesh_resource="",
-        mesh_file=ty["visualization_msgs/msg/MeshFile"](filename="", data=np.zeros(0, np.uint8)),
-        mesh_use_embedded_materials=False)
+    return Marker(t, frame, ns, np.asarray(points, float).reshape(-1, 3),
+                  None if colors is None else np.asarray(colors, float).reshape(-1, 4), tuple(map(float, rgba)), action)
 
 
-def marker_array(markers: list):
-    return typestore().types["visualization_msgs/msg/MarkerArray"](markers=markers)
+@dataclasses.dataclass(frozen=True)
+class Marker:
+    """One TRIANGLE_LIST marker of :func:`marker`, its arrays kept as arrays."""
+
+    t: float
+    frame: str
+    ns: str
+    points: np.ndarray  # (3k, 3) m
+    colors: np.ndarray | None  # (3k, 4) RGBA, or None: the marker's one colour
+    rgba: tuple[float, ...]
+    action: int
+
+    def message(self, i: int = 0):
+        """The typestore message, with each non-empty array replaced by its sentinel element
+        (``i``: the marker's place in its array)."""
+        ty = typestore().types
+        P, C = ty["geometry_msgs/msg/Point"], ty["std_msgs/msg/ColorRGBA"]
+        sp, sc = _sentinels(i)
+        pts = [P(*np.frombuffer(sp, "<f8").tolist())] if len(self.points) else []
+        cols = [C(*np.frombuffer(sc, "<f4").tolist())] if self.colors is not None and len(self.colors) else []
+        return ty["visualization_msgs/msg/Marker"](
+            header=_header(self.t, self.frame), ns=self.ns, id=0, type=TRIANGLE_LIST, action=self.action,
+            pose=ty["geometry_msgs/msg/Pose"](
+                position=P(x=0.0, y=0.0, z=0.0),
+                orientation=ty["geometry_msgs/msg/Quaternion"](x=0.0, y=0.0, z=0.0, w=1.0)),
+            scale=ty["geometry_msgs/msg/Vector3"](x=1.0, y=1.0, z=1.0),
+            color=C(**dict(zip("rgba", self.rgba, strict=True))),
+            lifetime=ty["builtin_interfaces/msg/Duration"](sec=0, nanosec=0), frame_locked=self.frame != FRAME,
+            points=pts, colors=cols, texture_resource="",
+            texture=ty["sensor_msgs/msg/CompressedImage"](header=_header(0.0, ""), format="",
+                                                           data=np.zeros(0, np.uint8)),
+            uv_coordinates=[], text="", mesh_resource="",
+            mesh_file=ty["visualization_msgs/msg/MeshFile"](filename="", data=np.zeros(0, np.uint8)),
+            mesh_use_embedded_materials=False)
+
+    def arrays(self, i: int = 0) -> list[tuple[bytes, bytes, int]]:
+        """(sentinel, contents, count) of its non-empty arrays, for :func:`~knee_contact.cdr.splice_sequences`:
+        Point is three float64 (24 bytes), ColorRGBA four float32 (16)."""
+        sp, sc = _sentinels(i)
+        out = [(sp, self.points.astype("<f8").tobytes(), len(self.points))] if len(self.points) else []
+        if self.colors is not None and len(self.colors):
+            out.append((sc, self.colors.astype("<f4").tobytes(), len(self.colors)))
+        return out
+
+
+def marker_array_cdr(markers: list[Marker]) -> bytes:
+    """The CDR bytes of a MarkerArray of ``markers``: rosbags serialises it with one sentinel
+    element per array, and each array's bytes go in in its place (a mesh's 10^5 points as
+    Python objects took 2 s, section 6 of docs/design.md)."""
+    from .cdr import splice_sequences
+
+    mtype = SCENE_TYPES[TOPIC_MARKERS]
+    msg = typestore().types[mtype](markers=[m.message(i) for i, m in enumerate(markers)])
+    data = bytes(typestore().serialize_cdr(msg, mtype))
+    return splice_sequences(data, [a for i, m in enumerate(markers) for a in m.arrays(i)])
 
 
 def triangles(mesh) -> np.ndarray:
@@ -186,7 +229,9 @@ class PressurePatch:
 def scene_messages(traj: Trajectory, cfg: Config, rate_hz: float = MARKER_RATE_HZ,
                    pressure: bool | None = None, topics: tuple[str, ...] = SCENE_TOPICS
                    ) -> list[tuple[str, str, int, Any]]:
-    """(topic, msgtype, t_ns, message) of /tf (every sample) and /knee/markers, in time order.
+    """(topic, msgtype, t_ns, message) of /tf (every sample) and /knee/markers, in time order:
+    a /tf message is a typestore message, a /knee/markers one its CDR bytes already
+    (:func:`marker_array_cdr`; :func:`cdr_messages` and the bag writer take both).
 
     ``pressure``: colour the insert by EF pressure (default: for EF runs only). ``topics``:
     which of the two to make (dynamics_node makes its /tf itself; a recorder makes what the
@@ -211,7 +256,7 @@ def scene_messages(traj: Trajectory, cfg: Config, rate_hz: float = MARKER_RATE_H
 
 def _marker_messages(traj: Trajectory, cfg: Config, rate_hz: float = MARKER_RATE_HZ,
                     pressure: bool | None = None) -> list[tuple[str, int, Any]]:
-    """(/knee/markers, t_ns, MarkerArray): the meshes at t0, then the EF pressure patch at
+    """(/knee/markers, t_ns, MarkerArray's CDR bytes): the meshes at t0, then the EF pressure patch at
     ``rate_hz`` of simulated time (at the output samples nearest to it)."""
     from .geometry import load_implant
 
@@ -221,7 +266,7 @@ def _marker_messages(traj: Trajectory, cfg: Config, rate_hz: float = MARKER_RATE
     femur_mesh, insert_mesh = implant.meshes()
     t0 = float(traj.t[0])
     out: list[tuple[str, int, Any]] = [
-        (TOPIC_MARKERS, round(t0 * 1e9), marker_array([
+        (TOPIC_MARKERS, round(t0 * 1e9), marker_array_cdr([
             marker(t0, FRAME_FEMUR, NS_FEMUR, triangles(femur_mesh), FEMUR_RGBA),
             marker(t0, FRAME, NS_INSERT, triangles(insert_mesh), INSERT_RGBA)]))]
     q = traj.pose()
@@ -239,12 +284,11 @@ def _marker_messages(traj: Trajectory, cfg: Config, rate_hz: float = MARKER_RATE
             pts, cols = patch.triangles(p, p_max)
             m = (marker(t, FRAME, NS_PRESSURE, pts, colors=cols) if len(pts)
                  else marker(t, FRAME, NS_PRESSURE, pts, action=DELETE))
-            out.append((TOPIC_MARKERS, round(t * 1e9), marker_array([m])))
+            out.append((TOPIC_MARKERS, round(t * 1e9), marker_array_cdr([m])))
     return out
 
 
 def cdr_messages(messages: list[tuple[str, str, int, Any]]) -> list[tuple[str, str, int, bytes]]:
     """(topic, msgtype, t_ns, CDR bytes) of :func:`scene_messages`' messages: what a bag stores
     for them, and what dynamics_node publishes live (rclpy publishes serialized bytes as they are)."""
-    ts = typestore()
-    return [(topic, mtype, t_ns, bytes(ts.serialize_cdr(msg, mtype))) for topic, mtype, t_ns, msg in messages]
+    return [(topic, mtype, t_ns, cdr_bytes(msg, mtype)) for topic, mtype, t_ns, msg in messages]

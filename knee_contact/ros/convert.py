@@ -34,17 +34,6 @@ def stamp(t: float) -> Time:
     return Time(sec=int(sec), nanosec=round((t - sec) * 1e9) % 1_000_000_000)
 
 
-def stamp_ns(msg) -> int:
-    return int(msg.header.stamp.sec) * 1_000_000_000 + int(msg.header.stamp.nanosec)
-
-
-def scene_stamp_ns(msg) -> int:
-    """The time of a TFMessage or MarkerArray (no header of their own): their first element's
-    stamp, which :mod:`knee_contact.scene` sets to the message's time."""
-    items = msg.transforms if hasattr(msg, "transforms") else msg.markers
-    return stamp_ns(items[0])
-
-
 def wrench_response(ans, resp):
     """Fill a ComputeWrench response from a successful :meth:`LoadService.compute_wrench` answer."""
     resp.success, resp.message = True, ""

@@ -27,7 +27,7 @@ import time
 from geometry_msgs.msg import WrenchStamped
 from rclpy.executors import SingleThreadedExecutor
 from rclpy.node import Node
-from rclpy.serialization import serialize_message
+from rclpy.serialization import deserialize_message, serialize_message
 from sensor_msgs.msg import JointState
 from std_msgs.msg import String
 
@@ -42,10 +42,11 @@ from ..bag import (
     reliable_qos,
 )
 from ..bag import typestore as bag_typestore
+from ..cdr import header_stamp_ns
 from ..errors import KneeContactError
 from ..scene import MARKER_RATE_HZ, SCENE_TOPICS, SCENE_TYPES, TOPIC_MARKERS, TOPIC_TF, check_marker_rate
 from .common import LATCHED, RELIABLE_ALL, StopFlag, run_node
-from .convert import MarkerArray, TFMessage, scene_stamp_ns, stamp_ns
+from .convert import MarkerArray, TFMessage
 
 WRENCH_TYPE = "geometry_msgs/msg/WrenchStamped"
 
@@ -82,9 +83,12 @@ class RecorderNode(Node):
         self.expected: dict[str, int] | None = None
         self.info_time: float | None = None
         self.last_ns = 0
+        # Raw subscriptions: the CDR bytes go to the bag as they came, their stamps read from the
+        # front (knee_contact.cdr); a typed one would build every element (a mesh marker's 10^5
+        # points) as a Python object and serialise it back.
         for topic, mtype in ((TOPIC_JOINTS, JointState), (TOPIC_CONTACT, WrenchStamped),
                              (TOPIC_APPLIED, WrenchStamped)):
-            self.create_subscription(mtype, topic, lambda m, t=topic: self._sample(t, m), RELIABLE_ALL)
+            self.create_subscription(mtype, topic, lambda m, t=topic: self._sample(t, m), RELIABLE_ALL, raw=True)
         self.create_subscription(String, TOPIC_INFO, self._info, LATCHED)
         self.create_subscription(String, TOPIC_WEAR, lambda m: self.writer.write_raw_typed(
             TOPIC_WEAR, "std_msgs/msg/String", self.last_ns, serialize_message(m)), LATCHED)
@@ -106,19 +110,24 @@ class RecorderNode(Node):
                 continue
             self.extra_topics[topic] = msgtype
             self.create_subscription(mtype, topic, lambda m, t=topic, mt=msgtype: self._extra(t, mt, m),
-                                     RELIABLE_ALL)
+                                     RELIABLE_ALL, raw=True)
 
-    def _extra(self, topic: str, msgtype: str, msg) -> None:
-        t = scene_stamp_ns(msg) if topic in SCENE_TYPES else stamp_ns(msg)
+    def _extra(self, topic: str, msgtype: str, data: bytes) -> None:
+        # TFMessage and MarkerArray have no header: their first element's stamp is the message's.
+        t = header_stamp_ns(data, sequence=topic in SCENE_TYPES)
+        t = self.last_ns if t is None else t  # an empty array: the time of what came before it
         self.last_ns = max(self.last_ns, t)
-        self.writer.write_raw_typed(topic, msgtype, t, serialize_message(msg))
+        self.writer.write_raw_typed(topic, msgtype, t, data)
 
-    def _sample(self, topic: str, msg) -> None:
-        t = stamp_ns(msg)
+    def _sample(self, topic: str, data: bytes) -> None:
+        t = header_stamp_ns(data)
+        assert t is not None
         self.last_ns = max(self.last_ns, t)
-        self.writer.write_raw(topic, t, serialize_message(msg))
-        if topic == TOPIC_JOINTS and len(msg.position) in (3, 6):
-            self.poses.append((t * 1e-9, *map(float, msg.position)))
+        self.writer.write_raw(topic, t, data)
+        if topic == TOPIC_JOINTS:
+            position = deserialize_message(data, JointState).position
+            if len(position) in (3, 6):
+                self.poses.append((t * 1e-9, *map(float, position)))
 
     def _info(self, msg: String) -> None:
         self.writer.write_raw(TOPIC_INFO, self.last_ns, serialize_message(msg))
@@ -140,6 +149,11 @@ class RecorderNode(Node):
     def write_scene(self) -> None:
         """/tf and /knee/markers of the complete run (after it: the run is unchanged by them),
         those of them that the run did not publish itself."""
+        topics = tuple(t for t in SCENE_TOPICS if not self.writer.counts.get(t))
+        if not topics:
+            self.get_logger().info(f"scene recorded as published: {', '.join(SCENE_TOPICS)}")
+            return
+        # Imported only here (~1 s: the EF and geometry), not when the run published its scene.
         import numpy as np
 
         from ..config import load_config
@@ -147,10 +161,6 @@ class RecorderNode(Node):
         from ..scene import scene_messages
         from ..trajectory import Trajectory
 
-        topics = tuple(t for t in SCENE_TOPICS if not self.writer.counts.get(t))
-        if not topics:
-            self.get_logger().info(f"scene recorded as published: {', '.join(SCENE_TOPICS)}")
-            return
         if not self.poses or len({len(p) for p in self.poses}) != 1:
             return
         a = np.array(sorted(self.poses)).T
