@@ -35,7 +35,8 @@ from knee_contact.config import load_config
 from knee_contact.dynamics import simulate
 planar, six, reps = sys.argv[1], sys.argv[2], int(sys.argv[3])
 cfg = load_config()
-cfg6 = cfg.with_dof(6)
+# dataclasses.replace, not Config.with_dof: the other commit may predate it
+cfg6 = dataclasses.replace(cfg, dynamics=dataclasses.replace(cfg.dynamics, dof=6))
 out = {}
 def run(key, backend, c, n):
     g, w = run_gait(c), insert_width(c)
