@@ -123,7 +123,7 @@ surrogate6:
     candidates: 4096        # scrambled Halton candidates the batches are chosen from
     loads_n: [10.0, 1010.0, 2020.0]  # loads per point (per condyle)
     refit_growth: 1.5       # maximise the likelihood again when the points grew by this factor
-    compare_lhs: true       # also plain hypercubes of the same sizes, for learning_curve.png
+    compare_lhs: false      # true: also plain hypercubes of the same sizes, for learning_curve.png (2.5x the analyses)
   holdout_poses: 500        # random poses of the whole box (adduction too), one load per condyle
   holdout_seed: 8
   kriging:                  # quartic trend + Gaussian correlation; a condyle's fields share theta

@@ -448,7 +448,9 @@ class Adaptive6Config:
     # Full likelihood maximisation of the length scales when a condyle's points have grown by
     # this factor since the last one (and at the end); in between, the last length scales.
     refit_growth: float = 1.5
-    compare_lhs: bool = True
+    # Off by default here, unlike the planar design's: the comparison computes 2.5 times the
+    # design's analyses (11,280 against 4560 on the default implant, docs/design.md section 5b).
+    compare_lhs: bool = False
 
     def validate(self, path: str = "surrogate6.adaptive") -> None:
         _require(10 <= self.initial_points <= 20000, f"{path}.initial_points", self.initial_points,
