@@ -236,9 +236,10 @@ class GaitSimulation:
                    self.backend.box, np.zeros(6), np.zeros(5), np.zeros((5, 6))]
         self._take_compiled(fn, model, entries, work, 10)
         # and the Python path's generalized forces, which the equilibrium at t = 0 takes, loaded now too
-        z6, f6 = np.zeros(6), (0.0,) * 6
-        generalized5(f6, z6, f6, 0.0, 0.0, 0.0, 0.0)
-        generalized5_jac(f6, z6, np.zeros((6, 6)), f6, 0.0, 0.0, 0.0, 0.0, np.empty(5), np.empty((5, 6)))
+        # (pose and applied wrench as arrays, as the right-hand side passes them: one compiled version)
+        z6 = np.zeros(6)
+        generalized5(z6, z6, z6, 0.0, 0.0, 0.0, 0.0)
+        generalized5_jac(z6, z6, np.zeros((6, 6)), z6, 0.0, 0.0, 0.0, 0.0, np.empty(5), np.empty((5, 6)))
 
     def _take_compiled(self, fn: Callable, model: tuple, entries: list, work: list, n: int) -> None:
         """Use the compiled right-hand side ``fn(t, state, want_jac, *model, *work, *run)`` (n
@@ -372,11 +373,12 @@ class GaitSimulation:
             # The forces below, all five coordinates free, by the compiled right-hand side's own
             # function: the same operations (M . e_a as the same 3-vector dot product, M . e_y = M_y
             # exactly), so the same bits.
-            return np.array(generalized5(q, w, (a0, a1, a2, a3, a4, a5), self.k_ap, self.x0, self.k_ie,
-                                         self.r0)), None
+            return np.array(generalized5(np.array(q), w, np.array((a0, a1, a2, a3, a4, a5)), self.k_ap, self.x0,
+                                         self.k_ie, self.r0)), None
         if self.nf == 5:  # all five free: the compiled right-hand side's own function (the same bits)
             gen, jg = np.empty(5), np.empty((5, 6))
-            generalized5_jac(q, w, jw, (a0, a1, a2, a3, a4, a5), self.k_ap, self.x0, self.k_ie, self.r0, gen, jg)
+            generalized5_jac(np.array(q), w, jw, np.array((a0, a1, a2, a3, a4, a5)), self.k_ap, self.x0, self.k_ie,
+                             self.r0, gen, jg)
             return gen, jg[:, self.qi]
         axes = joint_axes(q[3], q[4], q[5])
         moment = w[3:] + np.array([a3, a4, a5])

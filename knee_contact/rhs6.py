@@ -28,7 +28,7 @@ from numba import njit
 LOAD_LINE, TILTED, SIX_COMPONENTS = 0, 1, 2
 
 
-@njit(cache=True, nogil=True)
+@njit("int64(float64[::1], float64, int64[::1], int64)", cache=True, nogil=True)  # one version (see signal)
 def _piece(knots, tt, last, j):  # pragma: no cover - compiled
     """The piece of tt in [0, period): last[j] if it still holds, else by bisection (clamped),
     as GaitSampler._piece (kept in last[j])."""
@@ -46,7 +46,9 @@ def _piece(knots, tt, last, j):  # pragma: no cover - compiled
     return i
 
 
-@njit(cache=True, nogil=True)
+# One signature: without it numba compiles a version per literal signal index k (nine for a
+# six-component cycle), each a pass of its own in a first call.
+@njit("float64(float64[:, :, ::1], int64, int64, float64)", cache=True, nogil=True)
 def signal(coef, i, k, h):  # pragma: no cover - compiled
     """Signal k of piece i at h past the piece's start: the sampler's Horner steps."""
     return ((coef[i, k, 0] * h + coef[i, k, 1]) * h + coef[i, k, 2]) * h + coef[i, k, 3]

@@ -546,7 +546,10 @@ def planar_kernel(mf, mi, mh, wf, wi, wh):  # pragma: no cover - compiled; via S
         for b in range(nb):
             s[i, b, 0] = x[i]
             s[i, b, 1] = zr[i]
-    _kriging_kernel(s, centre, inv, sites, nsites, theta, ssq, wsite, wtrend, parent, var, axes, True, val,
+    # True, but a run-time bool: a literal True would compile _kriging_kernel a second time,
+    # beside the bool version KrigingStack calls from Python (seconds of a first call).
+    want_grad = n >= 0
+    _kriging_kernel(s, centre, inv, sites, nsites, theta, ssq, wsite, wtrend, parent, var, axes, want_grad, val,
                     grad, work)
     for i in range(n):
         for r in range(nr):
