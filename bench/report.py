@@ -88,7 +88,7 @@ def benchmarks_table(ef: Sequence[dict], sur: Sequence[dict], sim: Sequence[dict
                   "<= 60 / <= 0.5 / <= 0.5 s"],
                  ["", "`kriging_speedup` / `polyfourier_speedup`",
                   " / ".join(runs(sim, f"{b}_speedup", ".0f", suffix="x") for b in ("kriging", "polyfourier")),
-                  ">= 100x"],
+                  ">= 300x"],
                  ["", "`ef6_cpu_s` (knee-simulator cycle, six DOF, EF) / `ef6_cpu_ratio` (to `ef_cpu_s`)",
                   f"{runs(sim, 'ef6_cpu_s', '.3g', suffix=' s')} / {runs(sim, 'ef6_cpu_ratio', '.2f', suffix='x')}",
                   "<= 10x"],
