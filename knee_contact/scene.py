@@ -39,6 +39,7 @@ from typing import Any
 import numpy as np
 
 from .bag import FRAME, cdr_bytes, typestore
+from .cdr import splice_sequences
 from .config import Config
 from .errors import ConfigError
 from .pose import quaternion
@@ -172,8 +173,6 @@ def marker_array_cdr(markers: list[Marker]) -> bytes:
     """The CDR bytes of a MarkerArray of ``markers``: rosbags serialises it with one sentinel
     element per array, and each array's bytes go in in its place (a mesh's 10^5 points as
     Python objects took 2 s, section 6 of docs/design.md)."""
-    from .cdr import splice_sequences
-
     mtype = SCENE_TYPES[TOPIC_MARKERS]
     msg = typestore().types[mtype](markers=[m.message(i) for i, m in enumerate(markers)])
     data = bytes(typestore().serialize_cdr(msg, mtype))

@@ -237,13 +237,13 @@ def evolve(model: EFModel, first: CycleWear, wear: WearConfig, to_mc: float, ste
         points.append(point(cw.volume))
         if on_step is not None:
             on_step(points[-1])
-        worn = depth + cw.depth * (s * MC)
+        worn, mc_next = depth + cw.depth * (s * MC), round(mc + s, 12)  # rounded as step_sizes sums them
         total = base + worn
         if total.max() >= model.h:  # what it reached is this step's start
-            raise EvolutionStopped(f"the insert is worn through at {round(mc + s, 12):g} Mc: wear depth "
+            raise EvolutionStopped(f"the insert is worn through at {mc_next:g} Mc: wear depth "
                                    f"{total.max() * 1e3:.3f} mm reaches the layer thickness {model.h * 1e3:.3f} mm",
                                    mc, points, base + depth)
-        depth, mc = worn, round(mc + s, 12)
+        depth, mc = worn, mc_next
         model.set_wear_depth(total)
         if i + 1 < len(steps):
             try:
