@@ -79,6 +79,14 @@ def _fit_hertz(y: np.ndarray, f: np.ndarray, max_rel_rms: float) -> HertzFit:
         ym, k, n = unpack(p)
         return (k * (ym - y) ** n - f) / scale_f
 
+    def jac(p: np.ndarray) -> np.ndarray:
+        # Analytic: a difference Jacobian cost 4 residuals a step, and its error set the steps'
+        # end at tolerances of 1e-14. d = y_max - y > 0 (y_max lies above the lightest load's y).
+        ym, k, n = unpack(p)
+        d = ym - y
+        g = k * d**n / scale_f
+        return np.stack([g * n / d / s_um, g, g * np.log(d)], axis=1)
+
     n0 = 2.0
     k0 = f[-1] / (d0 + y_top - y[-1]) ** n0
     p0 = np.array([d0 * s_um, math.log(k0), n0])
@@ -86,7 +94,7 @@ def _fit_hertz(y: np.ndarray, f: np.ndarray, max_rel_rms: float) -> HertzFit:
     ub = np.array([YMAX_SPAN * s_um, 200.0, N_BOUNDS[1]])
     p0 = np.clip(p0, lb + 1e-9, ub - 1e-9)
     try:
-        res = optimize.least_squares(resid, p0, bounds=(lb, ub), method="trf", x_scale="jac",
+        res = optimize.least_squares(resid, p0, jac=jac, bounds=(lb, ub), method="trf", x_scale="jac",
                                      xtol=1e-14, ftol=1e-14, gtol=1e-14, max_nfev=2000)
     except (ValueError, FloatingPointError) as e:
         return HertzFit(math.nan, math.nan, math.nan, math.nan, math.nan, False, f"least squares failed: {e}")
