@@ -334,6 +334,32 @@ def test_kriging_mle_is_at_a_likelihood_optimum():
                 assert obj(lt + np.array(step)) >= best - 1e-9, (h, step)
 
 
+def test_kriging_likelihood_gradient_matches_central_differences_of_the_written_out_objective():
+    # The analytic gradient L-BFGS-B runs on, against differences of the objective above (plain
+    # solves, not the fit's Cholesky and QR), for one output and two sharing theta, at points of
+    # log theta inside and near the bounds. R's condition number reaches 3e12 here: steps below
+    # 1e-4 give differences of round-off (the reason the fit no longer uses them); at 1e-3 their
+    # truncation error is ~1e-6 of the gradient.
+    x = _lhs(40, seed=9)
+    ys = [np.sin(2.5 * x[:, 0]) + 0.3 * np.cos(3 * x[:, 1]), np.exp(0.5 * x[:, 0]) * x[:, 1] ** 2]
+    opts = KrigingConfig(trend_degree=2)
+    models = [Kriging(opts) for _ in ys]
+    for m, y in zip(models, ys, strict=True):
+        m._prepare(x, y)
+    rng = np.random.default_rng(3)
+    for outputs in (ys[:1], ys):
+        ymat = np.stack([m._y for m in models[:len(outputs)]], axis=1)
+        for lt in (np.zeros(2), rng.uniform(-2.0, 3.0, 2), np.array([-6.0, 4.0])):
+            j, grad = models[0]._likelihood(lt, ymat)
+            assert j == pytest.approx(sum(_concentrated_objective(x, y, lt, opts.nugget, 2) for y in outputs),
+                                      rel=1e-7)
+            h = 1e-3
+            fd = [sum(_concentrated_objective(x, y, lt + h * e, opts.nugget, 2)
+                      - _concentrated_objective(x, y, lt - h * e, opts.nugget, 2) for y in outputs) / (2 * h)
+                  for e in np.eye(2)]
+            assert grad == pytest.approx(fd, rel=1e-4, abs=1e-5 * max(1.0, np.max(np.abs(fd))))
+
+
 def _copy(out, tmp_path):
     import shutil
 

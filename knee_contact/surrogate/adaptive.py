@@ -49,7 +49,7 @@ from scipy import linalg
 from ..config import PLANAR_MIN_POINTS_ADAPTIVE, Config
 from .design import by_region, design, planar_poses, region_centres, region_tasks
 from .engine import Engine, Result, Task
-from .fields import Kriging, SurrogateError, kriging_variance, monomials, single_threaded_blas
+from .fields import Kriging, SurrogateError, correlation, kriging_variance, monomials, single_threaded_blas
 from .fit import HoldoutData, fit_condyle, fit_planar, rel_rms
 from .model import D_REF, SurrogateContact
 from .six import Condyle, condyle_inputs, condyle_stack
@@ -103,7 +103,7 @@ def _loo_weight(model, r: np.ndarray, uc: np.ndarray) -> np.ndarray:
     """The sites' leave-one-out errors ``r`` spread over the candidates by the correlation
     kernel, over their mean (at least :data:`LOO_FLOOR`): large where a point left out was
     missed (here, at high flexion and posterior x_t, where contact changes arcs)."""
-    k = np.exp(-((uc[:, None, :] - model.x[None, :, :]) ** 2) @ model.theta)
+    k = correlation(uc, model.x, model.theta)
     smooth = (k @ r) / np.maximum(k.sum(axis=1), 1e-300)
     return np.maximum(smooth / max(float(np.mean(r)), 1e-300), LOO_FLOOR)
 
@@ -187,7 +187,7 @@ class JointSpace:
 def _factor(model: Kriging) -> tuple[np.ndarray, np.ndarray]:
     """Cholesky factor of the correlation matrix of a fitted model and its trend matrix F."""
     x = model.x
-    r = np.exp(-((x[:, None, :] - x[None, :, :]) ** 2) @ model.theta)
+    r = correlation(x, x, model.theta)
     r[np.diag_indices_from(r)] += model.options.nugget + 10 * np.finfo(float).eps * len(r)
     return linalg.cholesky(r, lower=True), monomials(x, model.exps)
 
@@ -224,7 +224,7 @@ def choose_batch(model: Kriging, loo: np.ndarray, cand_u: np.ndarray, count: int
     variances drop by the (simple-Kriging) posterior covariance with it, so a batch spreads."""
     c, f = _factor(model)
     x, th = model.x, model.theta
-    r0 = np.exp(-((cand_u[:, None, :] - x[None, :, :]) ** 2) @ th)  # (k, m)
+    r0 = correlation(cand_u, x, th)  # (k, m)
     rt = linalg.solve_triangular(c, r0.T, lower=True)  # (m, k)
     ft = linalg.solve_triangular(c, f, lower=True)
     _, g = linalg.qr(ft, mode="economic")
@@ -241,7 +241,7 @@ def choose_batch(model: Kriging, loo: np.ndarray, cand_u: np.ndarray, count: int
         k = int(np.argmax(score))
         if var[k] <= 0:
             break
-        ck = np.exp(-((cand_u - cand_u[k]) ** 2) @ th) - rt.T @ rt[:, k]
+        ck = correlation(cand_u, cand_u[k:k + 1], th)[:, 0] - rt.T @ rt[:, k]
         for cj, vj in covs:
             ck = ck - cj * (cj[k] / vj)
         vk = max(float(var[k]), 1e-300)

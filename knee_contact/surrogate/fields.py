@@ -51,6 +51,17 @@ def monomials(x: np.ndarray, exps: np.ndarray) -> np.ndarray:
     return np.prod(x[:, None, :] ** exps[None, :, :], axis=2)
 
 
+def correlation(a: np.ndarray, b: np.ndarray, theta: np.ndarray) -> np.ndarray:
+    """Gaussian correlation (n, m) between points a (n, dim) and b (m, dim):
+    exp(-sum_l theta_l (a_l - b_l)^2). Summed one input at a time: the (n, m, dim) array of
+    squared differences was 120 MB for an adaptive design's 4096 candidates and 760 sites."""
+    e = np.zeros((len(a), len(b)))
+    for axis, th in enumerate(np.asarray(theta, float)):
+        diff = a[:, axis, None] - b[None, :, axis]
+        e += th * diff * diff
+    return np.exp(-e, out=e)
+
+
 def _monomials_grad(x: np.ndarray, exps: np.ndarray, axis: int) -> np.ndarray:
     """Derivative (n, p) of each monomial along input ``axis``."""
     e = exps.copy()
@@ -76,7 +87,11 @@ class Kriging:
         self.exps = monomial_exponents(self.options.trend_degree, dim)
 
     # -- fitting
-    def _factor(self, log_theta: np.ndarray):
+    def _factor(self, log_theta: np.ndarray, y: np.ndarray | None = None):
+        """Cholesky factor c of R, the trend's beta, the whitened residual rho = c^-1 (y - F beta)
+        and sigma^2 (one output) at log theta, for the outputs ``y`` (m,) or (m, K) (default: the
+        fitted one); None where R is not positive definite. Also R itself, for the gradient."""
+        y = self._y if y is None else y
         theta = np.exp(log_theta)
         d2 = self._d2  # (m, m, dim)
         r = np.exp(-np.tensordot(d2, theta, axes=([2], [0])))
@@ -86,20 +101,47 @@ class Kriging:
         except linalg.LinAlgError:
             return None
         ft = linalg.solve_triangular(c, self._f, lower=True)
-        yt = linalg.solve_triangular(c, self._y, lower=True)
+        yt = linalg.solve_triangular(c, y, lower=True)
         q, g = linalg.qr(ft, mode="economic")
         beta = linalg.solve_triangular(g, q.T @ yt)
         rho = yt - ft @ beta
         sigma2 = float(rho @ rho) / len(r) if rho.ndim == 1 else math.nan  # one output: its variance
-        return c, beta, rho, sigma2
+        return c, beta, rho, sigma2, r
+
+    def _likelihood(self, log_theta: np.ndarray, ymat: np.ndarray, gradient: bool = True):
+        """The objective J = sum_k log sigma_k^2 + K log det(R) / m of K outputs ``ymat`` (m, K)
+        sharing theta (the sum of their concentrated likelihoods, negated: DACE's
+        sigma^2 det(R)^(1/m) in logs), and with ``gradient`` also dJ/d log theta (dim,).
+
+        The gradient is analytic (Mardia & Marshall 1984; the envelope theorem takes beta out, as
+        it minimises the quadratic form): with gamma_k = R^-1 (y_k - F beta_k) and D_l the
+        squared distances along input l, dR/d log theta_l = -theta_l D_l o R and
+        dJ/d log theta_l = theta_l / m * sum_ij (sum_k gamma_k gamma_k^T / sigma_k^2 - K R^-1)_ij
+        (D_l o R)_ij. One factorisation and one inverse, where central differences took 2 dim
+        factorisations and forward ones dim + 1, with errors L-BFGS-B stopped on.
+        """
+        fac = self._factor(log_theta, ymat)
+        if fac is None:
+            return (1e300, np.zeros(len(log_theta))) if gradient else 1e300
+        c, _, rho, _, r = fac
+        m, k = rho.shape
+        sigma2 = np.maximum(np.sum(rho * rho, axis=0) / m, 1e-300)
+        j = float(np.sum(np.log(sigma2)) + k * 2.0 * np.sum(np.log(np.diag(c))) / m)
+        if not gradient:
+            return j
+        gamma = linalg.solve_triangular(c, rho, lower=True, trans="T")  # (m, K)
+        rinv, info = linalg.lapack.dpotri(c, lower=1)
+        if info != 0:
+            return 1e300, np.zeros(len(log_theta))
+        rinv = np.tril(rinv) + np.tril(rinv, -1).T
+        w = (gamma / sigma2) @ gamma.T - k * rinv
+        w *= r
+        grad = np.exp(log_theta) / m * np.tensordot(w, self._d2, axes=([0, 1], [0, 1]))
+        return j, grad
 
     def _objective(self, log_theta: np.ndarray) -> float:
-        fac = self._factor(log_theta)
-        if fac is None:
-            return 1e300
-        c, _, _, sigma2 = fac
-        logdet = 2.0 * np.sum(np.log(np.diag(c))) / len(c)
-        return math.log(max(sigma2, 1e-300)) + logdet  # log of sigma^2 det(R)^(1/m)
+        """This output's own objective, log of sigma^2 det(R)^(1/m)."""
+        return self._likelihood(log_theta, self._y[:, None], gradient=False)
 
     def _prepare(self, x: np.ndarray, y: np.ndarray) -> None:
         x = np.asarray(x, float)
@@ -119,7 +161,7 @@ class Kriging:
         fac = self._factor(log_theta)
         if fac is None:
             raise SurrogateError("kriging correlation matrix is not positive definite at the optimum")
-        c, beta, rho, sigma2 = fac
+        c, beta, rho, sigma2, _ = fac
         self.theta = np.exp(log_theta)
         self.beta = beta
         self.gamma = linalg.solve_triangular(c.T, rho)  # R^-1 (y - F beta)
@@ -127,24 +169,21 @@ class Kriging:
         self.likelihood_objective = float(objective)
         del self._d2
 
-    def _maximise_likelihood(self, objective, dim: int) -> optimize.OptimizeResult:
+    def _maximise_likelihood(self, ymat: np.ndarray) -> optimize.OptimizeResult:
+        """log theta minimising :meth:`_likelihood` of the outputs ``ymat`` (m, K): L-BFGS-B on the
+        analytic gradient from ``starts`` points (theta0, then seeded random ones)."""
+        dim = self._d2.shape[2]
         lo, hi = np.log(self.options.theta_bounds)
         rng = np.random.default_rng(12345)
         starts = [np.full(dim, math.log(self.options.theta0))]
         starts += [rng.uniform(lo, hi, dim) for _ in range(self.options.starts - 1)]
         best = None
         for s in starts:
-            res = optimize.minimize(objective, s, method="L-BFGS-B", bounds=[(lo, hi)] * dim)
+            res = optimize.minimize(self._likelihood, s, args=(ymat,), jac=True, method="L-BFGS-B",
+                                    bounds=[(lo, hi)] * dim)
             if best is None or res.fun < best.fun:
                 best = res
-        # L-BFGS-B on finite-difference gradients of this flat, noisy objective can stop on
-        # "relative reduction of f" short of the optimum (seen: -10.249 where -10.324 was
-        # there): polish the best point with a derivative-free simplex. To 1e-4 in log theta and
-        # 1e-9 in the objective: tighter (1e-6, 1e-10) a simplex pressed on a bound took 100 times
-        # the evaluations (12963 against 130 on 50 points in 5-D) for 1e-9 of the objective.
-        polished = optimize.minimize(objective, best.x, method="Nelder-Mead", bounds=[(lo, hi)] * dim,
-                                     options={"xatol": 1e-4, "fatol": 1e-9, "maxiter": 400 * dim})
-        return polished if polished.fun < best.fun else best
+        return best
 
     def fit_fixed(self, x: np.ndarray, y: np.ndarray, theta: np.ndarray) -> Kriging:
         """Fit with the length scales theta (dim,) as given, not by maximum likelihood (the
@@ -155,43 +194,29 @@ class Kriging:
 
     def fit(self, x: np.ndarray, y: np.ndarray) -> Kriging:
         self._prepare(x, y)
-        best = self._maximise_likelihood(self._objective, self.x.shape[1])
+        best = self._maximise_likelihood(self._y[:, None])
         self._finish(best.x, best.fun)
         return self
 
     @classmethod
     def fit_shared(cls, x: np.ndarray, ys: list[np.ndarray], options: KrigingOptions | None = None) -> list[Kriging]:
         """Fit several outputs at the same points with one theta, maximising the sum of
-        their concentrated log-likelihoods (each keeps its own trend and variance)."""
+        their concentrated log-likelihoods (each keeps its own trend and variance): one
+        correlation matrix and factorisation for all of them."""
         dim = np.shape(x)[1]
         models = [cls(options, dim) for _ in ys]
         for m, y in zip(models, ys, strict=True):
             m._prepare(x, y)
-        ymat = np.stack([m._y for m in models], axis=1)
-        first = models[0]
-
-        def objective(lt: np.ndarray) -> float:
-            # One correlation matrix and factorisation for all outputs (they share x and theta):
-            # the sum of sum_k log sigma_k^2 and K log det(R)^(1/m), as the models' objectives add.
-            first._y = ymat
-            fac = first._factor(lt)
-            first._y = ymat[:, 0]
-            if fac is None:
-                return 1e300
-            c, _, rho, _ = fac
-            sigma2 = np.sum(rho * rho, axis=0) / len(c)
-            logdet = 2.0 * np.sum(np.log(np.diag(c))) / len(c)
-            return float(np.sum(np.log(np.maximum(sigma2, 1e-300))) + len(models) * logdet)
-
-        best = first._maximise_likelihood(objective, dim)
+        d2 = models[0]._d2
+        best = models[0]._maximise_likelihood(np.stack([m._y for m in models], axis=1))
         for m in models:
+            m._d2 = d2
             m._finish(best.x, m._objective(best.x))
         return models
 
     # -- prediction
     def _corr(self, x: np.ndarray) -> np.ndarray:
-        d2 = (x[:, None, :] - self.x[None, :, :]) ** 2
-        return np.exp(-d2 @ self.theta)
+        return correlation(x, self.x, self.theta)
 
     def predict(self, x: np.ndarray) -> np.ndarray:
         x = np.atleast_2d(np.asarray(x, float))
@@ -237,7 +262,7 @@ class Kriging:
             if fac is None:
                 res[i] = np.nan
                 continue
-            c, beta, rho, _ = fac
+            c, beta, rho, _, _ = fac
             k.theta, k.beta = self.theta, beta
             k.gamma = linalg.solve_triangular(c.T, rho)
             res[i] = float(k.predict(self.x[i:i + 1])[0] - y[i])
@@ -271,14 +296,13 @@ def kriging_variance(sites: np.ndarray, x: np.ndarray, theta: np.ndarray, exps: 
     """Universal Kriging's predictive variance over the process variance (n,) at x, given
     data at ``sites`` (m, dim): ``1 + u^T (F^T R^-1 F)^-1 u - r^T R^-1 r`` with
     ``u = F^T R^-1 r - f`` (Lophaven et al. 2002, eq. 3.14). Zero at a site, rising away."""
-    d2 = (sites[:, None, :] - sites[None, :, :]) ** 2
-    r = np.exp(-d2 @ theta)
+    r = correlation(sites, sites, theta)
     r[np.diag_indices_from(r)] += nugget + 10 * np.finfo(float).eps * len(r)
     c = linalg.cholesky(r, lower=True)
     f = monomials(sites, exps)
     ft = linalg.solve_triangular(c, f, lower=True)
     _, g = linalg.qr(ft, mode="economic")
-    r0 = np.exp(-((x[:, None, :] - sites[None, :, :]) ** 2) @ theta)  # (n, m)
+    r0 = correlation(x, sites, theta)  # (n, m)
     rt = linalg.solve_triangular(c, r0.T, lower=True)  # (m, n)
     u = ft.T @ rt - monomials(x, exps).T  # (p, n)
     v = linalg.solve_triangular(g, u, trans="T")
