@@ -204,11 +204,9 @@ def test_single_radius_j_curve_keeps_its_accuracy(single_radius):
 
 
 @pytest.mark.slow
-@pytest.mark.xfail(strict=True, reason="per condyle, every field of this implant takes the blended form (leave-one-out "
-                   "about half the global form's) and the hold-out F_y is 1.11 % against the global form's 0.75 %; why "
-                   "the choice by leave-one-out and the hold-out disagree was not isolated (docs/design.md, section 5)")
 def test_single_radius_j_curve_blends_only_where_it_pays(single_radius):
-    """The model as built is as accurate as the global form alone."""
+    """The model as built is as accurate as the global form alone (it was not while the line search
+    refined each width's best grid line: 1.11 % against 0.75 %)."""
     auto, glob = single_radius
     assert auto <= 1.1 * glob
 

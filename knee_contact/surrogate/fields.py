@@ -507,8 +507,10 @@ class PolyFourier:
         loo = r / np.maximum(1.0 - hat, 1e-9).reshape((-1,) + (1,) * (yn.ndim - 1))
         return np.mean(loo**2, axis=0)
 
-    # The grid of the line (slope c, offset s_0) and the step's width delta; the error has
-    # several local minima in the width, so each width's best line is refined.
+    # The grid of the line (slope c, offset s_0) and the step's width delta. The error has several
+    # local minima in the width; the grid's best line over all widths is refined, not each width's
+    # best: those refinements found lower leave-one-out errors that did worse on hold-out poses
+    # (a single-arc J-curve: 1.11 % hold-out F_y against 0.63 %) and were 40 % of a six-DOF fit.
     _WIDTHS = (0.03, 0.08, 0.2)
 
     def _blend_grid(self, x: np.ndarray, yn: np.ndarray, mono: np.ndarray) -> list[tuple[np.ndarray, np.ndarray]]:
@@ -519,8 +521,8 @@ class PolyFourier:
 
     def _best_blend(self, x: np.ndarray, yn: np.ndarray, mono: np.ndarray,
                     grid: list[tuple[float, np.ndarray]]) -> np.ndarray | None:
-        """Blend parameters of least leave-one-out error: Nelder-Mead from the best grid
-        line of each width. None if no line leaves both pieces enough points."""
+        """Blend parameters of least leave-one-out error: Nelder-Mead from the best grid line
+        (over all widths). None if no line leaves both pieces enough points."""
         starts = []
         for d in self._WIDTHS:
             cand = [(float(score), line) for score, line in grid if line[2] == d and math.isfinite(score)]
@@ -535,11 +537,10 @@ class PolyFourier:
 
         best_score, best = min(starts, key=lambda t: t[0])
         best_score = math.log(best_score) if best_score > 0 else -1e300
-        for _, start in starts:
-            res = optimize.minimize(obj, np.array([start[0], start[1], math.log(start[2])]), method="Nelder-Mead",
-                                    options={"xatol": 1e-3, "fatol": 1e-4, "maxiter": 200})
-            if res.fun < best_score:
-                best_score, best = res.fun, np.array([res.x[0], res.x[1], math.exp(res.x[2])])
+        res = optimize.minimize(obj, np.array([best[0], best[1], math.log(best[2])]), method="Nelder-Mead",
+                                options={"xatol": 1e-3, "fatol": 1e-4, "maxiter": 200})
+        if res.fun < best_score:
+            best = np.array([res.x[0], res.x[1], math.exp(res.x[2])])
         return self._blend_at(x, best)
 
     def _solve(self, a: np.ndarray, yn: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
