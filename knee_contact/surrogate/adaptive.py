@@ -49,7 +49,7 @@ from scipy import linalg
 from ..config import PLANAR_MIN_POINTS_ADAPTIVE, Config
 from .design import by_region, design, planar_poses, region_centres, region_tasks
 from .engine import Engine, Result, Task
-from .fields import Kriging, SurrogateError, correlation, kriging_variance, monomials, single_threaded_blas
+from .fields import Kriging, SurrogateError, add_nugget, correlation, kriging_variance, monomials, single_threaded_blas
 from .fit import HoldoutData, fit_condyle, fit_planar, rel_rms
 from .model import D_REF, SurrogateContact
 from .six import Condyle, condyle_inputs, condyle_stack
@@ -187,8 +187,7 @@ class JointSpace:
 def _factor(model: Kriging) -> tuple[np.ndarray, np.ndarray]:
     """Cholesky factor of the correlation matrix of a fitted model and its trend matrix F."""
     x = model.x
-    r = correlation(x, x, model.theta)
-    r[np.diag_indices_from(r)] += model.options.nugget + 10 * np.finfo(float).eps * len(r)
+    r = add_nugget(correlation(x, x, model.theta), model.options.nugget)
     return linalg.cholesky(r, lower=True), monomials(x, model.exps)
 
 

@@ -62,6 +62,13 @@ def correlation(a: np.ndarray, b: np.ndarray, theta: np.ndarray) -> np.ndarray:
     return np.exp(-e, out=e)
 
 
+def add_nugget(r: np.ndarray, nugget: float) -> np.ndarray:
+    """R (m, m) with its diagonal raised by the nugget and 10 m eps (round-off of a correlation
+    matrix of m sites), in place: every factorisation of a fitted model's R uses this one."""
+    r[np.diag_indices_from(r)] += nugget + 10 * np.finfo(float).eps * len(r)
+    return r
+
+
 def _monomials_grad(x: np.ndarray, exps: np.ndarray, axis: int) -> np.ndarray:
     """Derivative (n, p) of each monomial along input ``axis``."""
     e = exps.copy()
@@ -94,8 +101,7 @@ class Kriging:
         y = self._y if y is None else y
         theta = np.exp(log_theta)
         d2 = self._d2  # (m, m, dim)
-        r = np.exp(-np.tensordot(d2, theta, axes=([2], [0])))
-        r[np.diag_indices_from(r)] += self.options.nugget + 10 * np.finfo(float).eps * len(r)
+        r = add_nugget(np.exp(-np.tensordot(d2, theta, axes=([2], [0]))), self.options.nugget)
         try:
             c = linalg.cholesky(r, lower=True)
         except linalg.LinAlgError:
@@ -143,7 +149,9 @@ class Kriging:
         """This output's own objective, log of sigma^2 det(R)^(1/m)."""
         return self._likelihood(log_theta, self._y[:, None], gradient=False)
 
-    def _prepare(self, x: np.ndarray, y: np.ndarray) -> None:
+    def _prepare(self, x: np.ndarray, y: np.ndarray, d2: np.ndarray | None = None) -> None:
+        """Standardise y and keep x, F and the squared distances d2 (m, m, dim) (given: another
+        model's at the same x)."""
         x = np.asarray(x, float)
         y = np.asarray(y, float)
         if x.ndim != 2 or y.shape != (len(x),) or not (np.all(np.isfinite(x)) and np.all(np.isfinite(y))):
@@ -154,7 +162,7 @@ class Kriging:
         self.mean, self.std = float(y.mean()), float(y.std()) or 1.0
         self._y = (y - self.mean) / self.std
         self.x = x
-        self._d2 = (x[:, None, :] - x[None, :, :]) ** 2
+        self._d2 = (x[:, None, :] - x[None, :, :]) ** 2 if d2 is None else d2
         self._f = monomials(x, self.exps)
 
     def _finish(self, log_theta: np.ndarray, objective: float) -> None:
@@ -205,12 +213,11 @@ class Kriging:
         correlation matrix and factorisation for all of them."""
         dim = np.shape(x)[1]
         models = [cls(options, dim) for _ in ys]
-        for m, y in zip(models, ys, strict=True):
-            m._prepare(x, y)
-        d2 = models[0]._d2
+        models[0]._prepare(x, ys[0])
+        for m, y in zip(models[1:], ys[1:], strict=True):
+            m._prepare(x, y, models[0]._d2)  # the squared distances once: (m, m, dim) each
         best = models[0]._maximise_likelihood(np.stack([m._y for m in models], axis=1))
         for m in models:
-            m._d2 = d2
             m._finish(best.x, m._objective(best.x))
         return models
 
@@ -296,8 +303,7 @@ def kriging_variance(sites: np.ndarray, x: np.ndarray, theta: np.ndarray, exps: 
     """Universal Kriging's predictive variance over the process variance (n,) at x, given
     data at ``sites`` (m, dim): ``1 + u^T (F^T R^-1 F)^-1 u - r^T R^-1 r`` with
     ``u = F^T R^-1 r - f`` (Lophaven et al. 2002, eq. 3.14). Zero at a site, rising away."""
-    r = correlation(sites, sites, theta)
-    r[np.diag_indices_from(r)] += nugget + 10 * np.finfo(float).eps * len(r)
+    r = add_nugget(correlation(sites, sites, theta), nugget)
     c = linalg.cholesky(r, lower=True)
     f = monomials(sites, exps)
     ft = linalg.solve_triangular(c, f, lower=True)
@@ -523,19 +529,15 @@ class PolyFourier:
                     grid: list[tuple[float, np.ndarray]]) -> np.ndarray | None:
         """Blend parameters of least leave-one-out error: Nelder-Mead from the best grid line
         (over all widths). None if no line leaves both pieces enough points."""
-        starts = []
-        for d in self._WIDTHS:
-            cand = [(float(score), line) for score, line in grid if line[2] == d and math.isfinite(score)]
-            if cand:
-                starts.append(min(cand, key=lambda t: t[0]))
-        if not starts:
+        cand = [(float(score), line) for score, line in grid if math.isfinite(score)]
+        if not cand:
             return None
 
         def obj(p: np.ndarray) -> float:  # log: a relative tolerance on the error
             e = float(self._blend_press(x, yn, np.array([p[0], p[1], math.exp(p[2])]), mono))
             return math.log(e) if 0 < e < math.inf else (math.inf if e > 0 else -1e300)
 
-        best_score, best = min(starts, key=lambda t: t[0])
+        best_score, best = min(cand, key=lambda t: t[0])
         best_score = math.log(best_score) if best_score > 0 else -1e300
         res = optimize.minimize(obj, np.array([best[0], best[1], math.log(best[2])]), method="Nelder-Mead",
                                 options={"xatol": 1e-3, "fatol": 1e-4, "maxiter": 200})
