@@ -134,7 +134,7 @@ def test_build_on_a_separately_started_scheduler_survives_a_killed_worker(cli, t
 
         with Client(address, timeout="30s") as client:
             client.wait_for_workers(2, timeout=60)
-        points = 50
+        points = 100  # 205 tasks: the worker is killed while most remain (at 50 the fits once finished first)
         cfg = _config(tmp_path, "c.yaml", points=points, loads_n=LOADS)
         out = tmp_path / "m"
         build = _popen([_exe("knee-contact"), "build-surrogate", "--config", str(cfg), "--out", str(out),
