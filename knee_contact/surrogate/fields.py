@@ -177,16 +177,18 @@ class Kriging:
         self.likelihood_objective = float(objective)
         del self._d2
 
-    def _maximise_likelihood(self, ymat: np.ndarray) -> optimize.OptimizeResult:
+    def _maximise_likelihood(self, ymat: np.ndarray, starts: int | None = None) -> optimize.OptimizeResult:
         """log theta minimising :meth:`_likelihood` of the outputs ``ymat`` (m, K): L-BFGS-B on the
-        analytic gradient from ``starts`` points (theta0, then seeded random ones)."""
+        analytic gradient from ``starts`` points (the options' by default: theta0, then seeded
+        random ones)."""
         dim = self._d2.shape[2]
         lo, hi = np.log(self.options.theta_bounds)
         rng = np.random.default_rng(12345)
-        starts = [np.full(dim, math.log(self.options.theta0))]
-        starts += [rng.uniform(lo, hi, dim) for _ in range(self.options.starts - 1)]
+        count = self.options.starts if starts is None else starts
+        starts_at = [np.full(dim, math.log(self.options.theta0))]
+        starts_at += [rng.uniform(lo, hi, dim) for _ in range(count - 1)]
         best = None
-        for s in starts:
+        for s in starts_at:
             res = optimize.minimize(self._likelihood, s, args=(ymat,), jac=True, method="L-BFGS-B",
                                     bounds=[(lo, hi)] * dim)
             if best is None or res.fun < best.fun:
@@ -216,7 +218,17 @@ class Kriging:
         models[0]._prepare(x, ys[0])
         for m, y in zip(models[1:], ys[1:], strict=True):
             m._prepare(x, y, models[0]._d2)  # the squared distances once: (m, m, dim) each
-        best = models[0]._maximise_likelihood(np.stack([m._y for m in models], axis=1))
+        ymat = np.stack([m._y for m in models], axis=1)
+        best = models[0]._maximise_likelihood(ymat)
+        if len(models) > 1:
+            # Also from the first output's own optimum: fields that differ by a smooth offset
+            # (a law's approaches at its reference loads) share a likelihood with a second basin at
+            # short length scales, where theta0 and random starts can all end (test_law).
+            own = models[0]._maximise_likelihood(ymat[:, :1], starts=1)
+            res = optimize.minimize(models[0]._likelihood, own.x, args=(ymat,), jac=True, method="L-BFGS-B",
+                                    bounds=[tuple(np.log(models[0].options.theta_bounds))] * len(own.x))
+            if res.fun < best.fun:
+                best = res
         for m in models:
             m._finish(best.x, m._objective(best.x))
         return models
