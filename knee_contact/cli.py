@@ -467,7 +467,12 @@ def _surrogate_loads(args: argparse.Namespace, x: float, y: float, zr: float) ->
     lines = [_pose_line(args.backend, args),
              f"  F_x = {obj['fx']:10.3f} N   F_y = {obj['fy']:10.3f} N   M_z = {obj['mz']:9.4f} N*m"]
     for nm, f in fields.items():
-        lines.append(f"  {nm}: F_y = {regions[nm]['fy']:10.3f} N, k = {f['k']:.4g} N/m^n, n = {f['n']:.4f}, "
+        if sur.law.name == "hertz":
+            law = f"k = {f['k']:.4g} N/m^n, n = {f['n']:.4f}"
+        else:  # the approach below the onset at each reference load
+            law = ", ".join(f"d({load:g} N) = {(f['y_max'] - f[k]) * 1e6:.2f} um"
+                            for load, k in zip(sur.law.loads_n, ("y_lo", "y_mid", "y_hi"), strict=True))
+        lines.append(f"  {nm}: F_y = {regions[nm]['fy']:10.3f} N, {law}, "
                      f"y_max = {f['y_max'] * 1e3:.5f} mm, ratio = {f['ratio']:.5f}")
     if not obj["in_domain"]:
         lines.append("  OUTSIDE the sampled domain: " + _outside_reason(sur.domain, x, zr, fy_r))

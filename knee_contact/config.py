@@ -280,6 +280,13 @@ class ContactConfig:
         return (1.0 - nu) * e / ((1.0 + nu) * (1.0 - 2.0 * nu))
 
 
+# The planar laws' fields (knee_contact/surrogate/law.py, which takes them from here: the
+# configuration is checked without the surrogate package).
+PLANAR_LAW_FIELDS: dict[str, tuple[str, ...]] = {"hertz": ("log_f", "n", "y_max", "ratio", "arm"),
+                                                 "log_quadratic": ("y_max", "y_lo", "y_mid", "y_hi", "ratio", "arm")}
+ALL_PLANAR_FIELDS = tuple(dict.fromkeys(f for v in PLANAR_LAW_FIELDS.values() for f in v))
+
+
 @dataclass(frozen=True)
 class KrigingConfig:
     """Universal Kriging of each surrogate field (inputs scaled to [-1, 1])."""
@@ -291,8 +298,7 @@ class KrigingConfig:
     starts: int = 4
     shared_length_scales: tuple[tuple[str, ...], ...] = (("log_f", "n", "y_max", "ratio", "arm"),)
 
-    def validate(self, path: str = "surrogate.kriging") -> None:
-        fields = ("log_f", "n", "y_max", "ratio", "arm")
+    def validate(self, path: str = "surrogate.kriging", fields: tuple[str, ...] = ALL_PLANAR_FIELDS) -> None:
         seen: set[str] = set()
         for group in self.shared_length_scales:
             for name in group:
@@ -379,6 +385,11 @@ class SurrogateConfig:
     x_range_mm: tuple[float, float] = (-6.0, 3.0)
     flexion_range_deg: tuple[float, float] = (-2.0, 62.0)
     loads_n: tuple[float, ...] = (10.0, 510.0, 1010.0, 1510.0, 2010.0, 2510.0, 3010.0)
+    # Each region's F_y over its penetration: the paper's power law (hertz), or log F quadratic
+    # in log penetration through the approaches at three reference loads law_loads_n
+    # (log_quadratic; knee_contact/surrogate/law.py).
+    law: Literal["hertz", "log_quadratic"] = "hertz"
+    law_loads_n: tuple[float, float, float] = (300.0, 1500.0, 3000.0)
     points: int = 150
     seed: int = 2005
     workers: int = 0
@@ -398,6 +409,15 @@ class SurrogateConfig:
         _require(len(self.loads_n) >= 3 and all(v > 0 for v in self.loads_n)
                  and list(self.loads_n) == sorted(set(self.loads_n)),
                  f"{path}.loads_n", list(self.loads_n), "at least 3 increasing loads > 0 N")
+        lo, mid, hi = self.law_loads_n
+        _require(self.law == "hertz" or (0 < lo < mid < hi and self.loads_n[0] <= lo and hi <= self.loads_n[-1]),
+                 f"{path}.law_loads_n", list(self.law_loads_n),
+                 f"3 increasing loads within loads_n's [{self.loads_n[0]:g}, {self.loads_n[-1]:g}] N")
+        fields = PLANAR_LAW_FIELDS[self.law]
+        for group in self.kriging.shared_length_scales:
+            for name in group:
+                _require(name in fields, f"{path}.kriging.shared_length_scales", name,
+                         f"field names of law {self.law}: {', '.join(fields)}")
         _require(10 <= self.points <= 5000, f"{path}.points", self.points, "an integer in 10..5000")
         _require(self.design != "lhs" or self.points >= PLANAR_MIN_POINTS, f"{path}.points", self.points,
                  f"at least {PLANAR_MIN_POINTS} with design lhs (each condyle's fields are fitted on that many points)")
@@ -679,7 +699,7 @@ NOT_DETERMINING: dict[str, tuple[str, ...]] = {"contact": ("pose_limits",),
 # so that models built before them keep their hash and still load (they carry no edge-contact
 # record: their in_domain is as it was); any other value is part of the binding.
 ADDED_KEYS: dict[str, tuple[str, ...]] = {"contact": ("edge_share", "edge_ring_cells", "wear_state_file"),
-                                          "surrogate": ("polyfourier.piece_points_per_term",),
+                                          "surrogate": ("polyfourier.piece_points_per_term", "law", "law_loads_n"),
                                           "surrogate6": ("polyfourier",)}
 
 

@@ -51,6 +51,7 @@ from .design import by_region, design, planar_poses, region_centres, region_task
 from .engine import Engine, Result, Task
 from .fields import Kriging, SurrogateError, add_nugget, correlation, kriging_variance, monomials, single_threaded_blas
 from .fit import HoldoutData, fit_condyle, fit_planar, rel_rms
+from .law import PlanarLaw
 from .model import D_REF, SurrogateContact
 from .six import Condyle, condyle_inputs, condyle_stack
 
@@ -84,17 +85,19 @@ class AdaptiveRun:
 LOO_FLOOR = float(os.environ.get("KNEE_CONTACT_LOO_FLOOR", "0.1"))
 
 
-def _joint_loo_fy_error(krig: dict, fits: list) -> np.ndarray:
+def _joint_loo_fy_error(krig: dict, fits: list, law: PlanarLaw) -> np.ndarray:
     """Per fitted point: the relative RMS error of F_y at its own (fitted) analyses when the
-    point is left out of the log_f, n and y_max fields (what the hold-out measures, at the sites)."""
-    loo = {name: krig[name].leave_one_out() for name in ("log_f", "n", "y_max")}
+    point is left out of the law's fields of F_y (what the hold-out measures, at the sites)."""
+    names = law.fields[:-2]  # all but ratio and arm
+    loo = {name: krig[name].leave_one_out() for name in names}
     out = np.empty(len(fits))
     for i, p in enumerate(fits):
         arr = p[6]
-        logf = math.log(p[3].k) + p[3].n * math.log(D_REF) + loo["log_f"][i]
-        n, y_max = p[3].n + loo["n"][i], p[3].y_max + loo["y_max"][i]
-        d = np.maximum(y_max - arr[:, 1], 1e-12)
-        pred = np.exp(logf + n * np.log(d / D_REF))
+        own = law.point_values(p[3])
+        vals = {name: np.full(len(arr), own[name] + loo[name][i]) for name in names}
+        if law.name == "hertz":
+            vals["y_max"] = np.maximum(vals["y_max"], arr[:, 1] + 1e-12)  # as before: a penetration >= 1e-12 m
+        pred = law.forces(vals, arr[:, 1])
         out[i] = float(np.sqrt(np.mean((pred / arr[:, 3] - 1.0) ** 2)))
     return np.where(np.isfinite(out), out, np.nanmax(out))
 
@@ -143,8 +146,9 @@ class JointSpace:
                             min_points=PLANAR_MIN_POINTS_ADAPTIVE)
         except SurrogateError as e:
             raise SurrogateError(f"adaptive design: {e}") from None
-        b = SurrogateContact("kriging", pl.domain, pl.fams["kriging"]).evaluate(holdout.x, holdout.y, holdout.z_r)
-        return GroupFit(rel_rms(b.fy, holdout.fy), pl.fams["kriging"][self.regions[0]]["log_f"].theta, pl)
+        sur = SurrogateContact("kriging", pl.domain, pl.fams["kriging"], law=pl.law)
+        b = sur.evaluate(holdout.x, holdout.y, holdout.z_r)
+        return GroupFit(rel_rms(b.fy, holdout.fy), pl.fams["kriging"][self.regions[0]][pl.law.fields[0]].theta, pl)
 
     def choose(self, group: str, gf: GroupFit, sites: np.ndarray, cand: np.ndarray, count: int) -> np.ndarray:
         """``count`` candidates of largest predictive variance (at ``sites``: every point of the
@@ -155,10 +159,10 @@ class JointSpace:
         krig = pl.fams["kriging"]
         if gf.loo is None:
             with single_threaded_blas():
-                gf.loo = [_joint_loo_fy_error(krig[nm], pl.points[nm].fits) for nm in self.regions]
+                gf.loo = [_joint_loo_fy_error(krig[nm], pl.points[nm].fits, pl.law) for nm in self.regions]
         uc = pl.domain.scale(cand[:, 0], cand[:, 1])
         us = pl.domain.scale(sites[:, 0], sites[:, 1])
-        models = [krig[nm]["log_f"] for nm in self.regions]
+        models = [krig[nm][pl.law.fields[0]] for nm in self.regions]  # log_f of the Hertz law
         weights = [_loo_weight(m, r, uc) for m, r in zip(models, gf.loo, strict=True)]
         taken = np.zeros(len(uc), bool)
         for nm in self.regions:

@@ -47,7 +47,7 @@ from .fit import (
     polyfourier_form,
     surrogate_from_fits,
 )
-from .model import FAMILIES, FIELDS, VERSION, SurrogateContact, read_metadata, save_model
+from .model import FAMILIES, VERSION, SurrogateContact, read_metadata, save_model
 from .six import BOX_NAMES, CONDYLE_FIELDS, CONDYLE_INPUTS
 
 
@@ -155,20 +155,20 @@ def _planar_model(cfg: Config, pts: np.ndarray, results: dict[str, list[Result]]
     own entries (``extra``'s learning curve completed), model.json's own entries, the families'
     fields (family -> "region.field" -> model) and the sample arrays."""
     pl = fit_planar(cfg, pts, results)
-    fams, domain = pl.fams, pl.domain
+    fams, domain, law = pl.fams, pl.domain, pl.law
     regions = list(pl.points)
     # Leave-one-out errors of every field, per family and region.
     loo: dict[str, dict[str, Any]] = {fam: {nm: {} for nm in regions} for fam in FAMILIES}
     for fam in FAMILIES:
         for nm in regions:
-            for name in FIELDS:
+            for name in law.fields:
                 with single_threaded_blas():  # thousands of small solves: threads only contend
                     r = fams[fam][nm][name].leave_one_out()
                 spread = float(np.std(pl.values[nm][name])) or 1.0
                 loo[fam][nm][name] = {"rms": float(np.sqrt(np.nanmean(r**2))),
                                             "max": float(np.nanmax(np.abs(r))),
                                             "rms_over_std": float(np.sqrt(np.nanmean(r**2)) / spread)}
-    surrogates = {fam: SurrogateContact(fam, domain, fams[fam]) for fam in FAMILIES}
+    surrogates = {fam: SurrogateContact(fam, domain, fams[fam], law=law) for fam in FAMILIES}
     holdout = holdout_errors(htasks, hres, surrogates, cfg.contact.edge_share) if htasks else {}
     if "adaptive" in extra:
         extra["discarded_analyses"] = extra["adaptive"]["discarded_analyses"]
@@ -182,13 +182,13 @@ def _planar_model(cfg: Config, pts: np.ndarray, results: dict[str, list[Result]]
     for nm, pf in pl.points.items():
         rows = np.array(pf.rows)
         n_rows += len(rows)
-        residuals = np.array([p[3].rel_rms_residual for p in pf.fits])
-        vals = pl.values[nm]
+        hertz = [p[3] if law.name == "hertz" else p[3].hertz for p in pf.fits]  # a log-quadratic fit's start
+        residuals = np.array([h.rel_rms_residual for h in hertz])
         per[nm] = {"fitted_points": len(pf.fits), "failed_fits": pf.failed,
                    "hertz_fit": {"rel_rms_residual_median": float(np.median(residuals)),
                                  "rel_rms_residual_max": float(residuals.max()),
-                                 "onset_at_lightest_load": int(sum(p[3].onset_at_lightest_load for p in pf.fits)),
-                                 "n_range": [float(vals["n"].min()), float(vals["n"].max())],
+                                 "onset_at_lightest_load": int(sum(h.onset_at_lightest_load for h in hertz)),
+                                 "n_range": [float(min(h.n for h in hertz)), float(max(h.n for h in hertz))],
                                  "fy_range": [float(rows[:, 5].min()), float(rows[:, 5].max())]},
                    "edge_contact": {"points": len(pf.edge), "analyses": sum(len(e["loads_n"]) for e in pf.edge),
                                     "dropped_points": sum(e["dropped"] for e in pf.edge),
@@ -198,7 +198,7 @@ def _planar_model(cfg: Config, pts: np.ndarray, results: dict[str, list[Result]]
         for k, col in (("x", 0), ("z_r", 1), ("load", 2), ("y", 3), ("fx", 4), ("fy", 5), ("mz", 6),
                        ("evaluations", 7), ("edge_share", 8)):
             samples[f"{nm}.{k}"] = rows[:, col]
-        samples.update({f"{nm}.field.{k}": v for k, v in vals.items()})
+        samples.update({f"{nm}.field.{k}": v for k, v in pl.values[nm].items()})
         samples[f"{nm}.field.x"] = np.array([p[1] for p in pf.fits])
         samples[f"{nm}.field.z_r"] = np.array([p[2] for p in pf.fits])
         if domain.edge and domain.edge[nm].limited:
@@ -217,7 +217,7 @@ def _planar_model(cfg: Config, pts: np.ndarray, results: dict[str, list[Result]]
         "ef_evaluations": int(sum(np.array(pf.rows)[:, 7].sum() for pf in pl.points.values())),
         "fit_wall_s": pl.fit_s,
         "loo": loo,
-        "polyfourier_forms": {nm: {name: polyfourier_form(fams["polyfourier"][nm][name], domain) for name in FIELDS}
+        "polyfourier_forms": {nm: {name: polyfourier_form(fams["polyfourier"][nm][name], domain) for name in law.fields}
                               for nm in regions},
         "holdout": holdout,
         "domain": {"x": list(domain.x), "z_r": list(domain.z_r), "fy_max": domain.fy_max,
@@ -227,8 +227,9 @@ def _planar_model(cfg: Config, pts: np.ndarray, results: dict[str, list[Result]]
         "domain": {"x": list(domain.x), "z_r": list(domain.z_r), "fy_max": domain.fy_max},
         "edge_contact": {k: v for k, v in edge.items() if k != "where"},
         "regions": regions,  # the configuration's order (model.json's keys are sorted)
-        "fields": list(FIELDS),
-        "kriging_theta": {nm: {n: fams["kriging"][nm][n].theta.tolist() for n in FIELDS} for nm in regions},
+        "fields": list(law.fields),
+        **({"law": law.to_meta()} if law.name != "hertz" else {}),  # absent: the Hertz law (older models)
+        "kriging_theta": {nm: {n: fams["kriging"][nm][n].theta.tolist() for n in law.fields} for nm in regions},
         "versions": _versions(),
     }
     flat = {fam: {f"{nm}.{name}": m for nm, fields in fams[fam].items() for name, m in fields.items()}

@@ -329,6 +329,28 @@ def rhs2_polyfourier(t, st, want_jac, mf, mi, mh, wf, wi, wh, rf, ri, rh):  # pr
 
 
 @njit(cache=True, nogil=True)
+def rhs2_kriging_log_quadratic(t, st, want_jac, mf, mi, mh, wf, wi, wh, rf, ri, rh):  # pragma: no cover
+    """:func:`rhs2_kriging` with the log-quadratic law (:func:`planar_kernel_log_quadratic`)."""
+    ok, fap, fay = _rhs2(t, st, wf, wh, rf, ri, rh)
+    if not ok:
+        return 1
+    planar_kernel_log_quadratic(mf, mi, mh, wf, wi, wh)
+    return _plane_state(st, fview2(wf, wh, 7)[0], fap, fay, fview1(rf, rh, 4), want_jac, fview1(rf, rh, 6),
+                        fview2(rf, rh, 7))
+
+
+@njit(cache=True, nogil=True)
+def rhs2_polyfourier_log_quadratic(t, st, want_jac, mf, mi, mh, wf, wi, wh, rf, ri, rh):  # pragma: no cover
+    """:func:`rhs2_polyfourier` with the log-quadratic law (:func:`polyfourier_kernel_log_quadratic`)."""
+    ok, fap, fay = _rhs2(t, st, wf, wh, rf, ri, rh)
+    if not ok:
+        return 1
+    polyfourier_kernel_log_quadratic(True, mf, mi, mh, wf, wi, wh)
+    return _plane_state(st, fview2(wf, wh, 6)[0], fap, fay, fview1(rf, rh, 4), want_jac, fview1(rf, rh, 6),
+                        fview2(rf, rh, 7))
+
+
+@njit(cache=True, nogil=True)
 def _plane_state(st, c, fap, fay, par, want_jac, out, out_jac):  # pragma: no cover - compiled
     if not math.isfinite(c[0] + c[1]):  # as the Python path tests F_x + F_y
         return 2
@@ -525,23 +547,17 @@ def _polyfourier_point(s, centre, inv, tabv, tabg, parent, var, blend, blended, 
 
 
 @njit(cache=True, nogil=True)
-def planar_kernel(mf, mi, mh, wf, wi, wh):  # pragma: no cover - compiled; via SurrogateContact
-    """The planar Kriging surrogate at poses (x_t, y_t, z_r) (n,): fields at s = (x_t, z_r) of
-    every block, then per region r the Hertz law reg (n, R, 7) = (F_x, F_y, M_z, dF_x/dx,
-    dF_x/dy, dF_y/dx, dF_y/dy) of its fields log_f, n, y_max, ratio, arm, taken from
-    (block[r, f], col[r, f]) (R, 5), and their sum out (n, 7), from zero one region after the
-    other. One pose or a batch, the same operations per pose. The model and work packs as above."""
+def _planar_fields(mf, mi, mh, wf, wh):  # pragma: no cover - compiled; via the planar Kriging kernels
+    """The planar Kriging fields at poses (x_t, y_t, z_r) (n,): every block's at s = (x_t, z_r),
+    into the work pack's val and grad (their d/dx_t)."""
     centre, inv, sites, nsites = fview2(mf, mh, 0), fview2(mf, mh, 1), fview3(mf, mh, 2), iview1(mi, mh, 3)
     theta, ssq = fview2(mf, mh, 4), fview2(mf, mh, 5)
     wsite, wtrend = fview3(mf, mh, 6), fview3(mf, mh, 7)
     parent, var, axes = iview1(mi, mh, 8), iview1(mi, mh, 9), iview1(mi, mh, 10)
-    block, col, d_ref = iview2(mi, mh, 11), iview2(mi, mh, 12), fscalar(mf, mh, 13)
-    x, y, zr = fview1(wf, wh, 0), fview1(wf, wh, 1), fview1(wf, wh, 2)
-    s, val, grad = fview3(wf, wh, 3), fview3(wf, wh, 4), fview4(wf, wh, 5)
-    reg, out, work = fview3(wf, wh, 6), fview2(wf, wh, 7), fview1(wf, wh, 8)
+    x, zr = fview1(wf, wh, 0), fview1(wf, wh, 2)
+    s, val, grad, work = fview3(wf, wh, 3), fview3(wf, wh, 4), fview4(wf, wh, 5), fview1(wf, wh, 8)
     n = x.shape[0]
     nb = s.shape[1]
-    nr = block.shape[0]
     for i in range(n):
         for b in range(nb):
             s[i, b, 0] = x[i]
@@ -551,13 +567,47 @@ def planar_kernel(mf, mi, mh, wf, wi, wh):  # pragma: no cover - compiled; via S
     want_grad = n >= 0
     _kriging_kernel(s, centre, inv, sites, nsites, theta, ssq, wsite, wtrend, parent, var, axes, want_grad, val,
                     grad, work)
-    for i in range(n):
-        for r in range(nr):
+
+
+# One kernel per law (the model picks it, surrogate/model.py): a model compiles only its own law,
+# where one kernel with both cost a planar model's first call 2-3 s more (bench/simulate.py).
+@njit(cache=True, nogil=True)
+def planar_kernel(mf, mi, mh, wf, wi, wh):  # pragma: no cover - compiled; via SurrogateContact
+    """The planar Kriging surrogate at poses (x_t, y_t, z_r) (n,): fields at s = (x_t, z_r) of
+    every block (:func:`_planar_fields`), then per region r the Hertz law reg (n, R, 7) = (F_x,
+    F_y, M_z, dF_x/dx, dF_x/dy, dF_y/dx, dF_y/dy) of its fields log_f, n, y_max, ratio, arm, taken
+    from (block[r, f], col[r, f]) (R, 5), and their sum out (n, 7), from zero one region after the
+    other. One pose or a batch, the same operations per pose. The model and work packs as above."""
+    _planar_fields(mf, mi, mh, wf, wh)
+    block, col, d_ref = iview2(mi, mh, 11), iview2(mi, mh, 12), fscalar(mf, mh, 13)
+    y, val, grad = fview1(wf, wh, 1), fview3(wf, wh, 4), fview4(wf, wh, 5)
+    reg, out = fview3(wf, wh, 6), fview2(wf, wh, 7)
+    for i in range(y.shape[0]):
+        for r in range(block.shape[0]):
             bl, co = block[r], col[r]
             hertz_plane(val[i, bl[0], co[0]], val[i, bl[1], co[1]], val[i, bl[2], co[2]],
                         val[i, bl[3], co[3]], val[i, bl[4], co[4]], grad[i, bl[0], co[0], 0],
                         grad[i, bl[1], co[1], 0], grad[i, bl[2], co[2], 0], grad[i, bl[3], co[3], 0],
                         y[i], d_ref, reg[i, r])
+        _sum_regions(reg[i], out[i])
+
+
+@njit(cache=True, nogil=True)
+def planar_kernel_log_quadratic(mf, mi, mh, wf, wi, wh):  # pragma: no cover - compiled; via SurrogateContact
+    """:func:`planar_kernel` with the log-quadratic law (:func:`log_quadratic_plane`) of the fields
+    y_max, y_lo, y_mid, y_hi, ratio, arm ((R, 6) in block and col) and the reference loads' logs
+    (model pack entry 14)."""
+    _planar_fields(mf, mi, mh, wf, wh)
+    block, col, d_ref, lf = iview2(mi, mh, 11), iview2(mi, mh, 12), fscalar(mf, mh, 13), fview1(mf, mh, 14)
+    y, val, grad = fview1(wf, wh, 1), fview3(wf, wh, 4), fview4(wf, wh, 5)
+    reg, out = fview3(wf, wh, 6), fview2(wf, wh, 7)
+    for i in range(y.shape[0]):
+        for r in range(block.shape[0]):
+            bl, co = block[r], col[r]
+            log_quadratic_plane(val[i, bl[0], co[0]], val[i, bl[1], co[1]], val[i, bl[2], co[2]],
+                                val[i, bl[3], co[3]], val[i, bl[4], co[4]], val[i, bl[5], co[5]],
+                                grad[i, bl[0], co[0], 0], grad[i, bl[1], co[1], 0], grad[i, bl[2], co[2], 0],
+                                grad[i, bl[3], co[3], 0], grad[i, bl[4], co[4], 0], y[i], d_ref, lf, reg[i, r])
         _sum_regions(reg[i], out[i])
 
 
@@ -593,6 +643,103 @@ def hertz_plane(logf, nn, ymax, ratio, arm, dlogf, dn, dymax, dratio, y, d_ref, 
     out[6] = -dfy_dd
 
 
+# The planar laws of one region's F_y over its penetration d = y_max - y_t (surrogate/law.py):
+# hertz_plane (the paper's, F = k d^n) and log_quadratic_plane (log F quadratic in log d).
+# A log-quadratic law's tails (beyond its lightest and heaviest reference loads) rise as power laws
+# of at least this exponent: interpolated fields can make the parabola's end slope small or
+# negative (a force that barely grows, or falls, as the bodies approach), which no contact of an
+# elastic layer does and which leaves a light-load pose nearly free (docs/design.md, section 5b).
+TAIL_EXPONENT_FLOOR = 1.0
+# Reference penetrations below this (m) are taken as this; and each reference load's log d at
+# least far enough above the lighter one's that the law's secant exponent between them is at most
+# SECANT_EXPONENT_MAX: fields interpolated out of order (or nearly) still give a force that rises
+# as a contact's does (the Grand Challenge pair's fitted secants reach 4.3).
+_D_MIN = 1e-9
+SECANT_EXPONENT_MAX = 8.0
+
+
+@njit(cache=True, nogil=True)
+def log_quadratic(lf, l1, l2, l3, lg):  # pragma: no cover - compiled; via log_quadratic_plane
+    """The log-quadratic law in logs: G = log F at lg = log(d / d_ref), through (l_k, lf[k]) for the
+    three reference loads F_k = exp(lf[k]) at l1 < l2 < l3, the parabola between l1 and l3 and a
+    power law beyond each end with the parabola's end slope (at least TAIL_EXPONENT_FLOOR). Returns
+    (G, dG/dlg, dG/dl1, dG/dl2, dG/dl3)."""
+    h12, h23, h13 = l2 - l1, l3 - l2, l3 - l1
+    s12 = (lf[1] - lf[0]) / h12
+    s23 = (lf[2] - lf[1]) / h23
+    c = (s23 - s12) / h13
+    s12_1, s12_2 = s12 / h12, -s12 / h12
+    s23_2, s23_3 = s23 / h23, -s23 / h23
+    c_1, c_2, c_3 = (c - s12_1) / h13, (s23_2 - s12_2) / h13, (s23_3 - c) / h13
+    if lg < l1 or lg > l3:
+        if lg < l1:  # the slope of the parabola at l1: s12 - c h12
+            m, m_1, m_2, m_3 = s12 - c * h12, s12_1 - c_1 * h12 + c, s12_2 - c_2 * h12 - c, -c_3 * h12
+            base, at, e1, e3 = lf[0], l1, 1.0, 0.0
+        else:  # at l3: s12 + c (2 l3 - l1 - l2)
+            k = 2.0 * l3 - l1 - l2
+            m, m_1, m_2, m_3 = s12 + c * k, s12_1 + c_1 * k - c, s12_2 + c_2 * k - c, c_3 * k + 2.0 * c
+            base, at, e1, e3 = lf[2], l3, 0.0, 1.0
+        if m < TAIL_EXPONENT_FLOOR:
+            m, m_1, m_2, m_3 = TAIL_EXPONENT_FLOOR, 0.0, 0.0, 0.0
+        t = lg - at
+        return base + m * t, m, m_1 * t - e1 * m, m_2 * t, m_3 * t - e3 * m
+    a1, a2 = lg - l1, lg - l2
+    return (lf[0] + a1 * s12 + c * a1 * a2, s12 + c * (a1 + a2), -s12 + a1 * s12_1 + c_1 * a1 * a2 - c * a2,
+            a1 * s12_2 + c_2 * a1 * a2 - c * a1, c_3 * a1 * a2)
+
+
+@njit(cache=True, nogil=True)
+def _log_penetration(ymax, yk, dymax, dyk, d_ref, below, dbelow, gap):  # pragma: no cover - compiled
+    """log((y_max - y_k) / d_ref) of a reference load and its d/dx_t, at least ``below`` + ``gap``
+    (``dbelow`` its d/dx_t; below = -inf for the lightest load)."""
+    d = ymax - yk
+    if d <= _D_MIN:
+        lk, dlk = math.log(_D_MIN / d_ref), 0.0
+    else:
+        lk, dlk = math.log(d / d_ref), (dymax - dyk) / d
+    if lk < below + gap:
+        return below + gap, dbelow
+    return lk, dlk
+
+
+@njit(cache=True, nogil=True)
+def log_quadratic_plane(ymax, ylo, ymid, yhi, ratio, arm, dymax, dylo, dymid, dyhi, dratio, y, d_ref, lf,
+                        out):  # pragma: no cover - compiled
+    """The planar log-quadratic law at one pose: out (7,) as :func:`hertz_plane`, from the fields
+    y_max, y_lo, y_mid, y_hi (the approach y_t at the reference loads exp(lf) (3,) N), ratio, arm
+    and the d/dx_t of the first five, at y_t (:func:`log_quadratic`)."""
+    d = ymax - y
+    if d <= 0.0:
+        for c in range(7):
+            out[c] = 0.0
+        return
+    l1, dl1 = _log_penetration(ymax, ylo, dymax, dylo, d_ref, -math.inf, 0.0, 0.0)
+    l2, dl2 = _log_penetration(ymax, ymid, dymax, dymid, d_ref, l1, dl1, (lf[1] - lf[0]) / SECANT_EXPONENT_MAX)
+    l3, dl3 = _log_penetration(ymax, yhi, dymax, dyhi, d_ref, l2, dl2, (lf[2] - lf[1]) / SECANT_EXPONENT_MAX)
+    g0, g1, g2, g3, g4 = log_quadratic(lf, l1, l2, l3, math.log(d / d_ref))
+    fy = math.exp(g0)
+    dfy_dd = g1 * fy / d
+    dfy_dx = fy * (g2 * dl1 + g3 * dl2 + g4 * dl3) + dfy_dd * dymax
+    out[0] = ratio * fy
+    out[1] = fy
+    out[2] = arm * fy
+    out[3] = dratio * fy + ratio * dfy_dx
+    out[4] = -ratio * dfy_dd
+    out[5] = dfy_dx
+    out[6] = -dfy_dd
+
+
+@njit(cache=True, nogil=True)
+def log_quadratic_forces(ymax, ylo, ymid, yhi, lf, y, d_ref, out):  # pragma: no cover - compiled
+    """F_y (n,) of log-quadratic laws at y_t (n,) m, each with its own fields (n,) each (the
+    per-point fits and the adaptive design's leave-one-out errors: the kernel's own law)."""
+    o = np.empty(7)
+    for i in range(y.shape[0]):
+        log_quadratic_plane(ymax[i], ylo[i], ymid[i], yhi[i], 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, y[i], d_ref, lf,
+                            o)
+        out[i] = o[1]
+
+
 @njit(cache=True, nogil=True)
 def _harmonic(k8, wu, wv, u, v):  # pragma: no cover - compiled; via the poly-Fourier kernels
     """One harmonic's part of a global poly-Fourier field at (u, v) with frequencies (wu, wv) and
@@ -606,26 +753,22 @@ def _harmonic(k8, wu, wv, u, v):  # pragma: no cover - compiled; via the poly-Fo
 
 
 @njit(cache=True, nogil=True)
-def polyfourier_kernel(want_loads, mf, mi, mh, wf, wi, wh):  # pragma: no cover - compiled; via SurrogateContact
-    """The planar poly-Fourier surrogate at poses (x_t, y_t, z_r) (n,): fields val (n, f) and their
-    d/dx_t grad (n, f) at u = (s - centre) * inv, and with ``want_loads`` per region r (fields
-    5 r .. 5 r + 4: log_f, n, y_max, ratio, arm) the Hertz law reg (n, R, 7) as :func:`hertz_plane`
-    and their sum out (n, 7), as :func:`planar_kernel`. Per field, over one monomial set (exps
+def _polyfourier_fields(mf, mi, mh, wf, wh):  # pragma: no cover - compiled; via the planar poly-Fourier kernels
+    """The planar poly-Fourier fields val (n, f) and their d/dx_t grad (n, f) at poses (x_t, y_t,
+    z_r) (n,), into the work pack, at u = (s - centre) * inv. Per field, over one monomial set (exps
     (p, 2), deg): ``A + w B`` from tab (p, 4 f) = [A, dA/du, B, dB/du] (std-scaled, the mean on A's
     constant), a blended field's step w = (1 + tanh((v - c u - s_0) / delta)) / 2 with blend (f, 3)
     = (c, s_0, delta), and a global field's harmonics harm (H, 8, f) (std-scaled) at frequencies
     h omega (f, 2). The model and work packs as above."""
     centre, inv, tab, exps = fview1(mf, mh, 0), fview1(mf, mh, 1), fview2(mf, mh, 2), iview2(mi, mh, 3)
     deg, blend, blended = iscalar(mi, mh, 4), fview2(mf, mh, 5), iview1(mi, mh, 6)
-    harm, omega, d_ref = fview3(mf, mh, 7), fview2(mf, mh, 8), fscalar(mf, mh, 9)
-    x, y, zr = fview1(wf, wh, 0), fview1(wf, wh, 1), fview1(wf, wh, 2)
-    val, grad, reg, out, work = fview2(wf, wh, 3), fview2(wf, wh, 4), fview3(wf, wh, 5), fview2(wf, wh, 6), \
-        fview1(wf, wh, 7)
+    harm, omega = fview3(mf, mh, 7), fview2(mf, mh, 8)
+    x, zr = fview1(wf, wh, 0), fview1(wf, wh, 2)
+    val, grad, work = fview2(wf, wh, 3), fview2(wf, wh, 4), fview1(wf, wh, 7)
     n = x.shape[0]
     nf = blend.shape[0]
     p = exps.shape[0]
     nh = harm.shape[0]
-    nr = reg.shape[1]
     pu, pv, t = work[:deg + 1], work[deg + 1:2 * deg + 2], work[2 * deg + 2:2 * deg + 2 + 4 * nf]
     for i in range(n):
         u = (x[i] - centre[0]) * inv[0]
@@ -657,12 +800,48 @@ def polyfourier_kernel(want_loads, mf, mi, mh, wf, wi, wh):  # pragma: no cover 
                     da += hu
             val[i, f] = a
             grad[i, f] = da * inv[0]
-        if want_loads:
-            for r in range(nr):
-                o = 5 * r
-                hertz_plane(val[i, o], val[i, o + 1], val[i, o + 2], val[i, o + 3], val[i, o + 4], grad[i, o],
-                            grad[i, o + 1], grad[i, o + 2], grad[i, o + 3], y[i], d_ref, reg[i, r])
-            _sum_regions(reg[i], out[i])
+
+
+@njit(cache=True, nogil=True)
+def polyfourier_kernel(want_loads, mf, mi, mh, wf, wi, wh):  # pragma: no cover - compiled; via SurrogateContact
+    """The planar poly-Fourier surrogate at poses (x_t, y_t, z_r) (n,): its fields
+    (:func:`_polyfourier_fields`) and with ``want_loads`` per region r (fields 5 r .. 5 r + 4:
+    log_f, n, y_max, ratio, arm) the Hertz law reg (n, R, 7) as :func:`hertz_plane` and their sum
+    out (n, 7), as :func:`planar_kernel`."""
+    _polyfourier_fields(mf, mi, mh, wf, wh)
+    if not want_loads:
+        return
+    d_ref = fscalar(mf, mh, 9)
+    y, val, grad, reg, out = fview1(wf, wh, 1), fview2(wf, wh, 3), fview2(wf, wh, 4), fview3(wf, wh, 5), \
+        fview2(wf, wh, 6)
+    nr = reg.shape[1]
+    for i in range(y.shape[0]):
+        for r in range(nr):
+            o = 5 * r
+            hertz_plane(val[i, o], val[i, o + 1], val[i, o + 2], val[i, o + 3], val[i, o + 4], grad[i, o],
+                        grad[i, o + 1], grad[i, o + 2], grad[i, o + 3], y[i], d_ref, reg[i, r])
+        _sum_regions(reg[i], out[i])
+
+
+@njit(cache=True, nogil=True)
+def polyfourier_kernel_log_quadratic(want_loads, mf, mi, mh, wf, wi, wh):  # pragma: no cover - compiled
+    """:func:`polyfourier_kernel` with the log-quadratic law (fields 6 r .. 6 r + 5: y_max, y_lo,
+    y_mid, y_hi, ratio, arm; :func:`log_quadratic_plane`) and the reference loads' logs (model pack
+    entry 10)."""
+    _polyfourier_fields(mf, mi, mh, wf, wh)
+    if not want_loads:
+        return
+    d_ref, lf = fscalar(mf, mh, 9), fview1(mf, mh, 10)
+    y, val, grad, reg, out = fview1(wf, wh, 1), fview2(wf, wh, 3), fview2(wf, wh, 4), fview3(wf, wh, 5), \
+        fview2(wf, wh, 6)
+    nr = reg.shape[1]
+    for i in range(y.shape[0]):
+        for r in range(nr):
+            o = 6 * r
+            log_quadratic_plane(val[i, o], val[i, o + 1], val[i, o + 2], val[i, o + 3], val[i, o + 4],
+                                val[i, o + 5], grad[i, o], grad[i, o + 1], grad[i, o + 2], grad[i, o + 3],
+                                grad[i, o + 4], y[i], d_ref, lf, reg[i, r])
+        _sum_regions(reg[i], out[i])
 
 
 def condyle_work_size(stack: KrigingStack | PolyFourierStack) -> int:

@@ -15,9 +15,9 @@ import numpy as np
 from ..config import Config, Kriging6Config, KrigingConfig, PolyFourierConfig, check_model_binding
 from ..errors import KneeContactError
 from .fields import Kriging, PolyFourier, SurrogateError
+from .law import PlanarLaw
 from .model import (
     FAMILIES,
-    FIELDS,
     JOINT,
     VERSION,
     Domain,
@@ -68,6 +68,7 @@ def load_surrogate(model_dir: str | Path, family: str = "kriging",
             domain6, condyles = _six_dof(model_dir, meta, arrays, family)
         else:
             domain, fields = _planar(model_dir, meta, arrays, family)
+            law = PlanarLaw.from_meta(meta)
         binding_hash = str(meta["binding"]["hash"])
     except SurrogateError:
         raise
@@ -79,7 +80,7 @@ def load_surrogate(model_dir: str | Path, family: str = "kriging",
         return Surrogate6(domain6, condyles, **hashes,
                           pose_limits=cfg.contact.pose_limits.si() if cfg is not None else None)
     return SurrogateContact(family, domain, fields, **hashes,
-                            pose_limits=cfg.contact.pose_limits.si() if cfg is not None else None)
+                            pose_limits=cfg.contact.pose_limits.si() if cfg is not None else None, law=law)
 
 
 def _planar(model_dir: Path, meta: dict, arrays: dict[str, np.ndarray],
@@ -120,7 +121,7 @@ def _planar(model_dir: Path, meta: dict, arrays: dict[str, np.ndarray],
     fields: dict[str, dict[str, Kriging | PolyFourier]] = {}
     for nm in regions:
         fields[nm] = {}
-        for name in FIELDS:
+        for name in PlanarLaw.from_meta(meta).fields:
             pre = f"{prefix[nm]}{name}."
             if family == "kriging":
                 arrays[pre + "exps"] = arrays[pre + "exps"].astype(np.int64)

@@ -23,8 +23,9 @@ from ..config import PLANAR_MIN_POINTS, Config
 from .design import design_box, region_centres
 from .engine import Result, Task
 from .fields import Kriging, PolyFourier, SurrogateError, monomial_exponents, single_threaded_blas
-from .hertz import fit_hertz
-from .model import D_REF, FAMILIES, FIELDS, MIN_FIT_LOADS, Domain, EdgeLimits, clean_rows
+from .hertz import fit_hertz, fit_log_quadratic
+from .law import HERTZ, PlanarLaw
+from .model import D_REF, FAMILIES, MIN_FIT_LOADS, Domain, EdgeLimits, clean_rows
 from .six import CONDYLE_FIELDS, CONDYLE_INPUTS, CONDYLE_STEP_AXES, Condyle, PoseBoxDomain, Surrogate6, condyle_inputs
 
 
@@ -53,6 +54,7 @@ class PlanarFits:
     domain: Domain
     fams: dict[str, dict[str, dict[str, Any]]]
     fit_s: float
+    law: PlanarLaw = HERTZ
 
 
 def fit_planar(cfg: Config, pts: np.ndarray, results: dict[str, list[Result]], families: tuple[str, ...] = FAMILIES,
@@ -61,11 +63,13 @@ def fit_planar(cfg: Config, pts: np.ndarray, results: dict[str, list[Result]], f
     that region's results (region tasks, in the points' order), then its fields over (x_t, z_r)
     by each of ``families``. A region with fewer than ``min_points`` fitted points is refused."""
     pfs, values, us = {}, {}, {}
+    law = PlanarLaw.from_config(cfg.surrogate)
     for nm, res in results.items():
-        pf = point_fits(pts, [planar_rows(r) for r in res], cfg.contact.edge_share)
+        pf = point_fits(pts, [planar_rows(r) for r in res], cfg.contact.edge_share, law)
         if len(pf.fits) < min_points:
             dropped = sum(e["dropped"] for e in pf.edge)
-            raise SurrogateError(f"condyle '{nm}': {len(pf.fits)} of {len(pts)} design points gave a Hertz fit"
+            raise SurrogateError(f"condyle '{nm}': {len(pf.fits)} of {len(pts)} design points gave a fit of the "
+                                 f"{law.name} law"
                                  f"{f' ({dropped} dropped for edge contact)' if dropped else ''}, fewer than the "
                                  f"{min_points} its fields need"
                                  f"{'; first failure: ' + pf.failed[0]['reason'] if pf.failed else ''}")
@@ -75,7 +79,7 @@ def fit_planar(cfg: Config, pts: np.ndarray, results: dict[str, list[Result]], f
     t1 = time.perf_counter()
     fams: dict[str, dict[str, dict[str, Any]]] = {f: {} for f in families}
     for nm, pf in pfs.items():
-        values[nm] = field_values(pf.fits)
+        values[nm] = field_values(pf.fits, law)
         us[nm] = domain.scale(np.array([p[1] for p in pf.fits]), np.array([p[2] for p in pf.fits]))
         if families == FAMILIES:
             per = fit_fields(us[nm], values[nm], cfg)
@@ -85,7 +89,7 @@ def fit_planar(cfg: Config, pts: np.ndarray, results: dict[str, list[Result]], f
             raise SurrogateError(f"planar families {families}: expected {FAMILIES} or ('kriging',)")
         for f in families:
             fams[f][nm] = per[f]
-    return PlanarFits(pfs, values, us, domain, fams, time.perf_counter() - t1)
+    return PlanarFits(pfs, values, us, domain, fams, time.perf_counter() - t1, law)
 
 
 @dataclass
@@ -102,8 +106,9 @@ class PointFits:
     sites: list
 
 
-def point_fits(pts: np.ndarray, results: list[Result], edge_share: float) -> PointFits:
-    """Per design point: the Hertz fit (y_max, k, n), ratio and arm over its analyses without
+def point_fits(pts: np.ndarray, results: list[Result], edge_share: float, law: PlanarLaw = HERTZ) -> PointFits:
+    """Per design point: the fit of ``law`` (Hertz: y_max, k, n; log-quadratic: from the Hertz
+    fit, y_max and the approaches at its reference loads), ratio and arm over its analyses without
     edge contact (a region's share of force on its boundary ring above ``edge_share``); a point
     with fewer than :data:`MIN_FIT_LOADS` of them is dropped, and reported in ``edge``."""
     rows, failed, fits, edge, sites = [], [], [], [], []
@@ -127,8 +132,10 @@ def point_fits(pts: np.ndarray, results: list[Result], edge_share: float) -> Poi
         fit = fit_hertz(arr[:, 1], arr[:, 3])
         ratio = float(np.mean(arr[:, 2] / arr[:, 3]))
         arm = float(np.mean(arr[:, 4] / arr[:, 3]))
+        if law.name == "log_quadratic":  # from the Hertz fit, which may miss a curved law's pairs
+            fit = fit_log_quadratic(arr[:, 1], arr[:, 3], law.loads_n, fit)  # type: ignore[assignment]
         if not fit.ok:
-            failed.append({"point": i, "x_t": x, "z_r": z, "reason": f"hertz fit: {fit.message}"})
+            failed.append({"point": i, "x_t": x, "z_r": z, "reason": f"{law.name} fit: {fit.message}"})
             continue
         fits.append((i, x, z, fit, ratio, arm, arr))
     return PointFits(fits, failed, rows, edge, sites)
@@ -152,34 +159,37 @@ def edge_summary(edge: list, analyses: int, edge_share: float, ring_cells: int, 
             "unfitted_analyses": unfitted, "limited_sites": limited_sites, "where": edge}
 
 
-def field_values(fits: list) -> dict[str, np.ndarray]:
-    return {"log_f": np.array([math.log(p[3].k) + p[3].n * math.log(D_REF) for p in fits]),
-            "n": np.array([p[3].n for p in fits]),
-            "y_max": np.array([p[3].y_max for p in fits]),
-            "ratio": np.array([p[4] for p in fits]), "arm": np.array([p[5] for p in fits])}
+def field_values(fits: list, law: PlanarLaw = HERTZ) -> dict[str, np.ndarray]:
+    """The fields (the law's order) at the fitted points ``fits`` (:class:`PointFits`' entries)."""
+    per = [law.point_values(p[3]) for p in fits]
+    out = {name: np.array([v[name] for v in per]) for name in law.fields[:-2]}
+    return {**out, "ratio": np.array([p[4] for p in fits]), "arm": np.array([p[5] for p in fits])}
 
 
 def fit_kriging(u: np.ndarray, values: dict[str, np.ndarray], cfg: Config) -> dict[str, Kriging]:
-    """The Kriging family alone (what the adaptive design needs between batches)."""
+    """The Kriging family alone (what the adaptive design needs between batches), of the fields
+    ``values`` (the law's order)."""
     kopt = cfg.surrogate.kriging
+    names = tuple(values)
     out: dict[str, Kriging] = {}
     with single_threaded_blas():
         for group in kopt.shared_length_scales:
             for name, model in zip(group, Kriging.fit_shared(u, [values[g] for g in group], kopt), strict=True):
                 out[name] = model
-        for name in FIELDS:
+        for name in names:
             if name not in out:
                 out[name] = Kriging(kopt).fit(u, values[name])
-    return {name: out[name] for name in FIELDS}
+    return {name: out[name] for name in names}
 
 
 def fit_fields(u: np.ndarray, values: dict[str, np.ndarray], cfg: Config) -> dict[str, dict[str, Any]]:
     """Fit every field with both families at scaled inputs u (m, 2)."""
     fams: dict[str, dict[str, Any]] = {f: {} for f in FAMILIES}
+    names = tuple(values)
     fams["kriging"] = fit_kriging(u, values, cfg)
-    pf = PolyFourier.fit_many(u, [values[name] for name in FIELDS], cfg.surrogate.polyfourier)
-    fams["polyfourier"] = dict(zip(FIELDS, pf, strict=True))
-    return {fam: {name: fams[fam][name] for name in FIELDS} for fam in FAMILIES}
+    pf = PolyFourier.fit_many(u, [values[name] for name in names], cfg.surrogate.polyfourier)
+    fams["polyfourier"] = dict(zip(names, pf, strict=True))
+    return {fam: {name: fams[fam][name] for name in names} for fam in FAMILIES}
 
 
 def polyfourier_form(model: PolyFourier, domain: Domain) -> dict[str, Any]:

@@ -15,6 +15,9 @@ from dataclasses import dataclass
 import numpy as np
 from scipy import optimize
 
+from .evaluate import log_quadratic_forces
+from .law import D_REF
+
 # Bounds of the exponent: 1 is a flat punch's linear rise, 3 is far past the 2 of an
 # elastic-foundation paraboloid and the 1.5 of a cylinder.
 N_BOUNDS = (0.8, 3.5)
@@ -114,3 +117,76 @@ def _fit_hertz(y: np.ndarray, f: np.ndarray, max_rel_rms: float) -> HertzFit:
     if rel > max_rel_rms:
         problems.append(f"relative RMS residual {rel:.3g} > {max_rel_rms}")
     return HertzFit(ym, k, n, rms, rel, not problems, "; ".join(problems) or "ok", pinned)
+
+
+@dataclass(frozen=True)
+class LogQuadraticFit:
+    """A log-quadratic law's fit (:func:`fit_log_quadratic`): the onset y_max and the approach
+    y_t at each reference load ``y_ref`` (3,) m, on the start ``hertz``'s pairs."""
+
+    y_max: float
+    y_ref: tuple[float, float, float]
+    rms_residual: float  # N
+    rel_rms_residual: float  # RMS residual / RMS load
+    ok: bool
+    message: str
+    hertz: HertzFit
+    onset_at_lightest_load: bool = False
+
+
+def fit_log_quadratic(y: np.ndarray, f: np.ndarray, loads_n: tuple[float, ...], start: HertzFit,
+                      max_rel_rms: float = 0.05) -> LogQuadraticFit:
+    """Fit the log-quadratic law (:func:`~knee_contact.surrogate.evaluate.log_quadratic`, the
+    kernels' own, tails included) to pairs y (m) and F_y (N) from the Hertz fit ``start`` (its
+    parameters, whether or not it met its own residual bound): the onset and the approach at the
+    three reference loads ``loads_n`` (N). Absolute residuals scaled
+    by the largest load, as :func:`fit_hertz`; the approaches are parametrised so that they fall
+    as the load grows (log-penetrations l1 < l2 < l3)."""
+    def failed(msg: str) -> LogQuadraticFit:
+        nan = math.nan
+        return LogQuadraticFit(nan, (nan, nan, nan), nan, nan, False, msg, start)
+
+    if not (math.isfinite(start.k) and math.isfinite(start.n) and math.isfinite(start.y_max)):
+        return failed(f"no Hertz start: {start.message}")  # bad pairs: too few, or not rising
+    y, f = np.asarray(y, float), np.asarray(f, float)
+    lf = np.log(np.asarray(loads_n, float))
+    order = np.argsort(f)
+    y, f = y[order], f[order]
+    y_top, scale_f, s_um = y[0], float(f.max()), 1e6
+    out = np.empty(len(y))
+
+    def unpack(p: np.ndarray) -> tuple[float, float, float, float]:
+        ym = y_top + p[0] / s_um
+        ls = (p[1], p[1] + math.exp(p[2]), p[1] + math.exp(p[2]) + math.exp(p[3]))
+        return ym, *(ym - D_REF * math.exp(v) for v in ls)  # type: ignore[return-value]
+
+    def resid(p: np.ndarray) -> np.ndarray:
+        ym, y1, y2, y3 = unpack(p)
+        one = np.ones(len(y))
+        log_quadratic_forces(ym * one, y1 * one, y2 * one, y3 * one, lf, y, D_REF, out)
+        return (out - f) / scale_f
+
+    # Start: the Hertz law's approaches at the reference loads.
+    lk = [(v - math.log(start.k)) / start.n - math.log(D_REF) for v in lf]
+    p0 = np.array([(start.y_max - y_top) * s_um, lk[0], math.log(lk[1] - lk[0]), math.log(lk[2] - lk[1])])
+    lb = np.array([1e-6, -30.0, -12.0, -12.0])
+    ub = np.array([YMAX_SPAN * s_um, 30.0, 5.0, 5.0])
+    p0 = np.clip(p0, lb + 1e-9, ub - 1e-9)
+    try:
+        res = optimize.least_squares(resid, p0, jac="3-point", bounds=(lb, ub), method="trf", x_scale="jac",
+                                     xtol=1e-14, ftol=1e-14, gtol=1e-14, max_nfev=4000)
+    except (ValueError, FloatingPointError) as e:
+        return failed(f"least squares failed: {e}")
+    ym, y1, y2, y3 = unpack(res.x)
+    r = res.fun * scale_f
+    rms = float(np.sqrt(np.mean(r**2)))
+    rel = rms / float(np.sqrt(np.mean(f**2)))
+    problems = []
+    if not res.success:
+        problems.append(f"optimizer: {res.message}")
+    if res.active_mask[0] == 1 or np.any(res.active_mask[1:] != 0):
+        problems.append("a parameter is at its bound")
+    if rel > max_rel_rms:
+        problems.append(f"relative RMS residual {rel:.3g} > {max_rel_rms}")
+    return LogQuadraticFit(ym, (y1, y2, y3), rms, rel, not problems, "; ".join(problems) or "ok", start,
+                           bool(res.active_mask[0] == -1))

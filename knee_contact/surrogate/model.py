@@ -62,19 +62,23 @@ from ..wrench import RegionWrench, Wrench, WrenchBatch, plane_wrench
 from .evaluate import (
     KrigingStack,
     planar_kernel,
+    planar_kernel_log_quadratic,
     planar_polyfourier_work_size,
     polyfourier_kernel,
+    polyfourier_kernel_log_quadratic,
     rhs2_kriging,
+    rhs2_kriging_log_quadratic,
     rhs2_polyfourier,
+    rhs2_polyfourier_log_quadratic,
 )
 from .fields import Kriging, PolyFourier, SurrogateError, monomial_exponents
+from .law import D_REF, PlanarLaw, law_fields
 
 FORMAT = "knee_contact.surrogate"
 VERSION = 3  # 3: a planar model per region; 2: binding, content hash, sampled load range
 READABLE = (2, 3)  # a version-2 planar model is read as one region for the whole joint, "joint"
 JOINT = "joint"
-FIELDS = ("log_f", "n", "y_max", "ratio", "arm")
-D_REF = 1e-4  # m, reference penetration of the log_f field
+FIELDS = law_fields("hertz")  # the paper's law's fields (a model's own: SurrogateContact.law.fields)
 FAMILIES = ("kriging", "polyfourier")
 # A Hertz fit (k, n, y_max) needs this many loads of a design point.
 MIN_FIT_LOADS = 3
@@ -291,7 +295,7 @@ class _PlanarKriging:
     [-1, 1]^2): per region its fields with d/dx_t, and the loads of one pose or a batch, by the
     same compiled kernel (the same bits)."""
 
-    def __init__(self, models: list[list[Kriging]], domain: Domain):
+    def __init__(self, models: list[list[Kriging]], domain: Domain, law: PlanarLaw):
         flat = [m for region in models for m in region]
         groups: list[list[int]] = []
         for f, k in enumerate(flat):
@@ -310,7 +314,10 @@ class _PlanarKriging:
         self.block, self.col = block.reshape(nr, nfd), col.reshape(nr, nfd)
         # The kernel's model arrays as one pack (knee_contact/packed.py, evaluate.py's order), and
         # one pose's work pack with its whole call (the hot path).
-        self._model = Pack([*self.stack.arrays(), self.block, self.col, D_REF])
+        self._model = Pack([*self.stack.arrays(), self.block, self.col, D_REF, law.log_loads])
+        hertz = law.name == "hertz"  # each law its own compiled kernel (evaluate.py)
+        self._kernel = planar_kernel if hertz else planar_kernel_log_quadratic
+        self._rhs = rhs2_kriging if hertz else rhs2_kriging_log_quadratic
         self._one = self._work(np.zeros(1), np.zeros(1), np.zeros(1))
         self._xyz = self._one.views[:3]
         self.reg, self._out = self._one.views[6], self._one.views[7]
@@ -329,7 +336,7 @@ class _PlanarKriging:
         """Per region (n, R, 7) and summed (n, 7): (F_x, F_y, M_z, dF_x/dx, dF_x/dy, dF_y/dx,
         dF_y/dy) at poses (n,) each."""
         work = self._work(x, y, zr)
-        planar_kernel(*self._model.args, *work.args)
+        self._kernel(*self._model.args, *work.args)
         return work.views[6], work.views[7]
 
     def _work(self, x: np.ndarray, y: np.ndarray, zr: np.ndarray) -> Pack:
@@ -348,14 +355,14 @@ class _PlanarKriging:
     def compiled_rhs(self) -> tuple:
         """(function, model pack's arguments, work entries) of the planar cycle's compiled
         right-hand side (:func:`~knee_contact.surrogate.evaluate.rhs2_kriging`)."""
-        return rhs2_kriging, self._model.args, [np.zeros(1), np.zeros(1), np.zeros(1), *self._outputs(1)]
+        return self._rhs, self._model.args, [np.zeros(1), np.zeros(1), np.zeros(1), *self._outputs(1)]
 
     def one(self, x: float, y: float, zr: float) -> tuple[float, ...]:
         """:meth:`loads`' sum at one pose (the dynamics' hot path): the same kernel, the same bits.
         The regions' loads stay in :attr:`reg` (1, R, 7) until the next call."""
         vx, vy, vz = self._xyz
         vx[0], vy[0], vz[0] = x, y, zr
-        planar_kernel(*self._call)
+        self._kernel(*self._call)
         return tuple(self._out[0].tolist())
 
 
@@ -383,8 +390,8 @@ class _PlanarPolyFourier:
     ``(1 - w) P_1 + w P_2`` rearranged.
     """
 
-    def __init__(self, per_region: list[list[PolyFourier]], domain: Domain):
-        models = [m for region in per_region for m in region]  # region after region, FIELDS order
+    def __init__(self, per_region: list[list[PolyFourier]], domain: Domain, law: PlanarLaw):
+        models = [m for region in per_region for m in region]  # region after region, the law's field order
         self.nregions = len(per_region)
         p0 = models[0]
         nf = len(models)
@@ -428,7 +435,10 @@ class _PlanarPolyFourier:
         # The kernel's model arrays as one pack (knee_contact/packed.py, evaluate.py's order), and
         # one pose's work pack with its whole call (the hot path).
         self._model = Pack([self.centre, self.inv, self.tab, self.exps, self.deg, self.blend, self.blended,
-                            self.harm, self.omega, D_REF])
+                            self.harm, self.omega, D_REF, law.log_loads])
+        hertz = law.name == "hertz"  # each law its own compiled kernel (evaluate.py)
+        self._kernel = polyfourier_kernel if hertz else polyfourier_kernel_log_quadratic
+        self._rhs = rhs2_polyfourier if hertz else rhs2_polyfourier_log_quadratic
         self._one = self._work(np.zeros(1), np.zeros(1), np.zeros(1), True)
         self._xyz = self._one.views[:3]
         self.reg, self._out = self._one.views[5], self._one.views[6]
@@ -450,12 +460,12 @@ class _PlanarPolyFourier:
     def compiled_rhs(self) -> tuple:
         """(function, model pack's arguments, work entries) of the planar cycle's compiled
         right-hand side (:func:`~knee_contact.surrogate.evaluate.rhs2_polyfourier`)."""
-        return rhs2_polyfourier, self._model.args, [np.zeros(1), np.zeros(1), np.zeros(1),
+        return self._rhs, self._model.args, [np.zeros(1), np.zeros(1), np.zeros(1),
                                                            *self._outputs(1, True)]
 
     def _run(self, x: np.ndarray, y: np.ndarray, zr: np.ndarray, loads: bool) -> tuple[np.ndarray, ...]:
         work = self._work(x, y, zr, loads)
-        polyfourier_kernel(loads, *self._model.args, *work.args)
+        self._kernel(loads, *self._model.args, *work.args)
         return work.views[3:7]
 
     def fields(self, x: np.ndarray, zr: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
@@ -475,7 +485,7 @@ class _PlanarPolyFourier:
         The regions' loads stay in :attr:`reg` (1, R, 7) until the next call."""
         vx, vy, vz = self._xyz
         vx[0], vy[0], vz[0] = x, y, zr
-        polyfourier_kernel(*self._call)
+        self._kernel(*self._call)
         return tuple(self._out[0].tolist())
 
 
@@ -501,17 +511,19 @@ def solve_static_y(load: float, onset: float, fy: Callable[[float], tuple[float,
 
 
 class SurrogateContact:
-    """Hertzian-form contact loads from fitted fields (one family): per contact region
-    (condyle) its own law over (x_t, z_r), F_y,r = k_r (y_max,r - y_t)^n_r, F_x,r = ratio_r F_y,r
-    and M_z,r = arm_r F_y,r; the joint's loads are their sum. A model of format version 2 has
+    """Contact loads from fitted fields (one family): per contact region (condyle) its own law
+    over (x_t, z_r), by default the paper's Hertzian form F_y,r = k_r (y_max,r - y_t)^n_r (or
+    a log-quadratic one, :mod:`~knee_contact.surrogate.law`), F_x,r = ratio_r F_y,r and
+    M_z,r = arm_r F_y,r; the joint's loads are their sum. A model of format version 2 has
     one law for the whole joint: one region, ``joint``.
 
-    ``fields``: per region (the model's order), per name of :data:`FIELDS`, its fitted model.
+    ``fields``: per region (the model's order), per name of the law's fields (``law``,
+    :mod:`~knee_contact.surrogate.law`; the paper's Hertz law by default), its fitted model.
     """
 
     def __init__(self, family: str, domain: Domain, fields: dict[str, dict[str, Kriging | PolyFourier]],
                  model_hash: str = "", content_hash: str = "", binding_hash: str = "",
-                 pose_limits: tuple | None = None):
+                 pose_limits: tuple | None = None, law: PlanarLaw | None = None):
         if family not in FAMILIES:
             raise SurrogateError(f"surrogate family '{family}': expected one of {', '.join(FAMILIES)}")
         if tuple(fields) != domain.regions:
@@ -524,9 +536,14 @@ class SurrogateContact:
         self.content_hash = content_hash  # of model.json, which holds every file's SHA-256
         self.binding_hash = binding_hash  # Config.model_hash of the configuration it was built for
         self.pose_limits = pose_limits  # contact.pose_limits.si() (six coordinates) of the configuration in use
-        models = [[fields[r][f] for f in FIELDS] for r in self.regions]
-        self._fields = (_PlanarKriging(models, domain) if family == "kriging"  # type: ignore[arg-type]
-                        else _PlanarPolyFourier(models, domain))  # type: ignore[arg-type]
+        self.law = law or PlanarLaw()
+        for r in self.regions:
+            if tuple(fields[r]) != self.law.fields:
+                raise SurrogateError(f"surrogate region '{r}' has fields {list(fields[r])}: the {self.law.name} law "
+                                     f"takes {list(self.law.fields)}")
+        models = [[fields[r][f] for f in self.law.fields] for r in self.regions]
+        self._fields = (_PlanarKriging(models, domain, self.law) if family == "kriging"  # type: ignore[arg-type]
+                        else _PlanarPolyFourier(models, domain, self.law))  # type: ignore[arg-type]
         self._last_x = self._last_y = self._last_z = math.nan
         self._last: tuple[float, ...] = ()
         self._last_reg = np.empty((len(self.regions), 7))
@@ -539,13 +556,14 @@ class SurrogateContact:
         return self._fields.compiled_rhs()
 
     def field_values(self, x: np.ndarray, zr: np.ndarray) -> dict[str, dict[str, np.ndarray]]:
-        """Per region, its fields at (x_t, z_r) (n,), with k (not log k) added."""
+        """Per region, its fields at (x_t, z_r) (n,), with a Hertz law's k (not log k) added."""
         vals, _ = self._fields.fields(np.atleast_1d(np.asarray(x, float)), np.atleast_1d(np.asarray(zr, float)))
         out: dict[str, dict[str, np.ndarray]] = {}
         for r, nm in enumerate(self.regions):
-            f = {name: vals[:, r, i] for i, name in enumerate(FIELDS)}
-            with np.errstate(over="ignore"):  # far outside the domain the extrapolation may overflow
-                f["k"] = np.exp(f["log_f"] - f["n"] * math.log(D_REF))
+            f = {name: vals[:, r, i] for i, name in enumerate(self.law.fields)}
+            if self.law.name == "hertz":
+                with np.errstate(over="ignore"):  # far outside the domain the extrapolation may overflow
+                    f["k"] = np.exp(f["log_f"] - f["n"] * math.log(D_REF))
             out[nm] = f
         return out
 
