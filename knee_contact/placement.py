@@ -39,7 +39,7 @@ import numpy as np
 import trimesh
 from scipy import ndimage, optimize, spatial
 
-from .config import MeshFrameConfig
+from .config import PLANAR_LAW_FIELDS, MeshFrameConfig
 from .errors import GeometryError
 
 MM = 1e-3
@@ -688,9 +688,13 @@ def implant_config(placement: Placement, femur: Path, insert: Path, units: str, 
             return str(p.resolve())
 
     s = placement.summary()
+    # A manufacturer's mesh: each condyle's force rises unlike one power law over its first tens of
+    # micrometres (facets, a second curvature), which the log-quadratic law follows and the paper's
+    # Hertz law leaves a few per cent off (docs/design.md, section 5b).
+    law = {"law": "log_quadratic", "kriging": {"shared_length_scales": [list(PLANAR_LAW_FIELDS["log_quadratic"])]}}
     return {"geometry": {"femoral_mesh": rel(femur), "tibial_mesh": rel(insert), "mesh_units": units,
                          "femoral_frame": s["femoral_frame"], "tibial_frame": s["tibial_frame"]},
-            "contact": {"regions": s["regions"]}}
+            "contact": {"regions": s["regions"]}, "surrogate": law}
 
 
 def write_config(data: dict[str, Any], notes: list[str], out: Path) -> None:

@@ -179,6 +179,7 @@ def test_import_implant_command_writes_a_configuration_that_loads(cli, turned_fi
     cfg = load_config(out)
     assert cfg.geometry.femoral_frame is not None and set(cfg.contact.regions) == {"medial", "lateral"}
     assert cfg.resolve_path(cfg.geometry.femoral_mesh).resolve() == turned_files[0].resolve()
+    assert cfg.surrogate.law == "log_quadratic"  # a mesh pair's planar law (docs/design.md, section 5b)
     text = out.read_text()
     assert text.startswith("# knee_contact implant configuration")
     assert yaml.safe_load(text)["geometry"]["mesh_units"] == "mm"
