@@ -62,6 +62,12 @@ surrogate:
   x_range_mm: [-6.0, 3.0]
   flexion_range_deg: [-2.0, 62.0]
   loads_n: [10.0, 510.0, 1010.0, 1510.0, 2010.0, 2510.0, 3010.0]
+  # Each condyle's F_y over its penetration d: hertz, the paper's k d^n (fields log_f, n, y_max);
+  # log_quadratic, log F_y quadratic in log d through the approach at each of law_loads_n (fields
+  # y_max, y_lo, y_mid, y_hi: name them in kriging.shared_length_scales; at least 5 loads), what
+  # import-implant writes for a manufacturer's mesh pair (docs/design.md, section 5b).
+  law: hertz
+  law_loads_n: [300.0, 1500.0, 3000.0]
   points: 150               # design lhs: at least 30 (each condyle's fields are fitted on that many)
   seed: 2005
   workers: 0                # Dask worker processes of a local cluster; 0 = all cores; 1 = in this process

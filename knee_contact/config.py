@@ -409,10 +409,16 @@ class SurrogateConfig:
         _require(len(self.loads_n) >= 3 and all(v > 0 for v in self.loads_n)
                  and list(self.loads_n) == sorted(set(self.loads_n)),
                  f"{path}.loads_n", list(self.loads_n), "at least 3 increasing loads > 0 N")
-        lo, mid, hi = self.law_loads_n
-        _require(self.law == "hertz" or (0 < lo < mid < hi and self.loads_n[0] <= lo and hi <= self.loads_n[-1]),
-                 f"{path}.law_loads_n", list(self.law_loads_n),
-                 f"3 increasing loads within loads_n's [{self.loads_n[0]:g}, {self.loads_n[-1]:g}] N")
+        if self.law == "log_quadratic":
+            # Four parameters per point (onset and three approaches): more loads than that, so that a
+            # fit has a residual to judge it by, around the reference loads.
+            key, fitted = ("adaptive.loads_n", self.adaptive.loads_n) if (
+                self.design == "adaptive" and self.adaptive.loads_n) else ("loads_n", self.loads_n)
+            _require(len(fitted) >= 5, f"{path}.{key}", list(fitted),
+                     "at least 5 loads with law log_quadratic (its fit has four parameters)")
+            lo, mid, hi = self.law_loads_n
+            _require(0 < lo < mid < hi and fitted[0] <= lo and hi <= fitted[-1], f"{path}.law_loads_n",
+                     list(self.law_loads_n), f"3 increasing loads within {key}'s [{fitted[0]:g}, {fitted[-1]:g}] N")
         fields = PLANAR_LAW_FIELDS[self.law]
         for group in self.kriging.shared_length_scales:
             for name in group:

@@ -167,38 +167,29 @@ LQ = {"law": "log_quadratic", "law_loads_n": list(LOADS),
 
 
 @pytest.fixture(scope="module")
-def lq_model(surrogate_small_model, tmp_path_factory):
-    """test_surrogate.py's SMALL design refitted with the log-quadratic law from the same static
-    analyses (its samples), written as a model directory: (config, directory, in-memory models)."""
+def lq_model(tmp_path_factory):
+    """test_surrogate.py's SMALL design with the log-quadratic law and five loads a point, built
+    (in process, once for all test processes): (config, model directory, report, samples)."""
+    import pickle
+
+    from conftest import built_once
     from test_surrogate import SMALL
 
-    from knee_contact.config import MODEL_SECTIONS
-    from knee_contact.surrogate.build import _planar_model
-    from knee_contact.surrogate.engine import Result
-    from knee_contact.surrogate.model import save_model
+    from knee_contact.surrogate.build import build_surrogate
 
-    _, small_dir, _ = surrogate_small_model
-    cfg = load_config(overrides={**SMALL, "surrogate": {**SMALL["surrogate"], **LQ}})
-    smp = np.load(small_dir / "samples.npz", allow_pickle=False)
-    pts = smp["design"]
-    results = {}
-    for nm in ("medial", "lateral"):
-        rows = {}
-        for i in range(len(smp[f"{nm}.x"])):
-            key = (float(smp[f"{nm}.x"][i]), float(smp[f"{nm}.z_r"][i]))
-            fx, fy, mz = (float(smp[f"{nm}.{k}"][i]) for k in ("fx", "fy", "mz"))
-            rows.setdefault(key, []).append((float(smp[f"{nm}.load"][i]), float(smp[f"{nm}.y"][i]), fx, fy, 0.0,
-                                             0.0, 0.0, mz, float(smp[f"{nm}.evaluations"][i]),
-                                             float(smp[f"{nm}.edge_share"][i])))
-        results[nm] = [Result(rows[(float(x), float(z))]) for x, z in pts]
-    report, meta, flat, samples = _planar_model(cfg, pts, results, 0, [], [], {}, lambda s: None)
-    meta = {**meta, "binding": cfg.model_binding(), "validation": {},
-            "config": {k: cfg.to_dict()[k] for k in MODEL_SECTIONS[3]}, "report": report}
-    out = tmp_path_factory.mktemp("lq") / "model"
-    save_model(out, meta, flat, samples)
-    return cfg, out, report, samples
+    over = {**SMALL, "surrogate": {**SMALL["surrogate"], **LQ, "loads_n": [10.0, 760.0, 1510.0, 2260.0, 3010.0]}}
+
+    def build(d):
+        rep = build_surrogate(load_config(overrides=over), d / "model", progress=False, in_process=True)
+        (d / "report.pickle").write_bytes(pickle.dumps(rep))
+
+    d = built_once(tmp_path_factory, "surrogate-log-quadratic", build)
+    out = d / "model"
+    return (load_config(overrides=over), out, pickle.loads((d / "report.pickle").read_bytes()),
+            np.load(out / "samples.npz", allow_pickle=False))
 
 
+@pytest.mark.slow  # the first to take lq_model builds it (~40 s)
 def test_a_log_quadratic_model_fits_every_point_and_says_its_law(lq_model):
     _, out, report, samples = lq_model
     import json
@@ -207,6 +198,8 @@ def test_a_log_quadratic_model_fits_every_point_and_says_its_law(lq_model):
     assert meta["law"] == {"name": "log_quadratic", "loads_n": list(LOADS)}
     assert meta["fields"] == ["y_max", "y_lo", "y_mid", "y_hi", "ratio", "arm"]
     assert report["failed_fits"] == [] and report["fitted_points"] == 80
+    for fam in ("kriging", "polyfourier"):  # the EF at 30 hold-out poses (SMALL's Hertz law: ~3-6 %)
+        assert report["holdout"][fam]["fy_rel_rms"] < 0.05
     for nm in ("medial", "lateral"):
         ym, lo, mid, hi = (samples[f"{nm}.field.{k}"] for k in ("y_max", "y_lo", "y_mid", "y_hi"))
         assert np.all(ym > lo) and np.all(lo > mid) and np.all(mid > hi)  # approaches fall with the load
@@ -257,7 +250,7 @@ def test_a_log_quadratic_model_file_answers_as_its_fit(lq_model, family):
 def test_the_log_quadratic_fields_share_their_length_scales_where_each_alone_has_them(lq_model):
     """The position fields' joint likelihood has a second basin at short length scales: the
     shared fit finds the first field's own (regression: theta0 and random starts all ended there,
-    and the Kriging hold-out error was 55 % on this design)."""
+    and the Kriging hold-out error was 55 % on SMALL's design with this law)."""
     from knee_contact.surrogate.fields import Kriging
 
     cfg, out, _, samples = lq_model
@@ -271,3 +264,12 @@ def test_the_log_quadratic_fields_share_their_length_scales_where_each_alone_has
     u = dom.scale(samples["medial.field.x"], samples["medial.field.z_r"])
     alone = Kriging(cfg.surrogate.kriging).fit(u, samples["medial.field.y_max"])
     assert np.allclose(np.log(theta), np.log(alone.theta), atol=0.2)
+
+
+def test_the_log_quadratic_law_needs_five_loads_per_point():
+    lq = {"law": "log_quadratic", "kriging": {"shared_length_scales": [list(LQ["kriging"]["shared_length_scales"][0])]}}
+    with pytest.raises(ConfigError, match=r"surrogate\.loads_n.*at least 5 loads"):
+        load_config(overrides={"surrogate": {**lq, "loads_n": [10.0, 1010.0, 2010.0, 3010.0]}})
+    with pytest.raises(ConfigError, match=r"surrogate\.adaptive\.loads_n.*at least 5 loads"):
+        load_config(overrides={"surrogate": {**lq, "design": "adaptive"}})  # its default: 3 loads a point
+    assert load_config(overrides={"surrogate": lq}).surrogate.law == "log_quadratic"
