@@ -209,10 +209,12 @@ class Kriging:
         return self
 
     @classmethod
-    def fit_shared(cls, x: np.ndarray, ys: list[np.ndarray], options: KrigingOptions | None = None) -> list[Kriging]:
+    def fit_shared(cls, x: np.ndarray, ys: list[np.ndarray], options: KrigingOptions | None = None,
+                   first_own_start: bool = False) -> list[Kriging]:
         """Fit several outputs at the same points with one theta, maximising the sum of
         their concentrated log-likelihoods (each keeps its own trend and variance): one
-        correlation matrix and factorisation for all of them."""
+        correlation matrix and factorisation for all of them. With ``first_own_start`` also from
+        the first output's own optimum (below)."""
         dim = np.shape(x)[1]
         models = [cls(options, dim) for _ in ys]
         models[0]._prepare(x, ys[0])
@@ -220,10 +222,11 @@ class Kriging:
             m._prepare(x, y, models[0]._d2)  # the squared distances once: (m, m, dim) each
         ymat = np.stack([m._y for m in models], axis=1)
         best = models[0]._maximise_likelihood(ymat)
-        if len(models) > 1:
-            # Also from the first output's own optimum: fields that differ by a smooth offset
-            # (a law's approaches at its reference loads) share a likelihood with a second basin at
-            # short length scales, where theta0 and random starts can all end (test_law).
+        if first_own_start and len(models) > 1:
+            # Fields that differ by a smooth offset (the planar log-quadratic law's approaches at
+            # its reference loads) share a likelihood with a second basin at short length scales,
+            # where theta0 and the random starts can all end (test_law). The six-DOF fields, which
+            # showed none (the same optimum from this start), go without: it costs them 30-45 %.
             own = models[0]._maximise_likelihood(ymat[:, :1], starts=1)
             res = optimize.minimize(models[0]._likelihood, own.x, args=(ymat,), jac=True, method="L-BFGS-B",
                                     bounds=[tuple(np.log(models[0].options.theta_bounds))] * len(own.x))

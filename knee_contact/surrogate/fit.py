@@ -174,7 +174,8 @@ def fit_kriging(u: np.ndarray, values: dict[str, np.ndarray], cfg: Config) -> di
     out: dict[str, Kriging] = {}
     with single_threaded_blas():
         for group in kopt.shared_length_scales:
-            for name, model in zip(group, Kriging.fit_shared(u, [values[g] for g in group], kopt), strict=True):
+            shared = Kriging.fit_shared(u, [values[g] for g in group], kopt, first_own_start=True)
+            for name, model in zip(group, shared, strict=True):
                 out[name] = model
         for name in names:
             if name not in out:
