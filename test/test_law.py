@@ -198,8 +198,11 @@ def test_a_log_quadratic_model_fits_every_point_and_says_its_law(lq_model):
     assert meta["law"] == {"name": "log_quadratic", "loads_n": list(LOADS)}
     assert meta["fields"] == ["y_max", "y_lo", "y_mid", "y_hi", "ratio", "arm"]
     assert report["failed_fits"] == [] and report["fitted_points"] == 80
-    for fam in ("kriging", "polyfourier"):  # the EF at 30 hold-out poses (SMALL's Hertz law: ~3-6 %)
+    for fam in ("kriging", "polyfourier"):  # the EF at 30 hold-out poses
         assert report["holdout"][fam]["fy_rel_rms"] < 0.05
+    for nm in ("medial", "lateral"):
+        fit = report["regions"][nm]["log_quadratic_fit"]
+        assert 0 <= fit["rel_rms_residual_median"] <= fit["rel_rms_residual_max"] < 0.01
     for nm in ("medial", "lateral"):
         ym, lo, mid, hi = (samples[f"{nm}.field.{k}"] for k in ("y_max", "y_lo", "y_mid", "y_hi"))
         assert np.all(ym > lo) and np.all(lo > mid) and np.all(mid > hi)  # approaches fall with the load

@@ -190,6 +190,7 @@ def _planar_model(cfg: Config, pts: np.ndarray, results: dict[str, list[Result]]
                                  "onset_at_lightest_load": int(sum(h.onset_at_lightest_load for h in hertz)),
                                  "n_range": [float(min(h.n for h in hertz)), float(max(h.n for h in hertz))],
                                  "fy_range": [float(rows[:, 5].min()), float(rows[:, 5].max())]},
+                   **({} if law.name == "hertz" else {f"{law.name}_fit": _law_fit_summary(pf.fits)}),
                    "edge_contact": {"points": len(pf.edge), "analyses": sum(len(e["loads_n"]) for e in pf.edge),
                                     "dropped_points": sum(e["dropped"] for e in pf.edge),
                                     "limited_sites": domain.edge[nm].limited if domain.edge else 0},
@@ -235,6 +236,13 @@ def _planar_model(cfg: Config, pts: np.ndarray, results: dict[str, list[Result]]
     flat = {fam: {f"{nm}.{name}": m for nm, fields in fams[fam].items() for name, m in fields.items()}
             for fam in FAMILIES}
     return report, meta, flat, samples
+
+
+def _law_fit_summary(fits: list) -> dict[str, Any]:
+    """The per-point fits' residuals of a law other than Hertz (whose own are ``hertz_fit``)."""
+    res = np.array([p[3].rel_rms_residual for p in fits])
+    return {"rel_rms_residual_median": float(np.median(res)), "rel_rms_residual_max": float(res.max()),
+            "onset_at_lightest_load": int(sum(p[3].onset_at_lightest_load for p in fits))}
 
 
 def _condyle_fits(cfg: Config, q: np.ndarray, tasks: list[Task], results: list[Result]) -> tuple[dict[str, Any], float]:
