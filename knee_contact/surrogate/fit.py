@@ -1,6 +1,7 @@
 """Fits: per design point the Hertz law, then each field over the pose.
 
-Planar: per condyle and point (y_max, k, n) by nonlinear least squares and ratio (and arm) as
+Planar: per condyle and point (y_max, k, n) by nonlinear least squares (and from it, with
+``surrogate.law: log_quadratic``, y_max and the approaches at the reference loads) and ratio (and arm) as
 means of quotients over its loads without edge contact; then each field over (x_t, z_r) by
 Kriging and poly-Fourier. Six DOF: the same per condyle, along the condyle's approach, its
 fields over the condyle's inputs by Kriging (in the adaptive loop and at its end) and by

@@ -13,7 +13,10 @@ field       meaning                                     transform fitted
 ``arm``     M_z / F_y (m): moment arm about the origin  arm
 ==========  ==========================================  ===================
 
-``arm`` goes beyond the paper (which has no M_z), in the same spirit as ``ratio``. Why per
+These are the fields of the paper's Hertz law; with ``surrogate.law: log_quadratic`` the first
+three are y_max and the approaches y_lo, y_mid, y_hi at three reference loads
+(:mod:`~knee_contact.surrogate.law`). ``arm`` goes beyond the paper (which has no M_z), in the
+same spirit as ``ratio``. Why per
 condyle: on a real implant the two condyles engage at different heights, and the joint's F_y(y)
 is then a sum of two power laws with different onsets, which one Hertz law per design point
 cannot fit; each condyle's can (docs/design.md, section 5). The planar model is the six-DOF
