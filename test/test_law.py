@@ -276,3 +276,35 @@ def test_the_log_quadratic_law_needs_five_loads_per_point():
     with pytest.raises(ConfigError, match=r"surrogate\.adaptive\.loads_n.*at least 5 loads"):
         load_config(overrides={"surrogate": {**lq, "design": "adaptive"}})  # its default: 3 loads a point
     assert load_config(overrides={"surrogate": lq}).surrogate.law == "log_quadratic"
+
+
+def test_the_adaptive_designs_leave_one_out_error_is_the_law_through_refitted_fields(lq_model):
+    """The adaptive design's weight, per point: F_y of the law with the point left out of every field
+    of F_y, against its own analyses; one point refitted by hand without it (the same length scales)
+    gives the same error."""
+    from knee_contact.surrogate.adaptive import _joint_loo_fy_error
+    from knee_contact.surrogate.engine import Result
+    from knee_contact.surrogate.fields import Kriging
+    from knee_contact.surrogate.fit import fit_planar
+
+    cfg, _, _, smp = lq_model
+    pts, nm = smp["design"], "medial"
+    rows: dict = {}
+    for i in range(len(smp[f"{nm}.x"])):
+        key = (float(smp[f"{nm}.x"][i]), float(smp[f"{nm}.z_r"][i]))
+        f = {k: float(smp[f"{nm}.{k}"][i]) for k in ("load", "y", "fx", "fy", "mz", "evaluations", "edge_share")}
+        rows.setdefault(key, []).append((f["load"], f["y"], f["fx"], f["fy"], 0.0, 0.0, 0.0, f["mz"],
+                                         f["evaluations"], f["edge_share"]))
+    results = {nm: [Result(rows[(float(x), float(z))]) for x, z in pts]}
+    pl = fit_planar(cfg, pts, results, ("kriging",))
+    krig, fits = pl.fams["kriging"][nm], pl.points[nm].fits
+    err = _joint_loo_fy_error(krig, fits, pl.law)
+    assert np.all(np.isfinite(err)) and np.all(err >= 0)  # relative, per load: large at 10 N
+    i = 7
+    keep = np.arange(len(fits)) != i
+    u, names = pl.u[nm], ("y_max", "y_lo", "y_mid", "y_hi")
+    left = {k: Kriging(cfg.surrogate.kriging).fit_fixed(u[keep], pl.values[nm][k][keep], krig[k].theta)
+            .predict(u[i:i + 1]).repeat(len(fits[i][6])) for k in names}
+    arr = fits[i][6]
+    pred = pl.law.forces(left, arr[:, 1])
+    assert err[i] == pytest.approx(float(np.sqrt(np.mean((pred / arr[:, 3] - 1.0) ** 2))), rel=1e-6)
