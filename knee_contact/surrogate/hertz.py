@@ -102,21 +102,31 @@ def _fit_hertz(y: np.ndarray, f: np.ndarray, max_rel_rms: float) -> HertzFit:
     except (ValueError, FloatingPointError) as e:
         return HertzFit(math.nan, math.nan, math.nan, math.nan, math.nan, False, f"least squares failed: {e}")
     ym, k, n = unpack(res.x)
+    rms, rel, message, pinned = _judged(res, f, scale_f, max_rel_rms)
+    return HertzFit(ym, k, n, rms, rel, message == "ok", message, pinned)
+
+
+def _judged(res: optimize.OptimizeResult, f: np.ndarray, scale_f: float,
+            max_rel_rms: float) -> tuple[float, float, str, bool]:
+    """A point fit's least-squares result ``res`` (onset first among its parameters, residuals
+    scaled by ``scale_f``) against the loads f: RMS residual (N), relative RMS, "ok" or its
+    problems, and whether the onset sits at its lower bound.
+
+    y_max at its lower bound is the physical limit (contact at the lightest load's y: on a
+    faceted mesh the first micrometres carry less than the curve through the heavier loads
+    says); the residual judges that fit. Any other bound (the 2 mm span, n, the law's shape) is a
+    failure."""
     r = res.fun * scale_f
     rms = float(np.sqrt(np.mean(r**2)))
     rel = rms / float(np.sqrt(np.mean(f**2)))
     problems = []
     if not res.success:
         problems.append(f"optimizer: {res.message}")
-    # y_max at its lower bound is the physical limit (contact at the lightest load's y: on a
-    # faceted mesh the first micrometres carry less than the curve through the heavier loads
-    # says); the residual below judges that fit. A bound of n or the 2 mm span is a failure.
-    pinned = bool(res.active_mask[0] == -1)
     if res.active_mask[0] == 1 or np.any(res.active_mask[1:] != 0):
         problems.append("a parameter is at its bound")
     if rel > max_rel_rms:
         problems.append(f"relative RMS residual {rel:.3g} > {max_rel_rms}")
-    return HertzFit(ym, k, n, rms, rel, not problems, "; ".join(problems) or "ok", pinned)
+    return rms, rel, "; ".join(problems) or "ok", bool(res.active_mask[0] == -1)
 
 
 @dataclass(frozen=True)
@@ -153,7 +163,7 @@ def fit_log_quadratic(y: np.ndarray, f: np.ndarray, loads_n: tuple[float, ...], 
     order = np.argsort(f)
     y, f = y[order], f[order]
     y_top, scale_f, s_um = y[0], float(f.max()), 1e6
-    out = np.empty(len(y))
+    out, one = np.empty(len(y)), np.ones(len(y))
 
     def unpack(p: np.ndarray) -> tuple[float, float, float, float]:
         ym = y_top + p[0] / s_um
@@ -162,7 +172,6 @@ def fit_log_quadratic(y: np.ndarray, f: np.ndarray, loads_n: tuple[float, ...], 
 
     def resid(p: np.ndarray) -> np.ndarray:
         ym, y1, y2, y3 = unpack(p)
-        one = np.ones(len(y))
         log_quadratic_forces(ym * one, y1 * one, y2 * one, y3 * one, lf, y, D_REF, out)
         return (out - f) / scale_f
 
@@ -178,15 +187,5 @@ def fit_log_quadratic(y: np.ndarray, f: np.ndarray, loads_n: tuple[float, ...], 
     except (ValueError, FloatingPointError) as e:
         return failed(f"least squares failed: {e}")
     ym, y1, y2, y3 = unpack(res.x)
-    r = res.fun * scale_f
-    rms = float(np.sqrt(np.mean(r**2)))
-    rel = rms / float(np.sqrt(np.mean(f**2)))
-    problems = []
-    if not res.success:
-        problems.append(f"optimizer: {res.message}")
-    if res.active_mask[0] == 1 or np.any(res.active_mask[1:] != 0):
-        problems.append("a parameter is at its bound")
-    if rel > max_rel_rms:
-        problems.append(f"relative RMS residual {rel:.3g} > {max_rel_rms}")
-    return LogQuadraticFit(ym, (y1, y2, y3), rms, rel, not problems, "; ".join(problems) or "ok", start,
-                           bool(res.active_mask[0] == -1))
+    rms, rel, message, pinned = _judged(res, f, scale_f, max_rel_rms)
+    return LogQuadraticFit(ym, (y1, y2, y3), rms, rel, message == "ok", message, start, pinned)
