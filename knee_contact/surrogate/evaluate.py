@@ -569,8 +569,7 @@ def _planar_fields(mf, mi, mh, wf, wh):  # pragma: no cover - compiled; via the 
                     grad, work)
 
 
-# One kernel per law (the model picks it, surrogate/model.py): a model compiles only its own law,
-# where one kernel with both cost a planar model's first call 2-3 s more (bench/simulate.py).
+# One kernel per law (surrogate/law.py picks it): a model compiles only its own law.
 @njit(cache=True, nogil=True)
 def planar_kernel(mf, mi, mh, wf, wi, wh):  # pragma: no cover - compiled; via SurrogateContact
     """The planar Kriging surrogate at poses (x_t, y_t, z_r) (n,): fields at s = (x_t, z_r) of

@@ -9,8 +9,8 @@ force rises over its first tens of micrometres unlike a power law (faceted meshe
 that spreads onto a second curvature), and one exponent per design point leaves a few per cent
 of residual that the fields carry into the hold-out (docs/design.md, section 5b); positions are
 what the static analyses pin down, and they interpolate smoothly. Both laws end in ``ratio``
-(F_x / F_y) and ``arm`` (M_z / F_y), and both are evaluated by the same compiled kernels
-(:mod:`~knee_contact.surrogate.evaluate`).
+(F_x / F_y) and ``arm`` (M_z / F_y); each has its own compiled kernels over the families' shared
+field evaluators (:mod:`~knee_contact.surrogate.evaluate`; :meth:`PlanarLaw.kernels`).
 """
 
 from __future__ import annotations
@@ -22,12 +22,28 @@ from typing import Any
 import numpy as np
 
 from ..config import PLANAR_LAW_FIELDS, SurrogateConfig
-from .evaluate import log_quadratic_forces
+from .evaluate import (
+    log_quadratic_forces,
+    planar_kernel,
+    planar_kernel_log_quadratic,
+    polyfourier_kernel,
+    polyfourier_kernel_log_quadratic,
+    rhs2_kriging,
+    rhs2_kriging_log_quadratic,
+    rhs2_polyfourier,
+    rhs2_polyfourier_log_quadratic,
+)
 from .fields import SurrogateError
 
 D_REF = 1e-4  # m, reference penetration of the log_f field (and of the log-quadratic law's logs)
-LAWS = ("hertz", "log_quadratic")
+LAWS = tuple(PLANAR_LAW_FIELDS)
 _FIELDS = PLANAR_LAW_FIELDS
+# Per (family, law): the loads kernel and the planar cycle's right-hand side. A kernel per law,
+# not one with both: a model compiles only its own (both cost a planar first call 2-3 s more).
+_KERNELS = {("kriging", "hertz"): (planar_kernel, rhs2_kriging),
+            ("kriging", "log_quadratic"): (planar_kernel_log_quadratic, rhs2_kriging_log_quadratic),
+            ("polyfourier", "hertz"): (polyfourier_kernel, rhs2_polyfourier),
+            ("polyfourier", "log_quadratic"): (polyfourier_kernel_log_quadratic, rhs2_polyfourier_log_quadratic)}
 
 
 def law_fields(name: str) -> tuple[str, ...]:
@@ -72,6 +88,10 @@ class PlanarLaw:
     @property
     def fields(self) -> tuple[str, ...]:
         return _FIELDS[self.name]
+
+    def kernels(self, family: str) -> tuple[Any, Any]:
+        """(loads kernel, cycle right-hand side) of this law for the planar ``family``."""
+        return _KERNELS[(family, self.name)]
 
     @property
     def log_loads(self) -> np.ndarray:

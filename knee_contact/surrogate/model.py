@@ -62,18 +62,7 @@ from ..errors import ContactError
 from ..packed import Pack
 from ..pose import PLANAR_INDEX, PLANAR_NAMES, check_pose, planar, refuse_off_plane
 from ..wrench import RegionWrench, Wrench, WrenchBatch, plane_wrench
-from .evaluate import (
-    KrigingStack,
-    planar_kernel,
-    planar_kernel_log_quadratic,
-    planar_polyfourier_work_size,
-    polyfourier_kernel,
-    polyfourier_kernel_log_quadratic,
-    rhs2_kriging,
-    rhs2_kriging_log_quadratic,
-    rhs2_polyfourier,
-    rhs2_polyfourier_log_quadratic,
-)
+from .evaluate import KrigingStack, planar_polyfourier_work_size
 from .fields import Kriging, PolyFourier, SurrogateError, monomial_exponents
 from .law import D_REF, PlanarLaw, law_fields
 
@@ -318,9 +307,7 @@ class _PlanarKriging:
         # The kernel's model arrays as one pack (knee_contact/packed.py, evaluate.py's order), and
         # one pose's work pack with its whole call (the hot path).
         self._model = Pack([*self.stack.arrays(), self.block, self.col, D_REF, law.log_loads])
-        hertz = law.name == "hertz"  # each law its own compiled kernel (evaluate.py)
-        self._kernel = planar_kernel if hertz else planar_kernel_log_quadratic
-        self._rhs = rhs2_kriging if hertz else rhs2_kriging_log_quadratic
+        self._kernel, self._rhs = law.kernels("kriging")
         self._one = self._work(np.zeros(1), np.zeros(1), np.zeros(1))
         self._xyz = self._one.views[:3]
         self.reg, self._out = self._one.views[6], self._one.views[7]
@@ -439,9 +426,7 @@ class _PlanarPolyFourier:
         # one pose's work pack with its whole call (the hot path).
         self._model = Pack([self.centre, self.inv, self.tab, self.exps, self.deg, self.blend, self.blended,
                             self.harm, self.omega, D_REF, law.log_loads])
-        hertz = law.name == "hertz"  # each law its own compiled kernel (evaluate.py)
-        self._kernel = polyfourier_kernel if hertz else polyfourier_kernel_log_quadratic
-        self._rhs = rhs2_polyfourier if hertz else rhs2_polyfourier_log_quadratic
+        self._kernel, self._rhs = law.kernels("polyfourier")
         self._one = self._work(np.zeros(1), np.zeros(1), np.zeros(1), True)
         self._xyz = self._one.views[:3]
         self.reg, self._out = self._one.views[5], self._one.views[6]
