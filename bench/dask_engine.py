@@ -19,7 +19,6 @@ import statistics
 import time
 
 from knee_contact.config import load_config
-from knee_contact.surrogate.build import model_config_hash
 from knee_contact.surrogate.design import design, planar_poses, region_tasks
 from knee_contact.surrogate.engine import Engine
 
@@ -41,7 +40,7 @@ def main() -> None:
     for workers in (1, 2):
         t0 = time.perf_counter()
         # No journal: every repeat computes every analysis.
-        with Engine(cfg, model_config_hash(cfg), None, workers=workers, in_process=False) as eng:
+        with Engine(cfg, None, workers=workers, in_process=False) as eng:
             eng.warm_up()
             startup = time.perf_counter() - t0
             rates = []

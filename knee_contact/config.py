@@ -802,6 +802,12 @@ class Config:
         """SHA-256 of what determines a model built from ``sections`` (mesh files by content)."""
         return self.model_binding(sections)["hash"]
 
+    def analyses_hash(self) -> str:
+        """SHA-256 of what a static EF analysis depends on besides its task (pose, loads,
+        region): the implant and the contact law (:data:`VALIDITY_SECTIONS`). A build's journal
+        is bound to it, so a build with other design or fit options takes the analyses it shares."""
+        return self.model_hash(VALIDITY_SECTIONS)
+
     def resolve_path(self, p: str) -> Path:
         """A path from the config, relative to the user file that gave it."""
         return resolve_relative(p, self.source)
@@ -838,6 +844,15 @@ REBUILD_HINT = "rebuild it with build-surrogate, or use the configuration it was
 # and in_domain is judged against it. (build-surrogate's reuse of a model compares the whole
 # binding: another design there is another build.)
 VALIDITY_SECTIONS = ("geometry", "contact")
+
+
+def recorded_analyses_hash(recorded: Any) -> str | None:
+    """:meth:`Config.analyses_hash` of the configuration a model's recorded binding was made
+    from (its per-section digests), or None if the record lacks them."""
+    try:
+        return _digest({sec: recorded["sections"][sec] for sec in VALIDITY_SECTIONS})
+    except (TypeError, KeyError):
+        return None
 
 
 def check_model_binding(recorded: Any, cfg: Config, what: str, hint: str = REBUILD_HINT) -> None:

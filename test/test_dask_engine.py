@@ -63,7 +63,7 @@ def _wait_records(out: Path, proc: subprocess.Popen, count: int, timeout: float 
 
 
 @pytest.mark.slow
-def test_build_killed_then_resumed_computes_every_analysis_once_and_refuses_another_config(cli, tmp_path):
+def test_build_killed_then_resumed_computes_each_analysis_once_refuses_another_implant_refits_from_it(cli, tmp_path):
     points = 36
     cfg = _config(tmp_path, "a.yaml", points=points, loads_n=LOADS, workers=1)
     out = tmp_path / "m"
@@ -78,14 +78,16 @@ def test_build_killed_then_resumed_computes_every_analysis_once_and_refuses_anot
     _, before = _journal(out)
     assert 8 <= len(before) < 2 * points
 
-    # Another configuration may not take over the interrupted build: both hashes named.
-    other = _config(tmp_path, "b.yaml", points=points, loads_n=[10.0, 1510.0, 3010.0], workers=1)
+    # Another implant or contact law may not take over the interrupted build: both hashes named.
+    other = _config(tmp_path, "b.yaml", points=points, loads_n=LOADS, workers=1)
+    data = yaml.safe_load(other.read_text())
+    data["contact"]["elastic_modulus_pa"] = 500.0e6
+    other.write_text(yaml.safe_dump(data))
     r = cli("build-surrogate", "--config", str(other), "--out", str(out), "--json")
     head, _ = _journal(out)
     assert r.code == 2 and len(r.err.strip().splitlines()) == 1, r.err
-    assert "interrupted build" in r.err and head["hash"][:12] in r.err
-    other_hash = load_config(other).model_hash(("geometry", "contact", "surrogate"))
-    assert other_hash[:12] in r.err
+    assert "interrupted build" in r.err and head["hash"] == load_config(cfg).analyses_hash()
+    assert head["hash"][:12] in r.err and load_config(other).analyses_hash()[:12] in r.err
 
     r = cli("build-surrogate", "--config", str(cfg), "--out", str(out), "--json")
     assert r.code == 0, r.err
@@ -99,11 +101,73 @@ def test_build_killed_then_resumed_computes_every_analysis_once_and_refuses_anot
     assert len(keys) == len(set(keys)) == 2 * points + 5  # each design point per condyle and hold-out pose once
     assert after[:len(before)] == before  # appended to, never rewritten
 
+    # Other fits of the same implant (another Kriging start count) take every analysis from the
+    # journal: none computed, no EF model built, nothing appended, the same rows fitted.
+    samples = dict(np.load(out / "samples.npz"))
+    refit = _config(tmp_path, "c.yaml", points=points, loads_n=LOADS, workers=1, kriging={"starts": 2})
+    r = cli("build-surrogate", "--config", str(refit), "--out", str(out), "--json")
+    assert r.code == 0, r.err
+    rep2 = r.json()
+    assert rep2["reused"] is False and rep2["static_analyses"] == 0
+    assert rep2["resumed_analyses"] == rep["design_analyses"] and rep2["engine"]["ef_models_built"] == 0
+    assert _journal(out) == (head, after)
+    again = np.load(out / "samples.npz")
+    assert set(again.files) == set(samples) and all(np.array_equal(again[k], samples[k]) for k in samples)
+
     # The resumed model is the one an uninterrupted build makes.
     r = cli("build-surrogate", "--config", str(cfg), "--out", str(tmp_path / "fresh"), "--json")
     assert r.code == 0, r.err
     a, b = np.load(out / "kriging.npz"), np.load(tmp_path / "fresh" / "kriging.npz")
     assert all(np.array_equal(a[k], b[k]) for k in a.files)
+
+
+def test_journals_of_older_versions_are_taken_over_refused_or_started_anew(tmp_path):
+    """A version-2 journal was bound to a whole build's hash: it is taken over (records kept,
+    header rewritten to this version's analyses hash) when it is this build's, or the finished
+    model's on the same implant and contact law; refused when it is another build's interrupted
+    one; started anew when it is the finished model's of another implant."""
+    from knee_contact.config import MODEL_SECTIONS, recorded_analyses_hash
+    from knee_contact.errors import ModelMismatchError
+    from knee_contact.surrogate.engine import JOURNAL_FORMAT, JOURNAL_VERSION, Journal, Task
+
+    cfg = load_config(_config(tmp_path, "a.yaml"))
+    binding, mine = cfg.model_binding(MODEL_SECTIONS[3]), cfg.analyses_hash()
+    rec = {"x": 0.001, "z_r": 0.2, "loads": [10.0], "rows": [[10.0, 0.02, 0.1, 10.0, 0.0, 5.0, 0.0]], "error": ""}
+    out = tmp_path / "m"
+    out.mkdir()
+
+    def write(version: int, h: str) -> None:
+        head = {"format": JOURNAL_FORMAT, "version": version, "hash": h}
+        (out / JOURNAL).write_text(json.dumps(head) + "\n" + json.dumps(rec) + "\n")
+
+    def opened(**kw) -> Journal:
+        j = Journal.open(out, mine, fresh=False, build_hash=binding["hash"], **kw)
+        j.close()
+        return j
+
+    taken = ({"format": JOURNAL_FORMAT, "version": JOURNAL_VERSION, "hash": mine}, [rec])
+    write(2, binding["hash"])
+    assert list(opened().records) == [Task.from_record(rec).key] and _journal(out) == taken
+    assert list(opened().records) == [Task.from_record(rec).key] and _journal(out) == taken  # now this version's
+    other_fits = {**binding, "hash": "f" * 64}  # the same sections' digests: another build of the same analyses
+    write(2, "f" * 64)
+    assert len(opened(finished=other_fits).records) == 1 and _journal(out) == taken
+    write(2, "e" * 64)
+    with pytest.raises(ModelMismatchError, match=f"{'e' * 12}.*{mine[:12]}"):
+        opened(finished=other_fits)
+    write(JOURNAL_VERSION, "e" * 64)
+    with pytest.raises(ModelMismatchError, match="interrupted build for another implant or contact law"):
+        opened()
+    other_implant = {"hash": "d" * 64, "sections": {**binding["sections"], "contact": "c" * 64}}
+    theirs = recorded_analyses_hash(other_implant)
+    assert theirs is not None and theirs != mine
+    for version, h in ((2, "d" * 64), (JOURNAL_VERSION, theirs)):
+        write(version, h)
+        assert opened(finished=other_implant).records == {}
+        head, recs = _journal(out)
+        assert head["hash"] == mine and recs == []
+    write(1, binding["hash"])  # rows without edge shares: never resumed
+    assert opened().records == {} and _journal(out)[1] == []
 
 
 def _free_port() -> int:

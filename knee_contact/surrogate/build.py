@@ -78,11 +78,11 @@ def build_surrogate(cfg: Config, out: Path, *, dof: int = 3, rebuild: bool = Fal
     s = design_section(cfg, dof)
     binding = cfg.model_binding(MODEL_SECTIONS[dof])
     validation = _validation(cfg, dof)
-    reused, completed_hash = reuse_or_rebuild(out, binding, validation, rebuild, log)
+    reused, finished = reuse_or_rebuild(out, binding, validation, rebuild, log)
     if reused is not None:
         return reused
-    journal = Journal.open(out, binding["hash"], fresh=rebuild, completed_hash=completed_hash)
-    engine = Engine(cfg, binding["hash"], journal, workers=cfg.surrogate.workers, scheduler=cfg.surrogate.scheduler,
+    journal = Journal.open(out, cfg.analyses_hash(), fresh=rebuild, build_hash=binding["hash"], finished=finished)
+    engine = Engine(cfg, journal, workers=cfg.surrogate.workers, scheduler=cfg.surrogate.scheduler,
                     in_process=in_process, log=log)
     regions = list(cfg.contact.regions)
     t0, cpu0 = time.perf_counter(), time.process_time()
@@ -315,18 +315,19 @@ def _condyle_model(cfg: Config, fits: dict[str, Any], fit_s: float, htasks: list
 
 
 def reuse_or_rebuild(out: Path, binding: dict[str, Any], validation: dict[str, Any], rebuild: bool,
-                     log: Callable[[str], None]) -> tuple[dict[str, Any] | None, str | None]:
+                     log: Callable[[str], None]) -> tuple[dict[str, Any] | None, dict[str, Any] | None]:
     """The report of the model in ``out`` if it was built for ``binding`` and ``validation``
-    (and not ``rebuild``), else None once ``out`` is writable; and the binding hash of the
-    model found there (None if none), which lets its finished journal be started anew."""
-    completed_hash = None
+    (and not ``rebuild``), else None once ``out`` is writable; and the binding recorded by the
+    model found there (None if none), which tells its journal's analyses apart."""
+    finished = None
     if (out / "model.json").is_file():
         try:
             meta = read_metadata(out)
         except SurrogateError as e:
             log(f"{e}: rebuilding")
             meta = {}
-        completed_hash = meta.get("binding", {}).get("hash")
+        finished = meta.get("binding") if isinstance(meta.get("binding"), dict) else None
+        completed_hash = (finished or {}).get("hash")
         if meta and meta.get("dof") != 6 and meta.get("version", VERSION) < 3:
             log(f"{out} holds one Hertz law for the whole joint (format version {meta.get('version')}): "
                 "rebuilding it per condyle")
@@ -336,18 +337,19 @@ def reuse_or_rebuild(out: Path, binding: dict[str, Any], validation: dict[str, A
                 "(its analyses come from its journal)")
             meta = {}
         if not rebuild and completed_hash == binding["hash"] and meta.get("validation") == validation:
-            return {**meta.get("report", {}), "reused": True, "model_dir": str(out)}, completed_hash
+            return {**meta.get("report", {}), "reused": True, "model_dir": str(out)}, finished
         if meta and not rebuild:
-            log(f"config changed since {out} was built: rebuilding")
+            log(f"config changed since {out} was built: rebuilding (the analyses of the same implant and contact "
+                "law come from its journal)")
     ensure_writable_dir(out, "the model")
-    return None, completed_hash
+    return None, finished
 
 
 def validate_holdout(cfg: Config, surrogates: dict[str, SurrogateContact], workers: int = 1,
                      progress: bool = False) -> dict[str, Any]:
     """EF versus each planar surrogate at random poses inside the domain, random loads."""
     tasks = holdout_design(cfg)
-    with Engine(cfg, model_config_hash(cfg), None, workers=workers, scheduler=cfg.surrogate.scheduler) as engine:
+    with Engine(cfg, None, workers=workers, scheduler=cfg.surrogate.scheduler) as engine:
         with progress_bar(len(tasks), "hold-out", progress) as bar:
             res = engine.run(tasks, bar)
     return holdout_errors(tasks, res, surrogates, cfg.contact.edge_share)

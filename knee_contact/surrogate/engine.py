@@ -1,16 +1,19 @@
 """Where the surrogate's static analyses run, and where their results are kept.
 
-Each static analysis is a task: a pure function of the configuration (by its hash) and the
-pose and loads (:func:`analyse`). The tasks run on a Dask ``distributed`` cluster: a
+Each static analysis is a task: a pure function of the implant and contact law (by their hash,
+:meth:`~knee_contact.config.Config.analyses_hash`) and the pose, loads and region
+(:func:`analyse`). The tasks run on a Dask ``distributed`` cluster: a
 ``LocalCluster`` of ``workers`` processes by default, or an existing scheduler
 (``--scheduler tcp://HOST:PORT``). A worker process builds the EF model once, on its first
 task, and keeps it keyed by the hash. With one worker and no scheduler the tasks run in this
 process instead (the same function, no cluster to start), which is cheaper for small builds.
 
 Results are appended, as they finish, to ``analyses.jsonl`` in the model directory: a header
-line with the configuration's hash, then one JSON record per task (pose, loads, rows). A
-build that was killed resumes from it without recomputing what is there; a journal of
-another configuration is refused unless the build is asked to start afresh.
+line with that hash, then one JSON record per task (pose, loads, rows). A build that was
+killed resumes from it without recomputing what is there, and so does a build of the same
+implant with another design or other fits (another law, Kriging options): what the two
+designs share is computed once. An interrupted build of another implant or contact law is
+refused unless the build is asked to start afresh.
 """
 
 from __future__ import annotations
@@ -27,17 +30,17 @@ from pathlib import Path
 from typing import Any
 
 from ..cluster import dask_client
-from ..config import Config
+from ..config import Config, recorded_analyses_hash
 from ..errors import KneeContactError, ModelMismatchError
 from .fields import SurrogateError
 
 JOURNAL = "analyses.jsonl"
 JOURNAL_FORMAT = "knee_contact.analyses"
-JOURNAL_VERSION = 2  # 2: every row ends with its edge share
+JOURNAL_VERSION = 3  # 2: every row ends with its edge share; 3: bound to the analyses, not the build
 # How long the build waits with tasks pending and no worker connected before it gives up.
 NO_WORKER_TIMEOUT_S = 60.0
 
-# Per worker process: EF models by the hash of the configuration that made them.
+# Per worker process: EF models by the analyses hash of the configuration that made them.
 _MODELS: dict[str, Any] = {}
 _BUILT = 0
 
@@ -150,20 +153,26 @@ def _model(cfg: Config, cfg_hash: str, region: str = "") -> Any:
 
 # ------------------------------------------------------------------------------ journal
 class Journal:
-    """Append-only record of finished analyses, bound to one configuration hash."""
+    """Append-only record of finished analyses, bound to the hash of what they depend on
+    (:meth:`~knee_contact.config.Config.analyses_hash`: the implant and the contact law)."""
 
-    def __init__(self, path: Path, cfg_hash: str, records: dict[tuple, Result]):
-        self.path, self.hash, self.records = path, cfg_hash, records
+    def __init__(self, path: Path, analyses_hash: str, records: dict[tuple, Result]):
+        self.path, self.hash, self.records = path, analyses_hash, records
         self._fh = None
 
     @classmethod
-    def open(cls, out: Path, cfg_hash: str, *, fresh: bool, completed_hash: str | None) -> Journal:
-        """The journal in ``out``: resumed if it has ``cfg_hash``; started anew if ``fresh``
-        or if it belongs to the build that completed the model there (``completed_hash``);
-        refused if it is an interrupted build of another configuration."""
+    def open(cls, out: Path, analyses_hash: str, *, fresh: bool, build_hash: str,
+             finished: dict[str, Any] | None = None) -> Journal:
+        """The journal in ``out``: resumed if it has ``analyses_hash``, whatever design or fits
+        the build that wrote it used (its records are keyed by pose, loads and region); started
+        anew if ``fresh``, or if it belongs to the model finished there (``finished``: that
+        model's recorded binding) for another implant or contact law; refused if it is an
+        interrupted build of another implant or contact law. A version-2 journal (bound to a
+        whole build's hash) is taken over if it is this build's (``build_hash``) or the finished
+        model's on the same analyses; an older one is never resumed."""
         path = Path(out) / JOURNAL
         if fresh or not path.is_file():
-            return cls._start(path, cfg_hash)
+            return cls._start(path, analyses_hash)
         lines = path.read_bytes().split(b"\n")
         try:
             head = json.loads(lines[0])
@@ -173,17 +182,26 @@ class Journal:
         if not ok:
             raise KneeContactError(f"{path} is not a {JOURNAL_FORMAT} journal: move it away, or rebuild with "
                                    f"--rebuild to discard it")
-        if head.get("version") != JOURNAL_VERSION and head["hash"] in (cfg_hash, completed_hash):
-            return cls._start(path, cfg_hash)  # rows without edge shares: computed again
-        if head["hash"] != cfg_hash:
-            if head["hash"] == completed_hash:
-                return cls._start(path, cfg_hash)  # the journal of the finished model: a new build
+        fin_build = finished.get("hash") if isinstance(finished, dict) else None
+        fin_analyses = recorded_analyses_hash(finished)
+        version, h = head.get("version"), head["hash"]
+        if version == JOURNAL_VERSION:
+            same, of_finished = h == analyses_hash, h == fin_analyses
+        elif version == 2:  # bound to a whole build's binding; its rows are this version's
+            same = h == build_hash or (h == fin_build and fin_analyses == analyses_hash)
+            of_finished = h == fin_build
+        else:  # rows without edge shares: computed again
+            same, of_finished = False, h in (build_hash, fin_build)
+        if not same:
+            if of_finished:
+                return cls._start(path, analyses_hash)  # the journal of the finished model: a new build
             raise ModelMismatchError(
-                f"'{out}' holds an interrupted build for configuration {head['hash'][:12]}, not this "
-                f"configuration's {cfg_hash[:12]}: resume it with that configuration, or start afresh with "
-                f"--rebuild")
+                f"'{out}' holds an interrupted build for another implant or contact law ({h[:12]}), not this "
+                f"configuration's ({analyses_hash[:12]}): resume it with that configuration, or start afresh "
+                f"with --rebuild")
         records: dict[tuple, Result] = {}
         good = len(lines[0]) + 1
+        kept: list[bytes] = []
         for ln in lines[1:]:
             try:
                 r = json.loads(ln)
@@ -192,19 +210,28 @@ class Journal:
             except (json.JSONDecodeError, UnicodeDecodeError, KeyError, TypeError, ValueError):
                 break  # a record cut short by a kill: the rest is recomputed
             records[key] = res
+            kept.append(ln)
             good += len(ln) + 1
-        j = cls(path, cfg_hash, records)
+        j = cls(path, analyses_hash, records)
+        if version != JOURNAL_VERSION:  # taken over: the same records under this version's header
+            tmp = path.with_suffix(".tmp")
+            tmp.write_bytes(b"".join(x + b"\n" for x in [cls._head(analyses_hash), *kept]))
+            tmp.replace(path)
+            return j
         with open(path, "r+b") as fh:  # drop a torn last line before appending after it
             fh.truncate(min(good, path.stat().st_size))
         return j
 
+    @staticmethod
+    def _head(analyses_hash: str) -> bytes:
+        return json.dumps({"format": JOURNAL_FORMAT, "version": JOURNAL_VERSION, "hash": analyses_hash}).encode()
+
     @classmethod
-    def _start(cls, path: Path, cfg_hash: str) -> Journal:
-        head = {"format": JOURNAL_FORMAT, "version": JOURNAL_VERSION, "hash": cfg_hash}
+    def _start(cls, path: Path, analyses_hash: str) -> Journal:
         tmp = path.with_suffix(".tmp")
-        tmp.write_text(json.dumps(head) + "\n")
+        tmp.write_bytes(cls._head(analyses_hash) + b"\n")
         tmp.replace(path)
-        return cls(path, cfg_hash, {})
+        return cls(path, analyses_hash, {})
 
     def append(self, task: Task, res: Result) -> None:
         if self._fh is None:
@@ -225,10 +252,11 @@ class Journal:
 class Engine:
     """Runs :class:`Task` s on Dask (or in this process), through a :class:`Journal`."""
 
-    def __init__(self, cfg: Config, cfg_hash: str, journal: Journal | None, *, workers: int,
+    def __init__(self, cfg: Config, journal: Journal | None, *, workers: int,
                  scheduler: str | None = None, in_process: bool | None = None,
                  log: Callable[[str], None] = lambda s: None):
-        self.cfg, self.hash, self.journal, self.log = cfg, cfg_hash, journal, log
+        # Tasks and worker models are named by what an analysis depends on, as the journal is.
+        self.cfg, self.hash, self.journal, self.log = cfg, cfg.analyses_hash(), journal, log
         self.scheduler = scheduler
         self.workers = workers or os.cpu_count() or 1
         self.in_process = (self.workers == 1 and scheduler is None) if in_process is None else in_process
