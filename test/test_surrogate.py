@@ -526,17 +526,27 @@ def test_missing_directory_and_files(small_model, tmp_path):
 
 
 @pytest.mark.slow
-def test_cli_build_and_surrogate_loads(cli, tmp_path):
+def test_cli_build_and_surrogate_loads(cli, tmp_path, small_model):
     cfg = tmp_path / "small.yaml"
+    import shutil
+
     import yaml
 
-    # The small design with fewer points (the fields need 30 per condyle) and hold-out poses.
-    cfg.write_text(yaml.safe_dump({**SMALL, "surrogate": {**SMALL["surrogate"], "points": 32, "holdout_poses": 10,
-                                                          "workers": 1}}))
+    # The small design, its analyses journalled by the API build (the command computing them has
+    # its tests: test_dask_engine.py): the command fits what the API fitted, to the bit.
+    _, api, api_rep = small_model
+    cfg.write_text(yaml.safe_dump({**SMALL, "surrogate": {**SMALL["surrogate"], "workers": 1}}))
+    (tmp_path / "m").mkdir()
+    shutil.copy(api / "analyses.jsonl", tmp_path / "m")
     r = cli("build-surrogate", "--config", str(cfg), "--out", str(tmp_path / "m"), "--json")
     assert r.code == 0, r.err
     rep = r.json()
-    assert rep["static_analyses"] == 32 * 4 * 2 and "kriging" in rep["holdout"] and rep["wall_s"] > 0
+    assert rep["static_analyses"] == 0 and rep["resumed_analyses"] == 40 * 4 * 2 and rep["wall_s"] > 0
+    assert rep["holdout"] == api_rep["holdout"]
+    for fam in ("kriging", "polyfourier"):
+        a, b = np.load(api / f"{fam}.npz"), np.load(tmp_path / "m" / f"{fam}.npz")
+        # (The YAML file holds the regions in sorted order, lateral first: the same arrays.)
+        assert set(a.files) == set(b.files) and all(np.array_equal(a[k], b[k]) for k in a.files), fam
     m = str(tmp_path / "m")
     r = cli("loads", "--backend", "kriging", "--model", m, "--config", str(cfg), "--x-mm", "0", "--y-mm", "19.9",
             "--flexion-deg", "30", "--json")
