@@ -78,6 +78,11 @@ def test_hertz_fit_reports_bad_data():
     f = np.array([10.0, 1500, 2900, 3000, 3005, 3008, 3010])
     res = fit_hertz(y, f, max_rel_rms=0.01)
     assert not res.ok and res.message != "ok"
+    # Steeper than the exponent's bound allows (n 5 through three loads): the bound is named.
+    loads = np.array([10.0, 1010.0, 2020.0])
+    steep = fit_hertz(0.02 - (loads / 1e18) ** (1 / 5.0), loads)
+    assert not steep.ok and steep.n == pytest.approx(3.5)
+    assert steep.message == "a parameter is at its bound: the exponent n at its upper bound 3.5"
 
 
 # ----------------------------------------------------------------------- Kriging

@@ -102,15 +102,24 @@ def _fit_hertz(y: np.ndarray, f: np.ndarray, max_rel_rms: float) -> HertzFit:
     except (ValueError, FloatingPointError) as e:
         return HertzFit(math.nan, math.nan, math.nan, math.nan, math.nan, False, f"least squares failed: {e}")
     ym, k, n = unpack(res.x)
-    rms, rel, message, pinned = _judged(res, f, scale_f, max_rel_rms)
+    rms, rel, message, pinned = _judged(res, f, scale_f, max_rel_rms, _HERTZ_PARAMETERS, lb, ub)
     return HertzFit(ym, k, n, rms, rel, message == "ok", message, pinned)
 
 
-def _judged(res: optimize.OptimizeResult, f: np.ndarray, scale_f: float,
-            max_rel_rms: float) -> tuple[float, float, str, bool]:
+# The fitted parameters' names, as a failure message names one at its bound (the first, the
+# onset, is fitted in micrometres above the lightest load's y).
+_HERTZ_PARAMETERS = ("the onset", "log k", "the exponent n")
+_LOG_QUADRATIC_PARAMETERS = ("the onset", "the log penetration at the first reference load",
+                             "the log of the log-penetration step to the second",
+                             "the log of the log-penetration step to the third")
+
+
+def _judged(res: optimize.OptimizeResult, f: np.ndarray, scale_f: float, max_rel_rms: float,
+            names: tuple[str, ...], lb: np.ndarray, ub: np.ndarray) -> tuple[float, float, str, bool]:
     """A point fit's least-squares result ``res`` (onset first among its parameters, residuals
     scaled by ``scale_f``) against the loads f: RMS residual (N), relative RMS, "ok" or its
-    problems, and whether the onset sits at its lower bound.
+    problems, and whether the onset sits at its lower bound. ``names``, ``lb``, ``ub``: the
+    parameters' names and bounds, as the message names one at its bound.
 
     y_max at its lower bound is the physical limit (contact at the lightest load's y: on a
     faceted mesh the first micrometres carry less than the curve through the heavier loads
@@ -122,8 +131,11 @@ def _judged(res: optimize.OptimizeResult, f: np.ndarray, scale_f: float,
     problems = []
     if not res.success:
         problems.append(f"optimizer: {res.message}")
-    if res.active_mask[0] == 1 or np.any(res.active_mask[1:] != 0):
-        problems.append("a parameter is at its bound")
+    at = [f"{names[0]} {ub[0] * 1e-3:g} mm above the lightest load's y" if i == 0 else
+          f"{names[i]} at its {'lower' if m == -1 else 'upper'} bound {(lb if m == -1 else ub)[i]:g}"
+          for i, m in enumerate(res.active_mask) if m == 1 or (m == -1 and i > 0)]
+    if at:
+        problems.append("a parameter is at its bound: " + ", ".join(at))
     if rel > max_rel_rms:
         problems.append(f"relative RMS residual {rel:.3g} > {max_rel_rms}")
     return rms, rel, "; ".join(problems) or "ok", bool(res.active_mask[0] == -1)
@@ -187,5 +199,5 @@ def fit_log_quadratic(y: np.ndarray, f: np.ndarray, loads_n: tuple[float, ...], 
     except (ValueError, FloatingPointError) as e:
         return failed(f"least squares failed: {e}")
     ym, y1, y2, y3 = unpack(res.x)
-    rms, rel, message, pinned = _judged(res, f, scale_f, max_rel_rms)
+    rms, rel, message, pinned = _judged(res, f, scale_f, max_rel_rms, _LOG_QUADRATIC_PARAMETERS, lb, ub)
     return LogQuadraticFit(ym, (y1, y2, y3), rms, rel, message == "ok", message, start, pinned)
