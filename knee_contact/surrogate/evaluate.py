@@ -184,8 +184,10 @@ def _kriging_kernel(s, centre, inv, sites, nsites, theta, ssq, wsite, wtrend, pa
 #   var, axes, d_ref (the arrays of :class:`KrigingStack` after zc);
 # - six-DOF poly-Fourier model: zc, centre, inv, tabv, tabg, parent, var, blend, blended, harm,
 #   omega, iu, iv, d_ref (:class:`PolyFourierStack`);
-# - planar Kriging model: centre ... axes of a KrigingStack, block, col, d_ref;
-# - planar poly-Fourier model: centre, inv, tab, exps, deg, blend, blended, harm, omega, d_ref;
+# - planar Kriging model: centre ... axes of a KrigingStack, idx (each region's law fields in
+#   the blocks' fields, block * fields + column), d_ref, the law's reference loads' logs;
+# - planar poly-Fourier model: centre, inv, tab, exps, deg, blend, blended, harm, omega, d_ref,
+#   the law's reference loads' logs, idx (each region's law fields);
 # - six-DOF work: q, s, cy, val, grad, w, jac, total, total_jac, work, box (6, 2) (a pose outside
 #   it, or NaN, is not evaluated: the kernel returns 1, else 0; (0, 2): no box); planar Kriging work: x,
 #   y, zr, s, val, grad, reg, out, work; planar poly-Fourier work: x, y, zr, val, grad, reg, out,
@@ -569,44 +571,57 @@ def _planar_fields(mf, mi, mh, wf, wh):  # pragma: no cover - compiled; via the 
                     grad, work)
 
 
-# One kernel per law (surrogate/law.py picks it): a model compiles only its own law.
+# One kernel per law and family (surrogate/law.py picks it): a model compiles only its own law.
+# Each is its family's fields, then its law's loop over the regions, which both families share.
 @njit(cache=True, nogil=True)
 def planar_kernel(mf, mi, mh, wf, wi, wh):  # pragma: no cover - compiled; via SurrogateContact
     """The planar Kriging surrogate at poses (x_t, y_t, z_r) (n,): fields at s = (x_t, z_r) of
-    every block (:func:`_planar_fields`), then per region r the Hertz law reg (n, R, 7) = (F_x,
-    F_y, M_z, dF_x/dx, dF_x/dy, dF_y/dx, dF_y/dy) of its fields log_f, n, y_max, ratio, arm, taken
-    from (block[r, f], col[r, f]) (R, 5), and their sum out (n, 7), from zero one region after the
-    other. One pose or a batch, the same operations per pose. The model and work packs as above."""
+    every block (:func:`_planar_fields`), then per region the Hertz law of its fields log_f, n,
+    y_max, ratio, arm (:func:`_hertz_regions`; their places idx (R, 5) in the blocks' fields,
+    block * fields + column) into reg (n, R, 7) and their sum out (n, 7). One pose or a batch,
+    the same operations per pose. The model and work packs as above."""
     _planar_fields(mf, mi, mh, wf, wh)
-    block, col, d_ref = iview2(mi, mh, 11), iview2(mi, mh, 12), fscalar(mf, mh, 13)
-    y, val, grad = fview1(wf, wh, 1), fview3(wf, wh, 4), fview4(wf, wh, 5)
-    reg, out = fview3(wf, wh, 6), fview2(wf, wh, 7)
-    for i in range(y.shape[0]):
-        for r in range(block.shape[0]):
-            bl, co = block[r], col[r]
-            hertz_plane(val[i, bl[0], co[0]], val[i, bl[1], co[1]], val[i, bl[2], co[2]],
-                        val[i, bl[3], co[3]], val[i, bl[4], co[4]], grad[i, bl[0], co[0], 0],
-                        grad[i, bl[1], co[1], 0], grad[i, bl[2], co[2], 0], grad[i, bl[3], co[3], 0],
-                        y[i], d_ref, reg[i, r])
-        _sum_regions(reg[i], out[i])
+    val, grad = fview3(wf, wh, 4), fview4(wf, wh, 5)
+    n, m = val.shape[0], val.shape[1] * val.shape[2]
+    _hertz_regions(fview1(wf, wh, 1), val.reshape((n, m)), grad.reshape((n, m)), iview2(mi, mh, 11),
+                   fscalar(mf, mh, 12), fview3(wf, wh, 6), fview2(wf, wh, 7))
 
 
 @njit(cache=True, nogil=True)
 def planar_kernel_log_quadratic(mf, mi, mh, wf, wi, wh):  # pragma: no cover - compiled; via SurrogateContact
-    """:func:`planar_kernel` with the log-quadratic law (:func:`log_quadratic_plane`) of the fields
-    y_max, y_lo, y_mid, y_hi, ratio, arm ((R, 6) in block and col) and the reference loads' logs
-    (model pack entry 14)."""
+    """:func:`planar_kernel` with the log-quadratic law (:func:`_log_quadratic_regions`) of the
+    fields y_max, y_lo, y_mid, y_hi, ratio, arm (idx (R, 6)) and the reference loads' logs (model
+    pack entry 13)."""
     _planar_fields(mf, mi, mh, wf, wh)
-    block, col, d_ref, lf = iview2(mi, mh, 11), iview2(mi, mh, 12), fscalar(mf, mh, 13), fview1(mf, mh, 14)
-    y, val, grad = fview1(wf, wh, 1), fview3(wf, wh, 4), fview4(wf, wh, 5)
-    reg, out = fview3(wf, wh, 6), fview2(wf, wh, 7)
+    val, grad = fview3(wf, wh, 4), fview4(wf, wh, 5)
+    n, m = val.shape[0], val.shape[1] * val.shape[2]
+    _log_quadratic_regions(fview1(wf, wh, 1), val.reshape((n, m)), grad.reshape((n, m)), iview2(mi, mh, 11),
+                           fscalar(mf, mh, 12), fview1(mf, mh, 13), fview3(wf, wh, 6), fview2(wf, wh, 7))
+
+
+@njit(cache=True, nogil=True)
+def _hertz_regions(y, val, grad, idx, d_ref, reg, out):  # pragma: no cover - compiled; via the planar kernels
+    """Per pose i (of y (n,)) and region r the Hertz law reg[i, r] (7,) (:func:`hertz_plane`) of
+    the fields val[i, idx[r]] (log_f, n, y_max, ratio, arm; val, grad (n, F)) and their d/dx_t
+    grad[i, idx[r]], and the regions' sum out[i] (:func:`_sum_regions`)."""
     for i in range(y.shape[0]):
-        for r in range(block.shape[0]):
-            bl, co = block[r], col[r]
-            log_quadratic_plane(val[i, bl[0], co[0]], val[i, bl[1], co[1]], val[i, bl[2], co[2]],
-                                val[i, bl[3], co[3]], val[i, bl[4], co[4]], val[i, bl[5], co[5]],
-                                grad[i, bl[0], co[0], 0], grad[i, bl[1], co[1], 0], grad[i, bl[2], co[2], 0],
-                                grad[i, bl[3], co[3], 0], grad[i, bl[4], co[4], 0], y[i], d_ref, lf, reg[i, r])
+        for r in range(idx.shape[0]):
+            ix = idx[r]
+            hertz_plane(val[i, ix[0]], val[i, ix[1]], val[i, ix[2]], val[i, ix[3]], val[i, ix[4]], grad[i, ix[0]],
+                        grad[i, ix[1]], grad[i, ix[2]], grad[i, ix[3]], y[i], d_ref, reg[i, r])
+        _sum_regions(reg[i], out[i])
+
+
+@njit(cache=True, nogil=True)
+def _log_quadratic_regions(y, val, grad, idx, d_ref, lf, reg, out):  # pragma: no cover - compiled
+    """:func:`_hertz_regions` with the log-quadratic law (:func:`log_quadratic_plane`) of the fields
+    y_max, y_lo, y_mid, y_hi, ratio, arm (idx (R, 6)) and the reference loads' logs lf (3,)."""
+    for i in range(y.shape[0]):
+        for r in range(idx.shape[0]):
+            ix = idx[r]
+            log_quadratic_plane(val[i, ix[0]], val[i, ix[1]], val[i, ix[2]], val[i, ix[3]], val[i, ix[4]],
+                                val[i, ix[5]], grad[i, ix[0]], grad[i, ix[1]], grad[i, ix[2]], grad[i, ix[3]],
+                                grad[i, ix[4]], y[i], d_ref, lf, reg[i, r])
         _sum_regions(reg[i], out[i])
 
 
@@ -804,43 +819,23 @@ def _polyfourier_fields(mf, mi, mh, wf, wh):  # pragma: no cover - compiled; via
 @njit(cache=True, nogil=True)
 def polyfourier_kernel(want_loads, mf, mi, mh, wf, wi, wh):  # pragma: no cover - compiled; via SurrogateContact
     """The planar poly-Fourier surrogate at poses (x_t, y_t, z_r) (n,): its fields
-    (:func:`_polyfourier_fields`) and with ``want_loads`` per region r (fields 5 r .. 5 r + 4:
-    log_f, n, y_max, ratio, arm) the Hertz law reg (n, R, 7) as :func:`hertz_plane` and their sum
+    (:func:`_polyfourier_fields`) and with ``want_loads`` per region the Hertz law of its fields
+    (idx (R, 5), model pack entry 11: log_f, n, y_max, ratio, arm) into reg (n, R, 7) and their sum
     out (n, 7), as :func:`planar_kernel`."""
     _polyfourier_fields(mf, mi, mh, wf, wh)
-    if not want_loads:
-        return
-    d_ref = fscalar(mf, mh, 9)
-    y, val, grad, reg, out = fview1(wf, wh, 1), fview2(wf, wh, 3), fview2(wf, wh, 4), fview3(wf, wh, 5), \
-        fview2(wf, wh, 6)
-    nr = reg.shape[1]
-    for i in range(y.shape[0]):
-        for r in range(nr):
-            o = 5 * r
-            hertz_plane(val[i, o], val[i, o + 1], val[i, o + 2], val[i, o + 3], val[i, o + 4], grad[i, o],
-                        grad[i, o + 1], grad[i, o + 2], grad[i, o + 3], y[i], d_ref, reg[i, r])
-        _sum_regions(reg[i], out[i])
+    if want_loads:
+        _hertz_regions(fview1(wf, wh, 1), fview2(wf, wh, 3), fview2(wf, wh, 4), iview2(mi, mh, 11),
+                       fscalar(mf, mh, 9), fview3(wf, wh, 5), fview2(wf, wh, 6))
 
 
 @njit(cache=True, nogil=True)
 def polyfourier_kernel_log_quadratic(want_loads, mf, mi, mh, wf, wi, wh):  # pragma: no cover - compiled
-    """:func:`polyfourier_kernel` with the log-quadratic law (fields 6 r .. 6 r + 5: y_max, y_lo,
-    y_mid, y_hi, ratio, arm; :func:`log_quadratic_plane`) and the reference loads' logs (model pack
-    entry 10)."""
+    """:func:`polyfourier_kernel` with the log-quadratic law (idx (R, 6): y_max, y_lo, y_mid, y_hi,
+    ratio, arm; :func:`_log_quadratic_regions`) and the reference loads' logs (model pack entry 10)."""
     _polyfourier_fields(mf, mi, mh, wf, wh)
-    if not want_loads:
-        return
-    d_ref, lf = fscalar(mf, mh, 9), fview1(mf, mh, 10)
-    y, val, grad, reg, out = fview1(wf, wh, 1), fview2(wf, wh, 3), fview2(wf, wh, 4), fview3(wf, wh, 5), \
-        fview2(wf, wh, 6)
-    nr = reg.shape[1]
-    for i in range(y.shape[0]):
-        for r in range(nr):
-            o = 6 * r
-            log_quadratic_plane(val[i, o], val[i, o + 1], val[i, o + 2], val[i, o + 3], val[i, o + 4],
-                                val[i, o + 5], grad[i, o], grad[i, o + 1], grad[i, o + 2], grad[i, o + 3],
-                                grad[i, o + 4], y[i], d_ref, lf, reg[i, r])
-        _sum_regions(reg[i], out[i])
+    if want_loads:
+        _log_quadratic_regions(fview1(wf, wh, 1), fview2(wf, wh, 3), fview2(wf, wh, 4), iview2(mi, mh, 11),
+                               fscalar(mf, mh, 9), fview1(mf, mh, 10), fview3(wf, wh, 5), fview2(wf, wh, 6))
 
 
 def condyle_work_size(stack: KrigingStack | PolyFourierStack) -> int:

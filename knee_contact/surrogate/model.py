@@ -306,7 +306,7 @@ class _PlanarKriging:
         self.block, self.col = block.reshape(nr, nfd), col.reshape(nr, nfd)
         # The kernel's model arrays as one pack (knee_contact/packed.py, evaluate.py's order), and
         # one pose's work pack with its whole call (the hot path).
-        self._model = Pack([*self.stack.arrays(), self.block, self.col, D_REF, law.log_loads])
+        self._model = Pack([*self.stack.arrays(), self.block * self.stack.nfields + self.col, D_REF, law.log_loads])
         self._kernel, self._rhs = law.kernels("kriging")
         self._one = self._work(np.zeros(1), np.zeros(1), np.zeros(1))
         self._xyz = self._one.views[:3]
@@ -424,8 +424,10 @@ class _PlanarPolyFourier:
         self.inv = 1.0 / np.array([0.5 * (domain.x[1] - domain.x[0]), 0.5 * (domain.z_r[1] - domain.z_r[0])])
         # The kernel's model arrays as one pack (knee_contact/packed.py, evaluate.py's order), and
         # one pose's work pack with its whole call (the hot path).
+        # Each region's fields in the law's order (the kernels' idx (R, k)).
+        idx = np.arange(len(self.mean)).reshape(self.nregions, -1)
         self._model = Pack([self.centre, self.inv, self.tab, self.exps, self.deg, self.blend, self.blended,
-                            self.harm, self.omega, D_REF, law.log_loads])
+                            self.harm, self.omega, D_REF, law.log_loads, idx])
         self._kernel, self._rhs = law.kernels("polyfourier")
         self._one = self._work(np.zeros(1), np.zeros(1), np.zeros(1), True)
         self._xyz = self._one.views[:3]
