@@ -142,7 +142,7 @@ def _implant_cfg(implant: dict, edge_share: float = 0.01, **surrogate):
             "medial": {"x_mm": [-26.0, 26.0], "z_mm": [-34.0, -8.0], "cells": cells},
             "lateral": {"x_mm": [-26.0, 26.0], "z_mm": [8.0, 34.0], "cells": cells}}},
         "surrogate": {"points": 90, "loads_n": [10.0, 1010.0, 2010.0, 3010.0], "holdout_poses": 40,
-                      "workers": 2, "kriging": {"starts": 1}, **surrogate},
+                      "workers": 1, "kriging": {"starts": 1}, **surrogate},
     })
 
 
@@ -157,7 +157,7 @@ def _holdout_both_forms(cfg, out, rep):
         u = auto.domain.scale(z[f"{nm}.field.x"], z[f"{nm}.field.z_r"])
         fields[nm] = {n: PolyFourier(opts).fit(u, z[f"{nm}.field.{n}"]) for n in FIELDS}
     glob = SurrogateContact("polyfourier", auto.domain, fields)
-    h = validate_holdout(cfg, {"auto": auto, "global": glob}, 2, False)
+    h = validate_holdout(cfg, {"auto": auto, "global": glob}, 1, False)
     assert h["auto"]["fy_rel_rms"] == pytest.approx(rep["holdout"]["polyfourier"]["fy_rel_rms"], rel=1e-9)
     return h["auto"]["fy_rel_rms"], h["global"]["fy_rel_rms"]
 

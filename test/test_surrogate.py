@@ -454,15 +454,14 @@ def test_an_edited_domain_is_refused_on_load(small_model, tmp_path):
         load_surrogate(m, "kriging")
 
 
-def test_arrays_of_another_model_are_refused(small_model, tmp_path):
+def test_arrays_of_another_model_are_refused(small_model, small_scene_model, tmp_path):
     """Arrays replaced by another model's (whose SHA-256 is then recorded in 'files'): the
-    content hash over model.json catches what the per-file hash alone would not."""
+    content hash over model.json catches what the per-file hash alone would not. (The other
+    model: test_scene.py's, another design on another grid, built once for the session.)"""
     import hashlib
 
     cfg, out, _ = small_model
-    other = tmp_path / "other"
-    build_surrogate(load_config(overrides={**SMALL, "surrogate": {**SMALL["surrogate"], "points": 30,
-                                                                  "holdout_poses": 0}}), other, progress=False)
+    _, other = small_scene_model
     m = _copy(out, tmp_path)
     (m / "kriging.npz").write_bytes((other / "kriging.npz").read_bytes())
     with pytest.raises(SurrogateError, match="does not match the SHA-256"):
@@ -671,7 +670,7 @@ def test_doe_on_a_user_implant_no_one_tuned_to(tmp_path):
     over = {**SMALL, "geometry": {"femoral_mesh": str(fem), "tibial_mesh": str(tib)},
             "surrogate": {**SMALL["surrogate"], "holdout_poses": 0}}
     cfg = load_config(overrides=over)
-    rep = build_surrogate(cfg, tmp_path / "m", progress=False)
+    rep = build_surrogate(cfg, tmp_path / "m", progress=False, in_process=True)
     assert rep["failed_fits"] == [] and rep["static_analyses"] == 320
     # The ellipse's posterior contact reaches the regions' posterior edge (x = -26 mm) at x_t near
     # -5 mm: those points' cut analyses are not fitted, and a point left with too few is dropped.
