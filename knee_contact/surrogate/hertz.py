@@ -131,7 +131,7 @@ def _judged(res: optimize.OptimizeResult, f: np.ndarray, scale_f: float, max_rel
     problems = []
     if not res.success:
         problems.append(f"optimizer: {res.message}")
-    at = [f"{names[0]} {ub[0] * 1e-3:g} mm above the lightest load's y" if i == 0 else
+    at = [f"{names[0]} at its upper bound, {ub[0] * 1e-3:g} mm above the lightest load's y" if i == 0 else
           f"{names[i]} at its {'lower' if m == -1 else 'upper'} bound {(lb if m == -1 else ub)[i]:g}"
           for i, m in enumerate(res.active_mask) if m == 1 or (m == -1 and i > 0)]
     if at:

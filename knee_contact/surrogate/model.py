@@ -422,10 +422,9 @@ class _PlanarPolyFourier:
         self.exps = np.ascontiguousarray(e, dtype=np.int64)
         self.centre = np.array([0.5 * (domain.x[0] + domain.x[1]), 0.5 * (domain.z_r[0] + domain.z_r[1])])
         self.inv = 1.0 / np.array([0.5 * (domain.x[1] - domain.x[0]), 0.5 * (domain.z_r[1] - domain.z_r[0])])
+        idx = np.arange(len(self.mean)).reshape(self.nregions, -1)  # each region's fields, the law's order
         # The kernel's model arrays as one pack (knee_contact/packed.py, evaluate.py's order), and
         # one pose's work pack with its whole call (the hot path).
-        # Each region's fields in the law's order (the kernels' idx (R, k)).
-        idx = np.arange(len(self.mean)).reshape(self.nregions, -1)
         self._model = Pack([self.centre, self.inv, self.tab, self.exps, self.deg, self.blend, self.blended,
                             self.harm, self.omega, D_REF, law.log_loads, idx])
         self._kernel, self._rhs = law.kernels("polyfourier")
