@@ -94,11 +94,10 @@ class Kriging:
         self.exps = monomial_exponents(self.options.trend_degree, dim)
 
     # -- fitting
-    def _factor(self, log_theta: np.ndarray, y: np.ndarray | None = None):
-        """Cholesky factor c of R, the trend's beta, the whitened residual rho = c^-1 (y - F beta)
-        and sigma^2 (one output) at log theta, for the outputs ``y`` (m,) or (m, K) (default: the
-        fitted one); None where R is not positive definite. Also R itself, for the gradient."""
-        y = self._y if y is None else y
+    def _decomposed(self, log_theta: np.ndarray) -> tuple[np.ndarray, ...] | None:
+        """What :meth:`_factor` takes from theta and the sites alone, for any outputs: the
+        Cholesky factor c of R, the whitened trend ft = c^-1 F with its QR factors q, g, and R
+        itself; None where R is not positive definite."""
         theta = np.exp(log_theta)
         d2 = self._d2  # (m, m, dim)
         r = add_nugget(np.exp(-np.tensordot(d2, theta, axes=([2], [0]))), self.options.nugget)
@@ -107,14 +106,29 @@ class Kriging:
         except linalg.LinAlgError:
             return None
         ft = linalg.solve_triangular(c, self._f, lower=True)
-        yt = linalg.solve_triangular(c, y, lower=True)
         q, g = linalg.qr(ft, mode="economic")
+        return c, ft, q, g, r
+
+    def _factor(self, log_theta: np.ndarray, y: np.ndarray | None = None,
+                parts: tuple[np.ndarray, ...] | None = None):
+        """Cholesky factor c of R, the trend's beta, the whitened residual rho = c^-1 (y - F beta)
+        and sigma^2 (one output) at log theta, for the outputs ``y`` (m,) or (m, K) (default: the
+        fitted one); None where R is not positive definite. Also R itself, for the gradient.
+        ``parts``: :meth:`_decomposed` at this theta, of a model at the same sites (the fields
+        fitted with one theta share it)."""
+        y = self._y if y is None else y
+        parts = self._decomposed(log_theta) if parts is None else parts
+        if parts is None:
+            return None
+        c, ft, q, g, r = parts
+        yt = linalg.solve_triangular(c, y, lower=True)
         beta = linalg.solve_triangular(g, q.T @ yt)
         rho = yt - ft @ beta
         sigma2 = float(rho @ rho) / len(r) if rho.ndim == 1 else math.nan  # one output: its variance
         return c, beta, rho, sigma2, r
 
-    def _likelihood(self, log_theta: np.ndarray, ymat: np.ndarray, gradient: bool = True):
+    def _likelihood(self, log_theta: np.ndarray, ymat: np.ndarray, gradient: bool = True,
+                    parts: tuple[np.ndarray, ...] | None = None):
         """The objective J = sum_k log sigma_k^2 + K log det(R) / m of K outputs ``ymat`` (m, K)
         sharing theta (the sum of their concentrated likelihoods, negated: DACE's
         sigma^2 det(R)^(1/m) in logs), and with ``gradient`` also dJ/d log theta (dim,).
@@ -126,7 +140,7 @@ class Kriging:
         (D_l o R)_ij. One factorisation and one inverse, where central differences took 2 dim
         factorisations and forward ones dim + 1, with errors L-BFGS-B stopped on.
         """
-        fac = self._factor(log_theta, ymat)
+        fac = self._factor(log_theta, ymat, parts)
         if fac is None:
             return (1e300, np.zeros(len(log_theta))) if gradient else 1e300
         c, _, rho, _, r = fac
@@ -145,13 +159,13 @@ class Kriging:
         grad = np.exp(log_theta) / m * np.tensordot(w, self._d2, axes=([0, 1], [0, 1]))
         return j, grad
 
-    def _objective(self, log_theta: np.ndarray) -> float:
+    def _objective(self, log_theta: np.ndarray, parts: tuple[np.ndarray, ...] | None = None) -> float:
         """This output's own objective, log of sigma^2 det(R)^(1/m)."""
-        return self._likelihood(log_theta, self._y[:, None], gradient=False)
+        return self._likelihood(log_theta, self._y[:, None], gradient=False, parts=parts)
 
-    def _prepare(self, x: np.ndarray, y: np.ndarray, d2: np.ndarray | None = None) -> None:
-        """Standardise y and keep x, F and the squared distances d2 (m, m, dim) (given: another
-        model's at the same x)."""
+    def _prepare(self, x: np.ndarray, y: np.ndarray, like: Kriging | None = None) -> None:
+        """Standardise y and keep x, F and the squared distances d2 (m, m, dim) (``like``'s,
+        another model's at the same x, if given)."""
         x = np.asarray(x, float)
         y = np.asarray(y, float)
         if x.ndim != 2 or y.shape != (len(x),) or not (np.all(np.isfinite(x)) and np.all(np.isfinite(y))):
@@ -162,11 +176,13 @@ class Kriging:
         self.mean, self.std = float(y.mean()), float(y.std()) or 1.0
         self._y = (y - self.mean) / self.std
         self.x = x
-        self._d2 = (x[:, None, :] - x[None, :, :]) ** 2 if d2 is None else d2
-        self._f = monomials(x, self.exps)
+        if like is None:
+            self._d2, self._f = (x[:, None, :] - x[None, :, :]) ** 2, monomials(x, self.exps)
+        else:
+            self._d2, self._f = like._d2, like._f
 
-    def _finish(self, log_theta: np.ndarray, objective: float) -> None:
-        fac = self._factor(log_theta)
+    def _finish(self, log_theta: np.ndarray, objective: float, parts: tuple[np.ndarray, ...] | None = None) -> None:
+        fac = self._factor(log_theta, parts=parts)
         if fac is None:
             raise SurrogateError("kriging correlation matrix is not positive definite at the optimum")
         c, beta, rho, sigma2, _ = fac
@@ -210,16 +226,23 @@ class Kriging:
 
     @classmethod
     def fit_shared(cls, x: np.ndarray, ys: list[np.ndarray], options: KrigingOptions | None = None,
-                   first_own_start: bool = False) -> list[Kriging]:
+                   first_own_start: bool = False, theta: np.ndarray | None = None) -> list[Kriging]:
         """Fit several outputs at the same points with one theta, maximising the sum of
         their concentrated log-likelihoods (each keeps its own trend and variance): one
         correlation matrix and factorisation for all of them. With ``first_own_start`` also from
-        the first output's own optimum (below)."""
+        the first output's own optimum (below). With ``theta`` (dim,) the length scales as given
+        (:meth:`fit_fixed` of each output, the same bits, R factorised once for all)."""
         dim = np.shape(x)[1]
         models = [cls(options, dim) for _ in ys]
         models[0]._prepare(x, ys[0])
         for m, y in zip(models[1:], ys[1:], strict=True):
-            m._prepare(x, y, models[0]._d2)  # the squared distances once: (m, m, dim) each
+            m._prepare(x, y, models[0])  # the squared distances (m, m, dim) and the trend's F once
+        if theta is not None:
+            log_theta = np.log(np.asarray(theta, float))
+            parts = models[0]._decomposed(log_theta)
+            for m in models:
+                m._finish(log_theta, math.nan, parts)
+            return models
         ymat = np.stack([m._y for m in models], axis=1)
         best = models[0]._maximise_likelihood(ymat)
         if first_own_start and len(models) > 1:
@@ -232,8 +255,9 @@ class Kriging:
                                     bounds=[tuple(np.log(models[0].options.theta_bounds))] * len(own.x))
             if res.fun < best.fun:
                 best = res
+        parts = models[0]._decomposed(best.x)  # R, its factor and the whitened trend: once for all outputs
         for m in models:
-            m._finish(best.x, m._objective(best.x))
+            m._finish(best.x, m._objective(best.x, parts), parts)
         return models
 
     # -- prediction

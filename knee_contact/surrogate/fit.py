@@ -331,12 +331,7 @@ def fit_condyle(cfg: Config, nm: str, q: np.ndarray, results: list[Result],
               if edge["points"] else EdgeLimits.none(len(CONDYLE_INPUTS)))
     u = (s - centre) / half
     with single_threaded_blas():
-        if theta is None:
-            models = Kriging.fit_shared(u, [vals[f] for f in CONDYLE_FIELDS], opts)
-        else:
-            models = []
-            for f in CONDYLE_FIELDS:
-                models.append(Kriging(opts, len(CONDYLE_INPUTS)).fit_fixed(u, vals[f], theta))
+        models = Kriging.fit_shared(u, [vals[f] for f in CONDYLE_FIELDS], opts, theta=theta)
     fy_max = max(float(np.max(np.array(r.rows)[:, 3])) for r in results if not r.error)
     return {"z_c": zc, "models": models, "centre": centre, "half": half, "values": vals, "inputs": s,
             "failed": failed, "rows": rows, "fy_max": fy_max, "design": q,
