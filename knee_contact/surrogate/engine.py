@@ -255,8 +255,10 @@ class Engine:
     def __init__(self, cfg: Config, journal: Journal | None, *, workers: int,
                  scheduler: str | None = None, in_process: bool | None = None,
                  log: Callable[[str], None] = lambda s: None):
-        # Tasks and worker models are named by what an analysis depends on, as the journal is.
-        self.cfg, self.hash, self.journal, self.log = cfg, cfg.analyses_hash(), journal, log
+        # Tasks and worker models are named by what an analysis depends on: the journal's hash
+        # (not the mesh files read and hashed again), or without a journal the configuration's.
+        self.hash = journal.hash if journal is not None else cfg.analyses_hash()
+        self.cfg, self.journal, self.log = cfg, journal, log
         self.scheduler = scheduler
         self.workers = workers or os.cpu_count() or 1
         self.in_process = (self.workers == 1 and scheduler is None) if in_process is None else in_process
